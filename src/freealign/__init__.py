@@ -1,0 +1,20 @@
+"""freealign: relative pose between two agents from the geometry of the objects both see."""
+
+from freealign.acceptance import AcceptanceConfig, Evidence
+from freealign.align import AlignConfig, AlignResult, align
+from freealign.geometry import SE2, boxes_from_corners, se2_from_4x4, se2_to_4x4
+from freealign.mass import MassConfig
+
+__all__ = [
+    "align",
+    "AlignConfig",
+    "AlignResult",
+    "AcceptanceConfig",
+    "Evidence",
+    "MassConfig",
+    "SE2",
+    "boxes_from_corners",
+    "se2_from_4x4",
+    "se2_to_4x4",
+]
+__version__ = "0.1.0"

@@ -1,0 +1,62 @@
+"""Input guards shared by every public function: shapes, finiteness, sizes, limits."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+BOX_COLUMNS = "[x, y, z, l, w, h, yaw]"
+
+
+def as_finite_array(value: ArrayLike, name: str) -> NDArray[np.float64]:
+    """``value`` as a float64 array; raises ``ValueError`` if it is not numeric or not finite."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: expected a numeric array, got {type(value).__name__}") from exc
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[:5].tolist()
+        raise ValueError(f"{name}: expected finite values, got NaN or inf at {bad}")
+    return arr
+
+
+def as_boxes(value: ArrayLike, name: str, max_boxes: int | None = None) -> NDArray[np.float64]:
+    """Validate ``(N, 7)`` boxes ``[x, y, z, l, w, h, yaw]``: finite, positive sizes, N bounded.
+
+    An empty input may be given as ``[]`` or any array with zero elements.
+    """
+    arr = as_finite_array(value, name)
+    if arr.size == 0:
+        return np.zeros((0, 7))
+    if arr.ndim != 2 or arr.shape[1] != 7:
+        raise ValueError(f"{name}: expected shape (N, 7) {BOX_COLUMNS}, got {arr.shape}")
+    if max_boxes is not None and arr.shape[0] > max_boxes:
+        raise ValueError(
+            f"{name}: expected at most max_boxes={max_boxes} boxes, got {arr.shape[0]}"
+        )
+    sizes = arr[:, 3:6]
+    if np.any(sizes <= 0):
+        rows = np.flatnonzero(np.any(sizes <= 0, axis=1))[:10].tolist()
+        raise ValueError(f"{name}: expected positive sizes l, w, h; boxes {rows} are not")
+    return arr
+
+
+def as_per_box(value: ArrayLike | None, n: int, name: str, dtype: type) -> NDArray | None:
+    """Validate an optional per-box array (scores, labels) of length ``n``."""
+    if value is None:
+        return None
+    if dtype is float:
+        arr = as_finite_array(value, name).reshape(-1) if np.size(value) else np.zeros(0)
+    else:
+        arr = np.asarray(value).reshape(-1)
+        if arr.size and not np.issubdtype(arr.dtype, np.integer):
+            if np.issubdtype(arr.dtype, np.floating) and np.all(np.isfinite(arr)) and np.all(
+                arr == np.round(arr)
+            ):
+                arr = arr.astype(np.int64)
+            else:
+                raise ValueError(f"{name}: expected integer class labels, got dtype {arr.dtype}")
+        arr = arr.astype(np.int64)
+    if arr.shape[0] != n:
+        raise ValueError(f"{name}: expected {n} values (one per box), got {arr.shape[0]}")
+    return arr

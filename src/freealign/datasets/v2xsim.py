@@ -1,0 +1,122 @@
+"""V2X-Sim detections in the JSON Lines layout of ``shared/data/v2xsim`` (one frame per line).
+
+Each line: ``{"scene": int, "frame": int, "agents": {id: {"T_global_from_agent": 4x4,
+"gt_boxes": [[x, y, z, l, w, h, yaw, class], ...], "pred_boxes": [[x, y, z, l, w, h, yaw], ...],
+"pred_scores": [...], "pred_labels": [...]}}}``, boxes in the agent's lidar frame.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from freealign._validation import as_boxes, as_finite_array
+from freealign.geometry import se2_from_4x4
+
+__all__ = ["AgentFrame", "Frame", "load_v2xsim", "agent_pairs"]
+
+
+@dataclass(frozen=True)
+class AgentFrame:
+    """One agent's view of one frame.
+
+    Attributes:
+        agent_id: the agent's id in the file (``"0"`` is V2X-Sim's roadside unit).
+        boxes: detections ``(N, 7)`` in the agent's frame.
+        scores: detection confidences ``(N,)``.
+        labels: detector class ids ``(N,)``.
+        gt_boxes: ground truth ``(G, 7)`` in the agent's frame.
+        gt_labels: ground-truth classes ``(G,)`` (1 car, 2 other).
+        T_global_from_agent: ``(4, 4)`` pose of the agent in the scene's global frame.
+    """
+
+    agent_id: str
+    boxes: NDArray[np.float64]
+    scores: NDArray[np.float64]
+    labels: NDArray[np.int64]
+    gt_boxes: NDArray[np.float64]
+    gt_labels: NDArray[np.int64]
+    T_global_from_agent: NDArray[np.float64]
+
+    @property
+    def pose(self) -> NDArray[np.float64]:
+        """``(3, 3)`` SE(2) ``T_global_from_agent`` projected onto the ground plane."""
+        return se2_from_4x4(self.T_global_from_agent)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """All agents of one frame (captured at the same instant)."""
+
+    scene: int
+    frame: int
+    agents: dict[str, AgentFrame]
+
+
+def _agent(agent_id: str, record: dict, where: str) -> AgentFrame:
+    try:
+        T = as_finite_array(record["T_global_from_agent"], f"{where}: T_global_from_agent")
+        gt = np.asarray(record.get("gt_boxes", []), dtype=np.float64).reshape(-1, 8)
+        pred = record["pred_boxes"]
+        scores = np.asarray(record.get("pred_scores", np.ones(len(pred))), dtype=np.float64)
+        labels = np.asarray(record.get("pred_labels", np.zeros(len(pred))), dtype=np.int64)
+    except KeyError as exc:
+        raise ValueError(f"{where}: missing field {exc.args[0]!r}") from exc
+    if T.shape != (4, 4):
+        raise ValueError(f"{where}: T_global_from_agent: expected (4, 4), got {T.shape}")
+    boxes = as_boxes(pred, f"{where}: pred_boxes")
+    return AgentFrame(
+        agent_id=agent_id,
+        boxes=boxes,
+        scores=scores.reshape(-1),
+        labels=labels.reshape(-1),
+        gt_boxes=as_boxes(gt[:, :7], f"{where}: gt_boxes"),
+        gt_labels=gt[:, 7].astype(np.int64),
+        T_global_from_agent=T,
+    )
+
+
+def load_v2xsim(path: str | Path) -> Iterator[Frame]:
+    """Yield the frames of one ``.jsonl`` file, or of every ``*.jsonl`` in a folder (sorted).
+
+    Raises:
+        ValueError: the path holds no ``.jsonl`` file, or a line is malformed (the message names
+            the file and line).
+    """
+    path = Path(path)
+    files = sorted(path.glob("*.jsonl")) if path.is_dir() else [path]
+    if not files or not all(f.is_file() for f in files):
+        raise ValueError(f"expected a .jsonl file or a folder of them, got {str(path)!r}")
+    for file in files:
+        with file.open() as handle:
+            for number, line in enumerate(handle, start=1):
+                if not line.strip():
+                    continue
+                where = f"{file.name}:{number}"
+                try:
+                    record = json.loads(line)
+                except json.JSONDecodeError as exc:
+                    raise ValueError(f"{where}: not valid JSON ({exc.msg})") from exc
+                agents = {
+                    str(key): _agent(str(key), value, f"{where} agent {key}")
+                    for key, value in record["agents"].items()
+                }
+                yield Frame(int(record["scene"]), int(record["frame"]), agents)
+
+
+def agent_pairs(frame: Frame) -> Iterator[tuple[AgentFrame, AgentFrame, NDArray[np.float64]]]:
+    """Every ordered pair (ego, collaborator) of distinct agents, with the true
+    ``(3, 3)`` ``T_ego_from_collab``."""
+    ids = sorted(frame.agents)
+    for a in ids:
+        for b in ids:
+            if a == b:
+                continue
+            ego, collab = frame.agents[a], frame.agents[b]
+            T = np.linalg.inv(ego.T_global_from_agent) @ collab.T_global_from_agent
+            yield ego, collab, se2_from_4x4(T)

@@ -1,0 +1,316 @@
+"""MASS, multi-anchor subgraph search (FreeAlign, DESIGN.md section 1 step 3), vectorized.
+
+Given the salient-object graphs of the ego (n nodes) and of a collaborator (m nodes), find the
+common subgraph: a one-to-one node correspondence whose edges agree.
+
+1. Every one of the n x m node pairs is a candidate first anchor. Each is ranked by a node
+   descriptor correlation: a histogram of the node's edges over (distance, direction in the
+   node's heading frame), so ``S[i, j]`` approximates how many edges of i have a partner edge at j.
+2. The best-ranked first anchors (all of them for small graphs, a budget for large ones) are
+   expanded in one batch: the candidate set of a hypothesis is every pair (u, v) whose edges to
+   all its anchors agree (distance within ``distance_tolerance_m``; edge directions within the
+   heading tolerance where both headings are reliable). The next anchor is the best-ranked
+   candidate at least ``min_anchor_separation_m`` from the anchors, up to ``max_anchors``.
+3. The common subgraph grows with every candidate pair consistent with all anchors (one-to-one,
+   lowest discrepancy first), then drops pairs inconsistent with what was already added.
+4. Each subgraph is scored by ``eps = sum of edge discrepancies (m) / r ** p`` (r its size, p
+   ``size_exponent``); lower is better. Hypotheses come back best first.
+
+Cost: O(n m B) for the ranking (B descriptor bins, one matrix product), O(K n m) for the
+expansion with K first anchors, K chosen so that K n m stays within ``expansion_budget``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from freealign.graph import SalientGraph, wrap_half_turn
+
+__all__ = ["MassConfig", "Hypothesis", "mass_search", "node_compatibility"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class MassConfig:
+    """Parameters of the search.
+
+    Attributes:
+        distance_tolerance_m: two edges agree when their lengths differ by at most this (m).
+        heading_tolerance_deg: tolerance on headings (deg, modulo 180) for reliable boxes; an
+            edge direction is also allowed the angle the distance tolerance subtends. None
+            ignores headings (distance-only MASS).
+        max_anchors: the anchor list grows up to this many node pairs (>= 2).
+        min_anchor_separation_m: a new anchor lies at least this far from every anchor (m).
+        size_exponent: p in eps = sum(eps_e) / r^p; larger favours larger subgraphs.
+        expansion_budget: the batch of K first anchors is sized so that K * n * m stays below
+            this many elements (bounds time and memory).
+        min_first_anchors: expand at least this many first anchors whatever the budget.
+        max_hypotheses: how many distinct subgraphs are finished and returned.
+        max_descriptor_distance_m: edges longer than this do not enter the ranking descriptor.
+    """
+
+    distance_tolerance_m: float = 0.5
+    heading_tolerance_deg: float | None = 12.0
+    max_anchors: int = 4
+    min_anchor_separation_m: float = 2.0
+    size_exponent: float = 2.5
+    expansion_budget: int = 200_000
+    min_first_anchors: int = 24
+    max_hypotheses: int = 12
+    max_descriptor_distance_m: float = 200.0
+
+    def __post_init__(self) -> None:
+        if self.distance_tolerance_m <= 0:
+            raise ValueError(
+                f"distance_tolerance_m: expected > 0, got {self.distance_tolerance_m}"
+            )
+        if self.heading_tolerance_deg is not None and not 0 < self.heading_tolerance_deg < 90:
+            raise ValueError(
+                f"heading_tolerance_deg: expected None or in (0, 90), got "
+                f"{self.heading_tolerance_deg}"
+            )
+        if self.max_anchors < 2:
+            raise ValueError(f"max_anchors: expected >= 2, got {self.max_anchors}")
+        if self.expansion_budget < 1 or self.min_first_anchors < 1 or self.max_hypotheses < 1:
+            raise ValueError("expansion_budget, min_first_anchors, max_hypotheses must be >= 1")
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """One common subgraph.
+
+    Attributes:
+        matches: ``(r, 2)`` int, (ego index, collaborator index); the anchors come first.
+        n_anchors: how many of the first rows are anchors.
+        score: eps = sum of edge length discrepancies (m) / r^p; lower is better.
+    """
+
+    matches: NDArray[np.int64]
+    n_anchors: int
+    score: float
+
+    @property
+    def size(self) -> int:
+        return int(self.matches.shape[0])
+
+
+def node_compatibility(
+    ga: SalientGraph, gb: SalientGraph, *, max_size_ratio: float | None = 2.0
+) -> NDArray[np.bool_]:
+    """``(n, m)`` mask of node pairs allowed to match: equal labels where both graphs have
+    labels, and footprint lengths and widths within a factor ``max_size_ratio``."""
+    ok = np.ones((ga.n_nodes, gb.n_nodes), dtype=bool)
+    if ga.labels is not None and gb.labels is not None:
+        ok &= ga.labels[:, None] == gb.labels[None, :]
+    if max_size_ratio is not None:
+        for col in (3, 4):
+            ratio = ga.boxes[:, None, col] / gb.boxes[None, :, col]
+            ok &= (ratio <= max_size_ratio) & (ratio >= 1.0 / max_size_ratio)
+    return ok
+
+
+def _descriptors(
+    g: SalientGraph, bin_m: float, bin_rad: float | None, max_d: float, n_dist_bins: int,
+    n_dir_bins: int, dilate: bool,
+) -> tuple[NDArray[np.float32], NDArray[np.float32] | None]:
+    """Per-node edge histograms: over distance ``(N, Bd)``, and over (distance, direction)
+    ``(N, Bd * Ba)`` (None without headings). ``dilate`` spreads each count over the
+    neighbouring bins, so a product of one plain and one dilated histogram counts near matches."""
+    n = g.n_nodes
+    D = g.distance.astype(np.float64)
+    off = ~np.eye(n, dtype=bool) & (D <= max_d)
+    rows, cols = np.nonzero(off)
+    dbin = np.minimum((D[rows, cols] / bin_m).astype(np.int64), n_dist_bins - 1)
+    shifts = (-1, 0, 1) if dilate else (0,)
+
+    hist_d = np.zeros((n, n_dist_bins), dtype=np.float32)
+    for s in shifts:
+        b = dbin + s
+        keep = (b >= 0) & (b < n_dist_bins)
+        np.add.at(hist_d, (rows[keep], b[keep]), 1.0)
+    if bin_rad is None:
+        return hist_d, None
+    abin = ((g.direction[rows, cols] + np.pi / 2) / bin_rad).astype(np.int64) % n_dir_bins
+    hist_da = np.zeros((n, n_dist_bins * n_dir_bins), dtype=np.float32)
+    for s in shifts:
+        b = dbin + s
+        keep = (b >= 0) & (b < n_dist_bins)
+        for t in shifts:
+            a = (abin + t) % n_dir_bins
+            np.add.at(hist_da, (rows[keep], b[keep] * n_dir_bins + a[keep]), 1.0)
+    return hist_d, hist_da
+
+
+def anchor_ranking(ga: SalientGraph, gb: SalientGraph, cfg: MassConfig) -> NDArray[np.float32]:
+    """``(n, m)`` first-anchor scores: approximate count of agreeing edges (higher is better)."""
+    tol = cfg.distance_tolerance_m
+    max_d = cfg.max_descriptor_distance_m
+    n_dist_bins = int(np.ceil(max_d / tol)) + 1
+    use_heading = cfg.heading_tolerance_deg is not None
+    bin_rad = np.radians(cfg.heading_tolerance_deg) if use_heading else None
+    n_dir_bins = int(np.ceil(np.pi / bin_rad)) if use_heading else 1
+    if use_heading:
+        bin_rad = np.pi / n_dir_bins
+    ha_d, ha_da = _descriptors(ga, tol, bin_rad, max_d, n_dist_bins, n_dir_bins, dilate=False)
+    hb_d, hb_da = _descriptors(gb, tol, bin_rad, max_d, n_dist_bins, n_dir_bins, dilate=True)
+    score = ha_d @ hb_d.T
+    if use_heading:
+        both = ga.heading_reliable[:, None] & gb.heading_reliable[None, :]
+        if both.any():
+            score = np.where(both, ha_da @ hb_da.T, score)
+    return score
+
+
+class _Batch:
+    """Edge-compatibility of every node pair with a batch of anchors (K, n, m)."""
+
+    def __init__(self, ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_],
+                 cfg: MassConfig):
+        self.ga, self.gb, self.node_ok, self.cfg = ga, gb, node_ok, cfg
+        self.tol = np.float32(cfg.distance_tolerance_m)
+        self.use_heading = cfg.heading_tolerance_deg is not None
+        if self.use_heading:
+            base = np.radians(cfg.heading_tolerance_deg)
+            with np.errstate(divide="ignore"):
+                slack = np.arcsin(np.minimum(1.0, cfg.distance_tolerance_m / ga.distance))
+            self.angle_tol_a = (base + slack).astype(np.float32)
+            self.pair_reliable = (
+                ga.heading_reliable[:, None] & gb.heading_reliable[None, :]
+            )
+
+    def compat(self, ia: NDArray[np.int64], ib: NDArray[np.int64]
+               ) -> tuple[NDArray[np.bool_], NDArray[np.float32]]:
+        """For anchors ``(ia[k], ib[k])``: which (u, v) are compatible ``(K, n, m)`` and the
+        edge length discrepancy ``(K, n, m)`` (m)."""
+        ga, gb = self.ga, self.gb
+        Da = ga.distance[ia]
+        diff = np.abs(Da[:, :, None] - gb.distance[ib][:, None, :])
+        ok = diff <= self.tol
+        ok &= self.node_ok[None]
+        if self.use_heading:
+            tol_a = self.angle_tol_a[ia][:, :, None]
+            anchor_rel = self.pair_reliable[ia, ib]
+            if anchor_rel.any():
+                ang = np.abs(wrap_half_turn(
+                    ga.direction[ia][:, :, None] - gb.direction[ib][:, None, :]))
+                ok &= ~anchor_rel[:, None, None] | (ang <= tol_a)
+            ang = np.abs(wrap_half_turn(
+                ga.direction[:, ia].T[:, :, None] - gb.direction[:, ib].T[:, None, :]))
+            ok &= ~self.pair_reliable[None] | (ang <= tol_a)
+        k = np.arange(len(ia))
+        ok[k, ia, :] = False
+        ok[k, :, ib] = False
+        return ok, diff
+
+
+def _finish(
+    anchors: list[tuple[int, int]], grown: NDArray[np.int64], batch: _Batch
+) -> Hypothesis:
+    """Drop grown pairs inconsistent with the rest (worst first) and score the subgraph."""
+    ga, gb, cfg = batch.ga, batch.gb, batch.cfg
+    pairs = np.concatenate([np.asarray(anchors, dtype=np.int64).reshape(-1, 2), grown])
+    n_anchor = len(anchors)
+    u, v = pairs[:, 0], pairs[:, 1]
+    diff = np.abs(ga.distance[np.ix_(u, u)] - gb.distance[np.ix_(v, v)])
+    bad = diff > batch.tol
+    if batch.use_heading:
+        tol = batch.angle_tol_a[np.ix_(u, u)]
+        ang = np.abs(wrap_half_turn(ga.direction[np.ix_(u, u)] - gb.direction[np.ix_(v, v)]))
+        rel = batch.pair_reliable[u, v]
+        bad |= rel[:, None] & (ang > tol)
+        bad |= bad.T
+    np.fill_diagonal(bad, False)
+    keep = np.ones(len(pairs), dtype=bool)
+    counts = bad.sum(axis=1)
+    while counts[n_anchor:].max(initial=0) > 0:
+        worst = n_anchor + int(np.argmax(counts[n_anchor:]))
+        keep[worst] = False
+        counts -= bad[:, worst]
+        counts[worst] = 0
+        bad[worst, :] = False
+        bad[:, worst] = False
+    pairs = pairs[keep]
+    r = len(pairs)
+    kept = np.flatnonzero(keep)
+    total = float(np.triu(diff[np.ix_(kept, kept)], 1).sum())
+    score = total / r**cfg.size_exponent if r else float("inf")
+    return Hypothesis(matches=pairs, n_anchors=n_anchor, score=score)
+
+
+def mass_search(
+    ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: MassConfig
+) -> list[Hypothesis]:
+    """Run MASS; return up to ``cfg.max_hypotheses`` distinct common subgraphs, best (lowest
+    ``score``) first. Empty when no node pair can anchor a subgraph of two or more nodes."""
+    n, m = ga.n_nodes, gb.n_nodes
+    if n < 2 or m < 2 or not node_ok.any():
+        return []
+    ranking = anchor_ranking(ga, gb, cfg)
+    ranking = np.where(node_ok, ranking, -1.0).astype(np.float32)
+    n_first = int(min(node_ok.sum(), max(cfg.min_first_anchors, cfg.expansion_budget // (n * m))))
+    flat = np.argsort(-ranking, axis=None, kind="stable")[:n_first]
+    ia, ib = np.unravel_index(flat, (n, m))
+    ia, ib = ia.astype(np.int64), ib.astype(np.int64)
+    batch = _Batch(ga, gb, node_ok, cfg)
+
+    cand, disc = batch.compat(ia, ib)
+    n_first = len(ia)
+    k_all = np.arange(n_first)
+    anchors_a = [ia]
+    anchors_b = [ib]
+    active = np.ones(n_first, dtype=bool)
+    n_anchor = np.ones(n_first, dtype=np.int64)
+    min_sep = ga.distance[ia].copy()
+    sep = np.float32(cfg.min_anchor_separation_m)
+    for _ in range(cfg.max_anchors - 1):
+        allowed = cand & (min_sep >= sep)[:, :, None] & active[:, None, None]
+        choice = np.where(allowed, ranking[None], -np.inf).reshape(n_first, -1)
+        best = np.argmax(choice, axis=1)
+        found = np.isfinite(choice[k_all, best])
+        if not found.any():
+            break
+        nu, nv = np.unravel_index(best, (n, m))
+        nu = np.where(found, nu, anchors_a[-1])
+        nv = np.where(found, nv, anchors_b[-1])
+        new_ok, new_diff = batch.compat(nu[found], nv[found])
+        idx = np.flatnonzero(found)
+        cand[idx] &= new_ok
+        disc[idx] += new_diff
+        n_anchor[idx] += 1
+        min_sep[idx] = np.minimum(min_sep[idx], ga.distance[nu[found]])
+        anchors_a.append(np.where(found, nu, -1))
+        anchors_b.append(np.where(found, nv, -1))
+        active &= found
+
+    mean_disc = np.where(cand, disc / n_anchor[:, None, None], np.inf)
+    best_v = np.argmin(mean_disc, axis=2)
+    best_u = np.argmin(mean_disc, axis=1)
+    u_idx = np.arange(n)[None, :]
+    finite = np.isfinite(np.take_along_axis(mean_disc, best_v[:, :, None], 2)[:, :, 0])
+    mutual = finite & (np.take_along_axis(best_u, best_v, 1) == u_idx)
+    size = n_anchor + mutual.sum(axis=1)
+    grown_disc = np.where(mutual, np.take_along_axis(mean_disc, best_v[:, :, None], 2)[:, :, 0],
+                          0.0).sum(axis=1)
+    order = np.lexsort((grown_disc / np.maximum(size, 1), -size))
+
+    hypotheses: list[Hypothesis] = []
+    seen: set[frozenset[tuple[int, int]]] = set()
+    anchors_a_arr = np.stack(anchors_a, axis=1)
+    anchors_b_arr = np.stack(anchors_b, axis=1)
+    for k in order:
+        if len(hypotheses) >= cfg.max_hypotheses or size[k] < 2:
+            break
+        na = int(n_anchor[k])
+        anchors = list(zip(anchors_a_arr[k, :na].tolist(), anchors_b_arr[k, :na].tolist()))
+        us = np.flatnonzero(mutual[k])
+        vs = best_v[k, us]
+        grown = np.stack([us, vs], axis=1)[np.argsort(mean_disc[k, us, vs], kind="stable")]
+        key = frozenset(anchors) | frozenset(map(tuple, grown.tolist()))
+        if key in seen:
+            continue
+        seen.add(key)
+        hypotheses.append(_finish(anchors, grown.astype(np.int64), batch))
+    hypotheses.sort(key=lambda h: h.score)
+    return hypotheses
