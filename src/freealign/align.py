@@ -7,11 +7,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from freealign.acceptance import AcceptanceConfig, Evidence, judge
+from freealign.acceptance import AcceptanceConfig, Evidence, judge, match_log_likelihood_ratio
 from freealign.graph import SalientGraph, build_graph, wrap_half_turn
 from freealign.mass import Hypothesis, MassConfig, mass_search, node_compatibility
-from freealign.metrics import pose_error
-from freealign.pose import FitMethod, fit_rigid, kabsch_2d
+from freealign.pose import FitMethod, fit_rigid
 
 __all__ = ["AlignConfig", "AlignResult", "align"]
 
@@ -160,10 +159,9 @@ class _Scene:
     def fit(self, matches: NDArray[np.int64]):
         src = self.gb.centres[matches[:, 1]]
         dst = self.ga.centres[matches[:, 0]]
-        if len(matches) < 3:
-            return kabsch_2d(src, dst)
-        return fit_rigid(src, dst, method=self.cfg.fit_method,
-                         inlier_threshold_m=self.cfg.gate_m)
+        method = self.cfg.fit_method if len(matches) >= 3 else "kabsch"
+        return fit_rigid(src, dst, method=method, inlier_threshold_m=self.cfg.gate_m,
+                         check_inputs=False)
 
     def refine(self, matches: NDArray[np.int64]):
         """Fit, then re-associate all boxes under the estimate and refit, until stable."""
@@ -181,8 +179,21 @@ class _Scene:
                 break
         return fit, fit_matches
 
-    def evidence(self, T: NDArray, matches: NDArray[np.int64], rmse: float,
-                 margin: int) -> Evidence:
+    def log_likelihood_ratio(self, T: NDArray, matches: NDArray[np.int64]) -> float:
+        """Total evidence (nats) that the matched pairs are the same objects under T."""
+        if len(matches) == 0:
+            return 0.0
+        u, v = matches[:, 0], matches[:, 1]
+        pb = self.gb.centres[v] @ T[:2, :2].T + T[:2, 2]
+        residual = np.linalg.norm(self.ga.centres[u] - pb, axis=1)
+        heading = self.heading_residual(T)[u, v]
+        heading = np.where(self.pair_reliable[u, v], heading, np.nan)
+        size = np.abs(self.ga.boxes[u, 3:6] - self.gb.boxes[v, 3:6]).sum(axis=1)
+        return float(match_log_likelihood_ratio(residual, heading, size, self.cfg.gate_m,
+                                                self.cfg.acceptance).sum())
+
+    def evidence(self, T: NDArray, matches: NDArray[np.int64], rmse: float, llr: float,
+                 margin: float) -> Evidence:
         d = self.distances(T)
         near = d < self.cfg.acceptance.conflict_radius_m
         matched_a = np.zeros(self.ga.n_nodes, dtype=bool)
@@ -198,15 +209,16 @@ class _Scene:
         else:
             heading = 0.0
         return Evidence(n_matches=len(matches), rmse_m=rmse, heading_residual_deg=heading,
-                        n_conflicts=conflicts, margin=margin)
+                        n_conflicts=conflicts, log_likelihood_ratio=llr, margin=margin,
+                        n_candidate_pairs=self.ga.n_nodes * self.gb.n_nodes)
 
 
 def _differs(T1: NDArray, T2: NDArray, centroid: NDArray, cfg: AcceptanceConfig) -> bool:
-    p1 = T1[:2, :2] @ centroid + T1[:2, 2]
-    p2 = T2[:2, :2] @ centroid + T2[:2, 2]
-    _, rot = pose_error(T1, T2)
-    return bool(np.linalg.norm(p1 - p2) > cfg.different_translation_m
-                or rot > cfg.different_rotation_deg)
+    """Whether two transforms move ``centroid`` (m) or rotate differently beyond the limits."""
+    shift = (T1[:2, :2] - T2[:2, :2]) @ centroid + T1[:2, 2] - T2[:2, 2]
+    cos = np.clip(T1[0, 0] * T2[0, 0] + T1[1, 0] * T2[1, 0], -1.0, 1.0)
+    return bool(shift @ shift > cfg.different_translation_m**2
+                or np.degrees(np.arccos(cos)) > cfg.different_rotation_deg)
 
 
 def align(
@@ -257,23 +269,39 @@ def align(
 
 
 def _decide(scene: _Scene, hypotheses: list[Hypothesis], cfg: AlignConfig) -> AlignResult:
-    refined = [scene.refine(h.matches) for h in hypotheses]
-    sizes = np.array([len(m) for _, m in refined])
+    # Hypotheses that agree on the transform are one: refine only the largest of each.
+    first_fits = [scene.fit(h.matches) for h in hypotheses]
+    representatives: list[int] = []
+    for k in np.argsort([-h.size for h in hypotheses], kind="stable"):
+        centroid = scene.gb.centres[hypotheses[k].matches[:, 1]].mean(axis=0)
+        if all(_differs(first_fits[k].transform, first_fits[r].transform, centroid,
+                        cfg.acceptance) for r in representatives):
+            representatives.append(int(k))
+    hypotheses = [hypotheses[k] for k in representatives]
+    # One re-association under each first fit ranks the hypotheses; only the best is refined.
+    quick = []
+    for k in representatives:
+        T_k = first_fits[k].transform
+        matches_k, _ = scene.associate(T_k)
+        quick.append((T_k, scene.log_likelihood_ratio(T_k, matches_k)))
+    llrs = np.array([llr for _, llr in quick])
     scores = np.array([h.score for h in hypotheses])
-    best = int(np.lexsort((scores, -sizes))[0])
-    fit, matches = refined[best]
+    best = int(np.lexsort((scores, -llrs))[0])
+    fit, matches = scene.refine(hypotheses[best].matches)
     T = fit.transform
+    score = hypotheses[best].score
+    best_llr = scene.log_likelihood_ratio(T, matches)
     if len(matches) < 2:
         return _rejected("no_common_subgraph: the best subgraph does not survive the fit",
-                         score=hypotheses[best].score, estimate=T)
+                         score=score, estimate=T)
     centroid = scene.gb.centres[matches[:, 1]].mean(axis=0)
-    alternative = 0
-    for k, (fit_k, matches_k) in enumerate(refined):
-        if k != best and _differs(fit_k.transform, T, centroid, cfg.acceptance):
-            alternative = max(alternative, len(matches_k))
-    evidence = scene.evidence(T, matches, fit.rmse_m, margin=len(matches) - alternative)
+    alternative = 0.0
+    for k, (T_k, llr_k) in enumerate(quick):
+        if k != best and _differs(T_k, T, centroid, cfg.acceptance):
+            alternative = max(alternative, llr_k)
+    evidence = scene.evidence(T, matches, fit.rmse_m, llr=best_llr,
+                              margin=best_llr - alternative)
     reason = judge(evidence, cfg.acceptance)
-    score = hypotheses[best].score
     if reason != "ok":
         return _rejected(reason, matches=matches, score=score, evidence=evidence, estimate=T)
     return AlignResult(success=True, transform=T, matches=matches, score=score, reason="ok",

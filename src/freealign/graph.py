@@ -19,12 +19,18 @@ from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import as_boxes, as_per_box
 
-__all__ = ["SalientGraph", "build_graph", "wrap_half_turn"]
+__all__ = ["SalientGraph", "build_graph", "wrap_half_turn", "half_turn_distance"]
 
 
 def wrap_half_turn(angle: NDArray) -> NDArray:
     """Wrap angles (rad) modulo pi into ``[-pi/2, pi/2)``: ``a`` and ``a + pi`` are the same."""
     return (angle + np.pi / 2) % np.pi - np.pi / 2
+
+
+def half_turn_distance(a: NDArray, b: NDArray) -> NDArray:
+    """``|wrap_half_turn(a - b)|`` for angles already in ``[-pi/2, pi/2)``, without a modulo."""
+    d = np.abs(a - b)
+    return np.minimum(d, np.float32(np.pi) - d)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from freealign.graph import SalientGraph, wrap_half_turn
+from freealign.graph import SalientGraph, half_turn_distance
 
 __all__ = ["MassConfig", "Hypothesis", "mass_search", "node_compatibility"]
 
@@ -58,7 +58,7 @@ class MassConfig:
     size_exponent: float = 2.5
     expansion_budget: int = 200_000
     min_first_anchors: int = 24
-    max_hypotheses: int = 12
+    max_hypotheses: int = 6
     max_descriptor_distance_m: float = 200.0
 
     def __post_init__(self) -> None:
@@ -125,22 +125,28 @@ def _descriptors(
     dbin = np.minimum((D[rows, cols] / bin_m).astype(np.int64), n_dist_bins - 1)
     shifts = (-1, 0, 1) if dilate else (0,)
 
-    hist_d = np.zeros((n, n_dist_bins), dtype=np.float32)
+    def histogram(keys: list[NDArray[np.int64]], width: int) -> NDArray[np.float32]:
+        flat = np.concatenate(keys) if keys else np.zeros(0, dtype=np.int64)
+        return np.bincount(flat, minlength=n * width).reshape(n, width).astype(np.float32)
+
+    keys_d = []
     for s in shifts:
         b = dbin + s
         keep = (b >= 0) & (b < n_dist_bins)
-        np.add.at(hist_d, (rows[keep], b[keep]), 1.0)
+        keys_d.append(rows[keep] * n_dist_bins + b[keep])
+    hist_d = histogram(keys_d, n_dist_bins)
     if bin_rad is None:
         return hist_d, None
     abin = ((g.direction[rows, cols] + np.pi / 2) / bin_rad).astype(np.int64) % n_dir_bins
-    hist_da = np.zeros((n, n_dist_bins * n_dir_bins), dtype=np.float32)
+    width = n_dist_bins * n_dir_bins
+    keys_da = []
     for s in shifts:
         b = dbin + s
         keep = (b >= 0) & (b < n_dist_bins)
         for t in shifts:
-            a = (abin + t) % n_dir_bins
-            np.add.at(hist_da, (rows[keep], b[keep] * n_dir_bins + a[keep]), 1.0)
-    return hist_d, hist_da
+            a = (abin[keep] + t) % n_dir_bins
+            keys_da.append(rows[keep] * width + b[keep] * n_dir_bins + a)
+    return hist_d, histogram(keys_da, width)
 
 
 def anchor_ranking(ga: SalientGraph, gb: SalientGraph, cfg: MassConfig) -> NDArray[np.float32]:
@@ -193,11 +199,11 @@ class _Batch:
             tol_a = self.angle_tol_a[ia][:, :, None]
             anchor_rel = self.pair_reliable[ia, ib]
             if anchor_rel.any():
-                ang = np.abs(wrap_half_turn(
-                    ga.direction[ia][:, :, None] - gb.direction[ib][:, None, :]))
+                ang = half_turn_distance(ga.direction[ia][:, :, None],
+                                         gb.direction[ib][:, None, :])
                 ok &= ~anchor_rel[:, None, None] | (ang <= tol_a)
-            ang = np.abs(wrap_half_turn(
-                ga.direction[:, ia].T[:, :, None] - gb.direction[:, ib].T[:, None, :]))
+            ang = half_turn_distance(ga.direction[:, ia].T[:, :, None],
+                                     gb.direction[:, ib].T[:, None, :])
             ok &= ~self.pair_reliable[None] | (ang <= tol_a)
         k = np.arange(len(ia))
         ok[k, ia, :] = False
@@ -213,11 +219,11 @@ def _finish(
     pairs = np.concatenate([np.asarray(anchors, dtype=np.int64).reshape(-1, 2), grown])
     n_anchor = len(anchors)
     u, v = pairs[:, 0], pairs[:, 1]
-    diff = np.abs(ga.distance[np.ix_(u, u)] - gb.distance[np.ix_(v, v)])
+    diff = np.abs(ga.distance[u][:, u] - gb.distance[v][:, v])
     bad = diff > batch.tol
     if batch.use_heading:
-        tol = batch.angle_tol_a[np.ix_(u, u)]
-        ang = np.abs(wrap_half_turn(ga.direction[np.ix_(u, u)] - gb.direction[np.ix_(v, v)]))
+        tol = batch.angle_tol_a[u][:, u]
+        ang = half_turn_distance(ga.direction[u][:, u], gb.direction[v][:, v])
         rel = batch.pair_reliable[u, v]
         bad |= rel[:, None] & (ang > tol)
         bad |= bad.T
@@ -234,7 +240,7 @@ def _finish(
     pairs = pairs[keep]
     r = len(pairs)
     kept = np.flatnonzero(keep)
-    total = float(np.triu(diff[np.ix_(kept, kept)], 1).sum())
+    total = float(diff[kept][:, kept].sum()) / 2.0
     score = total / r**cfg.size_exponent if r else float("inf")
     return Hypothesis(matches=pairs, n_anchors=n_anchor, score=score)
 

@@ -14,10 +14,11 @@ from freealign.geometry import transform_points, wrap_angle
 __all__ = [
     "COMMON_RADIUS_M",
     "CORRECT_TRANSLATION_M",
-    "count_common",
-    "pose_error",
     "PairOutcome",
     "SpatialSummary",
+    "common_correspondences",
+    "count_common",
+    "pose_error",
     "summarize_spatial",
 ]
 
@@ -28,22 +29,41 @@ CORRECT_TRANSLATION_M = 3.0
 """An accepted alignment is correct when its translation error is at most this (m)."""
 
 
+def common_correspondences(
+    ego_centres: ArrayLike, collab_centres: ArrayLike, T_ego_from_collab: ArrayLike,
+    radius_m: float = COMMON_RADIUS_M,
+) -> NDArray[np.int64]:
+    """A maximum one-to-one matching of ``(N, 2)`` ego centres and ``(M, 2)`` collaborator
+    centres (m) whose distance under ``T_ego_from_collab`` ``(3, 3)`` is ``<= radius_m``.
+
+    Among the matchings of maximum size, the one of least total distance is returned.
+
+    Returns:
+        ``(K, 2)`` int (ego index, collaborator index), sorted by ego index.
+    """
+    a = np.asarray(ego_centres, dtype=np.float64).reshape(-1, 2)
+    b = np.asarray(collab_centres, dtype=np.float64).reshape(-1, 2)
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    d = np.linalg.norm(a[:, None] - transform_points(T_ego_from_collab, b)[None], axis=2)
+    close = d <= radius_m
+    if not close.any():
+        return np.zeros((0, 2), dtype=np.int64)
+    # a pair outside the radius costs more than any close matching can: size first, then distance
+    far_cost = min(len(a), len(b)) * float(radius_m) + 1.0
+    rows, cols = linear_sum_assignment(np.where(close, d, far_cost))
+    keep = close[rows, cols]
+    return np.stack([rows[keep], cols[keep]], axis=1).astype(np.int64)
+
+
 def count_common(
     ego_centres: ArrayLike, collab_centres: ArrayLike, T_ego_from_collab: ArrayLike,
     radius_m: float = COMMON_RADIUS_M,
 ) -> int:
     """``n_common``: the size of a maximum one-to-one matching of ``(N, 2)`` ego centres and
-    ``(M, 2)`` collaborator centres whose distance under the true transform is ``<= radius_m``."""
-    a = np.asarray(ego_centres, dtype=np.float64).reshape(-1, 2)
-    b = np.asarray(collab_centres, dtype=np.float64).reshape(-1, 2)
-    if len(a) == 0 or len(b) == 0:
-        return 0
-    d = np.linalg.norm(a[:, None] - transform_points(T_ego_from_collab, b)[None], axis=2)
-    close = d <= radius_m
-    if not close.any():
-        return 0
-    rows, cols = linear_sum_assignment(np.where(close, 0.0, 1.0))
-    return int(close[rows, cols].sum())
+    ``(M, 2)`` collaborator centres whose distance under the true transform is ``<= radius_m``
+    (see :func:`common_correspondences`)."""
+    return len(common_correspondences(ego_centres, collab_centres, T_ego_from_collab, radius_m))
 
 
 def pose_error(T_est: ArrayLike, T_true: ArrayLike) -> tuple[float, float]:

@@ -73,9 +73,13 @@ def kabsch_2d(src: ArrayLike, dst: ArrayLike, weights: ArrayLike | None = None) 
     w = np.ones(len(a)) if weights is None else as_finite_array(weights, "weights").reshape(-1)
     if w.shape != (len(a),) or np.any(w < 0) or w.sum() <= 0:
         raise ValueError(f"weights: expected {len(a)} non-negative values with a positive sum")
+    return _kabsch_fit(a, b, w)
+
+
+def _kabsch_fit(a: NDArray, b: NDArray, w: NDArray) -> RigidFit:
     T = _kabsch(a, b, w)
-    r = _residuals(T, a, b)
-    return RigidFit(T, np.ones(len(a), dtype=bool), float(np.sqrt(np.average(r**2, weights=w))))
+    r2 = np.sum((a @ T[:2, :2].T + T[:2, 2] - b) ** 2, axis=1)
+    return RigidFit(T, np.ones(len(a), dtype=bool), float(np.sqrt(np.dot(w, r2) / w.sum())))
 
 
 def ransac_2d(
@@ -134,10 +138,17 @@ def lmeds_2d(
 def fit_rigid(
     src: ArrayLike, dst: ArrayLike, *, method: FitMethod = "kabsch",
     inlier_threshold_m: float = 0.5, rng: int | np.random.Generator | None = 0,
+    check_inputs: bool = True,
 ) -> RigidFit:
-    """Dispatch to :func:`kabsch_2d`, :func:`ransac_2d` or :func:`lmeds_2d`."""
+    """Dispatch to :func:`kabsch_2d`, :func:`ransac_2d` or :func:`lmeds_2d`.
+
+    ``check_inputs=False`` skips validation for callers that pass float64 ``(N, 2)`` arrays
+    they built themselves (a hot path inside :func:`freealign.align`); the result is the same.
+    """
     if method == "kabsch":
-        return kabsch_2d(src, dst)
+        if check_inputs:
+            return kabsch_2d(src, dst)
+        return _kabsch_fit(src, dst, np.ones(len(src)))
     if method == "ransac":
         return ransac_2d(src, dst, inlier_threshold_m=inlier_threshold_m, rng=rng)
     if method == "lmeds":

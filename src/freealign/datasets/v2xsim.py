@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from freealign._validation import as_boxes, as_finite_array
+from freealign._validation import as_boxes, as_finite_array, as_per_box
 from freealign.geometry import se2_from_4x4
 
-__all__ = ["AgentFrame", "Frame", "load_v2xsim", "agent_pairs"]
+__all__ = ["AgentFrame", "Frame", "agent_pairs", "load_v2xsim"]
 
 
 @dataclass(frozen=True)
@@ -58,25 +58,43 @@ class Frame:
     agents: dict[str, AgentFrame]
 
 
-def _agent(agent_id: str, record: dict, where: str) -> AgentFrame:
+def _agent(agent_id: str, record: object, where: str) -> AgentFrame:
+    if not isinstance(record, dict):
+        # ValueError, not TypeError: a malformed file is bad input (DESIGN.md section 2)
+        raise ValueError(  # noqa: TRY004
+            f"{where}: expected a JSON object, got {type(record).__name__}"
+        )
     try:
-        T = as_finite_array(record["T_global_from_agent"], f"{where}: T_global_from_agent")
-        gt = np.asarray(record.get("gt_boxes", []), dtype=np.float64).reshape(-1, 8)
+        T_raw = record["T_global_from_agent"]
         pred = record["pred_boxes"]
-        scores = np.asarray(record.get("pred_scores", np.ones(len(pred))), dtype=np.float64)
-        labels = np.asarray(record.get("pred_labels", np.zeros(len(pred))), dtype=np.int64)
     except KeyError as exc:
         raise ValueError(f"{where}: missing field {exc.args[0]!r}") from exc
+    T = as_finite_array(T_raw, f"{where}: T_global_from_agent")
     if T.shape != (4, 4):
         raise ValueError(f"{where}: T_global_from_agent: expected (4, 4), got {T.shape}")
     boxes = as_boxes(pred, f"{where}: pred_boxes")
+    n = len(boxes)
+    scores = record.get("pred_scores")
+    labels = record.get("pred_labels")
+    scores = as_per_box(np.ones(n) if scores is None else scores, n, f"{where}: pred_scores",
+                        float)
+    labels = as_per_box(np.zeros(n, dtype=np.int64) if labels is None else labels, n,
+                        f"{where}: pred_labels", int)
+    gt = as_finite_array(record.get("gt_boxes") or [], f"{where}: gt_boxes")
+    if gt.size == 0:
+        gt = np.zeros((0, 8))
+    if gt.ndim != 2 or gt.shape[1] != 8:
+        raise ValueError(
+            f"{where}: gt_boxes: expected shape (G, 8) [x, y, z, l, w, h, yaw, class], "
+            f"got {gt.shape}"
+        )
     return AgentFrame(
         agent_id=agent_id,
         boxes=boxes,
-        scores=scores.reshape(-1),
-        labels=labels.reshape(-1),
+        scores=scores,
+        labels=labels,
         gt_boxes=as_boxes(gt[:, :7], f"{where}: gt_boxes"),
-        gt_labels=gt[:, 7].astype(np.int64),
+        gt_labels=as_per_box(gt[:, 7], len(gt), f"{where}: gt_boxes class", int),
         T_global_from_agent=T,
     )
 
@@ -102,11 +120,22 @@ def load_v2xsim(path: str | Path) -> Iterator[Frame]:
                     record = json.loads(line)
                 except json.JSONDecodeError as exc:
                     raise ValueError(f"{where}: not valid JSON ({exc.msg})") from exc
+                if not isinstance(record, dict) or not isinstance(record.get("agents"), dict):
+                    raise ValueError(  # noqa: TRY004 (bad input is a ValueError, DESIGN.md)
+                        f"{where}: expected an object with 'scene', 'frame' and an 'agents' "
+                        "object"
+                    )
+                try:
+                    scene, frame = int(record["scene"]), int(record["frame"])
+                except KeyError as exc:
+                    raise ValueError(f"{where}: missing field {exc.args[0]!r}") from exc
+                except (TypeError, ValueError) as exc:
+                    raise ValueError(f"{where}: scene and frame must be integers") from exc
                 agents = {
                     str(key): _agent(str(key), value, f"{where} agent {key}")
                     for key, value in record["agents"].items()
                 }
-                yield Frame(int(record["scene"]), int(record["frame"]), agents)
+                yield Frame(scene, frame, agents)
 
 
 def agent_pairs(frame: Frame) -> Iterator[tuple[AgentFrame, AgentFrame, NDArray[np.float64]]]:

@@ -1,0 +1,256 @@
+"""``freealign`` command line: parse, call the library, print and plot.
+
+Subcommands:
+
+* ``freealign demo [--out scene.png] [--data FILE]`` aligns every ordered agent pair of the
+  embedded V2X-Sim sample (or of a V2X-Sim ``.jsonl`` file / folder), prints a table against the
+  truth and the DESIGN.md section 5 summary, and draws the pair with the most matches.
+* ``freealign align EGO COLLAB [--json]`` aligns two box files (``.json`` or ``.npy``) and prints
+  ``T_ego_from_collab``.
+
+Bad input files end with a message on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from freealign import __version__
+from freealign._validation import as_boxes, as_per_box
+from freealign.align import AlignConfig, AlignResult, align
+from freealign.evaluation import PairCase, v2xsim_cases
+from freealign.metrics import PairOutcome, pose_error, summarize_spatial
+
+__all__ = ["load_boxes_file", "main"]
+
+log = logging.getLogger(__name__)
+
+
+def load_boxes_file(
+    path: str | Path,
+) -> tuple[NDArray[np.float64], NDArray[np.int64] | None, NDArray[np.float64] | None]:
+    """Read boxes from ``.json`` or ``.npy``.
+
+    ``.json`` holds either a list of ``[x, y, z, l, w, h, yaw]`` rows or an object
+    ``{"boxes": [...], "labels": [...], "scores": [...]}`` (labels and scores optional);
+    ``.npy`` holds an ``(N, 7)`` float array.
+
+    Returns:
+        ``(boxes (N, 7), labels (N,) or None, scores (N,) or None)``.
+
+    Raises:
+        ValueError: unknown suffix, malformed content, wrong shapes or non-finite values.
+        OSError: the file cannot be read.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    labels = scores = None
+    if suffix == ".npy":
+        try:
+            data = np.load(path, allow_pickle=False)
+        except ValueError as exc:
+            raise ValueError(f"{path}: not a numeric .npy array of shape (N, 7) ({exc})") from exc
+    elif suffix == ".json":
+        try:
+            content = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from exc
+        if isinstance(content, dict):
+            if "boxes" not in content:
+                raise ValueError(f"{path}: expected a list of boxes or an object with a "
+                                 f"'boxes' field, got an object with {sorted(content)}")
+            data = content["boxes"]
+            labels, scores = content.get("labels"), content.get("scores")
+        elif isinstance(content, list):
+            data = content
+        else:
+            raise ValueError(f"{path}: expected a list of boxes or an object with a 'boxes' "
+                             f"field, got {type(content).__name__}")
+    else:
+        raise ValueError(f"{path}: expected a .json or .npy file, got suffix {suffix!r}")
+    if isinstance(data, list):
+        for k, row in enumerate(data):
+            if not isinstance(row, list) or len(row) != 7:
+                got = f"{len(row)} values" if isinstance(row, list) else type(row).__name__
+                raise ValueError(f"{path}: expected rows of 7 numbers [x, y, z, l, w, h, yaw], "
+                                 f"row {k} has {got}")
+    boxes = as_boxes(data, str(path))
+    n = len(boxes)
+    return (boxes, as_per_box(labels, n, f"{path}: labels", int),
+            as_per_box(scores, n, f"{path}: scores", float))
+
+
+def _fmt(value: float, digits: int) -> str:
+    return "-" if not math.isfinite(value) else f"{value:.{digits}f}"
+
+
+def _align_case(case: PairCase, config: AlignConfig) -> tuple[AlignResult, PairOutcome]:
+    start = time.perf_counter()
+    result = align(case.ego_boxes, case.collab_boxes, ego_labels=case.ego_labels,
+                   collab_labels=case.collab_labels, ego_scores=case.ego_scores,
+                   collab_scores=case.collab_scores, config=config)
+    ms = (time.perf_counter() - start) * 1e3
+    T = result.transform if result.success else result.estimate
+    dt, dr = pose_error(T, case.T_true)
+    outcome = PairOutcome(n_common=case.n_common, accepted=result.success,
+                          translation_error_m=dt, rotation_error_deg=dr, time_ms=ms,
+                          reason=result.reason)
+    return result, outcome
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from freealign.datasets import demo_path
+    from freealign.plotting import save_alignment_plot
+
+    source = Path(args.data) if args.data is not None else demo_path()
+    config = AlignConfig(centre_noise_m=args.centre_noise_m)
+    cases = list(v2xsim_cases(source))
+    if not cases:
+        raise ValueError(f"{source}: no frame with two or more agents")
+    header = (f"{'scene':>5} {'frame':>5} {'ego':>4} {'collab':>6} {'common':>6} {'ok':>3} "
+              f"{'matches':>7} {'err_m':>7} {'err_deg':>7} {'ms':>6}  reason")
+    print(f"{len(cases)} ordered agent pairs from {source}")
+    print(header)
+    results: list[AlignResult] = []
+    outcomes: list[PairOutcome] = []
+    for case in cases:
+        result, outcome = _align_case(case, config)
+        results.append(result)
+        outcomes.append(outcome)
+        scene, frame, ego, collab = case.name.split()[1::2]
+        dt = outcome.translation_error_m if outcome.accepted else math.nan
+        dr = outcome.rotation_error_deg if outcome.accepted else math.nan
+        print(f"{scene:>5} {frame:>5} {ego:>4} {collab:>6} {case.n_common:>6} "
+              f"{'yes' if result.success else 'no':>3} {result.n_matches:>7} "
+              f"{_fmt(dt, 3):>7} {_fmt(dr, 3):>7} {outcome.time_ms:>6.1f}  {result.reason}")
+    s = summarize_spatial(outcomes)
+    n_accepted = sum(o.accepted for o in outcomes)
+    print(f"summary: {s.n_pairs} pairs, {s.n_solvable} solvable (n_common >= 3), "
+          f"{n_accepted} accepted, {s.n_correct} correct (error <= 3 m), "
+          f"{s.n_false_accepts} false accepts; recall {_fmt(s.recall, 3)}, "
+          f"error rate {_fmt(s.error_rate, 3)}")
+    print(f"correct pairs: translation error median {_fmt(s.translation_error_m_median, 3)} m, "
+          f"rotation error median {_fmt(s.rotation_error_deg_median, 3)} deg; time per pair "
+          f"median {_fmt(s.time_ms_median, 1)} ms, p95 {_fmt(s.time_ms_p95, 1)} ms")
+
+    accepted = [k for k, r in enumerate(results) if r.success]
+    pool = accepted if accepted else list(range(len(results)))
+    best = max(pool, key=lambda k: results[k].n_matches)
+    case = cases[best]
+    out = save_alignment_plot(args.out, case.ego_boxes, case.collab_boxes, results[best],
+                              T_true=case.T_true, title=case.name)
+    print(f"picture: {case.name} ({results[best].n_matches} matches) -> {out}")
+    return 0
+
+
+def _result_json(result: AlignResult) -> dict:
+    T = np.asarray(result.transform, dtype=np.float64)
+    score = float(result.score)
+    return {
+        "success": bool(result.success),
+        "reason": result.reason,
+        "transform": T.tolist(),
+        "x_m": float(T[0, 2]),
+        "y_m": float(T[1, 2]),
+        "yaw_deg": float(np.degrees(np.arctan2(T[1, 0], T[0, 0]))),
+        "n_matches": result.n_matches,
+        "matches": np.asarray(result.matches, dtype=np.int64).reshape(-1, 2).tolist(),
+        "score": score if math.isfinite(score) else None,
+    }
+
+
+def _cmd_align(args: argparse.Namespace) -> int:
+    ego, ego_labels, ego_scores = load_boxes_file(args.ego)
+    collab, collab_labels, collab_scores = load_boxes_file(args.collab)
+    if args.ego_labels is not None:
+        ego_labels = as_per_box(args.ego_labels, len(ego), "--ego-labels", int)
+    if args.collab_labels is not None:
+        collab_labels = as_per_box(args.collab_labels, len(collab), "--collab-labels", int)
+    if args.ignore_labels:
+        ego_labels = collab_labels = None
+    result = align(ego, collab, ego_labels=ego_labels, collab_labels=collab_labels,
+                   ego_scores=ego_scores, collab_scores=collab_scores,
+                   config=AlignConfig(centre_noise_m=args.centre_noise_m))
+    record = _result_json(result)
+    if args.json:
+        print(json.dumps(record))
+        return 0
+    print(f"success:   {record['success']}")
+    print(f"reason:    {record['reason']}")
+    print(f"n_matches: {record['n_matches']}")
+    print(f"score:     {_fmt(result.score, 4)} (MASS discrepancy, lower is better)")
+    print("T_ego_from_collab:" + ("" if result.success else " (identity: not trusted)"))
+    for row in record["transform"]:
+        print("  [" + " ".join(f"{v:12.6f}" for v in row) + " ]")
+    print(f"x = {record['x_m']:.3f} m, y = {record['y_m']:.3f} m, "
+          f"yaw = {record['yaw_deg']:.3f} deg")
+    pairs = " ".join(f"({i}, {j})" for i, j in record["matches"])
+    print(f"matches (ego, collab): {pairs if pairs else '-'}")
+    return 0
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="freealign",
+        description="Relative pose between two agents from the objects both detect.")
+    parser.add_argument("--version", action="version", version=f"freealign {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    demo = sub.add_parser("demo", help="align the embedded V2X-Sim sample and draw one pair")
+    demo.add_argument("--out", default="scene.png",
+                      help="picture of the pair with the most matches (default: scene.png)")
+    demo.add_argument("--data", default=None,
+                      help="a V2X-Sim .jsonl file or folder instead of the embedded sample")
+    demo.add_argument("--centre-noise-m", type=float, default=AlignConfig().centre_noise_m,
+                      help="expected box-centre noise (m); thresholds derive from it")
+    demo.set_defaults(run=_cmd_demo)
+
+    al = sub.add_parser("align", help="align two box files, print T_ego_from_collab")
+    al.add_argument("ego", help="ego boxes: .json or .npy, rows [x, y, z, l, w, h, yaw]")
+    al.add_argument("collab", help="collaborator boxes, same formats")
+    al.add_argument("--json", action="store_true", help="print one JSON object")
+    al.add_argument("--ego-labels", type=int, nargs="+", metavar="LABEL", default=None,
+                    help="integer class per ego box (overrides labels in the file)")
+    al.add_argument("--collab-labels", type=int, nargs="+", metavar="LABEL", default=None,
+                    help="integer class per collaborator box (overrides labels in the file)")
+    al.add_argument("--ignore-labels", action="store_true",
+                    help="match boxes regardless of class")
+    al.add_argument("--centre-noise-m", type=float, default=AlignConfig().centre_noise_m,
+                    help="expected box-centre noise (m); thresholds derive from it")
+    al.set_defaults(run=_cmd_align)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``freealign`` command line with ``argv`` (``sys.argv[1:]`` when None).
+
+    Returns:
+        The exit status: 0 on success, 2 for bad usage or unreadable / malformed input.
+    """
+    parser = _build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, usage errors
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.run(args))
+    except (ValueError, OSError) as exc:
+        print(f"freealign {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
