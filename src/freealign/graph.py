@@ -89,6 +89,7 @@ def build_graph(
     yaw = B[:, 6]
     edge_angle = np.arctan2(delta[..., 1], delta[..., 0])
     direction = wrap_half_turn(edge_angle - yaw[:, None]).astype(np.float32)
+    np.fill_diagonal(direction, 0.0)
     relative_yaw = wrap_half_turn(yaw[None, :] - yaw[:, None]).astype(np.float32)
     reliable = B[:, 3] >= min_aspect_ratio * B[:, 4]
     return SalientGraph(

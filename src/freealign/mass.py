@@ -55,7 +55,7 @@ class MassConfig:
     heading_tolerance_deg: float | None = 12.0
     max_anchors: int = 4
     min_anchor_separation_m: float = 2.0
-    size_exponent: float = 2.5
+    size_exponent: float = 3.0
     expansion_budget: int = 200_000
     min_first_anchors: int = 24
     max_hypotheses: int = 6

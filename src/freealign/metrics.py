@@ -9,7 +9,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
-from freealign.geometry import transform_points, wrap_angle
+from freealign._validation import as_finite_array
+from freealign.geometry import se2_from_4x4, transform_points, wrap_angle
 
 __all__ = [
     "COMMON_RADIUS_M",
@@ -29,6 +30,28 @@ CORRECT_TRANSLATION_M = 3.0
 """An accepted alignment is correct when its translation error is at most this (m)."""
 
 
+def _centres(value: ArrayLike, name: str) -> NDArray[np.float64]:
+    """``(N, 2)`` BEV centres; empty input of any shape is ``(0, 2)``."""
+    arr = as_finite_array(value, name)
+    if arr.size == 0:
+        return np.zeros((0, 2))
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise ValueError(f"{name}: expected shape (N, 2) BEV centres (m), got {arr.shape}")
+    return arr
+
+
+def _planar(T: ArrayLike, name: str) -> NDArray[np.float64]:
+    """A ``(3, 3)`` SE(2) matrix, or a ``(4, 4)`` rigid transform projected onto the ground."""
+    M = as_finite_array(T, name)
+    if M.shape == (4, 4):
+        return se2_from_4x4(M)
+    if M.shape != (3, 3):
+        raise ValueError(
+            f"{name}: expected a (3, 3) SE(2) matrix or a (4, 4) transform, got shape {M.shape}"
+        )
+    return M
+
+
 def common_correspondences(
     ego_centres: ArrayLike, collab_centres: ArrayLike, T_ego_from_collab: ArrayLike,
     radius_m: float = COMMON_RADIUS_M,
@@ -41,8 +64,8 @@ def common_correspondences(
     Returns:
         ``(K, 2)`` int (ego index, collaborator index), sorted by ego index.
     """
-    a = np.asarray(ego_centres, dtype=np.float64).reshape(-1, 2)
-    b = np.asarray(collab_centres, dtype=np.float64).reshape(-1, 2)
+    a = _centres(ego_centres, "ego_centres")
+    b = _centres(collab_centres, "collab_centres")
     if len(a) == 0 or len(b) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     d = np.linalg.norm(a[:, None] - transform_points(T_ego_from_collab, b)[None], axis=2)
@@ -67,8 +90,9 @@ def count_common(
 
 
 def pose_error(T_est: ArrayLike, T_true: ArrayLike) -> tuple[float, float]:
-    """(translation error in m, absolute wrapped rotation error in degrees) of two ``(3, 3)``."""
-    E, G = np.asarray(T_est, dtype=np.float64), np.asarray(T_true, dtype=np.float64)
+    """(translation error in m, absolute wrapped rotation error in degrees) of two ``(3, 3)``
+    SE(2) matrices (``(4, 4)`` transforms are projected onto the ground plane first)."""
+    E, G = _planar(T_est, "T_est"), _planar(T_true, "T_true")
     dt = float(np.linalg.norm(E[:2, 2] - G[:2, 2]))
     dyaw = wrap_angle(np.arctan2(E[1, 0], E[0, 0]) - np.arctan2(G[1, 0], G[0, 0]))
     return dt, float(abs(np.degrees(dyaw)))
@@ -91,11 +115,15 @@ class PairOutcome:
 
     @property
     def correct(self) -> bool:
-        return self.accepted and self.translation_error_m <= CORRECT_TRANSLATION_M
+        """Accepted, solvable and within ``CORRECT_TRANSLATION_M`` of the truth."""
+        return (self.accepted and self.solvable
+                and self.translation_error_m <= CORRECT_TRANSLATION_M)
 
     @property
     def false_accept(self) -> bool:
-        return self.accepted and self.translation_error_m > CORRECT_TRANSLATION_M
+        """Accepted and wrong by more than ``CORRECT_TRANSLATION_M``, or accepted although the
+        pair is not solvable (DESIGN.md section 5: that is a false accept too)."""
+        return self.accepted and not self.correct
 
 
 @dataclass(frozen=True)

@@ -89,6 +89,9 @@ def ransac_2d(
     """RANSAC over minimal 2-point samples (all pairs when fewer than ``max_iterations``),
     best consensus then Kabsch refit on its inliers; ties go to the lower inlier RMSE."""
     a, b = _check_points(src, dst)
+    if not np.isfinite(inlier_threshold_m) or inlier_threshold_m <= 0:
+        raise ValueError(f"inlier_threshold_m: expected a finite value > 0 (m), got "
+                         f"{inlier_threshold_m}")
     n = len(a)
     pairs = _sample_pairs(n, max_iterations, rng)
     Ts = _pair_transforms(a, b, pairs)
@@ -157,6 +160,8 @@ def fit_rigid(
 
 
 def _sample_pairs(n: int, max_iterations: int, rng) -> NDArray[np.int64]:
+    if max_iterations < 1:
+        raise ValueError(f"max_iterations: expected >= 1, got {max_iterations}")
     if n * (n - 1) // 2 <= max_iterations:
         i, j = np.triu_indices(n, 1)
         return np.stack([i, j], axis=1)

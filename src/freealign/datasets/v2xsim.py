@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from freealign._validation import as_boxes, as_finite_array, as_per_box
-from freealign.geometry import se2_from_4x4
+from freealign.geometry import se2_from_4x4, se2_inverse
 
 __all__ = ["AgentFrame", "Frame", "agent_pairs", "load_v2xsim"]
 
@@ -140,12 +140,20 @@ def load_v2xsim(path: str | Path) -> Iterator[Frame]:
 
 def agent_pairs(frame: Frame) -> Iterator[tuple[AgentFrame, AgentFrame, NDArray[np.float64]]]:
     """Every ordered pair (ego, collaborator) of distinct agents, with the true
-    ``(3, 3)`` ``T_ego_from_collab``."""
+    ``(3, 3)`` ``T_ego_from_collab``.
+
+    Each agent's pose is projected onto the ground plane first (:attr:`AgentFrame.pose`), then
+    ``T_ego_from_collab = inv(ego.pose) @ collab.pose``. For level agents this equals
+    ``inv(T_global_from_agent[ego]) @ T_global_from_agent[collab]`` projected to SE(2); where an
+    agent is pitched or rolled (up to ~11 deg in V2X-Sim) projecting the composed 4x4 instead
+    would leak the agents' height difference times the sine of the tilt into the planar
+    translation (up to ~1.9 m between a 7 m roadside unit and a pitched car), and
+    ``T_a_from_b`` would no longer be the inverse of ``T_b_from_a``.
+    """
     ids = sorted(frame.agents)
     for a in ids:
         for b in ids:
             if a == b:
                 continue
             ego, collab = frame.agents[a], frame.agents[b]
-            T = np.linalg.inv(ego.T_global_from_agent) @ collab.T_global_from_agent
-            yield ego, collab, se2_from_4x4(T)
+            yield ego, collab, se2_inverse(ego.pose) @ collab.pose

@@ -1,0 +1,25 @@
+"""Shared fixtures. The planted-scene generator itself lives in ``tests/scenes.py``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scenes import ScenePair, make_pair
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    """A seeded generator, fresh for every test."""
+    return np.random.default_rng(20240517)
+
+
+@pytest.fixture
+def planted_pair(rng: np.random.Generator) -> ScenePair:
+    """Noise-free pair: 8 common objects, 3 ego-only, 3 collaborator-only."""
+    return make_pair(8, 3, 3, 0.0, rng)
+
+
+@pytest.fixture
+def noisy_planted_pair(rng: np.random.Generator) -> ScenePair:
+    """Pair with 0.1 m centre noise: 10 common objects, 4 ego-only, 4 collaborator-only."""
+    return make_pair(10, 4, 4, 0.1, rng)

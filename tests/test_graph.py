@@ -1,0 +1,152 @@
+"""Salient-object graph (freealign.graph): SE(2) and yaw-flip invariance, permutation,
+mirror images, input guards."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scenes import ATOL_FLOAT32_M, ATOL_FLOAT32_RAD, make_layout, random_se2
+
+from freealign.geometry import transform_boxes
+from freealign.graph import build_graph, wrap_half_turn
+
+FAST = settings(max_examples=40, deadline=None)
+seeds = st.integers(0, 2**32 - 1)
+
+
+def off_diagonal(n: int) -> np.ndarray:
+    # the diagonal holds no edge (i -> i); its direction entry carries no meaning
+    return ~np.eye(n, dtype=bool)
+
+
+def assert_same_modulo_pi(a, b, mask=None):
+    d = np.abs(wrap_half_turn(np.asarray(a, np.float64) - np.asarray(b, np.float64)))
+    if mask is not None:
+        d = d[mask]
+    assert d.max(initial=0.0) <= ATOL_FLOAT32_RAD, d.max(initial=0.0)
+
+
+def layout(seed: int, n: int) -> np.ndarray:
+    return make_layout(n, seed, extent_m=80.0)
+
+
+@FAST
+@given(seeds, st.integers(2, 15))
+def test_attributes_invariant_under_se2(seed, n):
+    boxes = layout(seed, n)
+    T = random_se2(np.random.default_rng(seed + 1), max_translation_m=500.0)
+    g = build_graph(boxes)
+    h = build_graph(transform_boxes(T, boxes))
+    off = off_diagonal(n)
+    assert np.allclose(g.distance, h.distance, atol=ATOL_FLOAT32_M)
+    assert_same_modulo_pi(g.direction, h.direction, off)
+    assert_same_modulo_pi(g.relative_yaw, h.relative_yaw)
+    assert np.array_equal(g.heading_reliable, h.heading_reliable)
+
+
+@FAST
+@given(seeds, st.integers(2, 15), st.data())
+def test_attributes_invariant_under_yaw_flip(seed, n, data):
+    boxes = layout(seed, n)
+    flip = np.array(data.draw(st.lists(st.booleans(), min_size=n, max_size=n)))
+    flipped = boxes.copy()
+    flipped[flip, 6] += np.pi
+    g, h = build_graph(boxes), build_graph(flipped)
+    assert np.array_equal(g.distance, h.distance)
+    assert_same_modulo_pi(g.direction, h.direction, off_diagonal(n))
+    assert_same_modulo_pi(g.relative_yaw, h.relative_yaw)
+
+
+@FAST
+@given(seeds, st.integers(2, 15))
+def test_permuting_boxes_permutes_matrices(seed, n):
+    boxes = layout(seed, n)
+    perm = np.random.default_rng(seed).permutation(n)
+    labels = np.arange(n) % 3
+    scores = np.linspace(0.1, 0.9, n)
+    g = build_graph(boxes, labels=labels, scores=scores)
+    h = build_graph(boxes[perm], labels=labels[perm], scores=scores[perm])
+    ix = np.ix_(perm, perm)
+    assert np.array_equal(h.distance, g.distance[ix])
+    assert np.array_equal(h.direction[off_diagonal(n)], g.direction[ix][off_diagonal(n)])
+    assert np.array_equal(h.relative_yaw, g.relative_yaw[ix])
+    assert np.array_equal(h.labels, labels[perm])
+    assert np.array_equal(h.scores, scores[perm])
+    assert np.array_equal(h.heading_reliable, g.heading_reliable[perm])
+
+
+@FAST
+@given(seeds, st.integers(3, 15))
+def test_mirror_flips_direction_sign(seed, n):
+    boxes = layout(seed, n)
+    mirrored = boxes.copy()
+    mirrored[:, 1] *= -1
+    mirrored[:, 6] *= -1
+    g, h = build_graph(boxes), build_graph(mirrored)
+    assert g.heading_reliable.all()  # car-like boxes: l / w >= 3.8 / 2.1 > 1.4
+    off = off_diagonal(n)
+    # distances cannot tell a layout from its mirror image ...
+    assert np.allclose(g.distance, h.distance, atol=ATOL_FLOAT32_M)
+    # ... the edge direction in the box's heading frame can: it changes sign
+    assert_same_modulo_pi(h.direction, -g.direction, off)
+    assert_same_modulo_pi(h.relative_yaw, -g.relative_yaw)
+    # and for a generic layout that is a real change, not a no-op
+    assert np.abs(wrap_half_turn(h.direction - g.direction.astype(np.float64)))[off].max() > 0.05
+
+
+def test_attributes_by_hand():
+    boxes = np.array([
+        [0.0, 0.0, 0.8, 4.5, 1.8, 1.5, 0.0],          # heading +x
+        [3.0, 4.0, 0.8, 4.5, 1.8, 1.5, np.pi / 2],    # heading +y, 5 m away
+        [0.0, -6.0, 0.8, 2.0, 1.9, 1.5, np.pi],       # almost square: heading unreliable
+    ])
+    g = build_graph(boxes)
+    assert g.n_nodes == 3
+    assert g.distance.dtype == np.float32 and g.direction.dtype == np.float32
+    assert np.allclose(g.distance, [[0, 5, 6], [5, 0, np.hypot(3, 10)], [6, np.hypot(3, 10), 0]])
+    assert g.direction[0, 1] == pytest.approx(np.arctan2(4, 3))
+    # from box 1 (heading +y) box 0 is at angle atan2(-4, -3) - pi/2, modulo pi
+    assert g.direction[1, 0] == pytest.approx(float(wrap_half_turn(np.arctan2(-4, -3) - np.pi / 2)))
+    assert g.direction[0, 2] == pytest.approx(-np.pi / 2)  # straight sideways: wraps to -pi/2
+    assert g.relative_yaw[0, 1] == pytest.approx(-np.pi / 2)  # +-90 deg wraps to -pi/2
+    assert g.relative_yaw[0, 2] == pytest.approx(0.0, abs=1e-6)  # yaw pi is yaw 0 modulo pi
+    assert g.heading_reliable.tolist() == [True, True, False]
+    assert build_graph(boxes, min_aspect_ratio=1.0).heading_reliable.all()
+
+
+def test_empty_graph():
+    g = build_graph(np.zeros((0, 7)))
+    assert g.n_nodes == 0 and g.distance.shape == (0, 0)
+
+
+@pytest.mark.parametrize(
+    ("boxes", "kwargs", "match"),
+    [
+        (np.full((2, 7), np.nan), {}, "boxes: expected finite values, got NaN or inf"),
+        (np.array([[0, 0, 0, 4, 2, 1.5, np.inf]]), {}, "expected finite values"),
+        (np.zeros((3, 6)), {}, r"expected shape \(N, 7\) \[x, y, z, l, w, h, yaw\], got \(3, 6\)"),
+        (np.zeros(7), {}, r"expected shape \(N, 7\).*got \(7,\)"),
+        (np.zeros((2, 7, 1)), {}, r"expected shape \(N, 7\)"),
+        (np.array([[0, 0, 0, 4, 0, 1.5, 0]]), {}, r"expected positive sizes l, w, h; boxes \[0\]"),
+        (np.array([[0, 0, 0, 4, 2, 1.5, 0], [5, 0, 0, -4, 2, 1.5, 0]]), {},
+         r"positive sizes.*boxes \[1\]"),
+        (make_layout(6, 0), {"max_boxes": 5}, "expected at most max_boxes=5 boxes, got 6"),
+        (make_layout(3, 0), {"labels": [1, 1]}, "boxes labels: expected 3 values.*got 2"),
+        (make_layout(3, 0), {"labels": [1.5, 1, 1]}, "expected integer class labels"),
+        (make_layout(3, 0), {"scores": [0.5] * 4}, "boxes scores: expected 3 values.*got 4"),
+        (make_layout(3, 0), {"scores": [0.5, np.nan, 0.5]}, "scores: expected finite"),
+        ([["a"] * 7], {}, "expected a numeric array"),
+    ],
+)
+def test_bad_input_raises(boxes, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        build_graph(boxes, **kwargs)
+
+
+def test_name_appears_in_messages_and_limits_pass():
+    with pytest.raises(ValueError, match="collab: expected shape"):
+        build_graph(np.zeros((2, 5)), name="collab")
+    g = build_graph(make_layout(5, 0), max_boxes=5, labels=[1.0, 2, 1, 1, 2])
+    assert g.labels.dtype == np.int64 and g.labels.tolist() == [1, 2, 1, 1, 2]

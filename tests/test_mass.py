@@ -1,0 +1,223 @@
+"""MASS (freealign.mass) against an exact maximum-common-subgraph oracle on small planted
+graphs, plus label constraints, degenerate inputs and SE(2) / permutation invariance."""
+
+from __future__ import annotations
+
+import networkx as nx
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scenes import make_layout, make_pair, random_se2
+
+from freealign.geometry import transform_boxes
+from freealign.graph import build_graph
+from freealign.mass import MassConfig, mass_search, node_compatibility
+
+TOLERANCE_M = 0.5
+DISTANCE_ONLY = MassConfig(heading_tolerance_deg=None, distance_tolerance_m=TOLERANCE_M)
+
+
+def association_graph(ga, gb, node_ok, tolerance_m: float = TOLERANCE_M) -> nx.Graph:
+    """Nodes: compatible pairs (u, v); edges: (u, v)-(u', v') with u != u', v != v' and
+    |D_ego[u, u'] - D_collab[v, v']| <= tolerance. Its cliques are the common subgraphs."""
+    G = nx.Graph()
+    nodes = [(int(u), int(v)) for u, v in zip(*np.nonzero(node_ok))]
+    G.add_nodes_from(nodes)
+    Da = ga.distance.astype(np.float64)
+    Db = gb.distance.astype(np.float64)
+    for i, (u, v) in enumerate(nodes):
+        for u2, v2 in nodes[i + 1:]:
+            if u != u2 and v != v2 and abs(Da[u, u2] - Db[v, v2]) <= tolerance_m:
+                G.add_edge((u, v), (u2, v2))
+    return G
+
+
+def oracle(ga, gb, node_ok) -> tuple[int, list[set[tuple[int, int]]]]:
+    """Exact maximum common subgraph size and every maximum clique."""
+    G = association_graph(ga, gb, node_ok)
+    if G.number_of_nodes() == 0:
+        return 0, []
+    best, size = nx.max_weight_clique(G, weight=None)
+    assert size == len(best)
+    maxima = [set(c) for c in nx.find_cliques(G) if len(c) == size]
+    return size, maxima
+
+
+def as_set(matches) -> set[tuple[int, int]]:
+    return {(int(u), int(v)) for u, v in np.asarray(matches).reshape(-1, 2)}
+
+
+def graphs(pair, ego_labels=None, collab_labels=None):
+    ga = build_graph(pair.ego_boxes, labels=ego_labels)
+    gb = build_graph(pair.collab_boxes, labels=collab_labels)
+    return ga, gb, node_compatibility(ga, gb)
+
+
+def unique_case(seed: int):
+    """4-7 common objects, up to 8 boxes a side, noise-free."""
+    rng = np.random.default_rng(seed)
+    n_common = int(rng.integers(4, 8))
+    n_ego_only = int(rng.integers(0, 9 - n_common))
+    n_collab_only = int(rng.integers(0, 9 - n_common))
+    return make_pair(n_common, n_ego_only, n_collab_only, 0.0, rng)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_mass_finds_the_unique_maximum_common_subgraph(seed):
+    pair = unique_case(seed)
+    ga, gb, ok = graphs(pair)
+    size, maxima = oracle(ga, gb, ok)
+    planted = as_set(pair.true_matches)
+    # the case is what it claims to be: the planted set is the one maximum clique
+    assert maxima == [planted], f"seed {seed}: planted set is not the unique maximum"
+    assert size == len(planted)
+
+    hypotheses = mass_search(ga, gb, ok, DISTANCE_ONLY)
+    assert hypotheses
+    assert hypotheses[0].size == size
+    assert max(h.size for h in hypotheses) == size
+    assert as_set(hypotheses[0].matches) == planted
+    assert hypotheses[0].score == pytest.approx(0.0, abs=1e-4)  # noise-free: edges agree
+    assert [h.score for h in hypotheses] == sorted(h.score for h in hypotheses)
+    # every hypothesis is a common subgraph: a clique of the association graph, one-to-one
+    G = association_graph(ga, gb, ok)
+    for h in hypotheses:
+        m = h.matches
+        assert len(set(m[:, 0].tolist())) == len(m) and len(set(m[:, 1].tolist())) == len(m)
+        nodes = [tuple(x) for x in m.tolist()]
+        assert all(G.has_edge(a, b) for i, a in enumerate(nodes) for b in nodes[i + 1:])
+        assert 1 <= h.n_anchors <= DISTANCE_ONLY.max_anchors
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_mass_reaches_the_maximum_size_in_dense_scenes(seed):
+    """Crowded 20 m scenes, 2-6 common objects: ties may exist, but the largest returned
+    common subgraph is as large as the exact maximum."""
+    rng = np.random.default_rng(1000 + seed)
+    n_common = int(rng.integers(2, 7))
+    pair = make_pair(n_common, int(rng.integers(0, 9 - n_common)),
+                     int(rng.integers(0, 9 - n_common)), 0.0, rng, extent_m=20.0)
+    ga, gb, ok = graphs(pair)
+    size, _ = oracle(ga, gb, ok)
+    assert size >= n_common
+    hypotheses = mass_search(ga, gb, ok, DISTANCE_ONLY)
+    assert max(h.size for h in hypotheses) == size
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_mass_with_small_noise_matches_planted(seed):
+    rng = np.random.default_rng(500 + seed)
+    pair = make_pair(6, 2, 2, 0.05, rng)
+    ga, gb, ok = graphs(pair)
+    size, maxima = oracle(ga, gb, ok)
+    planted = as_set(pair.true_matches)
+    assert maxima == [planted]
+    hypotheses = mass_search(ga, gb, ok, DISTANCE_ONLY)
+    # With noise the eps = sum / r^p ranking can put a spurious 2-node subgraph whose single
+    # edge happens to agree closely ahead of the planted one (align() re-ranks hypotheses by
+    # likelihood), so only assert that the largest hypothesis is exactly the planted set.
+    largest = max(hypotheses, key=lambda h: h.size)
+    assert largest.size == size
+    assert as_set(largest.matches) == planted
+    assert largest.score > 0  # noisy edges disagree a little
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_mass_with_headings_matches_planted(seed):
+    pair = unique_case(seed)
+    ga, gb, ok = graphs(pair)
+    hypotheses = mass_search(ga, gb, ok, MassConfig(distance_tolerance_m=TOLERANCE_M))
+    assert as_set(hypotheses[0].matches) == as_set(pair.true_matches)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_correspondences_invariant_to_moving_and_permuting_one_side(seed):
+    rng = np.random.default_rng(seed)
+    pair = make_pair(5, 2, 2, 0.0, rng)
+    ga, gb, ok = graphs(pair)
+    before = mass_search(ga, gb, ok, DISTANCE_ONLY)
+    perm = rng.permutation(len(pair.collab_boxes))
+    moved = transform_boxes(random_se2(rng, 200.0), pair.collab_boxes)[perm]
+    gm = build_graph(moved)
+    after = mass_search(ga, gm, node_compatibility(ga, gm), DISTANCE_ONLY)
+    inverse = np.argsort(perm)  # old collab index -> new position
+    mapped = {(u, int(inverse[v])) for u, v in as_set(before[0].matches)}
+    assert as_set(after[0].matches) == mapped == {
+        (u, int(inverse[v])) for u, v in as_set(pair.true_matches)
+    }
+
+
+def test_labels_forbid_matching_different_classes():
+    pair = make_pair(6, 1, 1, 0.0, np.random.default_rng(3))
+    n, m = len(pair.ego_boxes), len(pair.collab_boxes)
+    ego_labels = np.ones(n, dtype=np.int64)
+    collab_labels = np.ones(m, dtype=np.int64)
+    relabelled = pair.true_matches[0]
+    collab_labels[relabelled[1]] = 2  # the collaborator calls one common object something else
+    ga, gb, ok = graphs(pair, ego_labels, collab_labels)
+    assert not ok[:, relabelled[1]].any()
+    assert ok.sum() == n * (m - 1)
+    expected = as_set(pair.true_matches) - {(int(relabelled[0]), int(relabelled[1]))}
+    size, maxima = oracle(ga, gb, ok)
+    assert size == 5
+    assert maxima == [expected]
+    hypotheses = mass_search(ga, gb, ok, DISTANCE_ONLY)
+    assert as_set(hypotheses[0].matches) == expected
+    for h in hypotheses:
+        u, v = h.matches[:, 0], h.matches[:, 1]
+        assert np.array_equal(ego_labels[u], collab_labels[v])
+
+
+def test_node_compatibility_by_hand():
+    boxes_a = np.array([[0, 0, 0, 4.0, 2.0, 1.5, 0], [5, 0, 0, 4.0, 2.0, 1.5, 0],
+                        [10, 0, 0, 12.0, 2.5, 3.0, 0]])
+    boxes_b = np.array([[0, 0, 0, 4.2, 1.9, 1.5, 0], [5, 0, 0, 4.0, 0.9, 1.5, 0]])
+    ga = build_graph(boxes_a, labels=[1, 2, 1])
+    gb = build_graph(boxes_b, labels=[1, 2])
+    ok = node_compatibility(ga, gb)
+    # row 2: a 12 m truck is more than twice a 4.2 m car; (1, 1): width 2.0 vs 0.9 > 2x
+    assert ok.tolist() == [[True, False], [False, False], [False, False]]
+    ok_no_size = node_compatibility(ga, gb, max_size_ratio=None)
+    assert ok_no_size.tolist() == [[True, False], [False, True], [True, False]]
+    no_labels = node_compatibility(build_graph(boxes_a), build_graph(boxes_b),
+                                   max_size_ratio=None)
+    assert no_labels.all()
+
+
+def test_fewer_than_two_nodes_gives_no_hypothesis():
+    one = build_graph(make_layout(1, 0))
+    five = build_graph(make_layout(5, 1))
+    empty = build_graph(np.zeros((0, 7)))
+    for ga, gb in [(one, five), (five, one), (empty, five), (one, one), (empty, empty)]:
+        ok = node_compatibility(ga, gb)
+        assert mass_search(ga, gb, ok, DISTANCE_ONLY) == []
+        assert mass_search(ga, gb, ok, MassConfig()) == []
+    # two nodes a side but nothing allowed to match
+    two_a = build_graph(make_layout(2, 2), labels=[1, 1])
+    two_b = build_graph(make_layout(2, 3), labels=[2, 2])
+    assert mass_search(two_a, two_b, node_compatibility(two_a, two_b), DISTANCE_ONLY) == []
+
+
+def test_two_common_nodes_found():
+    pair = make_pair(2, 0, 0, 0.0, np.random.default_rng(8))
+    ga, gb, ok = graphs(pair)
+    hypotheses = mass_search(ga, gb, ok, DISTANCE_ONLY)
+    # two boxes and their distance: (0,0)(1,1) and (0,1)(1,0) are equally good
+    assert hypotheses and hypotheses[0].size == 2
+    assert as_set(pair.true_matches) in [as_set(h.matches) for h in hypotheses]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"distance_tolerance_m": 0.0}, "distance_tolerance_m: expected > 0, got 0.0"),
+        ({"heading_tolerance_deg": 90.0}, r"heading_tolerance_deg: expected None or in \(0, 90\)"),
+        ({"max_anchors": 1}, "max_anchors: expected >= 2, got 1"),
+        ({"max_hypotheses": 0}, "must be >= 1"),
+    ],
+)
+def test_mass_config_rejects_bad_values(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        MassConfig(**kwargs)
