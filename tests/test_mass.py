@@ -212,8 +212,8 @@ def test_two_common_nodes_found():
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"distance_tolerance_m": 0.0}, "distance_tolerance_m: expected > 0, got 0.0"),
-        ({"heading_tolerance_deg": 90.0}, r"heading_tolerance_deg: expected None or in \(0, 90\)"),
+        ({"distance_tolerance_m": 0.0}, "distance_tolerance_m: expected a finite number > 0, got 0.0"),
+        ({"heading_tolerance_deg": 90.0}, "heading_tolerance_deg: expected None or a finite number > 0 and < 90"),
         ({"max_anchors": 1}, "max_anchors: expected >= 2, got 1"),
         ({"max_hypotheses": 0}, "must be >= 1"),
     ],

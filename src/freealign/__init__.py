@@ -6,13 +6,13 @@ from freealign.geometry import SE2, boxes_from_corners, se2_from_4x4, se2_to_4x4
 from freealign.mass import MassConfig
 
 __all__ = [
-    "align",
+    "SE2",
+    "AcceptanceConfig",
     "AlignConfig",
     "AlignResult",
-    "AcceptanceConfig",
     "Evidence",
     "MassConfig",
-    "SE2",
+    "align",
     "boxes_from_corners",
     "se2_from_4x4",
     "se2_to_4x4",

@@ -60,3 +60,17 @@ def as_per_box(value: ArrayLike | None, n: int, name: str, dtype: type) -> NDArr
     if arr.shape[0] != n:
         raise ValueError(f"{name}: expected {n} values (one per box), got {arr.shape[0]}")
     return arr
+
+
+def check_positive(name: str, value: float | None, *, optional: bool = False,
+                   upper: float | None = None) -> None:
+    """Raise ``ValueError`` unless ``value`` is a finite number > 0 (and < ``upper``), or None
+    where ``optional``."""
+    if value is None and optional:
+        return
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and np.isfinite(value) and (
+        value > 0) and (upper is None or value < upper)
+    if not ok:
+        bound = f" and < {upper}" if upper is not None else ""
+        none = "None or " if optional else ""
+        raise ValueError(f"{name}: expected {none}a finite number > 0{bound}, got {value!r}")

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from freealign._validation import check_positive
+
 __all__ = ["AcceptanceConfig", "Evidence", "judge", "match_log_likelihood_ratio"]
 
 
@@ -78,8 +80,11 @@ class AcceptanceConfig:
                      "position_sigma_m", "heading_sigma_deg", "size_difference_true_m",
                      "size_difference_chance_m", "different_translation_m",
                      "different_rotation_deg"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+            check_positive(name, getattr(self, name))
+        for name in ("min_log_likelihood_ratio", "look_elsewhere_nats", "min_margin",
+                     "min_match_llr", "max_conflicts_per_match"):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f"{name}: expected a finite number, got {getattr(self, name)}")
         if self.max_conflicts < 0:
             raise ValueError(f"max_conflicts: expected >= 0, got {self.max_conflicts}")
 

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from freealign._validation import check_positive
 from freealign.acceptance import AcceptanceConfig, Evidence, judge, match_log_likelihood_ratio
 from freealign.graph import SalientGraph, build_graph, wrap_half_turn
 from freealign.mass import Hypothesis, MassConfig, mass_search, node_compatibility
@@ -50,8 +51,14 @@ class AlignConfig:
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
 
     def __post_init__(self) -> None:
-        if self.centre_noise_m <= 0:
-            raise ValueError(f"centre_noise_m: expected > 0, got {self.centre_noise_m}")
+        check_positive("centre_noise_m", self.centre_noise_m)
+        check_positive("distance_tolerance_m", self.distance_tolerance_m, optional=True)
+        check_positive("association_gate_m", self.association_gate_m, optional=True)
+        check_positive("heading_tolerance_deg", self.heading_tolerance_deg, optional=True,
+                       upper=90.0)
+        check_positive("max_size_ratio", self.max_size_ratio, optional=True)
+        if self.max_size_ratio is not None and self.max_size_ratio < 1.0:
+            raise ValueError(f"max_size_ratio: expected None or >= 1, got {self.max_size_ratio}")
         if self.max_boxes < 3:
             raise ValueError(f"max_boxes: expected >= 3, got {self.max_boxes}")
         if self.max_refinements < 0:
@@ -251,7 +258,7 @@ def align(
     """
     cfg = config if config is not None else AlignConfig()
     if not isinstance(cfg, AlignConfig):
-        raise ValueError(f"config: expected AlignConfig or None, got {type(cfg).__name__}")
+        raise ValueError(f"config: expected AlignConfig or None, got {type(cfg).__name__}")  # noqa: TRY004 (DESIGN.md: bad input is ValueError)
     ga = build_graph(ego_boxes, scores=ego_scores, labels=ego_labels, max_boxes=cfg.max_boxes,
                      name="ego_boxes")
     gb = build_graph(collab_boxes, scores=collab_scores, labels=collab_labels,

@@ -15,7 +15,7 @@ from freealign.align import AlignResult
 from freealign.datasets.v2xsim import agent_pairs, load_v2xsim
 from freealign.metrics import PairOutcome, count_common, pose_error
 
-__all__ = ["PairCase", "v2xsim_cases", "evaluate"]
+__all__ = ["PairCase", "evaluate", "v2xsim_cases"]
 
 Aligner = Callable[..., AlignResult]
 

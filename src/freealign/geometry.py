@@ -20,16 +20,16 @@ from freealign._validation import as_boxes, as_finite_array
 
 __all__ = [
     "SE2",
-    "se2_matrix",
-    "se2_inverse",
-    "se2_from_4x4",
-    "se2_to_4x4",
-    "transform_points",
-    "transform_boxes",
-    "wrap_angle",
-    "boxes_from_corners",
-    "box_corners_bev",
     "bev_iou",
+    "box_corners_bev",
+    "boxes_from_corners",
+    "se2_from_4x4",
+    "se2_inverse",
+    "se2_matrix",
+    "se2_to_4x4",
+    "transform_boxes",
+    "transform_points",
+    "wrap_angle",
 ]
 
 

@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import as_boxes, as_per_box
 
-__all__ = ["SalientGraph", "build_graph", "wrap_half_turn", "half_turn_distance"]
+__all__ = ["SalientGraph", "build_graph", "half_turn_distance", "wrap_half_turn"]
 
 
 def wrap_half_turn(angle: NDArray) -> NDArray:

@@ -27,9 +27,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from freealign._validation import check_positive
 from freealign.graph import SalientGraph, half_turn_distance
 
-__all__ = ["MassConfig", "Hypothesis", "mass_search", "node_compatibility"]
+__all__ = ["Hypothesis", "MassConfig", "mass_search", "node_compatibility"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -56,21 +57,18 @@ class MassConfig:
     max_anchors: int = 4
     min_anchor_separation_m: float = 2.0
     size_exponent: float = 3.0
-    expansion_budget: int = 200_000
-    min_first_anchors: int = 24
+    expansion_budget: int = 100_000
+    min_first_anchors: int = 32
     max_hypotheses: int = 6
-    max_descriptor_distance_m: float = 200.0
+    max_descriptor_distance_m: float = 150.0
 
     def __post_init__(self) -> None:
-        if self.distance_tolerance_m <= 0:
-            raise ValueError(
-                f"distance_tolerance_m: expected > 0, got {self.distance_tolerance_m}"
-            )
-        if self.heading_tolerance_deg is not None and not 0 < self.heading_tolerance_deg < 90:
-            raise ValueError(
-                f"heading_tolerance_deg: expected None or in (0, 90), got "
-                f"{self.heading_tolerance_deg}"
-            )
+        check_positive("distance_tolerance_m", self.distance_tolerance_m)
+        check_positive("heading_tolerance_deg", self.heading_tolerance_deg, optional=True,
+                       upper=90.0)
+        check_positive("min_anchor_separation_m", self.min_anchor_separation_m)
+        check_positive("size_exponent", self.size_exponent)
+        check_positive("max_descriptor_distance_m", self.max_descriptor_distance_m)
         if self.max_anchors < 2:
             raise ValueError(f"max_anchors: expected >= 2, got {self.max_anchors}")
         if self.expansion_budget < 1 or self.min_first_anchors < 1 or self.max_hypotheses < 1:

@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 from freealign._rng import as_generator
 from freealign._validation import as_finite_array
 
-__all__ = ["RigidFit", "kabsch_2d", "ransac_2d", "lmeds_2d", "fit_rigid", "FitMethod"]
+__all__ = ["FitMethod", "RigidFit", "fit_rigid", "kabsch_2d", "lmeds_2d", "ransac_2d"]
 
 FitMethod = Literal["kabsch", "ransac", "lmeds"]
 

@@ -1,0 +1,141 @@
+"""Helpers shared by the benchmark scripts: the machine record, number formatting, Markdown
+tables and writing ``results/<name>.json`` + ``results/<name>.md``.
+
+The scripts set ``OMP_NUM_THREADS=1`` themselves, before anything imports numpy (DESIGN.md
+section 5: one process, one thread); this module only records what was in effect.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import scipy
+
+import freealign
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cpu_model() -> str:
+    """The CPU model from /proc/cpuinfo (``platform.processor()`` is often empty on Linux)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _git(*args: str) -> str | None:
+    try:
+        out = subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True,
+                             check=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip()
+
+
+def machine_info() -> dict:
+    """Where and when a benchmark ran: CPU, kernel, core counts, versions, commit, load."""
+    uname = platform.uname()
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    return {
+        "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "processor": platform.processor(),
+        "cpu_model": _cpu_model(),
+        "uname": f"{uname.system} {uname.node} {uname.release} {uname.version} {uname.machine}",
+        "nproc": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+        else os.cpu_count(),
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "freealign": freealign.__version__,
+        "git_commit": _git("rev-parse", "HEAD"),
+        "git_dirty": None if status is None else bool(status),
+        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+        "load_average_1_5_15_min": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+    }
+
+
+def machine_markdown(info: dict) -> str:
+    """A few Markdown lines naming the machine of :func:`machine_info`."""
+    commit = (info["git_commit"] or "unknown")[:12] + (" (dirty)" if info["git_dirty"] else "")
+    load = info["load_average_1_5_15_min"]
+    load_text = "n/a" if load is None else " / ".join(f"{x:.2f}" for x in load)
+    return (
+        f"Machine: {info['cpu_model']} ({info['processor'] or 'processor n/a'}), "
+        f"nproc {info['nproc']}, {info['uname']}  \n"
+        f"Python {info['python']}, numpy {info['numpy']}, scipy {info['scipy']}, "
+        f"freealign {info['freealign']} at {commit}, OMP_NUM_THREADS={info['omp_num_threads']}  \n"
+        f"Date (UTC): {info['date_utc']}; load average at start (1/5/15 min): {load_text}  \n"
+        f"Command: `{info['command']}`\n"
+    )
+
+
+def is_missing(x: object) -> bool:
+    return x is None or (isinstance(x, float) and not math.isfinite(x))
+
+
+def fmt(x: float | None, digits: int = 2, unit: str = "") -> str:
+    """``x`` with ``digits`` decimals and an optional unit; an en dash when missing."""
+    if is_missing(x):
+        return "–"
+    return f"{x:.{digits}f}{unit}"
+
+
+def fmt_percent(x: float | None, digits: int = 1) -> str:
+    """A fraction as a percentage."""
+    return "–" if is_missing(x) else f"{100.0 * x:.{digits}f} %"
+
+
+def verdict(ok: bool | None) -> str:
+    """``pass`` / ``MISS`` for a target; ``not judged`` when the run could not tell."""
+    return "not judged" if ok is None else ("pass" if ok else "MISS")
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    """A GitHub Markdown table; cells are converted with ``str``."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _jsonable(x: object) -> object:
+    """Plain JSON values: NaN / inf become null, numpy scalars and arrays become Python ones."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return _jsonable(x.item())
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def write_results(name: str, data: dict, markdown: str) -> tuple[Path, Path]:
+    """Write ``results/<name>.json`` and ``results/<name>.md``, print the Markdown, return the
+    two paths."""
+    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+    json_path, md_path = RESULTS_DIR / f"{name}.json", RESULTS_DIR / f"{name}.md"
+    json_path.write_text(json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n")
+    md_path.write_text(markdown)
+    print()
+    print(markdown)
+    print(f"wrote {json_path.relative_to(REPO_ROOT)} and {md_path.relative_to(REPO_ROOT)}")
+    return json_path, md_path
