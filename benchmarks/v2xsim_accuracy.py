@@ -48,6 +48,12 @@ from freealign.evaluation import PairCase, evaluate, v2xsim_cases
 from freealign.metrics import PairOutcome, SpatialSummary, summarize_spatial
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "v2xsim"
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def shown_path(path: Path) -> str:
+    """``path`` relative to the repository root where possible (no machine paths in results)."""
+    return os.path.relpath(Path(path).resolve(), REPO_ROOT)
 METHODS = ("freealign", "oracle", "icp", "greedy")
 BINS = (("0", 0, 0), ("1", 1, 1), ("2", 2, 2), ("3", 3, 3), ("4", 4, 4), ("5", 5, 5),
         ("6-9", 6, 9), (">=10", 10, None))
@@ -191,7 +197,7 @@ def report(args: argparse.Namespace, info: dict, cases: list[PairCase],
     histogram = collections.Counter(c.n_common for c in cases)
 
     md = ["# V2X-Sim spatial matching (DESIGN.md section 5)\n", machine_markdown(info),
-          (f"\nData: `{args.data}`, stride {args.stride} ({len(cases)} ordered agent pairs), "
+          (f"\nData: `{shown_path(args.data)}`, stride {args.stride} ({len(cases)} ordered agent pairs), "
            f"--jobs {args.jobs}. Solvable: n_common >= 3. Errors over correct pairs (accepted, "
            "translation error <= 3 m); times over all pairs, per call.\n\n"),
           markdown_table(["method", "pairs", "solvable", "recall", "false accepts (all pairs)",
@@ -225,7 +231,7 @@ def report(args: argparse.Namespace, info: dict, cases: list[PairCase],
                markdown_table(["reason", "pairs"], list(reasons["freealign"].items()))]
     data = {
         "machine": info,
-        "settings": {"data": str(args.data), "stride": args.stride, "jobs": args.jobs,
+        "settings": {"data": shown_path(args.data), "stride": args.stride, "jobs": args.jobs,
                      "methods": methods, "n_pairs": len(cases)},
         "summaries": {m: dataclasses.asdict(s) for m, s in summaries.items()},
         "freealign_over_oracle_translation_error": ratio,
