@@ -7,11 +7,13 @@ computed under the estimated transform after re-association:
 * ``rmse_m``: inlier root mean square residual of the matched centres;
 * ``heading_residual_deg``: median wrapped (mod 180 deg) heading disagreement of matched boxes
   whose headings are reliable;
-* ``n_conflicts``: unmatched box pairs closer than ``conflict_radius_m``: two different objects
-  that would overlap in the fused view (a wrong alignment creates them, a right one does not);
 * ``log_likelihood_ratio``: the sum over matched pairs of log p(pair | same object) /
   p(pair | chance coincidence) from the position residual, the heading residual and the size
   difference (nats, higher is better), each term clipped below at ``min_match_llr``;
+* ``n_unexplained``: boxes within ``visibility_radius_m`` of the *other* agent that it did not
+  detect; a right alignment leaves few (occlusion, misses), a wrong one places the other agent's
+  whole scene where it sees nothing. Each adds log(miss_rate_true / miss_rate_chance) nats to
+  ``log_likelihood_ratio``;
 * ``margin``: ``log_likelihood_ratio`` minus that of the best hypothesis whose transform is
   *different* (an ambiguous layout, e.g. a repeated pattern or a mirror image, has a small margin).
 """
@@ -25,7 +27,13 @@ from numpy.typing import NDArray
 
 from freealign._validation import check_positive
 
-__all__ = ["AcceptanceConfig", "Evidence", "judge", "match_log_likelihood_ratio"]
+__all__ = [
+    "AcceptanceConfig",
+    "Evidence",
+    "judge",
+    "match_log_likelihood_ratio",
+    "unexplained_log_likelihood_ratio",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -36,17 +44,19 @@ class AcceptanceConfig:
         min_matches: fewest associated common objects.
         max_rmse_m: largest inlier RMSE (m).
         max_heading_residual_deg: largest median heading disagreement (deg, modulo 180).
-        max_conflicts: most unmatched overlapping boxes tolerated, plus
-            ``max_conflicts_per_match`` for every matched pair.
-        conflict_radius_m: two unmatched boxes closer than this (m) conflict.
-        min_log_likelihood_ratio: smallest total evidence (nats), plus
-            ``look_elsewhere_nats`` times log(n m): the more node pairs there are, the more
-            chance coincidences the search could have found.
-        min_margin: smallest lead in evidence (nats) over the best different transform.
+        min_log_likelihood_ratio: smallest total evidence (nats).
+        min_margin: smallest lead in evidence (nats) over the best candidate alignment with a
+            different transform; on V2X-Sim this is the test that separates right alignments
+            from coincidences of repeated street layouts.
         position_sigma_m: per-axis spread of a true match's centre residual (m).
         heading_sigma_deg: spread of a true match's heading residual (deg).
         size_difference_true_m, size_difference_chance_m: mean of |dl| + |dw| + |dh| (m) for
             the same object seen twice, and for two unrelated objects.
+        visibility_radius_m: a box within this distance (m) of the other agent should be seen
+            by it ...
+        miss_rate_true: ... and is missed (occluded, not detected) at this rate when the
+            alignment is right ...
+        miss_rate_chance: ... and at this rate when the alignment is a coincidence.
         min_match_llr: each pair's evidence is clipped below at this (nats), so that one
             outlier does not veto an otherwise strong match.
         different_translation_m: two transforms differ when they move the matched objects'
@@ -56,18 +66,17 @@ class AcceptanceConfig:
 
     min_matches: int = 3
     max_rmse_m: float = 0.5
-    max_heading_residual_deg: float = 6.0
-    max_conflicts: int = 2
-    max_conflicts_per_match: float = 0.5
-    conflict_radius_m: float = 1.5
-    min_log_likelihood_ratio: float = 8.0
-    look_elsewhere_nats: float = 3.0
-    min_margin: float = 8.0
+    max_heading_residual_deg: float = 10.0
+    min_log_likelihood_ratio: float = 10.0
+    min_margin: float = 10.0
     position_sigma_m: float = 0.2
     heading_sigma_deg: float = 3.0
     size_difference_true_m: float = 0.3
     size_difference_chance_m: float = 1.3
     min_match_llr: float = -3.0
+    visibility_radius_m: float = 30.0
+    miss_rate_true: float = 0.135
+    miss_rate_chance: float = 0.69
     different_translation_m: float = 2.0
     different_rotation_deg: float = 5.0
 
@@ -76,17 +85,20 @@ class AcceptanceConfig:
             raise ValueError(
                 f"min_matches: expected >= 3 (two points fix any rigid fit), got {self.min_matches}"
             )
-        for name in ("max_rmse_m", "max_heading_residual_deg", "conflict_radius_m",
+        for name in ("max_rmse_m", "max_heading_residual_deg",
                      "position_sigma_m", "heading_sigma_deg", "size_difference_true_m",
                      "size_difference_chance_m", "different_translation_m",
+                     "visibility_radius_m", "miss_rate_true", "miss_rate_chance",
                      "different_rotation_deg"):
             check_positive(name, getattr(self, name))
-        for name in ("min_log_likelihood_ratio", "look_elsewhere_nats", "min_margin",
-                     "min_match_llr", "max_conflicts_per_match"):
+        for name in ("min_log_likelihood_ratio", "min_margin", "min_match_llr"):
             if not np.isfinite(getattr(self, name)):
                 raise ValueError(f"{name}: expected a finite number, got {getattr(self, name)}")
-        if self.max_conflicts < 0:
-            raise ValueError(f"max_conflicts: expected >= 0, got {self.max_conflicts}")
+        if not self.miss_rate_true < self.miss_rate_chance < 1.0:
+            raise ValueError(
+                f"miss_rate_true, miss_rate_chance: expected 0 < true < chance < 1, got "
+                f"{self.miss_rate_true}, {self.miss_rate_chance}"
+            )
 
 
 def match_log_likelihood_ratio(
@@ -114,6 +126,13 @@ def match_log_likelihood_ratio(
     return np.maximum(llr, cfg.min_match_llr)
 
 
+def unexplained_log_likelihood_ratio(n_unexplained: int | NDArray[np.int64],
+                                     cfg: AcceptanceConfig) -> float | NDArray[np.float64]:
+    """Evidence (nats, <= 0) of ``n_unexplained`` boxes (scalar or array) the other agent
+    should have seen but did not."""
+    return n_unexplained * float(np.log(cfg.miss_rate_true / cfg.miss_rate_chance))
+
+
 @dataclass(frozen=True)
 class Evidence:
     """What the acceptance test looked at (see the module docstring for each field)."""
@@ -121,10 +140,9 @@ class Evidence:
     n_matches: int
     rmse_m: float
     heading_residual_deg: float
-    n_conflicts: int
+    n_unexplained: int
     log_likelihood_ratio: float
     margin: float
-    n_candidate_pairs: int
 
 
 def judge(evidence: Evidence, cfg: AcceptanceConfig) -> str:
@@ -137,13 +155,9 @@ def judge(evidence: Evidence, cfg: AcceptanceConfig) -> str:
     if e.heading_residual_deg > cfg.max_heading_residual_deg:
         return (f"inconsistent_headings: {e.heading_residual_deg:.1f} deg > "
                 f"{cfg.max_heading_residual_deg} deg")
-    max_conflicts = cfg.max_conflicts + cfg.max_conflicts_per_match * e.n_matches
-    if e.n_conflicts > max_conflicts:
-        return f"conflicting_boxes: {e.n_conflicts} > {max_conflicts:g}"
-    need = cfg.min_log_likelihood_ratio + cfg.look_elsewhere_nats * np.log(
-        max(e.n_candidate_pairs, 1))
-    if e.log_likelihood_ratio < need:
-        return f"weak_evidence: {e.log_likelihood_ratio:.1f} nats < {need:.1f}"
+    if e.log_likelihood_ratio < cfg.min_log_likelihood_ratio:
+        return (f"weak_evidence: {e.log_likelihood_ratio:.1f} nats < "
+                f"{cfg.min_log_likelihood_ratio}")
     if e.margin < cfg.min_margin:
         return f"ambiguous: margin {e.margin:.1f} nats < {cfg.min_margin} over a different transform"
     return "ok"

@@ -8,10 +8,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import check_positive
-from freealign.acceptance import AcceptanceConfig, Evidence, judge, match_log_likelihood_ratio
-from freealign.graph import SalientGraph, build_graph, wrap_half_turn
-from freealign.mass import Hypothesis, MassConfig, mass_search, node_compatibility
+from freealign.acceptance import AcceptanceConfig, Evidence, judge
+from freealign.graph import SalientGraph, build_graph, half_turn_distance, wrap_half_turn
+from freealign.mass import Candidates, MassConfig, expand, finish, node_compatibility, select
 from freealign.pose import FitMethod, fit_rigid
+from freealign.scoring import PairTables, matches_from_partner, partner_from_matches
 
 __all__ = ["AlignConfig", "AlignResult", "align"]
 
@@ -131,37 +132,22 @@ def _rejected(reason: str, matches: NDArray | None = None, score: float = float(
 
 
 class _Scene:
-    """Both graphs and the per-pair tables the pose stage shares."""
+    """Both graphs, their pair tables, and the pose stage on top of them."""
 
     def __init__(self, ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_],
                  cfg: AlignConfig):
-        self.ga, self.gb, self.node_ok, self.cfg = ga, gb, node_ok, cfg
-        self.pair_reliable = ga.heading_reliable[:, None] & gb.heading_reliable[None, :]
-        self.yaw_diff = ga.boxes[:, 6][:, None] - gb.boxes[:, 6][None, :]
+        self.ga, self.gb, self.cfg = ga, gb, cfg
+        self.tables = PairTables(ga, gb, node_ok, gate_m=cfg.gate_m,
+                                 heading_tolerance_deg=cfg.heading_tolerance_deg,
+                                 acceptance=cfg.acceptance)
 
-    def distances(self, T: NDArray) -> NDArray[np.float64]:
-        pb = self.gb.centres @ T[:2, :2].T + T[:2, 2]
-        return np.linalg.norm(self.ga.centres[:, None, :] - pb[None, :, :], axis=2)
+    def associate(self, T: NDArray) -> NDArray[np.int64]:
+        """``(r, 2)`` matches under one transform (see :meth:`PairTables.associate`)."""
+        return matches_from_partner(self.tables.associate(T[None])[0])
 
-    def heading_residual(self, T: NDArray) -> NDArray[np.float64]:
-        """``(n, m)`` absolute heading disagreement modulo pi (rad) under T."""
-        theta = np.arctan2(T[1, 0], T[0, 0])
-        return np.abs(wrap_half_turn(self.yaw_diff - theta))
-
-    def associate(self, T: NDArray) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-        """Mutual nearest neighbours within the gate, compatible nodes, agreeing headings."""
-        d = self.distances(T)
-        ok = (d <= self.cfg.gate_m) & self.node_ok
-        if self.cfg.heading_tolerance_deg is not None:
-            tol = np.radians(2.0 * self.cfg.heading_tolerance_deg)
-            ok &= ~self.pair_reliable | (self.heading_residual(T) <= tol)
-        masked = np.where(ok, d, np.inf)
-        if masked.size == 0:
-            return np.zeros((0, 2), dtype=np.int64), d
-        j = np.argmin(masked, axis=1)
-        i = np.argmin(masked, axis=0)
-        rows = np.flatnonzero(np.isfinite(masked[np.arange(len(j)), j]) & (i[j] == np.arange(len(j))))
-        return np.stack([rows, j[rows]], axis=1).astype(np.int64), d
+    def log_likelihood_ratio(self, T: NDArray, matches: NDArray[np.int64]) -> float:
+        partner = partner_from_matches(matches, self.ga.n_nodes)
+        return float(self.tables.log_likelihood_ratio(T[None], partner)[0])
 
     def fit(self, matches: NDArray[np.int64]):
         src = self.gb.centres[matches[:, 1]]
@@ -175,57 +161,40 @@ class _Scene:
         fit = self.fit(matches)
         fit_matches = matches[fit.inliers]
         for _ in range(self.cfg.max_refinements):
-            new, _ = self.associate(fit.transform)
+            new = self.associate(fit.transform)
             if len(new) < 2:
                 break
-            same = len(new) == len(fit_matches) and np.array_equal(
-                np.sort(new, axis=0), np.sort(fit_matches, axis=0))
+            same = np.array_equal(new, fit_matches[np.argsort(fit_matches[:, 0])])
             fit = self.fit(new)
             fit_matches = new[fit.inliers]
             if same:
                 break
         return fit, fit_matches
 
-    def log_likelihood_ratio(self, T: NDArray, matches: NDArray[np.int64]) -> float:
-        """Total evidence (nats) that the matched pairs are the same objects under T."""
-        if len(matches) == 0:
-            return 0.0
-        u, v = matches[:, 0], matches[:, 1]
-        pb = self.gb.centres[v] @ T[:2, :2].T + T[:2, 2]
-        residual = np.linalg.norm(self.ga.centres[u] - pb, axis=1)
-        heading = self.heading_residual(T)[u, v]
-        heading = np.where(self.pair_reliable[u, v], heading, np.nan)
-        size = np.abs(self.ga.boxes[u, 3:6] - self.gb.boxes[v, 3:6]).sum(axis=1)
-        return float(match_log_likelihood_ratio(residual, heading, size, self.cfg.gate_m,
-                                                self.cfg.acceptance).sum())
-
     def evidence(self, T: NDArray, matches: NDArray[np.int64], rmse: float, llr: float,
                  margin: float) -> Evidence:
-        d = self.distances(T)
-        near = d < self.cfg.acceptance.conflict_radius_m
-        matched_a = np.zeros(self.ga.n_nodes, dtype=bool)
-        matched_b = np.zeros(self.gb.n_nodes, dtype=bool)
-        matched_a[matches[:, 0]] = True
-        matched_b[matches[:, 1]] = True
-        conflicts = int((near[:, ~matched_b].any(axis=0)).sum()
-                        + (near[~matched_a, :].any(axis=1)).sum())
-        rel = self.pair_reliable[matches[:, 0], matches[:, 1]]
+        u, v = matches[:, 0], matches[:, 1]
+        rel = self.tables.pair_reliable[u, v]
         if rel.any():
-            res = self.heading_residual(T)[matches[rel, 0], matches[rel, 1]]
+            theta = np.arctan2(T[1, 0], T[0, 0])
+            res = half_turn_distance(self.tables.yaw_diff[u[rel], v[rel]], wrap_half_turn(theta))
             heading = float(np.degrees(np.median(res)))
         else:
             heading = 0.0
+        partner = partner_from_matches(matches, self.ga.n_nodes)
+        unexplained = int(self.tables.n_unexplained(T[None], partner)[0])
         return Evidence(n_matches=len(matches), rmse_m=rmse, heading_residual_deg=heading,
-                        n_conflicts=conflicts, log_likelihood_ratio=llr, margin=margin,
-                        n_candidate_pairs=self.ga.n_nodes * self.gb.n_nodes)
+                        n_unexplained=unexplained, log_likelihood_ratio=llr, margin=margin)
 
 
-def _differs(T1: NDArray, T2: NDArray, centroid: NDArray, cfg: AcceptanceConfig) -> bool:
-    """Whether two transforms move ``centroid`` (m) or rotate differently beyond the limits."""
-    shift = (T1[:2, :2] - T2[:2, :2]) @ centroid + T1[:2, 2] - T2[:2, 2]
-    cos = np.clip(T1[0, 0] * T2[0, 0] + T1[1, 0] * T2[1, 0], -1.0, 1.0)
-    return bool(shift @ shift > cfg.different_translation_m**2
-                or np.degrees(np.arccos(cos)) > cfg.different_rotation_deg)
+def _differs(Ts: NDArray, T: NDArray, centroid: NDArray, cfg: AcceptanceConfig
+             ) -> NDArray[np.bool_]:
+    """``(K,)``: whether each of ``Ts`` ``(K, 3, 3)`` moves ``centroid`` (m) away from where
+    ``T`` puts it, or rotates differently, beyond the limits."""
+    shift = np.einsum("kij,j->ki", Ts[:, :2, :2] - T[:2, :2], centroid) + Ts[:, :2, 2] - T[:2, 2]
+    cos = np.clip(Ts[:, 0, 0] * T[0, 0] + Ts[:, 1, 0] * T[1, 0], -1.0, 1.0)
+    return ((shift**2).sum(axis=1) > cfg.different_translation_m**2) | (
+        np.degrees(np.arccos(cos)) > cfg.different_rotation_deg)
 
 
 def align(
@@ -267,47 +236,42 @@ def align(
         return _rejected(f"too_few_boxes: ego has {ga.n_nodes}, collaborator {gb.n_nodes}; "
                          "need at least 3 each")
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
-    hypotheses = mass_search(ga, gb, node_ok, cfg.mass_config())
+    grown = expand(ga, gb, node_ok, cfg.mass_config())
+    if grown is None or not (grown[0].size >= 2).any():
+        return _rejected("no_common_subgraph: no two node pairs agree")
+    return _decide(_Scene(ga, gb, node_ok, cfg), *grown, cfg)
+
+
+def _decide(scene: _Scene, candidates: Candidates, batch, cfg: AlignConfig) -> AlignResult:
+    """Rank every MASS candidate by its evidence, finish the best, refine, judge."""
+    tables = scene.tables
+    candidates = candidates.unique()
+    T_all = tables.transforms(candidates.partner)
+    llr_all = tables.log_likelihood_ratio(T_all, tables.associate(T_all))
+    llr_all = np.where(candidates.size >= 2, llr_all, -np.inf)
+    chosen = select(llr_all, candidates, cfg.mass.max_hypotheses)
+    hypotheses = [finish(candidates, k, batch) for k in chosen]
     hypotheses = [h for h in hypotheses if h.size >= 2]
     if not hypotheses:
-        return _rejected("no_common_subgraph: no two node pairs agree")
-    scene = _Scene(ga, gb, node_ok, cfg)
-    return _decide(scene, hypotheses, cfg)
-
-
-def _decide(scene: _Scene, hypotheses: list[Hypothesis], cfg: AlignConfig) -> AlignResult:
-    # Hypotheses that agree on the transform are one: refine only the largest of each.
-    first_fits = [scene.fit(h.matches) for h in hypotheses]
-    representatives: list[int] = []
-    for k in np.argsort([-h.size for h in hypotheses], kind="stable"):
-        centroid = scene.gb.centres[hypotheses[k].matches[:, 1]].mean(axis=0)
-        if all(_differs(first_fits[k].transform, first_fits[r].transform, centroid,
-                        cfg.acceptance) for r in representatives):
-            representatives.append(int(k))
-    hypotheses = [hypotheses[k] for k in representatives]
-    # One re-association under each first fit ranks the hypotheses; only the best is refined.
-    quick = []
-    for k in representatives:
-        T_k = first_fits[k].transform
-        matches_k, _ = scene.associate(T_k)
-        quick.append((T_k, scene.log_likelihood_ratio(T_k, matches_k)))
-    llrs = np.array([llr for _, llr in quick])
+        return _rejected("no_common_subgraph: no subgraph survives the consistency pass")
+    partner = np.concatenate([partner_from_matches(h.matches, scene.ga.n_nodes)
+                              for h in hypotheses])
+    T_h = tables.transforms(partner)
+    llr_h = tables.log_likelihood_ratio(T_h, tables.associate(T_h))
     scores = np.array([h.score for h in hypotheses])
-    best = int(np.lexsort((scores, -llrs))[0])
+    best = int(np.lexsort((scores, -llr_h))[0])
     fit, matches = scene.refine(hypotheses[best].matches)
     T = fit.transform
     score = hypotheses[best].score
-    best_llr = scene.log_likelihood_ratio(T, matches)
     if len(matches) < 2:
         return _rejected("no_common_subgraph: the best subgraph does not survive the fit",
                          score=score, estimate=T)
+    best_llr = scene.log_likelihood_ratio(T, matches)
     centroid = scene.gb.centres[matches[:, 1]].mean(axis=0)
-    alternative = 0.0
-    for k, (T_k, llr_k) in enumerate(quick):
-        if k != best and _differs(T_k, T, centroid, cfg.acceptance):
-            alternative = max(alternative, llr_k)
+    rivals = np.concatenate([llr_all[_differs(T_all, T, centroid, cfg.acceptance)],
+                             llr_h[_differs(T_h, T, centroid, cfg.acceptance)], [0.0]])
     evidence = scene.evidence(T, matches, fit.rmse_m, llr=best_llr,
-                              margin=best_llr - alternative)
+                              margin=best_llr - float(rivals.max()))
     reason = judge(evidence, cfg.acceptance)
     if reason != "ok":
         return _rejected(reason, matches=matches, score=score, evidence=evidence, estimate=T)

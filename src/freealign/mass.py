@@ -59,7 +59,7 @@ class MassConfig:
     size_exponent: float = 3.0
     expansion_budget: int = 100_000
     min_first_anchors: int = 32
-    max_hypotheses: int = 6
+    max_hypotheses: int = 2
     max_descriptor_distance_m: float = 150.0
 
     def __post_init__(self) -> None:
@@ -184,10 +184,24 @@ class _Batch:
                 ga.heading_reliable[:, None] & gb.heading_reliable[None, :]
             )
 
+        n, m = ga.n_nodes, gb.n_nodes
+        self.table: tuple[NDArray[np.bool_], NDArray[np.float32]] | None = None
+        if (n * m) ** 2 <= cfg.expansion_budget:
+            every = np.arange(n * m)
+            self.table = self._compute(every // m, every % m)
+
     def compat(self, ia: NDArray[np.int64], ib: NDArray[np.int64]
                ) -> tuple[NDArray[np.bool_], NDArray[np.float32]]:
         """For anchors ``(ia[k], ib[k])``: which (u, v) are compatible ``(K, n, m)`` and the
-        edge length discrepancy ``(K, n, m)`` (m)."""
+        edge length discrepancy ``(K, n, m)`` (m). Small graphs read a table of every anchor
+        computed once; large ones compute the batch (the same values)."""
+        if self.table is not None:
+            flat = ia * self.gb.n_nodes + ib
+            return self.table[0][flat], self.table[1][flat]
+        return self._compute(ia, ib)
+
+    def _compute(self, ia: NDArray[np.int64], ib: NDArray[np.int64]
+                 ) -> tuple[NDArray[np.bool_], NDArray[np.float32]]:
         ga, gb = self.ga, self.gb
         Da = ga.distance[ia]
         diff = np.abs(Da[:, :, None] - gb.distance[ib][:, None, :])
@@ -243,14 +257,57 @@ def _finish(
     return Hypothesis(matches=pairs, n_anchors=n_anchor, score=score)
 
 
-def mass_search(
+def _hash_weights(n: int) -> NDArray[np.uint64]:
+    return np.random.default_rng(0).integers(1, 2**63, size=n, dtype=np.uint64)
+
+
+_HASH_WEIGHTS = _hash_weights(1024)
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """The K subgraphs MASS grew from its first anchors, before the consistency pass.
+
+    Attributes:
+        partner: ``(K, n)`` int, the collaborator node matched to each ego node, -1 if none.
+        anchors_a, anchors_b: ``(K, A)`` int, the anchors in the order they were chosen (-1
+            past ``n_anchor``).
+        n_anchor: ``(K,)`` how many anchors each subgraph has.
+        discrepancy: ``(K, n)`` mean edge discrepancy (m) of each grown pair to the anchors
+            (0 for anchors, inf where there is no partner).
+    """
+
+    partner: NDArray[np.int64]
+    anchors_a: NDArray[np.int64]
+    anchors_b: NDArray[np.int64]
+    n_anchor: NDArray[np.int64]
+    discrepancy: NDArray[np.float32]
+
+    @property
+    def size(self) -> NDArray[np.int64]:
+        """``(K,)`` number of matched pairs of each subgraph."""
+        return (self.partner >= 0).sum(axis=1)
+
+    def unique(self) -> Candidates:
+        """The same candidates without repeats of one match set (the first one kept)."""
+        # rows hashed to one uint64 each (random weights, wrapping sums); two different rows
+        # collide with probability about 2^-64, which would only drop a candidate
+        n = self.partner.shape[1]
+        weights = _HASH_WEIGHTS[:n] if n <= len(_HASH_WEIGHTS) else _hash_weights(n)
+        keys = ((self.partner + 1).astype(np.uint64) * weights[None]).sum(axis=1)
+        _, first = np.unique(keys, return_index=True)
+        keep = np.sort(first)
+        return Candidates(self.partner[keep], self.anchors_a[keep], self.anchors_b[keep],
+                          self.n_anchor[keep], self.discrepancy[keep])
+
+
+def expand(
     ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: MassConfig
-) -> list[Hypothesis]:
-    """Run MASS; return up to ``cfg.max_hypotheses`` distinct common subgraphs, best (lowest
-    ``score``) first. Empty when no node pair can anchor a subgraph of two or more nodes."""
+) -> tuple[Candidates, _Batch] | None:
+    """Steps 1-3 of MASS for a batch of first anchors; None when nothing can anchor."""
     n, m = ga.n_nodes, gb.n_nodes
     if n < 2 or m < 2 or not node_ok.any():
-        return []
+        return None
     ranking = anchor_ranking(ga, gb, cfg)
     ranking = np.where(node_ok, ranking, -1.0).astype(np.float32)
     n_first = int(min(node_ok.sum(), max(cfg.min_first_anchors, cfg.expansion_budget // (n * m))))
@@ -276,14 +333,12 @@ def mass_search(
         if not found.any():
             break
         nu, nv = np.unravel_index(best, (n, m))
-        nu = np.where(found, nu, anchors_a[-1])
-        nv = np.where(found, nv, anchors_b[-1])
-        new_ok, new_diff = batch.compat(nu[found], nv[found])
         idx = np.flatnonzero(found)
+        new_ok, new_diff = batch.compat(nu[idx], nv[idx])
         cand[idx] &= new_ok
         disc[idx] += new_diff
         n_anchor[idx] += 1
-        min_sep[idx] = np.minimum(min_sep[idx], ga.distance[nu[found]])
+        min_sep[idx] = np.minimum(min_sep[idx], ga.distance[nu[idx]])
         anchors_a.append(np.where(found, nu, -1))
         anchors_b.append(np.where(found, nv, -1))
         active &= found
@@ -291,30 +346,62 @@ def mass_search(
     mean_disc = np.where(cand, disc / n_anchor[:, None, None], np.inf)
     best_v = np.argmin(mean_disc, axis=2)
     best_u = np.argmin(mean_disc, axis=1)
-    u_idx = np.arange(n)[None, :]
-    finite = np.isfinite(np.take_along_axis(mean_disc, best_v[:, :, None], 2)[:, :, 0])
-    mutual = finite & (np.take_along_axis(best_u, best_v, 1) == u_idx)
-    size = n_anchor + mutual.sum(axis=1)
-    grown_disc = np.where(mutual, np.take_along_axis(mean_disc, best_v[:, :, None], 2)[:, :, 0],
-                          0.0).sum(axis=1)
-    order = np.lexsort((grown_disc / np.maximum(size, 1), -size))
+    chosen = np.take_along_axis(mean_disc, best_v[:, :, None], 2)[:, :, 0]
+    mutual = np.isfinite(chosen) & (np.take_along_axis(best_u, best_v, 1) == np.arange(n)[None])
+    partner = np.where(mutual, best_v, -1).astype(np.int64)
+    discrepancy = np.where(mutual, chosen, np.inf).astype(np.float32)
+    A = np.stack(anchors_a, axis=1)
+    B = np.stack(anchors_b, axis=1)
+    rows = np.repeat(k_all[:, None], A.shape[1], axis=1)
+    valid = A >= 0
+    partner[rows[valid], A[valid]] = B[valid]
+    discrepancy[rows[valid], A[valid]] = 0.0
+    return Candidates(partner, A, B, n_anchor, discrepancy), batch
 
-    hypotheses: list[Hypothesis] = []
-    seen: set[frozenset[tuple[int, int]]] = set()
-    anchors_a_arr = np.stack(anchors_a, axis=1)
-    anchors_b_arr = np.stack(anchors_b, axis=1)
-    for k in order:
-        if len(hypotheses) >= cfg.max_hypotheses or size[k] < 2:
+
+def finish(candidates: Candidates, k: int, batch: _Batch) -> Hypothesis:
+    """Step 3's consistency pass and step 4's score for candidate subgraph ``k``."""
+    na = int(candidates.n_anchor[k])
+    anchors = list(zip(candidates.anchors_a[k, :na].tolist(),
+                       candidates.anchors_b[k, :na].tolist()))
+    anchor_u = set(candidates.anchors_a[k, :na].tolist())
+    us = np.array([u for u in np.flatnonzero(candidates.partner[k] >= 0) if u not in anchor_u],
+                  dtype=np.int64)
+    order = np.argsort(candidates.discrepancy[k, us], kind="stable")
+    grown = np.stack([us[order], candidates.partner[k, us[order]]], axis=1).reshape(-1, 2)
+    return _finish(anchors, grown.astype(np.int64), batch)
+
+
+def select(priority: NDArray, candidates: Candidates, limit: int) -> list[int]:
+    """Indices of up to ``limit`` distinct candidates (as match sets), highest priority first."""
+    chosen: list[int] = []
+    seen: set[bytes] = set()
+    for k in np.argsort(-priority, kind="stable"):
+        if len(chosen) >= limit:
             break
-        na = int(n_anchor[k])
-        anchors = list(zip(anchors_a_arr[k, :na].tolist(), anchors_b_arr[k, :na].tolist()))
-        us = np.flatnonzero(mutual[k])
-        vs = best_v[k, us]
-        grown = np.stack([us, vs], axis=1)[np.argsort(mean_disc[k, us, vs], kind="stable")]
-        key = frozenset(anchors) | frozenset(map(tuple, grown.tolist()))
-        if key in seen:
+        if candidates.size[k] < 2:
             continue
-        seen.add(key)
-        hypotheses.append(_finish(anchors, grown.astype(np.int64), batch))
+        key = candidates.partner[k].tobytes()
+        if key not in seen:
+            seen.add(key)
+            chosen.append(int(k))
+    return chosen
+
+
+def mass_search(
+    ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: MassConfig
+) -> list[Hypothesis]:
+    """Run MASS; return up to ``cfg.max_hypotheses`` distinct common subgraphs, best (lowest
+    ``score``) first. The subgraphs finished are the largest ones grown (ties: lowest mean
+    discrepancy). Empty when no node pair can anchor a subgraph of two or more nodes."""
+    grown = expand(ga, gb, node_ok, cfg)
+    if grown is None:
+        return []
+    candidates, batch = grown
+    size = candidates.size
+    mean = np.where(candidates.partner >= 0, candidates.discrepancy, 0.0).sum(axis=1)
+    priority = size - mean / np.maximum(size, 1) / (cfg.distance_tolerance_m * 2.0)
+    chosen = select(priority, candidates, cfg.max_hypotheses)
+    hypotheses = [finish(candidates, k, batch) for k in chosen]
     hypotheses.sort(key=lambda h: h.score)
     return hypotheses

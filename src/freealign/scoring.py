@@ -1,0 +1,148 @@
+"""Batched evidence for K candidate alignments at once: fit, re-associate, log-likelihood ratio.
+
+One form serves both the search (hundreds of MASS candidates ranked in one numpy pass) and the
+final decision (a batch of one), so the two can never disagree.
+
+A set of correspondences is a ``partner`` array ``(K, n)``: the collaborator index matched to
+each ego node, -1 where none.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from freealign.acceptance import (
+    AcceptanceConfig,
+    match_log_likelihood_ratio,
+    unexplained_log_likelihood_ratio,
+)
+from freealign.graph import SalientGraph, half_turn_distance, wrap_half_turn
+
+__all__ = ["PairTables", "matches_from_partner", "partner_from_matches"]
+
+
+def partner_from_matches(matches: NDArray[np.int64], n: int) -> NDArray[np.int64]:
+    """``(r, 2)`` matches -> ``(1, n)`` partner array."""
+    partner = np.full((1, n), -1, dtype=np.int64)
+    partner[0, matches[:, 0]] = matches[:, 1]
+    return partner
+
+
+def matches_from_partner(partner: NDArray[np.int64]) -> NDArray[np.int64]:
+    """``(n,)`` partner array -> ``(r, 2)`` matches, ego index ascending."""
+    rows = np.flatnonzero(partner >= 0)
+    return np.stack([rows, partner[rows]], axis=1).astype(np.int64)
+
+
+class PairTables:
+    """Per node-pair tables of one (ego, collaborator) pair, and the batched operations on them.
+
+    Args:
+        ga, gb: the two graphs (n and m nodes).
+        node_ok: ``(n, m)`` pairs allowed to match.
+        gate_m: association gate (m).
+        heading_tolerance_deg: association heading tolerance (deg, modulo 180) for reliable
+            headings, or None.
+        acceptance: noise models of the evidence.
+    """
+
+    def __init__(self, ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], *,
+                 gate_m: float, heading_tolerance_deg: float | None,
+                 acceptance: AcceptanceConfig):
+        self.ga, self.gb, self.node_ok = ga, gb, node_ok
+        self.gate_m = gate_m
+        self.heading_tol = (None if heading_tolerance_deg is None
+                            else np.radians(heading_tolerance_deg))
+        self.acceptance = acceptance
+        self.pair_reliable = ga.heading_reliable[:, None] & gb.heading_reliable[None, :]
+        self.yaw_diff = wrap_half_turn(ga.boxes[:, 6][:, None] - gb.boxes[:, 6][None, :])
+        self.size_diff = np.abs(ga.boxes[:, None, 3:6] - gb.boxes[None, :, 3:6]).sum(axis=2)
+
+    def transforms(self, partner: NDArray[np.int64]) -> NDArray[np.float64]:
+        """``(K, 3, 3)`` least-squares rigid ``T_ego_from_collab`` of each correspondence set
+        (identity where a set has fewer than 2 pairs)."""
+        w = (partner >= 0).astype(np.float64)
+        total = w.sum(axis=1)
+        safe = np.maximum(total, 1.0)
+        src = self.gb.centres[np.maximum(partner, 0)]
+        ax, ay = src[:, :, 0], src[:, :, 1]
+        bx, by = self.ga.centres[None, :, 0], self.ga.centres[None, :, 1]
+        ca_x, ca_y = (w * ax).sum(axis=1) / safe, (w * ay).sum(axis=1) / safe
+        cb_x, cb_y = (w * bx).sum(axis=1) / safe, (w * by).sum(axis=1) / safe
+        ax, ay = (ax - ca_x[:, None]) * w, (ay - ca_y[:, None]) * w
+        bx, by = bx - cb_x[:, None], by - cb_y[:, None]
+        # closed-form 2D Kabsch: the angle maximising sum of b . R a
+        theta = np.arctan2((ax * by - ay * bx).sum(axis=1), (ax * bx + ay * by).sum(axis=1))
+        theta = np.where(total >= 2, theta, 0.0)
+        c, s = np.cos(theta), np.sin(theta)
+        T = np.zeros((len(partner), 3, 3))
+        T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
+        T[:, 2, 2] = 1.0
+        ok = total >= 2
+        T[:, 0, 2] = np.where(ok, cb_x - (c * ca_x - s * ca_y), 0.0)
+        T[:, 1, 2] = np.where(ok, cb_y - (s * ca_x + c * ca_y), 0.0)
+        return T
+
+    def _moved(self, T: NDArray) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """x and y ``(K, m)`` of the collaborator centres in the ego frame under each T."""
+        c, s = T[:, 0, 0][:, None], T[:, 1, 0][:, None]
+        bx, by = self.gb.centres[:, 0][None], self.gb.centres[:, 1][None]
+        return c * bx - s * by + T[:, 0, 2][:, None], s * bx + c * by + T[:, 1, 2][:, None]
+
+    def _heading_residual(self, T: NDArray) -> NDArray[np.float64]:
+        """``(K, n, m)`` heading disagreement modulo pi (rad) of every pair under each T."""
+        theta = wrap_half_turn(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
+        return half_turn_distance(self.yaw_diff[None], theta[:, None, None])
+
+    def associate(self, T: NDArray) -> NDArray[np.int64]:
+        """``(K, n)`` partners under each transform: mutual nearest neighbours within the gate,
+        compatible nodes, headings agreeing within twice the tolerance."""
+        n, m = self.ga.n_nodes, self.gb.n_nodes
+        if n == 0 or m == 0:
+            return np.full((len(T), n), -1, dtype=np.int64)
+        mx, my = self._moved(T)
+        dx = self.ga.centres[None, :, None, 0] - mx[:, None, :]
+        dy = self.ga.centres[None, :, None, 1] - my[:, None, :]
+        d2 = dx * dx + dy * dy
+        ok = (d2 <= self.gate_m**2) & self.node_ok[None]
+        if self.heading_tol is not None:
+            ok &= ~self.pair_reliable[None] | (self._heading_residual(T) <= 2 * self.heading_tol)
+        masked = np.where(ok, d2, np.inf)
+        j = np.argmin(masked, axis=2)
+        i = np.argmin(masked, axis=1)
+        found = np.isfinite(np.take_along_axis(masked, j[:, :, None], 2)[:, :, 0])
+        mutual = found & (np.take_along_axis(i, j, 1) == np.arange(n)[None])
+        return np.where(mutual, j, -1).astype(np.int64)
+
+    def n_unexplained(self, T: NDArray, partner: NDArray[np.int64]) -> NDArray[np.int64]:
+        """``(K,)`` unmatched boxes within the visibility radius of the other agent's origin."""
+        radius2 = self.acceptance.visibility_radius_m**2
+        mx, my = self._moved(T)
+        near_b = mx * mx + my * my < radius2
+        near_a = ((self.ga.centres[None] - T[:, None, :2, 2]) ** 2).sum(axis=2) < radius2
+        matched_b = np.zeros_like(near_b)
+        k, u = np.nonzero(partner >= 0)
+        matched_b[k, partner[k, u]] = True
+        return ((near_a & (partner < 0)).sum(axis=1)
+                + (near_b & ~matched_b).sum(axis=1)).astype(np.int64)
+
+    def log_likelihood_ratio(self, T: NDArray, partner: NDArray[np.int64]
+                             ) -> NDArray[np.float64]:
+        """``(K,)`` evidence (nats) that each alignment is right rather than a coincidence:
+        the matched pairs (position, heading, size) and the unexplained boxes."""
+        k, u = np.nonzero(partner >= 0)
+        v = partner[k, u]
+        c, s = T[k, 0, 0], T[k, 1, 0]
+        bx, by = self.gb.centres[v, 0], self.gb.centres[v, 1]
+        rx = self.ga.centres[u, 0] - (c * bx - s * by + T[k, 0, 2])
+        ry = self.ga.centres[u, 1] - (s * bx + c * by + T[k, 1, 2])
+        residual = np.sqrt(rx * rx + ry * ry)
+        theta = wrap_half_turn(np.arctan2(T[k, 1, 0], T[k, 0, 0]))
+        heading = half_turn_distance(self.yaw_diff[u, v], theta)
+        heading = np.where(self.pair_reliable[u, v], heading, np.nan)
+        per_pair = match_log_likelihood_ratio(residual, heading, self.size_diff[u, v],
+                                              self.gate_m, self.acceptance)
+        total = np.bincount(k, weights=per_pair, minlength=len(T))
+        unexplained = self.n_unexplained(T, partner)
+        return total + unexplained_log_likelihood_ratio(unexplained, self.acceptance)
