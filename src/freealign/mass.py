@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from freealign._segments import first_per_group
 from freealign._validation import check_positive
 from freealign.graph import SalientGraph, half_turn_distance
 
@@ -200,6 +201,21 @@ class _Batch:
             return self.table[0][flat], self.table[1][flat]
         return self._compute(ia, ib)
 
+    def compat_entries(self, a: NDArray[np.int64], b: NDArray[np.int64], u: NDArray[np.int64],
+                       v: NDArray[np.int64]) -> tuple[NDArray[np.bool_], NDArray[np.float32]]:
+        """Element-wise form of :meth:`compat` ``(P,)``: does edge (a, u) agree with (b, v)?
+        (The pairs (u, v) are assumed node-compatible already.)"""
+        ga, gb = self.ga, self.gb
+        diff = np.abs(ga.distance[a, u] - gb.distance[b, v])
+        ok = (diff <= self.tol) & (u != a) & (v != b)
+        if self.use_heading:
+            tol = self.angle_tol_a[a, u]
+            anchor_rel = self.pair_reliable[a, b]
+            ok &= ~anchor_rel | (half_turn_distance(ga.direction[a, u], gb.direction[b, v]) <= tol)
+            ok &= ~self.pair_reliable[u, v] | (
+                half_turn_distance(ga.direction[u, a], gb.direction[v, b]) <= tol)
+        return ok, diff
+
     def _compute(self, ia: NDArray[np.int64], ib: NDArray[np.int64]
                  ) -> tuple[NDArray[np.bool_], NDArray[np.float32]]:
         ga, gb = self.ga, self.gb
@@ -318,38 +334,47 @@ def expand(
 
     cand, disc = batch.compat(ia, ib)
     n_first = len(ia)
-    k_all = np.arange(n_first)
+    # from here on only the compatible (anchor, u, v) entries are carried: a sparse list
+    kk, uu, vv = np.nonzero(cand)
+    dd = disc[kk, uu, vv]
+    md = ga.distance[ia[kk], uu]
     anchors_a = [ia]
     anchors_b = [ib]
     active = np.ones(n_first, dtype=bool)
     n_anchor = np.ones(n_first, dtype=np.int64)
-    min_sep = ga.distance[ia].copy()
     sep = np.float32(cfg.min_anchor_separation_m)
     for _ in range(cfg.max_anchors - 1):
-        allowed = cand & (min_sep >= sep)[:, :, None] & active[:, None, None]
-        choice = np.where(allowed, ranking[None], -np.inf).reshape(n_first, -1)
-        best = np.argmax(choice, axis=1)
-        found = np.isfinite(choice[k_all, best])
-        if not found.any():
+        allowed = np.flatnonzero((md >= sep) & active[kk])
+        if len(allowed) == 0:
             break
-        nu, nv = np.unravel_index(best, (n, m))
-        idx = np.flatnonzero(found)
-        new_ok, new_diff = batch.compat(nu[idx], nv[idx])
-        cand[idx] &= new_ok
-        disc[idx] += new_diff
-        n_anchor[idx] += 1
-        min_sep[idx] = np.minimum(min_sep[idx], ga.distance[nu[idx]])
-        anchors_a.append(np.where(found, nu, -1))
-        anchors_b.append(np.where(found, nv, -1))
+        score = ranking[uu[allowed], vv[allowed]]
+        pick = allowed[first_per_group(kk[allowed], -score, uu[allowed] * m + vv[allowed])]
+        found = np.zeros(n_first, dtype=bool)
+        found[kk[pick]] = True
+        nu = np.full(n_first, -1, dtype=np.int64)
+        nv = np.full(n_first, -1, dtype=np.int64)
+        nu[kk[pick]], nv[kk[pick]] = uu[pick], vv[pick]
+        moving = found[kk]
+        ok, diff = batch.compat_entries(nu[kk[moving]], nv[kk[moving]], uu[moving], vv[moving])
+        keep = ~moving
+        keep[moving] = ok
+        dd[moving] += diff
+        md[moving] = np.minimum(md[moving], ga.distance[nu[kk[moving]], uu[moving]])
+        kk, uu, vv, dd, md = kk[keep], uu[keep], vv[keep], dd[keep], md[keep]
+        n_anchor[found] += 1
+        anchors_a.append(nu)
+        anchors_b.append(nv)
         active &= found
 
-    mean_disc = np.where(cand, disc / n_anchor[:, None, None], np.inf)
-    best_v = np.argmin(mean_disc, axis=2)
-    best_u = np.argmin(mean_disc, axis=1)
-    chosen = np.take_along_axis(mean_disc, best_v[:, :, None], 2)[:, :, 0]
-    mutual = np.isfinite(chosen) & (np.take_along_axis(best_u, best_v, 1) == np.arange(n)[None])
-    partner = np.where(mutual, best_v, -1).astype(np.int64)
-    discrepancy = np.where(mutual, chosen, np.inf).astype(np.float32)
+    mean = dd / n_anchor[kk]
+    best_for_u = first_per_group(kk * n + uu, mean, vv)
+    best_for_v = first_per_group(kk * m + vv, mean, uu)
+    mutual = np.intersect1d(best_for_u, best_for_v, assume_unique=True)
+    partner = np.full((n_first, n), -1, dtype=np.int64)
+    discrepancy = np.full((n_first, n), np.inf, dtype=np.float32)
+    partner[kk[mutual], uu[mutual]] = vv[mutual]
+    discrepancy[kk[mutual], uu[mutual]] = mean[mutual]
+    k_all = np.arange(n_first)
     A = np.stack(anchors_a, axis=1)
     B = np.stack(anchors_b, axis=1)
     rows = np.repeat(k_all[:, None], A.shape[1], axis=1)

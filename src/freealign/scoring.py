@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from freealign._segments import first_per_group
 from freealign.acceptance import (
     AcceptanceConfig,
     match_log_likelihood_ratio,
@@ -90,30 +91,30 @@ class PairTables:
         bx, by = self.gb.centres[:, 0][None], self.gb.centres[:, 1][None]
         return c * bx - s * by + T[:, 0, 2][:, None], s * bx + c * by + T[:, 1, 2][:, None]
 
-    def _heading_residual(self, T: NDArray) -> NDArray[np.float64]:
-        """``(K, n, m)`` heading disagreement modulo pi (rad) of every pair under each T."""
-        theta = wrap_half_turn(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
-        return half_turn_distance(self.yaw_diff[None], theta[:, None, None])
-
     def associate(self, T: NDArray) -> NDArray[np.int64]:
         """``(K, n)`` partners under each transform: mutual nearest neighbours within the gate,
         compatible nodes, headings agreeing within twice the tolerance."""
         n, m = self.ga.n_nodes, self.gb.n_nodes
+        partner = np.full((len(T), n), -1, dtype=np.int64)
         if n == 0 or m == 0:
-            return np.full((len(T), n), -1, dtype=np.int64)
+            return partner
         mx, my = self._moved(T)
         dx = self.ga.centres[None, :, None, 0] - mx[:, None, :]
         dy = self.ga.centres[None, :, None, 1] - my[:, None, :]
         d2 = dx * dx + dy * dy
-        ok = (d2 <= self.gate_m**2) & self.node_ok[None]
+        k, u, v = np.nonzero(d2 <= self.gate_m**2)
+        keep = self.node_ok[u, v]
         if self.heading_tol is not None:
-            ok &= ~self.pair_reliable[None] | (self._heading_residual(T) <= 2 * self.heading_tol)
-        masked = np.where(ok, d2, np.inf)
-        j = np.argmin(masked, axis=2)
-        i = np.argmin(masked, axis=1)
-        found = np.isfinite(np.take_along_axis(masked, j[:, :, None], 2)[:, :, 0])
-        mutual = found & (np.take_along_axis(i, j, 1) == np.arange(n)[None])
-        return np.where(mutual, j, -1).astype(np.int64)
+            theta = wrap_half_turn(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
+            residual = half_turn_distance(self.yaw_diff[u, v], theta[k])
+            keep &= ~self.pair_reliable[u, v] | (residual <= 2 * self.heading_tol)
+        k, u, v = k[keep], u[keep], v[keep]
+        dist = d2[k, u, v]
+        best_for_u = first_per_group(k * n + u, dist, v)
+        best_for_v = first_per_group(k * m + v, dist, u)
+        mutual = np.intersect1d(best_for_u, best_for_v, assume_unique=True)
+        partner[k[mutual], u[mutual]] = v[mutual]
+        return partner
 
     def n_unexplained(self, T: NDArray, partner: NDArray[np.int64]) -> NDArray[np.int64]:
         """``(K,)`` unmatched boxes within the visibility radius of the other agent's origin."""
