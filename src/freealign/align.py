@@ -34,6 +34,8 @@ class AlignConfig:
             None disables the test.
         fit_method: ``"kabsch"`` (weighted least squares), ``"ransac"`` or ``"lmeds"``.
         max_refinements: re-association / refit rounds after the first fit.
+        max_candidates: at most this many of the subgraphs MASS grew, the largest first, are
+            scored by their evidence (bounds the batched scoring's time and memory).
         max_boxes: more boxes than this per agent raise ``ValueError`` (bounds time and memory).
         mass: search parameters; its ``distance_tolerance_m`` and ``heading_tolerance_deg`` are
             replaced by the values above.
@@ -47,6 +49,7 @@ class AlignConfig:
     max_size_ratio: float | None = 2.0
     fit_method: FitMethod = "kabsch"
     max_refinements: int = 3
+    max_candidates: int = 128
     max_boxes: int = 512
     mass: MassConfig = field(default_factory=MassConfig)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
@@ -62,6 +65,8 @@ class AlignConfig:
             raise ValueError(f"max_size_ratio: expected None or >= 1, got {self.max_size_ratio}")
         if self.max_boxes < 3:
             raise ValueError(f"max_boxes: expected >= 3, got {self.max_boxes}")
+        if self.max_candidates < 1:
+            raise ValueError(f"max_candidates: expected >= 1, got {self.max_candidates}")
         if self.max_refinements < 0:
             raise ValueError(f"max_refinements: expected >= 0, got {self.max_refinements}")
         if self.fit_method not in ("kabsch", "ransac", "lmeds"):
@@ -245,7 +250,7 @@ def align(
 def _decide(scene: _Scene, candidates: Candidates, batch, cfg: AlignConfig) -> AlignResult:
     """Rank every MASS candidate by its evidence, finish the best, refine, judge."""
     tables = scene.tables
-    candidates = candidates.unique()
+    candidates = candidates.unique().largest(cfg.max_candidates)
     T_all = tables.transforms(candidates.partner)
     llr_all = tables.log_likelihood_ratio(T_all, tables.associate(T_all))
     llr_all = np.where(candidates.size >= 2, llr_all, -np.inf)

@@ -304,6 +304,17 @@ class Candidates:
         """``(K,)`` number of matched pairs of each subgraph."""
         return (self.partner >= 0).sum(axis=1)
 
+    def largest(self, limit: int) -> Candidates:
+        """The ``limit`` largest candidates (stable: ties keep their order)."""
+        if len(self.partner) <= limit:
+            return self
+        keep = np.sort(np.argsort(-self.size, kind="stable")[:limit])
+        return self._subset(keep)
+
+    def _subset(self, keep: NDArray[np.int64]) -> Candidates:
+        return Candidates(self.partner[keep], self.anchors_a[keep], self.anchors_b[keep],
+                          self.n_anchor[keep], self.discrepancy[keep])
+
     def unique(self) -> Candidates:
         """The same candidates without repeats of one match set (the first one kept)."""
         # rows hashed to one uint64 each (random weights, wrapping sums); two different rows
@@ -312,9 +323,7 @@ class Candidates:
         weights = _HASH_WEIGHTS[:n] if n <= len(_HASH_WEIGHTS) else _hash_weights(n)
         keys = ((self.partner + 1).astype(np.uint64) * weights[None]).sum(axis=1)
         _, first = np.unique(keys, return_index=True)
-        keep = np.sort(first)
-        return Candidates(self.partner[keep], self.anchors_a[keep], self.anchors_b[keep],
-                          self.n_anchor[keep], self.discrepancy[keep])
+        return self._subset(np.sort(first))
 
 
 def expand(
