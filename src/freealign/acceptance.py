@@ -67,8 +67,8 @@ class AcceptanceConfig:
     min_matches: int = 3
     max_rmse_m: float = 0.5
     max_heading_residual_deg: float = 10.0
-    min_log_likelihood_ratio: float = 10.0
-    min_margin: float = 10.0
+    min_log_likelihood_ratio: float = 6.0
+    min_margin: float = 9.0
     position_sigma_m: float = 0.2
     heading_sigma_deg: float = 3.0
     size_difference_true_m: float = 0.3
