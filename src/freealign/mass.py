@@ -398,9 +398,9 @@ def finish(candidates: Candidates, k: int, batch: _Batch) -> Hypothesis:
     na = int(candidates.n_anchor[k])
     anchors = list(zip(candidates.anchors_a[k, :na].tolist(),
                        candidates.anchors_b[k, :na].tolist()))
-    anchor_u = set(candidates.anchors_a[k, :na].tolist())
-    us = np.array([u for u in np.flatnonzero(candidates.partner[k] >= 0) if u not in anchor_u],
-                  dtype=np.int64)
+    grown_mask = candidates.partner[k] >= 0
+    grown_mask[candidates.anchors_a[k, :na]] = False
+    us = np.flatnonzero(grown_mask)
     order = np.argsort(candidates.discrepancy[k, us], kind="stable")
     grown = np.stack([us[order], candidates.partner[k, us[order]]], axis=1).reshape(-1, 2)
     return _finish(anchors, grown.astype(np.int64), batch)
