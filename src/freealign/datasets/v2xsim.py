@@ -1,61 +1,62 @@
-"""V2X-Sim detections in the JSON Lines layout of ``shared/data/v2xsim`` (one frame per line).
+"""V2X-Sim detections in the JSON Lines layout of ``shared/data/v2xsim`` (one frame per line),
+and the same layout as ``freealign simulate`` writes it.
 
 Each line: ``{"scene": int, "frame": int, "agents": {id: {"T_global_from_agent": 4x4,
 "gt_boxes": [[x, y, z, l, w, h, yaw, class], ...], "pred_boxes": [[x, y, z, l, w, h, yaw], ...],
 "pred_scores": [...], "pred_labels": [...]}}}``, boxes in the agent's lidar frame.
+
+Optional fields (written by the simulator; absent or ``null`` in the V2X-Sim export):
+
+- per frame ``"time_s"``: simulation time of the frame (s) -> :attr:`Frame.time_s`;
+- per agent ``"timestamp_s"``: the instant on the agent's own clock (s), clock offset included
+  -> :attr:`AgentFrame.timestamp_s`;
+- per agent ``"gnss_T_global_from_agent"``: ``(4, 4)`` pose the agent's GNSS reported (noise or
+  attack included; a rigid transform) -> :attr:`AgentFrame.gnss_T_global_from_agent`;
+- per agent ``"gt_ids"``: one integer object id per ground-truth box -> :attr:`AgentFrame.gt_ids`.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from freealign._validation import as_boxes, as_finite_array, as_per_box
-from freealign.geometry import se2_from_4x4, se2_inverse
+from freealign.datasets._parse import rigid_4x4
+from freealign.datasets.records import AgentFrame, Frame, agent_pairs
 
-__all__ = ["AgentFrame", "Frame", "agent_pairs", "load_v2xsim"]
+__all__ = ["AgentFrame", "Frame", "agent_pairs", "frame_to_record", "load_v2xsim"]
 
-
-@dataclass(frozen=True)
-class AgentFrame:
-    """One agent's view of one frame.
-
-    Attributes:
-        agent_id: the agent's id in the file (``"0"`` is V2X-Sim's roadside unit).
-        boxes: detections ``(N, 7)`` in the agent's frame.
-        scores: detection confidences ``(N,)``.
-        labels: detector class ids ``(N,)``.
-        gt_boxes: ground truth ``(G, 7)`` in the agent's frame.
-        gt_labels: ground-truth classes ``(G,)`` (1 car, 2 other).
-        T_global_from_agent: ``(4, 4)`` pose of the agent in the scene's global frame.
-    """
-
-    agent_id: str
-    boxes: NDArray[np.float64]
-    scores: NDArray[np.float64]
-    labels: NDArray[np.int64]
-    gt_boxes: NDArray[np.float64]
-    gt_labels: NDArray[np.int64]
-    T_global_from_agent: NDArray[np.float64]
-
-    @property
-    def pose(self) -> NDArray[np.float64]:
-        """``(3, 3)`` SE(2) ``T_global_from_agent`` projected onto the ground plane."""
-        return se2_from_4x4(self.T_global_from_agent)
+GNSS_ROTATION_ATOL = 1e-4
+"""Tolerance on the orthonormality of a GNSS pose's rotation (written by a program, not by hand)."""
 
 
-@dataclass(frozen=True)
-class Frame:
-    """All agents of one frame (captured at the same instant)."""
+def _optional_seconds(record: dict[str, Any], key: str, where: str) -> float | None:
+    value = record.get(key)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise ValueError(f"{where}: {key}: expected a finite number of seconds, got {value!r}")
+    return float(value)
 
-    scene: int
-    frame: int
-    agents: dict[str, AgentFrame]
+
+def _optional_gnss(record: dict[str, Any], where: str) -> NDArray[np.float64] | None:
+    value = record.get("gnss_T_global_from_agent")
+    if value is None:
+        return None
+    name = f"{where}: gnss_T_global_from_agent"
+    return rigid_4x4(as_finite_array(value, name), name, GNSS_ROTATION_ATOL)
+
+
+def _optional_ids(record: dict[str, Any], n: int, where: str) -> NDArray[np.int64] | None:
+    value = record.get("gt_ids")
+    if value is None:
+        return None
+    return as_per_box(value, n, f"{where}: gt_ids", int)
 
 
 def _agent(agent_id: str, record: object, where: str) -> AgentFrame:
@@ -96,11 +97,39 @@ def _agent(agent_id: str, record: object, where: str) -> AgentFrame:
         gt_boxes=as_boxes(gt[:, :7], f"{where}: gt_boxes"),
         gt_labels=as_per_box(gt[:, 7], len(gt), f"{where}: gt_boxes class", int),
         T_global_from_agent=T,
+        timestamp_s=_optional_seconds(record, "timestamp_s", where),
+        gnss_T_global_from_agent=_optional_gnss(record, where),
+        gt_ids=_optional_ids(record, len(gt), where),
     )
+
+
+def _frame(line: str, where: str) -> Frame:
+    try:
+        record = json.loads(line)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{where}: not valid JSON ({exc.msg})") from exc
+    if not isinstance(record, dict) or not isinstance(record.get("agents"), dict):
+        raise ValueError(  # noqa: TRY004 (bad input is a ValueError, DESIGN.md)
+            f"{where}: expected an object with 'scene', 'frame' and an 'agents' object"
+        )
+    try:
+        scene, frame = int(record["scene"]), int(record["frame"])
+    except KeyError as exc:
+        raise ValueError(f"{where}: missing field {exc.args[0]!r}") from exc
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: scene and frame must be integers") from exc
+    agents = {
+        str(key): _agent(str(key), value, f"{where} agent {key}")
+        for key, value in record["agents"].items()
+    }
+    return Frame(scene, frame, agents, time_s=_optional_seconds(record, "time_s", where),
+                 name=where)
 
 
 def load_v2xsim(path: str | Path) -> Iterator[Frame]:
     """Yield the frames of one ``.jsonl`` file, or of every ``*.jsonl`` in a folder (sorted).
+
+    :attr:`Frame.name` is ``"<file name>:<line>"``.
 
     Raises:
         ValueError: the path holds no ``.jsonl`` file, or a line is malformed (the message names
@@ -113,47 +142,37 @@ def load_v2xsim(path: str | Path) -> Iterator[Frame]:
     for file in files:
         with file.open() as handle:
             for number, line in enumerate(handle, start=1):
-                if not line.strip():
-                    continue
-                where = f"{file.name}:{number}"
-                try:
-                    record = json.loads(line)
-                except json.JSONDecodeError as exc:
-                    raise ValueError(f"{where}: not valid JSON ({exc.msg})") from exc
-                if not isinstance(record, dict) or not isinstance(record.get("agents"), dict):
-                    raise ValueError(  # noqa: TRY004 (bad input is a ValueError, DESIGN.md)
-                        f"{where}: expected an object with 'scene', 'frame' and an 'agents' "
-                        "object"
-                    )
-                try:
-                    scene, frame = int(record["scene"]), int(record["frame"])
-                except KeyError as exc:
-                    raise ValueError(f"{where}: missing field {exc.args[0]!r}") from exc
-                except (TypeError, ValueError) as exc:
-                    raise ValueError(f"{where}: scene and frame must be integers") from exc
-                agents = {
-                    str(key): _agent(str(key), value, f"{where} agent {key}")
-                    for key, value in record["agents"].items()
-                }
-                yield Frame(scene, frame, agents)
+                if line.strip():
+                    yield _frame(line, f"{file.name}:{number}")
 
 
-def agent_pairs(frame: Frame) -> Iterator[tuple[AgentFrame, AgentFrame, NDArray[np.float64]]]:
-    """Every ordered pair (ego, collaborator) of distinct agents, with the true
-    ``(3, 3)`` ``T_ego_from_collab``.
+def _rows(array: NDArray[np.generic] | None) -> list[Any] | None:
+    return None if array is None else np.asarray(array).tolist()
 
-    Each agent's pose is projected onto the ground plane first (:attr:`AgentFrame.pose`), then
-    ``T_ego_from_collab = inv(ego.pose) @ collab.pose``. For level agents this equals
-    ``inv(T_global_from_agent[ego]) @ T_global_from_agent[collab]`` projected to SE(2); where an
-    agent is pitched or rolled (up to ~11 deg in V2X-Sim) projecting the composed 4x4 instead
-    would leak the agents' height difference times the sine of the tilt into the planar
-    translation (up to ~1.9 m between a 7 m roadside unit and a pitched car), and
-    ``T_a_from_b`` would no longer be the inverse of ``T_b_from_a``.
-    """
-    ids = sorted(frame.agents)
-    for a in ids:
-        for b in ids:
-            if a == b:
-                continue
-            ego, collab = frame.agents[a], frame.agents[b]
-            yield ego, collab, se2_inverse(ego.pose) @ collab.pose
+
+def frame_to_record(frame: Frame) -> dict[str, Any]:
+    """The JSON-serialisable line of ``frame`` in this module's layout (the inverse of
+    :func:`load_v2xsim` for one line): ``boxes`` -> ``pred_boxes``, ground truth with its
+    class as the 8th column, and the optional fields where they are set."""
+    agents: dict[str, Any] = {}
+    for agent_id, a in frame.agents.items():
+        gt = np.column_stack([a.gt_boxes, a.gt_labels]) if len(a.gt_boxes) else np.zeros((0, 8))
+        record: dict[str, Any] = {
+            "T_global_from_agent": _rows(a.T_global_from_agent),
+            "gt_boxes": _rows(gt),
+            "pred_boxes": _rows(a.boxes),
+            "pred_scores": _rows(a.scores),
+            "pred_labels": _rows(a.labels),
+        }
+        if a.timestamp_s is not None:
+            record["timestamp_s"] = float(a.timestamp_s)
+        if a.gnss_T_global_from_agent is not None:
+            record["gnss_T_global_from_agent"] = _rows(a.gnss_T_global_from_agent)
+        if a.gt_ids is not None:
+            record["gt_ids"] = _rows(a.gt_ids)
+        agents[agent_id] = record
+    out: dict[str, Any] = {"scene": int(frame.scene), "frame": int(frame.frame)}
+    if frame.time_s is not None:
+        out["time_s"] = float(frame.time_s)
+    out["agents"] = agents
+    return out
