@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from freealign import __version__
+from freealign import __version__, cli_eval, cli_simulate
 from freealign._validation import as_boxes, as_per_box
 from freealign.align import AlignConfig, AlignResult, align
 from freealign.evaluation import PairCase, v2xsim_cases
@@ -229,6 +229,9 @@ def _build_parser() -> argparse.ArgumentParser:
     al.add_argument("--centre-noise-m", type=float, default=AlignConfig().centre_noise_m,
                     help="expected box-centre noise (m); thresholds derive from it")
     al.set_defaults(run=_cmd_align)
+
+    cli_simulate.add_parser(sub)
+    cli_eval.add_parser(sub)
     return parser
 
 

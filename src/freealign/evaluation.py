@@ -1,9 +1,23 @@
-"""Run an aligner over many pairs with known truth and collect DESIGN.md section 5 outcomes."""
+"""Run aligners over many pairs with known truth and collect DESIGN.md section 5 outcomes.
+
+* :func:`frame_cases` / :func:`v2xsim_cases` turn frames (any loader's, the simulator's) into
+  :class:`PairCase` s, every ordered agent pair with its true transform and ``n_common``;
+* :func:`evaluate` runs one aligner over cases, each call timed;
+* :data:`METHODS`, :func:`aligner_for` and :func:`evaluate_methods` run named methods side by
+  side on the same cases, optionally spread over processes (each call timed in its worker);
+* :func:`by_n_common` breaks outcomes down by ``n_common`` (:data:`N_COMMON_BINS`).
+
+The metrics themselves are :mod:`freealign.metrics`.
+"""
 
 from __future__ import annotations
 
+import functools
+import importlib.util
+import multiprocessing
+import sys
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,12 +26,33 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from freealign.align import AlignResult
-from freealign.datasets.v2xsim import agent_pairs, load_v2xsim
+from freealign.datasets import Frame, agent_pairs, load_v2xsim
 from freealign.metrics import PairOutcome, count_common, pose_error
 
-__all__ = ["PairCase", "evaluate", "v2xsim_cases"]
+__all__ = [
+    "METHODS",
+    "N_COMMON_BINS",
+    "PairCase",
+    "aligner_for",
+    "by_n_common",
+    "evaluate",
+    "evaluate_methods",
+    "frame_cases",
+    "v2xsim_cases",
+]
 
 Aligner = Callable[..., AlignResult]
+
+METHODS = ("freealign", "oracle", "icp", "greedy", "rrwm", "ipfp", "sm", "pcagm")
+"""Method names :func:`aligner_for` knows: :func:`freealign.align`; the baselines of
+:mod:`freealign.baselines` (``oracle`` on the true correspondences, ``icp`` from the identity,
+``greedy``, the authors' search); the graph-matching baselines of :mod:`freealign.baselines_gm`
+(``rrwm``, ``ipfp``, ``sm``) and :func:`freealign.pcagm.pcagm_align` (``pcagm``)."""
+
+N_COMMON_BINS: tuple[tuple[str, int, int | None], ...] = (
+    ("0", 0, 0), ("1", 1, 1), ("2", 2, 2), ("3", 3, 3), ("4", 4, 4), ("5", 5, 5),
+    ("6-9", 6, 9), (">=10", 10, None))
+"""``n_common`` bins (label, lowest, highest or None) of the histogram and breakdowns."""
 
 
 @dataclass(frozen=True)
@@ -43,9 +78,10 @@ class PairCase:
     name: str
 
 
-def v2xsim_cases(path: str | Path) -> Iterator[PairCase]:
-    """Every ordered agent pair of every frame of the V2X-Sim JSON Lines at ``path``."""
-    for frame in load_v2xsim(path):
+def frame_cases(frames: Iterable[Frame]) -> Iterator[PairCase]:
+    """Every ordered agent pair of every frame (:func:`freealign.datasets.agent_pairs`), with
+    ``n_common`` counted under the true transform."""
+    for frame in frames:
         for ego, collab, T in agent_pairs(frame):
             yield PairCase(
                 ego_boxes=ego.boxes, collab_boxes=collab.boxes,
@@ -56,6 +92,11 @@ def v2xsim_cases(path: str | Path) -> Iterator[PairCase]:
                 name=f"scene {frame.scene} frame {frame.frame} ego {ego.agent_id} "
                      f"collab {collab.agent_id}",
             )
+
+
+def v2xsim_cases(path: str | Path) -> Iterator[PairCase]:
+    """Every ordered agent pair of every frame of the V2X-Sim JSON Lines at ``path``."""
+    return frame_cases(load_v2xsim(path))
 
 
 def evaluate(aligner: Aligner, cases: Iterable[PairCase], *, progress: bool = True,
@@ -75,3 +116,144 @@ def evaluate(aligner: Aligner, cases: Iterable[PairCase], *, progress: bool = Tr
                                     translation_error_m=dt, rotation_error_deg=dr,
                                     time_ms=ms, reason=res.reason))
     return outcomes
+
+
+# --------------------------------------------------------------------------------------------
+# named methods side by side
+
+
+def _require(module: str, method: str) -> None:
+    if importlib.util.find_spec(module) is None:
+        raise ValueError(f"method {method!r} needs the package {module!r}: install the "
+                         "graph-matching extra, pip install 'freealign[gm]'")
+
+
+def aligner_for(method: str, case: PairCase) -> Aligner:
+    """The method (one of :data:`METHODS`) as an aligner with :func:`freealign.align`'s call
+    shape; ``oracle`` is bound to the case's true correspondences (computed here, outside any
+    timed call). Modules are imported on first use (pygmtools, torch).
+
+    Raises:
+        ValueError: an unknown method, or one whose package (pygmtools, torch) is missing.
+    """
+    if method == "freealign":
+        from freealign.align import align
+
+        return align
+    if method in ("oracle", "icp", "greedy"):
+        from freealign import baselines
+
+        if method == "oracle":
+            matches = baselines.true_correspondences(case.ego_boxes, case.collab_boxes,
+                                                     case.T_true)
+            return functools.partial(baselines.oracle_align, true_matches=matches)
+        return baselines.icp_align if method == "icp" else baselines.greedy_align
+    if method in ("rrwm", "ipfp", "sm", "pcagm"):
+        _require("pygmtools", method)
+    if method in ("rrwm", "ipfp", "sm"):
+        from freealign import baselines_gm
+
+        return {"rrwm": baselines_gm.rrwm_align, "ipfp": baselines_gm.ipfp_align,
+                "sm": baselines_gm.sm_align}[method]
+    if method == "pcagm":
+        _require("torch", method)
+        from freealign.pcagm import pcagm_align
+
+        return pcagm_align
+    raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+
+
+def _guarded(aligner: Aligner) -> Aligner:
+    """``aligner`` with a ``ValueError`` (an input a baseline refuses, e.g. more boxes than
+    its ``max_boxes``) turned into a rejection whose reason starts with ``error:``."""
+
+    def call(*args, **kwargs) -> AlignResult:
+        try:
+            return aligner(*args, **kwargs)
+        except ValueError as exc:
+            return AlignResult(success=False, transform=np.eye(3),
+                               matches=np.zeros((0, 2), dtype=np.int64), score=float("inf"),
+                               reason=f"error: {exc}")
+
+    return call
+
+
+def evaluate_case(task: tuple[Sequence[str], PairCase]) -> dict[str, PairOutcome]:
+    """Every method of ``task = (methods, case)`` on the case, each call timed by
+    :func:`evaluate` in the calling process."""
+    methods, case = task
+    return {m: evaluate(_guarded(aligner_for(m, case)), [case], progress=False)[0]
+            for m in methods}
+
+
+def evaluate_methods(
+    cases: Sequence[PairCase], methods: Sequence[str], *, jobs: int = 1, progress: bool = True,
+) -> dict[str, list[PairOutcome]]:
+    """Outcomes per method, in case order, all methods on the same cases.
+
+    Each process first makes one untimed warm-up call per method (imports, weight loading);
+    then every case is aligned by every method in turn, each call timed where it runs. With
+    ``jobs > 1`` the cases are spread over that many processes (forked, or spawned when torch
+    is already loaded here: a forked child cannot use the parent's torch thread pools, and a
+    spawned one needs the caller's ``__main__`` behind an ``if __name__ == "__main__"``
+    guard); the outcomes equal those of ``jobs=1`` except the times (every method is
+    deterministic).
+
+    Args:
+        cases: the pairs.
+        methods: names from :data:`METHODS` (duplicates are dropped).
+        jobs: worker processes (1: run here).
+        progress: show a tqdm bar.
+
+    Raises:
+        ValueError: an unknown method, ``jobs < 1`` or no cases.
+    """
+    methods = tuple(dict.fromkeys(methods))
+    for m in methods:
+        if m not in METHODS:
+            raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {m!r}")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs: expected an integer >= 1, got {jobs!r}")
+    cases = list(cases)
+    if not cases:
+        raise ValueError("cases: expected at least one pair, got none")
+    tasks = [(methods, case) for case in cases]
+    bar = functools.partial(tqdm, total=len(tasks), desc="pairs", unit="pair",
+                            disable=not progress, smoothing=0.05)
+    if jobs == 1:
+        evaluate_case(tasks[0])
+        results = [evaluate_case(t) for t in bar(tasks)]
+    else:
+        # fork is cheap and needs no importable __main__; but a parent that has loaded torch
+        # may hold thread pools that a forked child cannot use, so spawn then
+        context = multiprocessing.get_context("spawn" if "torch" in sys.modules else "fork")
+        with context.Pool(min(jobs, len(tasks)), initializer=evaluate_case,
+                          initargs=(tasks[0],)) as pool:
+            results = list(bar(pool.imap(evaluate_case, tasks, chunksize=4)))
+    return {m: [r[m] for r in results] for m in methods}
+
+
+def _in_bin(n_common: int, low: int, high: int | None) -> bool:
+    return n_common >= low and (high is None or n_common <= high)
+
+
+def by_n_common(outcomes: Sequence[PairOutcome]) -> list[dict]:
+    """Per bin of :data:`N_COMMON_BINS`: ``n_common`` (the bin's label), ``n_pairs``,
+    ``n_correct``, ``n_false_accepts``, ``n_rejected``, ``recall`` (correct / pairs, None
+    for bins below 3, which are not solvable) and ``false_accept_rate`` (false accepts /
+    pairs, None for an empty bin)."""
+    rows = []
+    for label, low, high in N_COMMON_BINS:
+        sub = [o for o in outcomes if _in_bin(o.n_common, low, high)]
+        n_correct = sum(o.correct for o in sub)
+        n_fa = sum(o.false_accept for o in sub)
+        rows.append({
+            "n_common": label,
+            "n_pairs": len(sub),
+            "n_correct": n_correct,
+            "n_false_accepts": n_fa,
+            "n_rejected": sum(not o.accepted for o in sub),
+            "recall": n_correct / len(sub) if sub and low >= 3 else None,
+            "false_accept_rate": n_fa / len(sub) if sub else None,
+        })
+    return rows

@@ -1,0 +1,291 @@
+"""``freealign eval spatial``: several methods side by side on the same pairs, DESIGN.md section 5.
+
+::
+
+    freealign eval spatial (--data PATH | --preset P) [--method M [M ...]] [--frames N]
+                           [--stride S] [--jobs J] [--seed SEED] [--json OUT.json]
+                           [--plot OUT.png] [--no-progress]
+
+``--data`` reads V2X-Sim JSON Lines (a ``.jsonl`` file or a folder of them, the layout of
+``shared/data/v2xsim`` and of what ``freealign simulate`` writes); ``--preset`` generates frames
+with ``freealign.sim.generate`` (``opv2v``, ``dair``, ``v2xsim``; seeded by ``--seed``). Every
+ordered agent pair of the first ``--frames`` frames, every ``--stride``-th of them, is aligned by
+each ``--method`` (names of :data:`freealign.evaluation.METHODS`); the table printed has
+recall, false accepts over all pairs and over solvable ones, the error rate, rotation /
+translation errors over correct pairs (mean / median), the time per call (median / 95th
+percentile, measured in the process that ran it) and the ``n_common`` histogram with recall
+and false accepts per bin. ``--jobs`` spreads pairs over processes; ``--json`` writes the
+numbers, ``--plot`` a PNG of recall and false-accept rate per ``n_common`` bin.
+
+The command line wires this module in with :func:`add_parser`; :func:`run` does the work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import itertools
+import json
+import math
+import os
+from collections.abc import Iterable, Iterator, Sequence
+from pathlib import Path
+
+from freealign.evaluation import (
+    METHODS,
+    N_COMMON_BINS,
+    PairCase,
+    by_n_common,
+    evaluate_methods,
+    frame_cases,
+)
+from freealign.metrics import PairOutcome, SpatialSummary, summarize_spatial
+
+__all__ = ["add_parser", "load_cases", "plot_by_n_common", "report", "run"]
+
+PRESETS = ("opv2v", "dair", "v2xsim")
+"""Presets of ``freealign.sim`` named in the help (the simulator validates the name)."""
+DEFAULT_PRESET_FRAMES = 20
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``eval`` (with its ``spatial`` subcommand) to a ``freealign`` subparsers object.
+
+    The parsed namespace has ``run`` set to :func:`run`, ``command == "eval"`` and
+    ``eval_command == "spatial"``.
+    """
+    ev = subparsers.add_parser("eval", help="evaluate methods on pairs with known truth")
+    sub = ev.add_subparsers(dest="eval_command", required=True, metavar="WHAT")
+    sp = sub.add_parser(
+        "spatial", help="spatial matching: recall, false accepts, errors, time (DESIGN.md 5)",
+        description="Run methods side by side on the same agent pairs and print the "
+                    "DESIGN.md section 5 table.")
+    source = sp.add_mutually_exclusive_group(required=True)
+    source.add_argument("--data", type=Path, default=None,
+                        help="V2X-Sim JSON Lines: a .jsonl file or a folder of them")
+    source.add_argument("--preset", default=None, metavar="P",
+                        help=f"generate frames with freealign.sim ({', '.join(PRESETS)})")
+    sp.add_argument("--method", dest="methods", nargs="+", action="extend", choices=METHODS,
+                    metavar="M", default=None,
+                    help=f"methods to compare, any of {', '.join(METHODS)} "
+                         "(repeatable; default: freealign)")
+    sp.add_argument("--frames", type=int, default=None, metavar="N",
+                    help="use the first N frames (with --preset: generate N, default "
+                         f"{DEFAULT_PRESET_FRAMES})")
+    sp.add_argument("--stride", type=int, default=1, metavar="S",
+                    help="keep every S-th ordered agent pair (default: 1, all)")
+    sp.add_argument("--jobs", type=int, default=1, metavar="J",
+                    help="worker processes over pairs (default: 1)")
+    sp.add_argument("--seed", type=int, default=0, help="seed of --preset (default: 0)")
+    sp.add_argument("--json", type=Path, default=None, metavar="OUT",
+                    help="write the numbers as JSON")
+    sp.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
+                    help="write recall and false-accept rate per n_common bin as a PNG")
+    sp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sp.set_defaults(run=run)
+
+
+def _preset_frames(preset: str, n_frames: int, seed: int) -> Iterator:
+    try:
+        from freealign.sim import generate
+    except ImportError as exc:
+        raise ValueError(f"--preset {preset}: the simulator freealign.sim is not available "
+                         f"({exc}); use --data with V2X-Sim JSON Lines instead") from exc
+    return generate(preset, n_frames=n_frames, rng=seed)
+
+
+def load_cases(*, data: str | Path | None = None, preset: str | None = None,
+               frames: int | None = None, stride: int = 1, seed: int = 0) -> list[PairCase]:
+    """The pairs of ``data`` (V2X-Sim JSON Lines) or of ``preset`` (``freealign.sim``): every
+    ordered agent pair of the first ``frames`` frames, every ``stride``-th pair.
+
+    Raises:
+        ValueError: neither or both sources, bad counts, unreadable data, no simulator.
+    """
+    if (data is None) == (preset is None):
+        raise ValueError("expected exactly one of --data and --preset")
+    for name, value in (("--frames", frames), ("--stride", stride)):
+        if value is not None and value < 1:
+            raise ValueError(f"{name}: expected an integer >= 1, got {value}")
+    source: Iterable
+    if data is not None:
+        from freealign.datasets import load_v2xsim
+
+        source = load_v2xsim(data)
+        if frames is not None:
+            source = itertools.islice(source, frames)
+    else:
+        source = _preset_frames(str(preset), frames or DEFAULT_PRESET_FRAMES, seed)
+    cases = list(frame_cases(source))[::stride]
+    if not cases:
+        where = data if data is not None else f"preset {preset}"
+        raise ValueError(f"{where}: no frame with two or more agents")
+    return cases
+
+
+# --------------------------------------------------------------------------------------------
+# report
+
+
+def _fmt(x: float | None, digits: int = 2) -> str:
+    return "-" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _pct(x: float | None, digits: int = 1) -> str:
+    return "-" if x is None or not math.isfinite(x) else f"{100.0 * x:.{digits}f}%"
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    widths = [max(len(str(c)) for c in col) for col in zip(header, *rows, strict=True)]
+    lines = ["  ".join(str(c).rjust(w) if k else str(c).ljust(w)
+                       for k, (c, w) in enumerate(zip(row, widths, strict=True)))
+             for row in [header, *rows]]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def summary_table(summaries: dict[str, SpatialSummary]) -> str:
+    """The section-5 table, one row per method, as text."""
+    header = ["method", "pairs", "solvable", "recall", "false acc. (all)", "false acc. (solv.)",
+              "error rate", "rot. deg mean/med", "transl. m mean/med", "ms med/p95"]
+    rows = [[m, str(s.n_pairs), str(s.n_solvable), _pct(s.recall),
+             f"{s.n_false_accepts} ({_pct(s.false_accept_rate, 2)})",
+             str(s.n_false_accepts_solvable), _pct(s.error_rate),
+             f"{_fmt(s.rotation_error_deg_mean, 3)}/{_fmt(s.rotation_error_deg_median, 3)}",
+             f"{_fmt(s.translation_error_m_mean, 3)}/{_fmt(s.translation_error_m_median, 3)}",
+             f"{_fmt(s.time_ms_median, 1)}/{_fmt(s.time_ms_p95, 1)}"]
+            for m, s in summaries.items()]
+    return _table(header, rows)
+
+
+def histogram_table(bins: dict[str, list[dict]], n_pairs: int) -> str:
+    """The ``n_common`` histogram with recall and false accepts per bin and method, as text."""
+    methods = list(bins)
+    header = ["n_common", "pairs", "share"]
+    for m in methods:
+        header += [f"{m} recall", f"{m} FA"]
+    rows = []
+    for k, (label, _, _) in enumerate(N_COMMON_BINS):
+        count = bins[methods[0]][k]["n_pairs"]
+        row = [label, str(count), _pct(count / n_pairs if n_pairs else None)]
+        for m in methods:
+            row += [_pct(bins[m][k]["recall"]), str(bins[m][k]["n_false_accepts"])]
+        rows.append(row)
+    return _table(header, rows)
+
+
+def _jsonable(x: object) -> object:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if hasattr(x, "item") and not isinstance(x, (str, bytes)):
+        return _jsonable(x.item())  # numpy scalars
+    return x
+
+
+def report(cases: Sequence[PairCase], outcomes: dict[str, list[PairOutcome]],
+           settings: dict) -> dict:
+    """The numbers of one run: ``settings``, ``methods``, ``n_pairs``, ``n_solvable``,
+    ``summaries`` (method -> :class:`~freealign.metrics.SpatialSummary` fields),
+    ``n_common_histogram`` (n_common -> pairs), ``by_n_common`` (method -> rows of
+    :func:`~freealign.evaluation.by_n_common`) and ``rejection_reasons_solvable`` (method ->
+    reason up to its first colon -> pairs). NaN / inf are None."""
+    histogram = collections.Counter(c.n_common for c in cases)
+    summaries = {m: summarize_spatial(o) for m, o in outcomes.items()}
+    reasons = {m: dict(collections.Counter(o.reason.split(":", 1)[0] for o in outs
+                                           if o.solvable and not o.accepted).most_common())
+               for m, outs in outcomes.items()}
+    return _jsonable({
+        "settings": settings,
+        "methods": list(outcomes),
+        "n_pairs": len(cases),
+        "n_solvable": sum(c.n_common >= 3 for c in cases),
+        "summaries": {m: dataclasses.asdict(s) for m, s in summaries.items()},
+        "n_common_histogram": {str(k): histogram[k] for k in sorted(histogram)},
+        "by_n_common": {m: by_n_common(o) for m, o in outcomes.items()},
+        "rejection_reasons_solvable": reasons,
+    })
+
+
+def plot_by_n_common(path: str | Path, bins: dict[str, list[dict]], title: str = "") -> Path:
+    """Write a PNG: recall (solvable bins) and false-accept rate (all bins) per ``n_common``
+    bin, one bar per method (``matplotlib.figure.Figure``, no GUI)."""
+    import numpy as np
+    from matplotlib.figure import Figure
+
+    methods = list(bins)
+    labels = [label for label, _, _ in N_COMMON_BINS]
+    counts = [row["n_pairs"] for row in bins[methods[0]]]
+    fig = Figure(figsize=(11, 4.2), layout="constrained")
+    axes = fig.subplots(1, 2)
+    x = np.arange(len(labels))
+    width = 0.8 / len(methods)
+    for k, m in enumerate(methods):
+        recall = [np.nan if r["recall"] is None else 100 * r["recall"] for r in bins[m]]
+        far = [np.nan if r["false_accept_rate"] is None else 100 * r["false_accept_rate"]
+               for r in bins[m]]
+        offset = (k - (len(methods) - 1) / 2) * width
+        axes[0].bar(x + offset, recall, width, label=m)
+        axes[1].bar(x + offset, far, width, label=m)
+    tick = [f"{lab}\n({c})" for lab, c in zip(labels, counts, strict=True)]
+    for ax, name in zip(axes, ("recall (% of pairs in the bin)",
+                               "false accepts (% of pairs in the bin)"), strict=True):
+        ax.set_xticks(x, tick)
+        ax.set_xlabel("n_common (pairs)")
+        ax.set_ylabel(name)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylim(0, 105)
+    axes[1].legend(fontsize="small")
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``freealign eval ...`` for a namespace parsed by the parser of :func:`add_parser`;
+    print the tables; return the exit status (0).
+
+    Raises:
+        ValueError: bad arguments or data (the command line reports them, exit status 2).
+        OSError: an output cannot be written.
+    """
+    if getattr(args, "eval_command", None) != "spatial":
+        raise ValueError(f"eval: expected the subcommand 'spatial', got "
+                         f"{getattr(args, 'eval_command', None)!r}")
+    methods = list(dict.fromkeys(args.methods or ["freealign"]))
+    if args.jobs < 1:
+        raise ValueError(f"--jobs: expected an integer >= 1, got {args.jobs}")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # worker processes inherit it
+    cases = load_cases(data=args.data, preset=args.preset, frames=args.frames,
+                       stride=args.stride, seed=args.seed)
+    source = f"{args.data}" if args.data is not None else f"preset {args.preset} seed {args.seed}"
+    print(f"{len(cases)} ordered agent pairs from {source} "
+          f"({sum(c.n_common >= 3 for c in cases)} solvable: n_common >= 3); "
+          f"methods: {', '.join(methods)}; --jobs {args.jobs}", flush=True)
+    outcomes = evaluate_methods(cases, methods, jobs=args.jobs, progress=not args.no_progress)
+    settings = {"data": None if args.data is None else str(args.data), "preset": args.preset,
+                "seed": args.seed if args.preset is not None else None,
+                "frames": args.frames, "stride": args.stride, "jobs": args.jobs}
+    record = report(cases, outcomes, settings)
+    summaries = {m: summarize_spatial(o) for m, o in outcomes.items()}
+    print()
+    print(summary_table(summaries))
+    print("\nrecall = correct / solvable; false accepts: accepted with translation error > 3 m "
+          "or on an unsolvable pair; error rate = (false accepts + rejections) on solvable / "
+          "solvable; errors over correct pairs; ms per call.\n")
+    print("n_common histogram, recall and false accepts (FA) per bin:")
+    print(histogram_table(record["by_n_common"], len(cases)))
+    if args.json is not None:
+        args.json.write_text(json.dumps(record, indent=2, allow_nan=False) + "\n")
+        print(f"\nwrote {args.json}")
+    if args.plot is not None:
+        out = plot_by_n_common(args.plot, record["by_n_common"], title=f"{source}, "
+                               f"{len(cases)} pairs")
+        print(f"wrote {out}")
+    return 0
