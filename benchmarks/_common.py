@@ -24,6 +24,13 @@ import freealign
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 REPO_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data" / "v2xsim"
+"""The shared V2X-Sim detections beside the checkout (override with --data or FREEALIGN_DATA)."""
+
+
+def shown_path(path: Path) -> str:
+    """``path`` relative to the repository root where possible (no machine paths in results)."""
+    return os.path.relpath(Path(path).resolve(), REPO_ROOT)
 
 
 def _cpu_model() -> str:

@@ -36,11 +36,13 @@ import itertools
 from pathlib import Path
 
 from _common import (
+    DEFAULT_DATA,
     fmt,
     fmt_percent,
     machine_info,
     machine_markdown,
     markdown_table,
+    shown_path,
     write_results,
 )
 
@@ -55,8 +57,6 @@ from freealign.evaluation import (
 )
 from freealign.metrics import PairOutcome, SpatialSummary, summarize_spatial
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "v2xsim"
-REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_PRESETS = ("opv2v", "dair")
 PAPER = {
     # the paper's matching table (rotation deg, translation m, error rate), FreeAlign rows
@@ -64,10 +64,6 @@ PAPER = {
     "dair": "paper, FreeAlign on DAIR-V2X: 0.015 deg / 0.318 m / 0.46 % error rate",
 }
 
-
-def shown_path(path: Path) -> str:
-    """``path`` relative to the repository root where possible (no machine paths in results)."""
-    return os.path.relpath(Path(path).resolve(), REPO_ROOT)
 
 
 def sim_available() -> bool:

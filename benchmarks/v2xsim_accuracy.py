@@ -32,11 +32,13 @@ from pathlib import Path
 
 import numpy as np
 from _common import (
+    DEFAULT_DATA,
     fmt,
     fmt_percent,
     machine_info,
     machine_markdown,
     markdown_table,
+    shown_path,
     verdict,
     write_results,
 )
@@ -47,13 +49,6 @@ from freealign.baselines import greedy_align, icp_align, oracle_align, true_corr
 from freealign.evaluation import PairCase, evaluate, v2xsim_cases
 from freealign.metrics import PairOutcome, SpatialSummary, summarize_spatial
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "v2xsim"
-REPO_ROOT = Path(__file__).resolve().parents[1]
-
-
-def shown_path(path: Path) -> str:
-    """``path`` relative to the repository root where possible (no machine paths in results)."""
-    return os.path.relpath(Path(path).resolve(), REPO_ROOT)
 METHODS = ("freealign", "oracle", "icp", "greedy")
 BINS = (("0", 0, 0), ("1", 1, 1), ("2", 2, 2), ("3", 3, 3), ("4", 4, 4), ("5", 5, 5),
         ("6-9", 6, 9), (">=10", 10, None))
