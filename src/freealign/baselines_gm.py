@@ -256,6 +256,47 @@ def distance_affinity(ego_centres: NDArray[np.float64], collab_centres: NDArray[
     return K4.reshape(n * m, n * m)
 
 
+@dataclass(frozen=True)
+class Subproblem:
+    """The capped node sets of a pair and their candidate matrix.
+
+    Attributes:
+        ego_index, collab_index: ``(n,)`` / ``(m,)`` indices of the kept boxes in the inputs.
+        ego, collab: ``(n, 7)`` / ``(m, 7)`` the kept boxes.
+        candidates: ``(n, m)`` bool, pairs allowed to match.
+    """
+
+    ego_index: NDArray[np.int64]
+    collab_index: NDArray[np.int64]
+    ego: NDArray[np.float64]
+    collab: NDArray[np.float64]
+    candidates: NDArray[np.bool_]
+
+
+def prepare(ego_boxes: ArrayLike, collab_boxes: ArrayLike, ego_scores: ArrayLike | None,
+            collab_scores: ArrayLike | None, ego_labels: ArrayLike | None,
+            collab_labels: ArrayLike | None, cfg: GraphMatchingConfig
+            ) -> Subproblem | AlignResult:
+    """Validate the inputs, cap the nodes and build the candidates; a rejected
+    :class:`AlignResult` when a side has fewer than 3 boxes or fewer than 3 pairs are
+    compatible."""
+    p = validate_inputs(ego_boxes, collab_boxes, ego_scores, collab_scores, ego_labels,
+                        collab_labels, cfg.max_boxes)
+    if len(p.ego_boxes) < 3 or len(p.collab_boxes) < 3:
+        return rejected(f"too_few_boxes: ego has {len(p.ego_boxes)}, collaborator "
+                        f"{len(p.collab_boxes)}; need at least 3 each")
+    ia = select_nodes(p.ego_boxes, p.ego_scores, cfg.max_nodes)
+    ib = select_nodes(p.collab_boxes, p.collab_scores, cfg.max_nodes)
+    A, B = p.ego_boxes[ia], p.collab_boxes[ib]
+    la = None if p.ego_labels is None else p.ego_labels[ia]
+    lb = None if p.collab_labels is None else p.collab_labels[ib]
+    cand = candidate_pairs(A, B, la, lb, max_size_ratio=cfg.max_size_ratio,
+                           use_labels=cfg.use_labels)
+    if cand.sum() < 3:
+        return rejected(f"no_candidates: {int(cand.sum())} compatible box pairs, need 3")
+    return Subproblem(ia, ib, A, B, cand)
+
+
 def fit_assignment(
     scores: NDArray[np.float64], candidates: NDArray[np.bool_],
     ego_centres: NDArray[np.float64], collab_centres: NDArray[np.float64],
@@ -346,20 +387,11 @@ def graph_matching_align(
     if solver not in ("rrwm", "ipfp", "sm"):
         raise ValueError(f"solver: expected 'rrwm', 'ipfp' or 'sm', got {solver!r}")
     cfg = check_config(config)
-    p = validate_inputs(ego_boxes, collab_boxes, ego_scores, collab_scores, ego_labels,
-                        collab_labels, cfg.max_boxes)
-    if len(p.ego_boxes) < 3 or len(p.collab_boxes) < 3:
-        return rejected(f"too_few_boxes: ego has {len(p.ego_boxes)}, collaborator "
-                        f"{len(p.collab_boxes)}; need at least 3 each")
-    ia = select_nodes(p.ego_boxes, p.ego_scores, cfg.max_nodes)
-    ib = select_nodes(p.collab_boxes, p.collab_scores, cfg.max_nodes)
-    A, B = p.ego_boxes[ia], p.collab_boxes[ib]
-    la = None if p.ego_labels is None else p.ego_labels[ia]
-    lb = None if p.collab_labels is None else p.collab_labels[ib]
-    cand = candidate_pairs(A, B, la, lb, max_size_ratio=cfg.max_size_ratio,
-                           use_labels=cfg.use_labels)
-    if cand.sum() < 3:
-        return rejected(f"no_candidates: {int(cand.sum())} compatible box pairs, need 3")
+    sub = prepare(ego_boxes, collab_boxes, ego_scores, collab_scores, ego_labels,
+                  collab_labels, cfg)
+    if isinstance(sub, AlignResult):
+        return sub
+    ia, ib, A, B, cand = sub.ego_index, sub.collab_index, sub.ego, sub.collab, sub.candidates
     K = distance_affinity(A[:, :2], B[:, :2], cand, cfg.sigma_m)
     if not K.any():
         return rejected("no_candidates: no two candidate pairs are distance-consistent")

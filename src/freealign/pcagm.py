@@ -42,12 +42,9 @@ from freealign._rng import as_generator
 from freealign.align import AlignResult
 from freealign.baselines_gm import (
     GraphMatchingConfig,
-    candidate_pairs,
     check_config,
     fit_assignment,
-    rejected,
-    select_nodes,
-    validate_inputs,
+    prepare,
 )
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
 
@@ -284,23 +281,14 @@ def pcagm_align(
         FileNotFoundError: no weights.
     """
     cfg = check_config(config)
-    p = validate_inputs(ego_boxes, collab_boxes, ego_scores, collab_scores, ego_labels,
-                        collab_labels, cfg.max_boxes)
-    if len(p.ego_boxes) < 3 or len(p.collab_boxes) < 3:
-        return rejected(f"too_few_boxes: ego has {len(p.ego_boxes)}, collaborator "
-                        f"{len(p.collab_boxes)}; need at least 3 each")
+    sub = prepare(ego_boxes, collab_boxes, ego_scores, collab_scores, ego_labels,
+                  collab_labels, cfg)
+    if isinstance(sub, AlignResult):
+        return sub
     network, arch = load_pcagm(weights)
-    ia = select_nodes(p.ego_boxes, p.ego_scores, cfg.max_nodes)
-    ib = select_nodes(p.collab_boxes, p.collab_scores, cfg.max_nodes)
-    A, B = p.ego_boxes[ia], p.collab_boxes[ib]
-    la = None if p.ego_labels is None else p.ego_labels[ia]
-    lb = None if p.collab_labels is None else p.collab_labels[ib]
-    cand = candidate_pairs(A, B, la, lb, max_size_ratio=cfg.max_size_ratio,
-                           use_labels=cfg.use_labels)
-    if cand.sum() < 3:
-        return rejected(f"no_candidates: {int(cand.sum())} compatible box pairs, need 3")
-    X = match_scores(network, arch, A, B)
-    return fit_assignment(X, cand, A[:, :2], B[:, :2], ia, ib, cfg)
+    X = match_scores(network, arch, sub.ego, sub.collab)
+    return fit_assignment(X, sub.candidates, sub.ego[:, :2], sub.collab[:, :2],
+                          sub.ego_index, sub.collab_index, cfg)
 
 
 # --------------------------------------------------------------------------------------------
