@@ -484,3 +484,15 @@ def test_simulate_cli_rejects_bad_options(tmp_path, capsys):
                "--set", "nonsense=1", "--no-progress"])
     assert rc == 2
     assert "unknown option" in capsys.readouterr().err
+
+
+def test_generated_frames_carry_timestamps_and_gnss_poses():
+    """generate() yields the same records as simulate -> write -> load_v2xsim: clocks and GNSS."""
+    frames = list(generate("dair", n_frames=2, rng=0))
+    assert frames
+    for frame in frames:
+        assert frame.time_s is not None
+        for agent in frame.agents.values():
+            assert agent.timestamp_s is not None and np.isfinite(agent.timestamp_s)
+            assert agent.gnss_T_global_from_agent is not None
+            assert agent.gnss_T_global_from_agent.shape == (4, 4)

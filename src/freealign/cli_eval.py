@@ -27,6 +27,7 @@ import collections
 import dataclasses
 import itertools
 import json
+import logging
 import math
 import os
 from collections.abc import Iterable, Iterator, Sequence
@@ -43,6 +44,8 @@ from freealign.evaluation import (
 from freealign.metrics import PairOutcome, SpatialSummary, summarize_spatial
 
 __all__ = ["add_parser", "load_cases", "plot_by_n_common", "report", "run"]
+
+log = logging.getLogger(__name__)
 
 PRESETS = ("opv2v", "dair", "v2xsim")
 """Presets of ``freealign.sim`` named in the help (the simulator validates the name)."""
@@ -261,7 +264,10 @@ def run(args: argparse.Namespace) -> int:
     methods = list(dict.fromkeys(args.methods or ["freealign"]))
     if args.jobs < 1:
         raise ValueError(f"--jobs: expected an integer >= 1, got {args.jobs}")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")  # worker processes inherit it
+    if os.environ.get("OMP_NUM_THREADS") != "1":
+        log.warning("OMP_NUM_THREADS is not 1: numpy's BLAS was loaded with several threads, "
+                    "so times are not the single-thread times of DESIGN.md section 5; run "
+                    "as OMP_NUM_THREADS=1 freealign eval ...")
     cases = load_cases(data=args.data, preset=args.preset, frames=args.frames,
                        stride=args.stride, seed=args.seed)
     source = f"{args.data}" if args.data is not None else f"preset {args.preset} seed {args.seed}"

@@ -157,8 +157,12 @@ def aligner_for(method: str, case: PairCase) -> Aligner:
                 "sm": baselines_gm.sm_align}[method]
     if method == "pcagm":
         _require("torch", method)
-        from freealign.pcagm import pcagm_align
+        from freealign.pcagm import pcagm_align, weights_path
 
+        weights = Path(weights_path())
+        if not weights.is_file() or not weights.with_suffix(".json").is_file():
+            raise ValueError(f"pcagm: no trained weights at {weights} (and its .json record); "
+                             "train them with python -m freealign.pcagm")
         return pcagm_align
     raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
 

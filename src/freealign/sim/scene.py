@@ -233,4 +233,7 @@ def _frame(config: SimConfig, specs: list[AgentSpec], states: ObjectStates, t: f
                                 timestamp_s=capture_time + offsets[aid], latency_s=latency[aid],
                                 gnss_T_global_from_agent=pose, gnss_spoofed=spoofed,
                                 vehicle_id=spec.vehicle_id)
-    return SimFrame(Frame(scene_index, index, agents), t, network, truth)
+    agents = {aid: dataclasses.replace(frame_agent, timestamp_s=truth[aid].timestamp_s,
+                                       gnss_T_global_from_agent=truth[aid].gnss_T_global_from_agent)
+              for aid, frame_agent in agents.items()}
+    return SimFrame(Frame(scene_index, index, agents, time_s=t), t, network, truth)
