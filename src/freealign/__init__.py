@@ -4,6 +4,7 @@ from freealign.acceptance import AcceptanceConfig, Evidence
 from freealign.align import AlignConfig, AlignResult, align
 from freealign.geometry import SE2, boxes_from_corners, se2_from_4x4, se2_to_4x4
 from freealign.mass import MassConfig
+from freealign.temporal import TemporalAligner, TemporalResult, align_temporal
 
 __all__ = [
     "SE2",
@@ -12,7 +13,10 @@ __all__ = [
     "AlignResult",
     "Evidence",
     "MassConfig",
+    "TemporalAligner",
+    "TemporalResult",
     "align",
+    "align_temporal",
     "boxes_from_corners",
     "se2_from_4x4",
     "se2_to_4x4",

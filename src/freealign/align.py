@@ -14,7 +14,7 @@ from freealign.mass import Candidates, MassConfig, expand, finish, node_compatib
 from freealign.pose import FitMethod, fit_rigid
 from freealign.scoring import PairTables, matches_from_partner, partner_from_matches
 
-__all__ = ["AlignConfig", "AlignResult", "align"]
+__all__ = ["AlignConfig", "AlignResult", "align", "align_graphs", "check_config"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -230,13 +230,25 @@ def align(
         ValueError: boxes not ``(N, 7)``, NaN/inf, non-positive sizes, more than
             ``config.max_boxes`` boxes, or scores / labels of the wrong length.
     """
-    cfg = config if config is not None else AlignConfig()
-    if not isinstance(cfg, AlignConfig):
-        raise ValueError(f"config: expected AlignConfig or None, got {type(cfg).__name__}")  # noqa: TRY004 (DESIGN.md: bad input is ValueError)
+    cfg = check_config(config)
     ga = build_graph(ego_boxes, scores=ego_scores, labels=ego_labels, max_boxes=cfg.max_boxes,
                      name="ego_boxes")
     gb = build_graph(collab_boxes, scores=collab_scores, labels=collab_labels,
                      max_boxes=cfg.max_boxes, name="collab_boxes")
+    return align_graphs(ga, gb, cfg)
+
+
+def check_config(config: AlignConfig | None) -> AlignConfig:
+    """``config``, or the default configuration when None; ``ValueError`` for anything else."""
+    cfg = config if config is not None else AlignConfig()
+    if not isinstance(cfg, AlignConfig):
+        raise ValueError(f"config: expected AlignConfig or None, got {type(cfg).__name__}")  # noqa: TRY004 (DESIGN.md: bad input is ValueError)
+    return cfg
+
+
+def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig) -> AlignResult:
+    """:func:`align` on graphs already built (each agent's graph can be built once and reused
+    for many alignments: a streaming ego keeps its frames' graphs)."""
     if ga.n_nodes < 3 or gb.n_nodes < 3:
         return _rejected(f"too_few_boxes: ego has {ga.n_nodes}, collaborator {gb.n_nodes}; "
                          "need at least 3 each")
