@@ -64,7 +64,7 @@ def test_recovers_the_planted_lag_and_pose(seed, lag):
     assert res.lag_observable
     dt, dr = pose_error(res.transform, T_true)
     assert dt < 0.05 and dr < 0.1
-    assert len(res.per_lag) == len(history)
+    assert res.lag_evidence.shape == (len(history),)
 
 
 def test_static_scene_gives_the_pose_but_flags_the_lag_unobservable():
@@ -109,7 +109,7 @@ def test_streaming_buffer_keeps_the_newest_frames():
         stream.push_ego(history[k], step)
     assert len(stream) == 2
     res = stream.align(collab)
-    assert res.success and res.lag == 0 and len(res.per_lag) == 2
+    assert res.success and res.lag == 0 and res.lag_evidence.shape == (2,)
 
 
 def test_bad_inputs_raise_value_error():

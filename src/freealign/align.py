@@ -14,7 +14,14 @@ from freealign.mass import Candidates, MassConfig, expand, finish, node_compatib
 from freealign.pose import FitMethod, fit_rigid
 from freealign.scoring import PairTables, matches_from_partner, partner_from_matches
 
-__all__ = ["AlignConfig", "AlignResult", "align", "align_graphs", "check_config"]
+__all__ = [
+    "AlignConfig",
+    "AlignResult",
+    "align",
+    "align_graphs",
+    "check_config",
+    "evidence_under",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -257,6 +264,20 @@ def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig) -> AlignR
     if grown is None or not (grown[0].size >= 2).any():
         return _rejected("no_common_subgraph: no two node pairs agree")
     return _decide(_Scene(ga, gb, node_ok, cfg), *grown, cfg)
+
+
+def evidence_under(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: AlignConfig
+                   ) -> tuple[NDArray[np.float64], NDArray[np.int64], float]:
+    """Re-associate and refine from a known ``(3, 3)`` ``T_ego_from_collab`` (no search): the
+    refined transform, the matches and their evidence (nats, higher is better)."""
+    node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
+    scene = _Scene(ga, gb, node_ok, cfg)
+    T = np.asarray(T_init, dtype=np.float64)
+    matches = scene.associate(T)
+    if len(matches) >= 2:
+        fit, matches = scene.refine(matches)
+        T = fit.transform
+    return T, matches, scene.log_likelihood_ratio(T, matches)
 
 
 def _decide(scene: _Scene, candidates: Candidates, batch, cfg: AlignConfig) -> AlignResult:

@@ -1,9 +1,12 @@
 """Clock offset from the ego's frame buffer (FreeAlign, DESIGN.md section 1 step 5).
 
 The ego keeps its last frames ``t, t - tau, ..., t - l tau`` with odometry. A collaborator's
-message was sensed at an unknown time; MASS is run between the message and every buffered ego
-frame, and the frame whose alignment is the most reliable gives the lag. If no buffered frame
-yields an accepted alignment, the message is discarded, for safety.
+message was sensed at an unknown time. MASS runs between the message and the newest buffered
+frame that aligns (the others are searched in turn only while none does); the pose found is
+moved into every buffered frame with the odometry and refined there, and the frame where it
+has the most evidence gives the lag (that frame is then aligned in full and must pass the
+acceptance test itself). If no buffered frame yields an accepted alignment, the message is
+discarded, for safety.
 
 Each buffered frame is aligned in its own frame (the salient-object graph is SE(2)-invariant, so
 it is built once per frame) and the result is moved into the current ego frame with the
@@ -25,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import as_finite_array
 from freealign.acceptance import Evidence
-from freealign.align import AlignConfig, AlignResult, align_graphs, check_config
+from freealign.align import AlignConfig, AlignResult, align_graphs, check_config, evidence_under
 from freealign.geometry import SE2
 from freealign.graph import SalientGraph, build_graph
 
@@ -52,7 +55,8 @@ class TemporalResult:
         score: MASS discrepancy of the chosen subgraph (lower is better).
         reason: ``"ok"``, or why the message was discarded (each frame's reason).
         evidence: the acceptance evidence of the chosen frame.
-        per_lag: every buffered frame's own result, transforms in that frame's coordinates.
+        lag_evidence: ``(L,)`` evidence (nats) of the alignment moved into each buffered
+            frame and refined there (NaN when nothing aligned).
     """
 
     success: bool
@@ -64,7 +68,7 @@ class TemporalResult:
     score: float
     reason: str
     evidence: Evidence | None = None
-    per_lag: tuple[AlignResult, ...] = field(default=())
+    lag_evidence: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
 
 
 def _check_odometry(ego_odometry: Sequence[ArrayLike], n: int) -> list[NDArray[np.float64]]:
@@ -91,25 +95,43 @@ def _per_box(values: Sequence[ArrayLike | None] | None, n: int, name: str) -> li
     return list(values)
 
 
-def _select(per_lag: list[AlignResult], odometry: list[NDArray], period_s: float
-            ) -> TemporalResult:
-    accepted = [k for k, r in enumerate(per_lag) if r.success]
-    if not accepted:
-        reasons = "; ".join(f"lag {k}: {r.reason}" for k, r in enumerate(per_lag))
+def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDArray],
+            period_s: float, cfg: AlignConfig) -> TemporalResult:
+    """Full alignment on the newest frame that accepts; every other frame is scored by
+    re-association from that pose moved into it with the odometry (no search), and the frame
+    with the most evidence is aligned in full for its own acceptance."""
+    n = len(ego_graphs)
+    results: dict[int, AlignResult] = {}
+    first = -1
+    for k in range(n):
+        results[k] = align_graphs(ego_graphs[k], gb, cfg)
+        if results[k].success:
+            first = k
+            break
+    if first < 0:
+        reasons = "; ".join(f"lag {k}: {r.reason}" for k, r in results.items())
         return TemporalResult(success=False, transform=np.eye(3), lag=-1,
                               clock_offset_s=float("nan"), lag_observable=False,
                               matches=np.zeros((0, 2), dtype=np.int64), score=float("inf"),
-                              reason=f"no_frame_aligns: {reasons}", per_lag=tuple(per_lag))
-    evidence = np.array([per_lag[k].evidence.log_likelihood_ratio if per_lag[k].evidence
-                         else -np.inf for k in range(len(per_lag))])
-    best = max(accepted, key=lambda k: (evidence[k], -k))
+                              reason=f"no_frame_aligns: {reasons}",
+                              lag_evidence=np.full(n, np.nan))
+    T_now = odometry[first] @ results[first].transform
+    evidence = np.full(n, -np.inf)
+    for k in range(n):
+        T_k = np.linalg.inv(odometry[k]) @ T_now
+        evidence[k] = evidence_under(ego_graphs[k], gb, T_k, cfg)[2]
+    best = int(np.argmax(evidence))
+    if best not in results:
+        results[best] = align_graphs(ego_graphs[best], gb, cfg)
+    if not results[best].success:
+        best = first
     others = np.delete(evidence, best)
     observable = bool(len(others) == 0 or evidence[best] - others.max() >= LAG_MARGIN_NATS)
-    r = per_lag[best]
+    r = results[best]
     return TemporalResult(success=True, transform=odometry[best] @ r.transform, lag=best,
                           clock_offset_s=-best * period_s, lag_observable=observable,
                           matches=r.matches, score=r.score, reason="ok", evidence=r.evidence,
-                          per_lag=tuple(per_lag))
+                          lag_evidence=evidence)
 
 
 def align_temporal(
@@ -158,8 +180,7 @@ def align_temporal(
                   for k, (b, lab, sc) in enumerate(zip(ego_history, labels, scores))]
     gb = build_graph(collab_boxes, labels=collab_labels, scores=collab_scores,
                      max_boxes=cfg.max_boxes, name="collab_boxes")
-    per_lag = [align_graphs(ga, gb, cfg) for ga in ego_graphs]
-    return _select(per_lag, odometry, period_s)
+    return _search(ego_graphs, gb, odometry, period_s, cfg)
 
 
 class TemporalAligner:
@@ -224,5 +245,4 @@ class TemporalAligner:
         graphs = list(self._graphs)[::-1]
         odometry = [now_inv @ pose for pose in list(self._poses)[::-1]]
         odometry[0] = np.eye(3)
-        per_lag = [align_graphs(ga, gb, self.config) for ga in graphs]
-        return _select(per_lag, odometry, self.period_s)
+        return _search(graphs, gb, odometry, self.period_s, self.config)
