@@ -4,6 +4,7 @@ from freealign.acceptance import AcceptanceConfig, Evidence
 from freealign.align import AlignConfig, AlignResult, align
 from freealign.geometry import SE2, boxes_from_corners, se2_from_4x4, se2_to_4x4
 from freealign.mass import MassConfig
+from freealign.prior import PriorCheck, PriorCheckConfig
 from freealign.temporal import TemporalAligner, TemporalResult, align_temporal
 
 __all__ = [
@@ -13,6 +14,8 @@ __all__ = [
     "AlignResult",
     "Evidence",
     "MassConfig",
+    "PriorCheck",
+    "PriorCheckConfig",
     "TemporalAligner",
     "TemporalResult",
     "align",

@@ -12,6 +12,7 @@ from freealign.acceptance import AcceptanceConfig, Evidence, judge
 from freealign.graph import SalientGraph, build_graph, half_turn_distance, wrap_half_turn
 from freealign.mass import Candidates, MassConfig, expand, finish, node_compatibility, select
 from freealign.pose import FitMethod, fit_rigid
+from freealign.prior import PriorCheck, PriorCheckConfig, as_prior, check_prior
 from freealign.scoring import PairTables, matches_from_partner, partner_from_matches
 
 __all__ = [
@@ -47,6 +48,7 @@ class AlignConfig:
         mass: search parameters; its ``distance_tolerance_m`` and ``heading_tolerance_deg`` are
             replaced by the values above.
         acceptance: the safety thresholds.
+        prior_check: thresholds of the verdict on a reported pose (``align(..., prior=)``).
     """
 
     centre_noise_m: float = 0.1
@@ -60,6 +62,7 @@ class AlignConfig:
     max_boxes: int = 512
     mass: MassConfig = field(default_factory=MassConfig)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
+    prior_check: PriorCheckConfig = field(default_factory=PriorCheckConfig)
 
     def __post_init__(self) -> None:
         check_positive("centre_noise_m", self.centre_noise_m)
@@ -115,6 +118,7 @@ class AlignResult:
         evidence: the numbers the acceptance test looked at (None when it never ran).
         estimate: the ``(3, 3)`` transform that was estimated, also when rejected (identity if
             none); use ``transform`` for anything that fuses.
+        prior_check: the verdict on the reported pose passed as ``prior`` (None without one).
     """
 
     success: bool
@@ -124,6 +128,7 @@ class AlignResult:
     reason: str
     evidence: Evidence | None = None
     estimate: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
+    prior_check: PriorCheck | None = None
 
     @property
     def n_matches(self) -> int:
@@ -218,6 +223,7 @@ def align(
     ego_labels: ArrayLike | None = None,
     collab_labels: ArrayLike | None = None,
     config: AlignConfig | None = None,
+    prior: ArrayLike | None = None,
 ) -> AlignResult:
     """Align a collaborator's detections to the ego's: estimate ``T_ego_from_collab``.
 
@@ -228,6 +234,9 @@ def align(
         ego_labels, collab_labels: optional ``(N,)`` / ``(M,)`` integer classes; when both are
             given, boxes of different classes never match.
         config: :class:`AlignConfig`; the defaults are tuned on V2X-Sim detections.
+        prior: an optional reported ``T_ego_from_collab`` (``(3, 3)`` or ``(4, 4)``, e.g. from
+            GNSS). It is never used to align; the result's ``prior_check`` says whether it is
+            consistent with the estimate, unreliable, or looks attacked.
 
     Returns:
         :class:`AlignResult`. ``success=False`` with a ``reason`` when no alignment can be
@@ -238,11 +247,16 @@ def align(
             ``config.max_boxes`` boxes, or scores / labels of the wrong length.
     """
     cfg = check_config(config)
+    reported = None if prior is None else as_prior(prior)
     ga = build_graph(ego_boxes, scores=ego_scores, labels=ego_labels, max_boxes=cfg.max_boxes,
                      name="ego_boxes")
     gb = build_graph(collab_boxes, scores=collab_scores, labels=collab_labels,
                      max_boxes=cfg.max_boxes, name="collab_boxes")
-    return align_graphs(ga, gb, cfg)
+    result = align_graphs(ga, gb, cfg)
+    if reported is None:
+        return result
+    return replace(result, prior_check=check_prior(result.success, result.transform, reported,
+                                                   cfg.prior_check))
 
 
 def check_config(config: AlignConfig | None) -> AlignConfig:
