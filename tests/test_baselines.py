@@ -110,12 +110,18 @@ def _grid_layout(n_side: int, spacing_m: float) -> np.ndarray:
 # shared call shape and input guards
 
 
+ALIGN_ONLY = {"prior"}
+"""Keywords of align() that the baselines do not take: the prior check is FreeAlign's."""
+
+
 @pytest.mark.parametrize("fn", [oracle_align, icp_align, greedy_align])
 def test_same_call_shape_as_align(fn):
     ref = inspect.signature(align).parameters
     got = inspect.signature(fn).parameters
     assert list(got)[:2] == ["ego_boxes", "collab_boxes"]
     for name, p in ref.items():
+        if name in ALIGN_ONLY:
+            continue
         assert name in got
         assert got[name].kind == p.kind
         assert got[name].default is p.default
