@@ -6,6 +6,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 BOX_COLUMNS = "[x, y, z, l, w, h, yaw]"
+MAX_COORDINATE_M = 1e6
+"""Box centres beyond this distance (m) from the agent are rejected: nothing is sensed that far,
+and float32 edge tables would overflow."""
+MAX_SIZE_M = 1e3
+"""Box sizes above this (m) are rejected."""
 
 
 def as_finite_array(value: ArrayLike, name: str) -> NDArray[np.float64]:
@@ -35,9 +40,14 @@ def as_boxes(value: ArrayLike, name: str, max_boxes: int | None = None) -> NDArr
             f"{name}: expected at most max_boxes={max_boxes} boxes, got {arr.shape[0]}"
         )
     sizes = arr[:, 3:6]
-    if np.any(sizes <= 0):
-        rows = np.flatnonzero(np.any(sizes <= 0, axis=1))[:10].tolist()
-        raise ValueError(f"{name}: expected positive sizes l, w, h; boxes {rows} are not")
+    if np.any(sizes <= 0) or np.any(sizes > MAX_SIZE_M):
+        rows = np.flatnonzero(np.any((sizes <= 0) | (sizes > MAX_SIZE_M), axis=1))[:10].tolist()
+        raise ValueError(f"{name}: expected positive sizes l, w, h; boxes {rows} are not "
+                         f"(sizes must lie in (0, {MAX_SIZE_M:g}] m)")
+    far = np.any(np.abs(arr[:, :3]) > MAX_COORDINATE_M, axis=1)
+    if far.any():
+        raise ValueError(f"{name}: expected centres within {MAX_COORDINATE_M:g} m of the agent; "
+                         f"boxes {np.flatnonzero(far)[:10].tolist()} are not")
     return arr
 
 
