@@ -67,16 +67,24 @@ def test_true_alignment_has_more_evidence_than_a_wrong_one():
 
 
 def test_unexplained_boxes_lower_the_evidence():
-    pair = make_pair(6, 0, 0, 0.0, 4)
-    cfg = AlignConfig()
-    _, _, _, tables = _tables(pair, cfg)
-    T = pair.T_ego_from_collab[None]
-    full = tables.associate(T)
-    dropped = full.copy()
-    dropped[0, np.flatnonzero(full[0] >= 0)[0]] = -1
-    assert tables.n_unexplained(T, dropped)[0] - tables.n_unexplained(T, full)[0] in (0, 1, 2)
-    ratio = np.log(cfg.acceptance.miss_rate_true / cfg.acceptance.miss_rate_chance)
-    assert ratio < 0
+    """Unmatching a pair near both agents makes both of its boxes unexplained: two more misses,
+    so it costs its match evidence plus two miss penalties."""
+    pair = make_pair(6, 0, 0, 0.0, 4, extent_m=20.0, max_translation_m=5.0)
+
+    def loss(acceptance):
+        _, _, _, tables = _tables(pair, AlignConfig(acceptance=acceptance))
+        T = pair.T_ego_from_collab[None]
+        full = tables.associate(T)
+        dropped = full.copy()
+        dropped[0, np.flatnonzero(full[0] >= 0)[0]] = -1
+        assert tables.n_unexplained(T, dropped)[0] == tables.n_unexplained(T, full)[0] + 2
+        return (tables.log_likelihood_ratio(T, full) - tables.log_likelihood_ratio(T, dropped))[0]
+
+    default = AcceptanceConfig()
+    no_penalty = AcceptanceConfig(miss_rate_true=0.6899, miss_rate_chance=0.69)
+    miss = np.log(default.miss_rate_true / default.miss_rate_chance)
+    assert loss(default) > 0
+    assert loss(default) == pytest.approx(loss(no_penalty) - 2 * miss, abs=1e-3)
 
 
 def test_partner_and_matches_round_trip():

@@ -86,13 +86,18 @@ def test_unrelated_message_is_discarded():
     np.testing.assert_array_equal(res.transform, np.eye(3))
 
 
-def test_streaming_aligner_equals_the_function():
-    history, collab, odometry, _, ego_pose = _scenario(11, lag=1)
-    stream = TemporalAligner(buffer_size=5, period_s=PERIOD_S)
-    # push oldest first, each with the odometry T_prev_from_now
+def _streamed(history, ego_pose, buffer_size):
+    """A TemporalAligner fed the history oldest first, each frame with T_prev_from_now."""
+    stream = TemporalAligner(buffer_size=buffer_size, period_s=PERIOD_S)
     for k in range(len(history) - 1, -1, -1):
         step = None if k == len(history) - 1 else se2_inverse(ego_pose[k + 1]) @ ego_pose[k]
         stream.push_ego(history[k], step)
+    return stream
+
+
+def test_streaming_aligner_equals_the_function():
+    history, collab, odometry, _, ego_pose = _scenario(11, lag=1)
+    stream = _streamed(history, ego_pose, buffer_size=5)
     assert len(stream) == 5
     streamed = stream.align(collab)
     direct = align_temporal(history, collab, odometry, period_s=PERIOD_S)
@@ -103,10 +108,7 @@ def test_streaming_aligner_equals_the_function():
 
 def test_streaming_buffer_keeps_the_newest_frames():
     history, collab, _, _, ego_pose = _scenario(13, lag=0)
-    stream = TemporalAligner(buffer_size=2, period_s=PERIOD_S)
-    for k in range(len(history) - 1, -1, -1):
-        step = None if k == len(history) - 1 else se2_inverse(ego_pose[k + 1]) @ ego_pose[k]
-        stream.push_ego(history[k], step)
+    stream = _streamed(history, ego_pose, buffer_size=2)
     assert len(stream) == 2
     res = stream.align(collab)
     assert res.success and res.lag == 0 and res.lag_evidence.shape == (2,)

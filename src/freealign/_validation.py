@@ -78,8 +78,9 @@ def check_positive(name: str, value: float | None, *, optional: bool = False,
     where ``optional``."""
     if value is None and optional:
         return
-    ok = isinstance(value, (int, float, np.integer, np.floating)) and np.isfinite(value) and (
-        value > 0) and (upper is None or value < upper)
+    ok = (not isinstance(value, bool)
+          and isinstance(value, (int, float, np.integer, np.floating)) and np.isfinite(value)
+          and value > 0 and (upper is None or value < upper))
     if not ok:
         bound = f" and < {upper}" if upper is not None else ""
         none = "None or " if optional else ""

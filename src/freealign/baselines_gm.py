@@ -42,7 +42,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from freealign._validation import as_boxes, as_per_box
+from freealign._validation import as_boxes, as_per_box, check_positive
 from freealign.align import AlignResult
 from freealign.pose import ransac_2d
 
@@ -102,10 +102,10 @@ class GraphMatchingConfig:
     max_boxes: int = 512
 
     def __post_init__(self) -> None:
-        _check_positive(self.sigma_m, "sigma_m")
-        _check_positive(self.inlier_threshold_m, "inlier_threshold_m")
+        check_positive("sigma_m", self.sigma_m)
+        check_positive("inlier_threshold_m", self.inlier_threshold_m)
         if self.max_size_ratio is not None:
-            _check_positive(self.max_size_ratio, "max_size_ratio")
+            check_positive("max_size_ratio", self.max_size_ratio)
             if self.max_size_ratio < 1.0:
                 raise ValueError(f"max_size_ratio: expected None or >= 1, got "
                                  f"{self.max_size_ratio!r}")
@@ -119,12 +119,6 @@ class GraphMatchingConfig:
 def _check_count(value: int, name: str, minimum: int) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
-
-
-def _check_positive(value: float, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-            or not np.isfinite(value) or value <= 0:
-        raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
 
 
 def check_config(config: object) -> GraphMatchingConfig:
