@@ -1,14 +1,25 @@
-"""Lag recovery from the ego's frame buffer on simulated scenes, and its cost.
+"""The synchronization table: lag and clock offset from the ego's frame buffer, and its cost.
 
-For every frame t >= 4 of a ``freealign.sim`` preset, the ego (agent "1") holds its frames
-t, t-1, ..., t-4 with the true odometry; each other agent's message is taken from frame t - k,
-k drawn uniformly in 0..4 (seeded). Reported: pairs, solvable (n_common >= 3 at the message's
-frame), accepted, correct (accepted and translation error <= 3 m), sync accuracy (correct lag
-among correct solvable cases whose lag is observable, and among all correct ones), false
-accepts, and the time of one ``align_temporal`` call against one ``align`` on the matched frame,
-side by side. A 5-frame search targets <= 3x one ``align()``.
+For every frame t >= 4 of a ``freealign.sim`` preset (or of the V2X-Sim scenes with ``--data``),
+the ego holds its frames t, t-1, ..., t-4 with the true odometry and its own frame timestamps;
+each other agent's message is taken from frame t - k, k drawn uniformly in 0..4 (seeded).
 
-    python benchmarks/temporal.py --preset opv2v --frames 200
+Truth: the message's capture time minus the ego's current capture time (the simulator's clocks:
+capture jitter included; V2X-Sim: -k * 0.2 s). A case *carries timing information* ("moving")
+when at least one of its common detections belongs to an object that moves (> 1 m/s, from the
+ego's ground truth in consecutive frames).
+
+Reported, DESIGN.md section 5: cases, solvable (n_common >= 3 at the message's frame), recall,
+false accepts (accepted and wrong, or accepted unsolvable) and the poses more than 3 m wrong;
+*sync accuracy* = correct lag among accepted solvable cases (all, and moving ones); mean
+|delta t| (ms) of ``clock_offset_s`` with the sub-frame estimate and of the matched frame's time
+alone; and the time of one ``align_temporal`` call against one ``align`` on the message's own
+frame, side by side (target <= 3x). Targets: sync >= 95 % on moving cases, mean |delta t| <= 10 ms
+with the sub-frame estimate, false accepts <= 0.5 % of all cases.
+
+    python benchmarks/temporal.py --preset opv2v --frames 300
+    python benchmarks/temporal.py --preset dair --frames 300
+    python benchmarks/temporal.py --data ../shared/data/v2xsim --stride 2
 """
 
 from __future__ import annotations
@@ -19,97 +30,220 @@ os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (DESIGN.md secti
 
 import argparse
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from itertools import groupby
+from pathlib import Path
 
 import numpy as np
-from _common import machine_info, machine_markdown, markdown_table, write_results
+from _common import DEFAULT_DATA, machine_info, machine_markdown, markdown_table, shown_path, \
+    write_results
 from tqdm import tqdm
 
 from freealign import align, align_temporal
+from freealign.datasets import AgentFrame
 from freealign.geometry import se2_from_4x4, se2_inverse
-from freealign.metrics import count_common, pose_error
+from freealign.metrics import common_correspondences, count_common, pose_error
+from freealign.tracks import associate_frames
 
 BUFFER = 5
-EGO = "1"
+MOVING_MPS = 1.0
+V2XSIM_PERIOD_S = 0.2
+
+
+@dataclass(frozen=True)
+class Window:
+    """``BUFFER`` consecutive frames of one scene, newest first, with capture times (s)."""
+
+    agents: list[dict[str, AgentFrame]]
+    capture_s: list[dict[str, float]]
+    period_s: float
+    name: str
+
+
+def sim_windows(preset: str, n_frames: int, seed: int) -> Iterator[Window]:
+    from freealign.sim import simulate
+
+    frames = list(simulate(preset, n_frames=n_frames, rng=seed))
+    for t in range(BUFFER - 1, len(frames)):
+        w = frames[t - BUFFER + 1:t + 1][::-1]
+        if len({f.frame.scene for f in w}) != 1:
+            continue
+        yield Window([f.frame.agents for f in w],
+                     [{a: tr.capture_time_s for a, tr in f.truth.items()} for f in w],
+                     period_s=round(w[0].time_s - w[1].time_s, 6),
+                     name=f"{preset} scene {w[0].frame.scene} frame {w[0].frame.frame}")
+
+
+def data_windows(path: Path, stride: int) -> Iterator[Window]:
+    from freealign.datasets import load_v2xsim
+
+    frames = list(load_v2xsim(path))
+    for _, group in groupby(frames, key=lambda f: f.scene):
+        scene = sorted(group, key=lambda f: f.frame)
+        for t in range(BUFFER - 1, len(scene), stride):
+            w = scene[t - BUFFER + 1:t + 1][::-1]
+            if w[0].frame - w[-1].frame != BUFFER - 1:
+                continue
+            yield Window([f.agents for f in w],
+                         [dict.fromkeys(f.agents, -k * V2XSIM_PERIOD_S) for k, f in enumerate(w)],
+                         period_s=V2XSIM_PERIOD_S, name=f"v2xsim scene {w[0].scene} "
+                                                        f"frame {w[0].frame}")
+
+
+def _moving_gt(ego: list[AgentFrame], k: int, period_s: float) -> np.ndarray:
+    """``(G,)`` whether each ground-truth object of ego frame k moves faster than MOVING_MPS."""
+    j = k - 1 if k > 0 else k + 1
+    Pk = se2_from_4x4(ego[k].T_global_from_agent)
+    Pj = se2_from_4x4(ego[j].T_global_from_agent)
+    gk = ego[k].gt_boxes[:, :2] @ Pk[:2, :2].T + Pk[:2, 2]
+    gj = ego[j].gt_boxes[:, :2] @ Pj[:2, :2].T + Pj[:2, 2]
+    gate = 40.0 * period_s
+    pairs = associate_frames(gk, gj, gate_m=gate, labels_a=ego[k].gt_labels,
+                             labels_b=ego[j].gt_labels)
+    speed = np.zeros(len(gk))
+    speed[pairs[:, 0]] = np.linalg.norm(gk[pairs[:, 0]] - gj[pairs[:, 1]], axis=1) / period_s
+    return speed > MOVING_MPS
+
+
+def _has_moving_common(ego: list[AgentFrame], k: int, message: AgentFrame, T_k: np.ndarray,
+                       period_s: float) -> bool:
+    common = common_correspondences(ego[k].boxes[:, :2], message.boxes[:, :2], T_k)
+    if len(common) == 0 or len(ego[k].gt_boxes) == 0:
+        return False
+    moving = _moving_gt(ego, k, period_s)
+    det = ego[k].boxes[common[:, 0], :2]
+    d = np.linalg.norm(det[:, None] - ego[k].gt_boxes[None, :, :2], axis=-1)
+    nearest = d.argmin(axis=1)
+    return bool((moving[nearest] & (d.min(axis=1) <= 1.0)).any())
+
+
+def run_window(w: Window, ego_id: str, rng: np.random.Generator) -> list[dict]:
+    ego = [a[ego_id] for a in w.agents]
+    poses = [se2_from_4x4(a.T_global_from_agent) for a in ego]
+    odometry = [se2_inverse(poses[0]) @ P for P in poses]
+    ego_times = np.array([c[ego_id] for c in w.capture_s])
+    history = [a.boxes for a in ego]
+    rows = []
+    for aid in sorted(w.agents[0]):
+        if aid == ego_id or any(aid not in a for a in w.agents):
+            continue
+        k = int(rng.integers(0, BUFFER))
+        message = w.agents[k][aid]
+        T_true = se2_inverse(poses[0]) @ se2_from_4x4(message.T_global_from_agent)
+        T_k = se2_inverse(poses[k]) @ se2_from_4x4(message.T_global_from_agent)
+        n_common = count_common(history[k][:, :2], message.boxes[:, :2], T_k)
+        true_dt = w.capture_s[k][aid] - ego_times[0]
+        start = time.perf_counter()
+        res = align_temporal(history, message.boxes, odometry, period_s=w.period_s,
+                             ego_times_s=ego_times, ego_labels_history=[a.labels for a in ego],
+                             collab_labels=message.labels)
+        ms_temporal = (time.perf_counter() - start) * 1e3
+        start = time.perf_counter()
+        align(history[k], message.boxes, ego_labels=ego[k].labels, collab_labels=message.labels)
+        ms_single = (time.perf_counter() - start) * 1e3
+        error_m = pose_error(res.transform, T_true)[0] if res.success else float("inf")
+        rows.append({
+            "case": f"{w.name} ego {ego_id} collab {aid}", "k": k, "n_common": n_common,
+            "moving": _has_moving_common(ego, k, message, T_k, w.period_s),
+            "true_dt_s": true_dt, "accepted": res.success, "lag": res.lag, "matched_frame": res.matched_frame,
+            "observable": res.lag_observable, "offset_s": res.clock_offset_s,
+            "offset_std_s": res.clock_offset_std_s,
+            "frame_offset_s": float(ego_times[res.matched_frame] - ego_times[0]) if res.success else None,
+            "error_m": error_m, "ms_temporal": ms_temporal, "ms_single": ms_single})
+    return rows
+
+
+def _share(part: int, whole: int) -> str:
+    return f"{100.0 * part / whole:.1f} % ({part}/{whole})" if whole else "–"
+
+
+def _mean_ms(values: list[float]) -> str:
+    return f"{1e3 * float(np.mean(values)):.1f}" if values else "–"
+
+
+def summary_table(rows: list[dict]) -> str:
+    solvable = [r for r in rows if r["n_common"] >= 3]
+    acc_solv = [r for r in solvable if r["accepted"]]
+    correct = [r for r in acc_solv if r["error_m"] <= 3.0]
+    false_accepts = [r for r in rows if r["accepted"] and not (r["error_m"] <= 3.0
+                                                               and r["n_common"] >= 3)]
+    wrong = [r for r in rows if r["accepted"] and r["error_m"] > 3.0]
+    moving = [r for r in acc_solv if r["moving"]]
+    observable = [r for r in acc_solv if r["observable"]]
+    ratio = [r["ms_temporal"] / r["ms_single"] for r in rows]
+
+    def dt_err(subset, key):
+        return [abs(r[key] - r["true_dt_s"]) for r in subset]
+
+    return markdown_table(["measure", "value"], [
+        ["cases (ego, message)", str(len(rows))],
+        ["solvable (n_common >= 3 at the message frame)", str(len(solvable))],
+        ["... carrying timing information (a moving common object)",
+         _share(sum(r["moving"] for r in solvable), len(solvable))],
+        ["recall (correct / solvable)", _share(len(correct), len(solvable))],
+        ["false accepts (all cases: wrong, or accepted unsolvable)",
+         _share(len(false_accepts), len(rows))],
+        ["... of which the pose is more than 3 m wrong", str(len(wrong))],
+        ["sync accuracy: correct lag, accepted solvable cases",
+         _share(sum(r["lag"] == r["k"] for r in acc_solv), len(acc_solv))],
+        ["sync accuracy, moving cases (target >= 95 %)",
+         _share(sum(r["lag"] == r["k"] for r in moving), len(moving))],
+        ["sync accuracy, cases flagged observable",
+         _share(sum(r["lag"] == r["k"] for r in observable), len(observable))],
+        ["accepted solvable cases flagged observable", _share(len(observable), len(acc_solv))],
+        ["mean abs dt ms, sub-frame estimate, accepted solvable",
+         _mean_ms(dt_err(acc_solv, "offset_s"))],
+        ["mean abs dt ms, sub-frame estimate, moving (target <= 10 ms)",
+         _mean_ms(dt_err(moving, "offset_s"))],
+        ["mean abs dt ms, matched frame's time only, moving",
+         _mean_ms(dt_err(moving, "frame_offset_s"))],
+        ["mean abs dt ms, sub-frame estimate, flagged observable",
+         _mean_ms(dt_err(observable, "offset_s"))],
+        ["align_temporal ms median / p95",
+         f"{np.median([r['ms_temporal'] for r in rows]):.2f} / "
+         f"{np.percentile([r['ms_temporal'] for r in rows], 95):.2f}" if rows else "–"],
+        ["align ms median (the message's own frame)",
+         f"{np.median([r['ms_single'] for r in rows]):.2f}" if rows else "–"],
+        ["cost ratio, median / mean of per-case ratios (target <= 3x)",
+         f"{np.median(ratio):.2f}x / {np.mean(ratio):.2f}x" if rows else "–"],
+    ])
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="opv2v", help="freealign.sim preset (default opv2v)")
-    parser.add_argument("--frames", type=int, default=200, help="frames to simulate")
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--preset", help="freealign.sim preset (default opv2v)")
+    source.add_argument("--data", type=Path, nargs="?", const=DEFAULT_DATA,
+                        help=f"V2X-Sim jsonl folder (default {shown_path(DEFAULT_DATA)})")
+    parser.add_argument("--frames", type=int, default=300, help="frames to simulate")
+    parser.add_argument("--stride", type=int, default=1, help="V2X-Sim: every n-th window")
     parser.add_argument("--seed", type=int, default=0, help="seed of the scenes and the lags")
+    parser.add_argument("--name", default=None, help="results file stem")
     args = parser.parse_args(argv)
-    from freealign.sim import generate
-
-    frames = list(generate(args.preset, n_frames=args.frames, rng=args.seed))
+    if args.data is None and args.preset is None:
+        args.preset = "opv2v"
+    if args.data is not None:
+        windows = data_windows(args.data, args.stride)
+        source_text = f"V2X-Sim scenes in `{shown_path(args.data)}`, every {args.stride}. window"
+        stem = args.name or "temporal_v2xsim"
+    else:
+        windows = sim_windows(args.preset, args.frames, args.seed)
+        source_text = f"`{args.preset}` preset, {args.frames} frames, seed {args.seed}"
+        stem = args.name or f"temporal_{args.preset}"
     rng = np.random.default_rng(args.seed)
-    period = None
-    rows = []
-    for t in tqdm(range(BUFFER - 1, len(frames)), desc="frames", unit="frame"):
-        window = frames[t - BUFFER + 1:t + 1][::-1]
-        if len({f.scene for f in window}) != 1 or any(EGO not in f.agents for f in window):
-            continue
-        if period is None and window[0].time_s is not None and window[1].time_s is not None:
-            period = window[0].time_s - window[1].time_s
-        poses = [se2_from_4x4(f.agents[EGO].T_global_from_agent) for f in window]
-        odometry = [se2_inverse(poses[0]) @ P for P in poses]
-        history = [f.agents[EGO].boxes for f in window]
-        for aid in sorted(window[0].agents):
-            if aid == EGO or any(aid not in f.agents for f in window):
-                continue
-            k = int(rng.integers(0, BUFFER))
-            message = window[k].agents[aid]
-            T_true = se2_inverse(poses[0]) @ se2_from_4x4(message.T_global_from_agent)
-            T_k = se2_inverse(poses[k]) @ se2_from_4x4(message.T_global_from_agent)
-            n_common = count_common(history[k][:, :2], message.boxes[:, :2], T_k)
-            start = time.perf_counter()
-            res = align_temporal(history, message.boxes, odometry, period_s=period or 0.1,
-                                 ego_labels_history=[f.agents[EGO].labels for f in window],
-                                 collab_labels=message.labels)
-            ms_temporal = (time.perf_counter() - start) * 1e3
-            start = time.perf_counter()
-            align(history[k], message.boxes, ego_labels=window[k].agents[EGO].labels,
-                  collab_labels=message.labels)
-            ms_single = (time.perf_counter() - start) * 1e3
-            dt = pose_error(res.transform, T_true)[0] if res.success else float("inf")
-            rows.append({"k": k, "n_common": n_common, "accepted": res.success, "lag": res.lag,
-                         "observable": res.lag_observable, "error_m": dt,
-                         "ms_temporal": ms_temporal, "ms_single": ms_single})
-    solvable = [r for r in rows if r["n_common"] >= 3]
-    correct = [r for r in rows if r["accepted"] and r["error_m"] <= 3.0 and r["n_common"] >= 3]
-    observable = [r for r in correct if r["observable"]]
-    false_accepts = [r for r in rows if r["accepted"] and not (r["error_m"] <= 3.0
-                                                               and r["n_common"] >= 3)]
-    wrong_pose = [r for r in rows if r["accepted"] and r["error_m"] > 3.0]
-    ratio = [r["ms_temporal"] / r["ms_single"] for r in rows]
-
-    def share(part, whole):
-        return f"{100.0 * part / whole:.1f} %" if whole else "–"
-
-    table = markdown_table(
-        ["measure", "value"],
-        [["cases (ego, message)", str(len(rows))],
-         ["solvable (n_common >= 3 at the message frame)", str(len(solvable))],
-         ["recall (correct / solvable)", share(len(correct), len(solvable))],
-         ["false accepts (all cases; DESIGN.md section 5: wrong, or accepted unsolvable)",
-          f"{len(false_accepts)} ({share(len(false_accepts), len(rows))})"],
-         ["... of which the pose is more than 3 m wrong", str(len(wrong_pose))],
-         ["correct cases with an observable lag", share(len(observable), len(correct))],
-         ["sync accuracy, observable correct cases",
-          share(sum(r["lag"] == r["k"] for r in observable), len(observable))],
-         ["sync accuracy, all correct cases",
-          share(sum(r["lag"] == r["k"] for r in correct), len(correct))],
-         ["align_temporal ms median / p95",
-          f"{np.median([r['ms_temporal'] for r in rows]):.2f} / "
-          f"{np.percentile([r['ms_temporal'] for r in rows], 95):.2f}" if rows else "–"],
-         ["align ms median (the message's own frame)",
-          f"{np.median([r['ms_single'] for r in rows]):.2f}" if rows else "–"],
-         ["cost ratio, median of per-case ratios (target <= 3x)",
-          f"{np.median(ratio):.2f}x" if rows else "–"]])
+    rows: list[dict] = []
+    for w in tqdm(list(windows), desc="windows", unit="window"):
+        egos = sorted(w.agents[0]) if args.data is not None else ["1"]
+        for ego_id in egos:
+            if all(ego_id in a for a in w.agents):
+                rows.extend(run_window(w, ego_id, rng))
     info = machine_info()
-    text = (f"# Temporal alignment on the `{args.preset}` preset\n{machine_markdown(info)}\n"
-            f"{args.frames} frames, seed {args.seed}, buffer {BUFFER} frames, period "
-            f"{period} s; message lag k uniform in 0..{BUFFER - 1}.\n\n{table}\n")
-    write_results("temporal", {"machine": info, "settings": vars(args), "rows": rows}, text)
+    text = (f"# Temporal alignment: {source_text}\n{machine_markdown(info)}\n"
+            f"Buffer {BUFFER} frames; message lag k uniform in 0..{BUFFER - 1}.\n\n"
+            f"{summary_table(rows)}\n")
+    write_results(stem, {"machine": info, "settings": {k: str(v) for k, v in vars(args).items()},
+                         "rows": rows}, text)
 
 
 if __name__ == "__main__":

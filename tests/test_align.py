@@ -558,7 +558,7 @@ def test_config_of_the_wrong_type_raises(good_boxes, config):
         (MassConfig, {"distance_tolerance_m": 0.0}),
         (MassConfig, {"heading_tolerance_deg": 0.0}),
         (MassConfig, {"heading_tolerance_deg": 90.0}),
-        (MassConfig, {"max_anchors": 1}),
+        (MassConfig, {"max_anchors": 0}),
         (MassConfig, {"expansion_budget": 0}),
         (MassConfig, {"min_first_anchors": 0}),
         (MassConfig, {"max_hypotheses": 0}),

@@ -76,3 +76,53 @@ def test_check_prior_thresholds_are_configurable():
     strict = PriorCheckConfig(consistent_m=0.1, attacked_m=0.5)
     assert check_prior(True, T, se2_matrix(0.3, 0, 0), strict).verdict == "unreliable"
     assert check_prior(True, T, se2_matrix(0.3, 0, 0)).verdict == "consistent"
+
+
+GATED = AlignConfig(prior_gate_m=3.0)
+
+
+def test_a_good_prior_narrows_the_search_to_the_same_answer(pair):
+    plain = align(pair.ego_boxes, pair.collab_boxes)
+    gated = align(pair.ego_boxes, pair.collab_boxes, config=GATED,
+                  prior=_shifted(pair.T_ego_from_collab, 0.8, 0.5))
+    assert plain.success and gated.success
+    assert gated.prior_gated and not plain.prior_gated
+    np.testing.assert_allclose(gated.transform, plain.transform, atol=1e-6)
+    assert gated.prior_check.verdict == "consistent"
+
+
+def test_the_gate_only_allows_pairs_the_prior_maps_close(pair):
+    from freealign.align import prior_gate
+    from freealign.graph import build_graph
+
+    ga, gb = build_graph(pair.ego_boxes), build_graph(pair.collab_boxes)
+    gate = prior_gate(ga, gb, pair.T_ego_from_collab, 0.5)
+    # the planted matches are within the gate (noise 0.05 m); few other pairs are
+    assert gate[pair.true_matches[:, 0], pair.true_matches[:, 1]].all()
+    moved = pair.collab_boxes[:, :2] @ pair.T_ego_from_collab[:2, :2].T \
+        + pair.T_ego_from_collab[:2, 2]
+    d = np.linalg.norm(pair.ego_boxes[:, None, :2] - moved[None], axis=-1)
+    np.testing.assert_array_equal(gate, d <= 0.5)
+
+
+@pytest.mark.parametrize(("dx", "dyaw"), [(40.0, 0.0), (0.0, 90.0), (25.0, 30.0)])
+def test_a_spoofed_prior_falls_back_to_the_full_search(pair, dx, dyaw):
+    plain = align(pair.ego_boxes, pair.collab_boxes)
+    spoofed = align(pair.ego_boxes, pair.collab_boxes, config=GATED,
+                    prior=_shifted(pair.T_ego_from_collab, dx, dyaw))
+    assert spoofed.success and not spoofed.prior_gated
+    np.testing.assert_array_equal(plain.transform, spoofed.transform)
+    assert spoofed.prior_check.verdict == "attacked"
+
+
+def test_prior_gate_must_be_positive():
+    with pytest.raises(ValueError, match="prior_gate_m"):
+        AlignConfig(prior_gate_m=0.0)
+
+
+def test_without_fallback_a_spoofed_prior_is_rejected(pair):
+    cfg = AlignConfig(prior_gate_m=3.0, prior_fallback=False)
+    res = align(pair.ego_boxes, pair.collab_boxes, config=cfg,
+                prior=_shifted(pair.T_ego_from_collab, 40.0, 0.0))
+    assert not res.success and res.prior_gated
+    assert res.prior_check.verdict == "unverified"

@@ -7,6 +7,7 @@ import pytest
 
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
 from freealign.metrics import pose_error
+from freealign import AlignConfig
 from freealign.temporal import TemporalAligner, align_temporal
 
 PERIOD_S = 0.1
@@ -138,3 +139,83 @@ def test_bad_inputs_raise_value_error():
         stream.push_ego(history[1], None)
     with pytest.raises(ValueError, match="buffer_size"):
         TemporalAligner(buffer_size=0)
+
+
+@pytest.mark.parametrize(("lag", "frame"), [(0.3, 0), (2.0, 2), (2.4, 2), (3.6, 4)])
+def test_sub_frame_offset_is_recovered_between_frames(lag, frame):
+    history, collab, odometry, T_true, _ = _scenario(21, lag)
+    res = align_temporal(history, collab, odometry, period_s=PERIOD_S)
+    assert res.success, res.reason
+    assert res.lag == frame and res.lag_observable
+    # noise-free planted motion: the fit is exact; the within-frame prior (29 ms) shrinks it
+    # toward the frame by std^2 / (std^2 + prior^2) of the offset, under 2 % here
+    assert res.clock_offset_std_s < 0.1 * PERIOD_S
+    assert res.clock_offset_s == pytest.approx(-lag * PERIOD_S, abs=0.02 * PERIOD_S)
+    dt, dr = pose_error(res.transform, T_true)
+    assert dt < 1e-6 and dr < 1e-6
+
+
+def test_objects_moving_together_carry_no_timing_information():
+    rng = np.random.default_rng(3)
+    world, _ = _world(rng, 0, 14)
+    # one common velocity: the message's age is indistinguishable from a pose change
+    velocity = np.array([8.0, 3.0])
+    poses = [se2_matrix(-10.0 * k * PERIOD_S, 0.0, 0.0) for k in range(5)]
+
+    def at(t):
+        out = world.copy()
+        out[:, :2] += velocity * t
+        return out
+
+    history = [transform_boxes(se2_inverse(P), at(-k * PERIOD_S)) for k, P in enumerate(poses)]
+    odometry = [se2_inverse(poses[0]) @ P for P in poses]
+    collab_pose = se2_matrix(12.0, 5.0, 0.4)
+    collab = transform_boxes(se2_inverse(collab_pose), at(-2.3 * PERIOD_S))
+    res = align_temporal(history, collab, odometry, period_s=PERIOD_S)
+    assert res.success, res.reason
+    assert not res.lag_observable
+    assert res.clock_offset_std_s == np.inf
+
+
+def test_static_scene_offset_has_infinite_uncertainty():
+    history, collab, odometry, _, _ = _scenario(5, lag=3, n_static=14, n_moving=0)
+    res = align_temporal(history, collab, odometry, period_s=PERIOD_S)
+    assert res.success and res.clock_offset_std_s == np.inf
+
+
+def test_uneven_ego_timestamps_are_used():
+    rng = np.random.default_rng(8)
+    world, speed = _world(rng, 8, 10)
+    times = np.array([10.0, 9.88, 9.81, 9.69, 9.6])  # the ego's own clock
+    poses = [se2_matrix(10.0 * (t - times[0]), 0.0, 0.0) for t in times]
+    history = [transform_boxes(se2_inverse(P), _at(world, speed, t - times[0]))
+               for t, P in zip(times, poses)]
+    odometry = [se2_inverse(poses[0]) @ P for P in poses]
+    collab = transform_boxes(se2_inverse(se2_matrix(10.0, -4.0, 0.7)),
+                             _at(world, speed, 9.84 - times[0]))
+    res = align_temporal(history, collab, odometry, ego_times_s=times)
+    assert res.success and res.lag == 2
+    assert res.clock_offset_s == pytest.approx(9.84 - 10.0, abs=0.002)
+    stream = TemporalAligner(buffer_size=5)
+    for k in range(4, -1, -1):
+        step = None if k == 4 else se2_inverse(poses[k + 1]) @ poses[k]
+        stream.push_ego(history[k], step, timestamp_s=times[k])
+    streamed = stream.align(collab)
+    assert streamed.clock_offset_s == pytest.approx(res.clock_offset_s, abs=1e-9)
+    with pytest.raises(ValueError, match="timestamp_s"):
+        stream.push_ego(history[0], np.eye(3), timestamp_s=times[0])
+    with pytest.raises(ValueError, match="times_s"):
+        align_temporal(history, collab, odometry, ego_times_s=times[::-1])
+
+
+def test_a_reported_pose_is_checked_in_the_temporal_search():
+    history, collab, odometry, T_true, _ = _scenario(4, lag=1)
+    good = align_temporal(history, collab, odometry, prior=T_true)
+    spoofed = align_temporal(history, collab, odometry, prior=T_true @ se2_matrix(35, 0, 0))
+    assert good.prior_check.verdict == "consistent"
+    assert spoofed.prior_check.verdict == "attacked"
+    np.testing.assert_array_equal(good.transform, spoofed.transform)
+    gated = align_temporal(history, collab, odometry, prior=T_true,
+                           config=AlignConfig(prior_gate_m=3.0))
+    assert gated.success and gated.lag == 1
+    np.testing.assert_allclose(gated.transform, good.transform, atol=1e-6)

@@ -22,6 +22,7 @@ __all__ = [
     "align_graphs",
     "check_config",
     "evidence_under",
+    "prior_gate",
 ]
 
 
@@ -49,6 +50,17 @@ class AlignConfig:
             replaced by the values above.
         acceptance: the safety thresholds.
         prior_check: thresholds of the verdict on a reported pose (``align(..., prior=)``).
+        prior_gate_m: with a reported pose (``align(..., prior=)``), search first among the
+            node pairs that the prior maps within this distance of each other (m): far fewer
+            first anchors and candidates, so much faster. What that gated search accepts has
+            passed every acceptance test among the candidates it saw; when it accepts nothing
+            (a wrong or spoofed prior), the full search runs as without a prior (unless
+            ``prior_fallback`` is False). None (the default): the prior is only checked,
+            never used to search. Set it to a few sigma of the prior's error at the range of
+            the boxes (translation plus range times the rotation error in rad).
+        prior_fallback: with ``prior_gate_m``, whether a gated search that accepts nothing is
+            followed by the full search (True) or the message is rejected (False: faster, but
+            a spoofed prior then makes the collaborator unusable instead of being caught).
     """
 
     centre_noise_m: float = 0.1
@@ -63,9 +75,12 @@ class AlignConfig:
     mass: MassConfig = field(default_factory=MassConfig)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
     prior_check: PriorCheckConfig = field(default_factory=PriorCheckConfig)
+    prior_gate_m: float | None = None
+    prior_fallback: bool = True
 
     def __post_init__(self) -> None:
         check_positive("centre_noise_m", self.centre_noise_m)
+        check_positive("prior_gate_m", self.prior_gate_m, optional=True)
         check_positive("distance_tolerance_m", self.distance_tolerance_m, optional=True)
         check_positive("association_gate_m", self.association_gate_m, optional=True)
         check_positive("heading_tolerance_deg", self.heading_tolerance_deg, optional=True,
@@ -119,6 +134,8 @@ class AlignResult:
         estimate: the ``(3, 3)`` transform that was estimated, also when rejected (identity if
             none); use ``transform`` for anything that fuses.
         prior_check: the verdict on the reported pose passed as ``prior`` (None without one).
+        prior_gated: True when the result came from the prior-gated search
+            (``AlignConfig.prior_gate_m``), False when from the full search.
     """
 
     success: bool
@@ -129,6 +146,7 @@ class AlignResult:
     evidence: Evidence | None = None
     estimate: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
     prior_check: PriorCheck | None = None
+    prior_gated: bool = False
 
     @property
     def n_matches(self) -> int:
@@ -235,8 +253,10 @@ def align(
             given, boxes of different classes never match.
         config: :class:`AlignConfig`; the defaults are tuned on V2X-Sim detections.
         prior: an optional reported ``T_ego_from_collab`` (``(3, 3)`` or ``(4, 4)``, e.g. from
-            GNSS). It is never used to align; the result's ``prior_check`` says whether it is
-            consistent with the estimate, unreliable, or looks attacked.
+            GNSS). The result's ``prior_check`` says whether it is consistent with the
+            estimate, unreliable, or looks attacked. It is never trusted: by default it is
+            only checked; with ``config.prior_gate_m`` it narrows a first, fast search, and
+            the full search runs whenever that one accepts nothing.
 
     Returns:
         :class:`AlignResult`. ``success=False`` with a ``reason`` when no alignment can be
@@ -252,7 +272,7 @@ def align(
                      name="ego_boxes")
     gb = build_graph(collab_boxes, scores=collab_scores, labels=collab_labels,
                      max_boxes=cfg.max_boxes, name="collab_boxes")
-    result = align_graphs(ga, gb, cfg)
+    result = align_graphs(ga, gb, cfg, prior=reported)
     if reported is None:
         return result
     return replace(result, prior_check=check_prior(result.success, result.transform, reported,
@@ -267,14 +287,39 @@ def check_config(config: AlignConfig | None) -> AlignConfig:
     return cfg
 
 
-def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig) -> AlignResult:
+def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
+                 prior: NDArray[np.float64] | None = None) -> AlignResult:
     """:func:`align` on graphs already built (each agent's graph can be built once and reused
-    for many alignments: a streaming ego keeps its frames' graphs)."""
+    for many alignments: a streaming ego keeps its frames' graphs). ``prior``: a ``(3, 3)``
+    reported ``T_ego_from_collab``, used only with ``cfg.prior_gate_m`` (the gated search);
+    the caller checks it (:func:`freealign.prior.check_prior`)."""
     if ga.n_nodes < 3 or gb.n_nodes < 3:
         return _rejected(f"too_few_boxes: ego has {ga.n_nodes}, collaborator {gb.n_nodes}; "
                          "need at least 3 each")
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
-    grown = expand(ga, gb, node_ok, cfg.mass_config())
+    if prior is not None and cfg.prior_gate_m is not None:
+        gated = node_ok & prior_gate(ga, gb, prior, cfg.prior_gate_m)
+        # every gated pair is a first anchor; no table of all anchors (few are allowed)
+        mass_cfg = replace(cfg.mass_config(), expansion_budget=1,
+                           min_first_anchors=max(1, int(gated.sum())))
+        result = _search(ga, gb, gated, cfg, mass_cfg)
+        if result.success or not cfg.prior_fallback:
+            return replace(result, prior_gated=True)
+    return _search(ga, gb, node_ok, cfg, cfg.mass_config())
+
+
+def prior_gate(ga: SalientGraph, gb: SalientGraph, T_prior: NDArray, gate_m: float
+               ) -> NDArray[np.bool_]:
+    """``(n, m)``: node pairs (ego i, collaborator j) that ``T_prior`` (``T_ego_from_collab``,
+    ``(3, 3)``) maps within ``gate_m`` (m) of each other."""
+    moved = gb.centres @ T_prior[:2, :2].T + T_prior[:2, 2]
+    d2 = ((ga.centres[:, None, :] - moved[None, :, :]) ** 2).sum(axis=-1)
+    return d2 <= gate_m**2
+
+
+def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: AlignConfig,
+            mass_cfg: MassConfig) -> AlignResult:
+    grown = expand(ga, gb, node_ok, mass_cfg)
     if grown is None or not (grown[0].size >= 2).any():
         return _rejected("no_common_subgraph: no two node pairs agree")
     return _decide(_Scene(ga, gb, node_ok, cfg), *grown, cfg)

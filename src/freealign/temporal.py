@@ -1,27 +1,37 @@
 """Clock offset from the ego's frame buffer (FreeAlign, DESIGN.md section 1 step 5).
 
-The ego keeps its last frames ``t, t - tau, ..., t - l tau`` with odometry. A collaborator's
-message was sensed at an unknown time. MASS runs between the message and the newest buffered
-frame that aligns (the others are searched in turn only while none does); the pose found is
-moved into every buffered frame with the odometry and refined there, and the frame where it
-has the most evidence gives the lag (that frame is then aligned in full and must pass the
-acceptance test itself). If no buffered frame yields an accepted alignment, the message is
-discarded, for safety.
+The ego keeps its last frames ``t, t - tau, ..., t - l tau`` (or at their own timestamps) with
+odometry. A collaborator's message was sensed at an unknown time. MASS runs between the message
+and the newest buffered frame that aligns (the others are searched in turn only while none
+does); if no buffered frame yields an accepted alignment, the message is discarded, for safety.
+
+Then the lag. Beyond the paper, the ego's own buffered frames are associated into short tracks
+(:mod:`freealign.tracks`), and the matched frame's objects, moved along their velocities, are
+fitted to the message jointly with the pose (:mod:`freealign.subframe`). When the objects'
+relative motion constrains that offset (its standard deviation, with any single object left
+out, at most a quarter period), the frame nearest to it is aligned in its turn and fitted
+again. Otherwise the pose is moved into every buffered frame with the odometry and refined
+there, and the frame with the most evidence is taken (it must pass the acceptance test
+itself), as in the paper. ``clock_offset_s`` is the matched frame's time plus the fitted
+offset, combined, precision-weighted, with the prior that the message lies within that frame's
+period (zero mean, ``period / sqrt(12)``); ``clock_offset_std_s`` is its standard deviation,
+and ``lag`` the frame nearest to it.
 
 Each buffered frame is aligned in its own frame (the salient-object graph is SE(2)-invariant, so
 it is built once per frame) and the result is moved into the current ego frame with the
 odometry: ``T_egoNow_from_collab = T_egoNow_from_egoK @ T_egoK_from_collab``.
 
-A scene whose common objects all stand still carries no timing information: every buffered
-frame then aligns about equally well, and the result says the lag is not observable
-(``lag_observable=False``) instead of guessing; the pose is still usable.
+A scene whose common objects all stand still (or all move together) carries no timing
+information: every buffered frame then aligns about equally well, and the result says the lag
+is not observable (``lag_observable=False``, ``clock_offset_std_s = inf``) instead of
+guessing; the pose is still usable.
 """
 
 from __future__ import annotations
 
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -31,12 +41,26 @@ from freealign.acceptance import Evidence
 from freealign.align import AlignConfig, AlignResult, align_graphs, check_config, evidence_under
 from freealign.geometry import SE2
 from freealign.graph import SalientGraph, build_graph
+from freealign.prior import PriorCheck, as_prior, check_prior
+from freealign.subframe import SubframeFit, refine_subframe
+from freealign.tracks import estimate_motion, frame_times
 
 __all__ = ["TemporalAligner", "TemporalResult", "align_temporal"]
 
 LAG_MARGIN_NATS = 3.0
 """The best frame must lead every other buffered frame by this much evidence (nats) for the
 lag to count as observable."""
+
+OBSERVABLE_STD_PERIODS = 0.25
+"""A sub-frame offset whose standard deviation is at most this fraction of the frame period
+makes the lag observable (it names one frame at about 2 sigma)."""
+
+MAX_SPEED_MPS = 20.0
+"""Tracks of the ego's own frames allow objects up to this speed (m/s) at their first step."""
+
+MAX_TRACK_RMSE_M = 0.5
+"""A velocity enters the sub-frame fit only from a track of at least 3 boxes that stays within
+this RMS distance (m) of a straight line (a track that jumped between objects does not)."""
 
 
 @dataclass(frozen=True)
@@ -46,17 +70,31 @@ class TemporalResult:
     Attributes:
         success: True when some buffered frame gave an alignment that passed every test.
         transform: ``(3, 3)`` ``T_egoNow_from_collab``; the identity when ``success`` is False.
-        lag: buffer index of the matched ego frame (0 = now); -1 when rejected.
-        clock_offset_s: time of the collaborator's message relative to now (s, ``-lag *
-            period_s``, so <= 0); NaN when rejected.
-        lag_observable: False when another buffered frame aligns almost as well (static
-            common objects): the lag is then a guess, the pose is not.
-        matches: ``(K, 2)`` (index into the matched ego frame's boxes, collaborator index).
+        lag: the message's age in frames: the buffer index nearest to ``clock_offset_s``
+            (0 = now); -1 when rejected.
+        clock_offset_s: capture time of the collaborator's message relative to now (s, <= 0
+            up to the sub-frame refinement): the matched frame's time plus the sub-frame
+            offset (combined with the prior that the message lies within that frame's period)
+            where the objects' relative motion constrains it, else the matched frame's time;
+            NaN when rejected.
+        lag_observable: False when another buffered frame aligns almost as well and the
+            objects' relative motion does not fix the offset either (static common objects):
+            the lag is then a guess, the pose is not.
+        matches: ``(K, 2)`` (index into ``matched_frame``'s boxes, collaborator index).
         score: MASS discrepancy of the chosen subgraph (lower is better).
         reason: ``"ok"``, or why the message was discarded (each frame's reason).
         evidence: the acceptance evidence of the chosen frame.
         lag_evidence: ``(L,)`` evidence (nats) of the alignment moved into each buffered
-            frame and refined there (NaN when nothing aligned).
+            frame and refined there; NaN when nothing aligned, or when the objects' motion
+            decided the lag without it.
+        clock_offset_std_s: one standard deviation of ``clock_offset_s`` (s): from the
+            sub-frame fit; ``period / sqrt(12)`` (one frame's quantization) when only the
+            frame-level evidence fixes the lag; inf when the offset is not observable; NaN
+            when rejected.
+        prior_check: the verdict on a reported pose passed as ``prior`` (None without one).
+        matched_frame: the buffered frame the message was aligned with (``matches`` index its
+            boxes); the same as ``lag`` unless that frame did not align on its own; -1 when
+            rejected.
     """
 
     success: bool
@@ -69,6 +107,9 @@ class TemporalResult:
     reason: str
     evidence: Evidence | None = None
     lag_evidence: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    clock_offset_std_s: float = float("nan")
+    prior_check: PriorCheck | None = None
+    matched_frame: int = -1
 
 
 def _check_odometry(ego_odometry: Sequence[ArrayLike], n: int) -> list[NDArray[np.float64]]:
@@ -95,43 +136,125 @@ def _per_box(values: Sequence[ArrayLike | None] | None, n: int, name: str) -> li
     return list(values)
 
 
+class _Buffer:
+    """The buffered frames, the message, and each frame's full alignment, computed once."""
+
+    def __init__(self, ego_graphs: list[SalientGraph], gb: SalientGraph,
+                 odometry: list[NDArray], times: NDArray[np.float64], cfg: AlignConfig,
+                 prior: NDArray | None):
+        self.graphs, self.gb, self.odometry, self.times, self.cfg = (
+            ego_graphs, gb, odometry, times, cfg)
+        self.prior = prior
+        self.period = float(np.abs(np.diff(times)).mean()) if len(times) > 1 else 0.0
+        self.results: dict[int, AlignResult] = {}
+
+    def __len__(self) -> int:
+        return len(self.graphs)
+
+    def aligned(self, k: int) -> AlignResult:
+        """The full alignment of the message with frame ``k``."""
+        if k not in self.results:
+            prior_k = None if self.prior is None else np.linalg.inv(self.odometry[k]) @ self.prior
+            self.results[k] = align_graphs(self.graphs[k], self.gb, self.cfg, prior=prior_k)
+        return self.results[k]
+
+    def subframe(self, k: int) -> SubframeFit | None:
+        """The joint pose / sub-frame offset fit against frame ``k`` (which aligned); None for
+        a buffer of one frame."""
+        if len(self) < 2:
+            return None
+        step = float(np.abs(np.diff(self.times)).max())
+        motion = estimate_motion(
+            [g.boxes for g in self.graphs], self.odometry, times_s=self.times,
+            gate_m=max(2.0, MAX_SPEED_MPS * step),
+            labels_history=[g.labels for g in self.graphs], frame=k)
+        result = self.results[k]
+        trusted = (motion.track_length >= 3) & (motion.track_rmse_m <= MAX_TRACK_RMSE_M)
+        velocities = np.where(trusted[:, None], motion.velocities, np.nan)
+        return refine_subframe(motion.positions, velocities, self.gb.centres,
+                               result.matches, result.transform, gate_m=self.cfg.gate_m,
+                               sigma_floor_m=self.cfg.centre_noise_m,
+                               ego_labels=self.graphs[k].labels, collab_labels=self.gb.labels)[0]
+
+    def constrains(self, fit: SubframeFit | None) -> bool:
+        return fit is not None and fit.std_s <= OBSERVABLE_STD_PERIODS * self.period
+
+    def evidence(self, first: int) -> NDArray[np.float64]:
+        """``(L,)`` evidence (nats) of frame ``first``'s pose moved into every frame with the
+        odometry and refined there (no search)."""
+        T_now = self.odometry[first] @ self.results[first].transform
+        return np.array([evidence_under(g, self.gb, np.linalg.inv(odo) @ T_now, self.cfg)[2]
+                         for g, odo in zip(self.graphs, self.odometry)])
+
+
 def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDArray],
-            period_s: float, cfg: AlignConfig) -> TemporalResult:
-    """Full alignment on the newest frame that accepts; every other frame is scored by
-    re-association from that pose moved into it with the odometry (no search), and the frame
-    with the most evidence is aligned in full for its own acceptance."""
-    n = len(ego_graphs)
-    results: dict[int, AlignResult] = {}
-    first = -1
-    for k in range(n):
-        results[k] = align_graphs(ego_graphs[k], gb, cfg)
-        if results[k].success:
-            first = k
-            break
+            times: NDArray[np.float64], cfg: AlignConfig, prior: NDArray | None
+            ) -> TemporalResult:
+    """Full alignment on the newest frame that accepts; then the lag: from the objects' motion
+    when it constrains the offset (the nearest frame is aligned in its turn), else from the
+    frame-level evidence of that pose moved into every frame; then the sub-frame offset."""
+    buf = _Buffer(ego_graphs, gb, odometry, times, cfg, prior)
+    n = len(buf)
+    first = next((k for k in range(n) if buf.aligned(k).success), -1)
     if first < 0:
-        reasons = "; ".join(f"lag {k}: {r.reason}" for k, r in results.items())
+        reasons = "; ".join(f"lag {k}: {r.reason}" for k, r in buf.results.items())
         return TemporalResult(success=False, transform=np.eye(3), lag=-1,
                               clock_offset_s=float("nan"), lag_observable=False,
                               matches=np.zeros((0, 2), dtype=np.int64), score=float("inf"),
                               reason=f"no_frame_aligns: {reasons}",
                               lag_evidence=np.full(n, np.nan))
-    T_now = odometry[first] @ results[first].transform
-    evidence = np.full(n, -np.inf)
-    for k in range(n):
-        T_k = np.linalg.inv(odometry[k]) @ T_now
-        evidence[k] = evidence_under(ego_graphs[k], gb, T_k, cfg)[2]
-    best = int(np.argmax(evidence))
-    if best not in results:
-        results[best] = align_graphs(ego_graphs[best], gb, cfg)
-    if not results[best].success:
-        best = first
-    others = np.delete(evidence, best)
-    observable = bool(len(others) == 0 or evidence[best] - others.max() >= LAG_MARGIN_NATS)
-    r = results[best]
-    return TemporalResult(success=True, transform=odometry[best] @ r.transform, lag=best,
-                          clock_offset_s=-best * period_s, lag_observable=observable,
+    fit = buf.subframe(first)
+    evidence = np.full(n, np.nan)
+    best = first
+    if buf.constrains(fit):
+        # the objects' relative motion fixes the offset: align with the nearest frame
+        nearest = int(np.argmin(np.abs(times - times[first] - fit.delta_s)))
+        if nearest != first and buf.aligned(nearest).success:
+            refit = buf.subframe(nearest)
+            if np.isfinite(refit.std_s):
+                best, fit = nearest, refit
+        observable = True
+    else:
+        evidence = buf.evidence(first)
+        best = int(np.argmax(evidence))
+        if not buf.aligned(best).success:
+            best = first
+        others = np.delete(evidence, best)
+        observable = bool(len(others) == 0 or evidence[best] - others.max() >= LAG_MARGIN_NATS)
+        if best != first:
+            fit = buf.subframe(best)
+        if fit is not None and np.isfinite(fit.std_s):
+            # a weak motion constraint: the evidence lead may come from common motion that
+            # the refined pose absorbed, so the motion decides
+            observable = buf.constrains(fit)
+    r = buf.results[best]
+    T_k, offset, std = r.transform, float(times[best]), float("inf")
+    if fit is not None and np.isfinite(fit.std_s):
+        delta, std = _shrunk(fit, buf.period / np.sqrt(12.0))
+        T_k, offset = fit.transform, float(times[best]) + delta
+    elif observable and n > 1:
+        std = buf.period / np.sqrt(12.0)
+    lag = int(np.argmin(np.abs(times - offset)))
+    return TemporalResult(success=True, transform=odometry[best] @ T_k, lag=lag,
+                          clock_offset_s=offset, lag_observable=observable,
                           matches=r.matches, score=r.score, reason="ok", evidence=r.evidence,
-                          lag_evidence=evidence)
+                          lag_evidence=evidence, clock_offset_std_s=std, matched_frame=best)
+
+
+def _shrunk(fit: SubframeFit, within_std_s: float) -> tuple[float, float]:
+    """The sub-frame offset and its standard deviation (s) combined with the prior that the
+    message lies within its matched frame's period (zero mean, ``within_std_s``, the standard
+    deviation of a uniform distribution over one period): the precision-weighted mean."""
+    weight = within_std_s**2 / (within_std_s**2 + fit.std_s**2)
+    return weight * fit.delta_s, float(np.sqrt(weight) * fit.std_s)
+
+
+def _with_prior_check(result: TemporalResult, prior: NDArray | None, cfg: AlignConfig
+                      ) -> TemporalResult:
+    if prior is None:
+        return result
+    return replace(result, prior_check=check_prior(result.success, result.transform, prior,
+                                                   cfg.prior_check))
 
 
 def align_temporal(
@@ -145,6 +268,8 @@ def align_temporal(
     collab_labels: ArrayLike | None = None,
     collab_scores: ArrayLike | None = None,
     config: AlignConfig | None = None,
+    ego_times_s: ArrayLike | None = None,
+    prior: ArrayLike | None = None,
 ) -> TemporalResult:
     """Align a collaborator's message against the ego's buffered frames; estimate the lag.
 
@@ -154,10 +279,16 @@ def align_temporal(
         collab_boxes: ``(M, 7)`` in the collaborator's frame.
         ego_odometry: ``L`` transforms ``T_egoNow_from_egoK`` (``(3, 3)`` or ``(4, 4)``),
             index 0 the identity.
-        period_s: time between buffered frames (s).
+        period_s: time between buffered frames (s); ignored when ``ego_times_s`` is given.
         ego_labels_history, ego_scores_history: optional per-frame labels / scores.
         collab_labels, collab_scores: optional ``(M,)`` labels / scores.
         config: :class:`~freealign.align.AlignConfig` used for every frame.
+        ego_times_s: optional ``(L,)`` timestamps of the buffered frames (s, the ego's own
+            clock, strictly decreasing), for frames that are not evenly spaced;
+            ``clock_offset_s`` is then relative to ``ego_times_s[0]``.
+        prior: optional reported ``T_egoNow_from_collab`` (``(3, 3)`` or ``(4, 4)``), checked
+            as in :func:`freealign.align` (``prior_check``) and, with
+            ``config.prior_gate_m``, used to narrow each frame's search.
 
     Returns:
         :class:`TemporalResult`.
@@ -173,6 +304,12 @@ def align_temporal(
     cfg = check_config(config)
     n = len(ego_history)
     odometry = _check_odometry(ego_odometry, n)
+    if ego_times_s is None:
+        times = frame_times(n, period_s, None)
+    else:
+        times = frame_times(n, None, ego_times_s)
+        times = times - times[0]
+    reported = None if prior is None else as_prior(prior)
     labels = _per_box(ego_labels_history, n, "ego_labels_history")
     scores = _per_box(ego_scores_history, n, "ego_scores_history")
     ego_graphs = [build_graph(b, labels=lab, scores=sc, max_boxes=cfg.max_boxes,
@@ -180,7 +317,8 @@ def align_temporal(
                   for k, (b, lab, sc) in enumerate(zip(ego_history, labels, scores))]
     gb = build_graph(collab_boxes, labels=collab_labels, scores=collab_scores,
                      max_boxes=cfg.max_boxes, name="collab_boxes")
-    return _search(ego_graphs, gb, odometry, period_s, cfg)
+    return _with_prior_check(_search(ego_graphs, gb, odometry, times, cfg, reported), reported,
+                             cfg)
 
 
 class TemporalAligner:
@@ -191,7 +329,8 @@ class TemporalAligner:
 
     Args:
         buffer_size: frames kept (the current one included), ``l + 1``.
-        period_s: time between frames (s).
+        period_s: time between frames (s), used while any buffered frame was pushed
+            without a timestamp.
         config: alignment configuration.
     """
 
@@ -205,12 +344,14 @@ class TemporalAligner:
         self.period_s = float(period_s)
         self._graphs: deque[SalientGraph] = deque(maxlen=buffer_size)
         self._poses: deque[NDArray[np.float64]] = deque(maxlen=buffer_size)
+        self._times: deque[float | None] = deque(maxlen=buffer_size)
 
     def __len__(self) -> int:
         return len(self._graphs)
 
     def push_ego(self, boxes: ArrayLike, T_prev_from_now: ArrayLike | None = None, *,
-                 labels: ArrayLike | None = None, scores: ArrayLike | None = None) -> None:
+                 labels: ArrayLike | None = None, scores: ArrayLike | None = None,
+                 timestamp_s: float | None = None) -> None:
         """Add the ego's newest frame.
 
         Args:
@@ -219,7 +360,15 @@ class TemporalAligner:
                 the new frame's pose in the previous frame; ignored (and may be None) for the
                 first frame.
             labels, scores: optional ``(N,)``.
+            timestamp_s: optional capture time of the frame (s, the ego's own clock), later
+                than the previous frame's; used when every buffered frame has one.
         """
+        if timestamp_s is not None:
+            if not np.isfinite(timestamp_s):
+                raise ValueError(f"timestamp_s: expected a finite number, got {timestamp_s!r}")
+            if self._times and self._times[-1] is not None and timestamp_s <= self._times[-1]:
+                raise ValueError(f"timestamp_s: expected later than the previous frame's "
+                                 f"{self._times[-1]}, got {timestamp_s}")
         graph = build_graph(boxes, labels=labels, scores=scores,
                             max_boxes=self.config.max_boxes, name="boxes")
         if self._graphs:
@@ -233,10 +382,13 @@ class TemporalAligner:
             pose = np.eye(3)
         self._graphs.append(graph)
         self._poses.append(pose)
+        self._times.append(None if timestamp_s is None else float(timestamp_s))
 
     def align(self, collab_boxes: ArrayLike, *, labels: ArrayLike | None = None,
-              scores: ArrayLike | None = None) -> TemporalResult:
-        """Align one collaborator message against the buffer (newest frame = lag 0)."""
+              scores: ArrayLike | None = None, prior: ArrayLike | None = None
+              ) -> TemporalResult:
+        """Align one collaborator message against the buffer (newest frame = lag 0); ``prior``
+        as in :func:`align_temporal`."""
         if not self._graphs:
             raise ValueError("no ego frame pushed yet: call push_ego first")
         gb = build_graph(collab_boxes, labels=labels, scores=scores,
@@ -245,4 +397,11 @@ class TemporalAligner:
         graphs = list(self._graphs)[::-1]
         odometry = [now_inv @ pose for pose in list(self._poses)[::-1]]
         odometry[0] = np.eye(3)
-        return _search(graphs, gb, odometry, self.period_s, self.config)
+        stamps = list(self._times)[::-1]
+        if any(t is None for t in stamps):
+            times = frame_times(len(graphs), self.period_s, None)
+        else:
+            times = np.asarray(stamps) - stamps[0]
+        reported = None if prior is None else as_prior(prior)
+        return _with_prior_check(_search(graphs, gb, odometry, times, self.config, reported),
+                                 reported, self.config)
