@@ -214,10 +214,25 @@ def test_two_common_nodes_found():
     [
         ({"distance_tolerance_m": 0.0}, "distance_tolerance_m: expected a finite number > 0, got 0.0"),
         ({"heading_tolerance_deg": 90.0}, "heading_tolerance_deg: expected None or a finite number > 0 and < 90"),
-        ({"max_anchors": 1}, "max_anchors: expected >= 2, got 1"),
+        ({"max_anchors": 0}, "max_anchors: expected >= 1, got 0"),
         ({"max_hypotheses": 0}, "must be >= 1"),
     ],
 )
 def test_mass_config_rejects_bad_values(kwargs, match):
     with pytest.raises(ValueError, match=match):
         MassConfig(**kwargs)
+
+
+def test_max_entries_keeps_the_best_ranked_first_anchors():
+    from freealign.mass import expand
+
+    pair = make_pair(20, 5, 5, 0.05, 3)
+    ga, gb = build_graph(pair.ego_boxes), build_graph(pair.collab_boxes)
+    ok = node_compatibility(ga, gb)
+    full = expand(ga, gb, ok, MassConfig())[0]
+    one = expand(ga, gb, ok, MassConfig(max_entries=1))[0]
+    assert len(one.partner) == 1 < len(full.partner)
+    np.testing.assert_array_equal(one.anchors_a[0], full.anchors_a[0])
+    np.testing.assert_array_equal(one.partner[0], full.partner[0])
+    with pytest.raises(ValueError, match="max_entries"):
+        MassConfig(max_entries=0)

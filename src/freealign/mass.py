@@ -16,6 +16,11 @@ common subgraph: a one-to-one node correspondence whose edges agree.
 4. Each subgraph is scored by ``eps = sum of edge discrepancies (m) / r ** p`` (r its size, p
    ``size_exponent``); lower is better. Hypotheses come back best first.
 
+Optionally (``MassConfig.feature_test``, off by default) every edge test of steps 2 and 3 also
+requires learned edge features to agree: ``||W_ego[i, u] - W_collab[j, v]|| <= threshold``,
+with ``W`` the ``(N, N, k)`` edge-feature tensor of a graph (e.g. :mod:`freealign.gnn`'s
+EdgeGAT). With it off, the search is exactly the distance / heading one.
+
 Cost: O(n m B) for the ranking (B descriptor bins, one matrix product), O(K n m) for the
 expansion with K first anchors, K chosen so that K n m stays within ``expansion_budget``.
 """
@@ -23,6 +28,7 @@ expansion with K first anchors, K chosen so that K n m stays within ``expansion_
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,7 +37,23 @@ from freealign._segments import first_per_group
 from freealign._validation import check_positive
 from freealign.graph import SalientGraph, half_turn_distance
 
-__all__ = ["Hypothesis", "MassConfig", "mass_search", "node_compatibility"]
+__all__ = ["EdgeFeatureTest", "Hypothesis", "MassConfig", "mass_search", "node_compatibility"]
+
+
+@runtime_checkable
+class EdgeFeatureTest(Protocol):
+    """Learned edge features and the distance within which two edges' features agree.
+
+    Attributes:
+        threshold: two edges agree when their feature vectors are at most this far apart
+            (Euclidean, in feature units).
+    """
+
+    threshold: float
+
+    def edge_features(self, graph: SalientGraph) -> NDArray[np.float32]:
+        """``(N, N, k)`` float32 edge features of ``graph``; ``W[i, u]`` describes edge i-u."""
+        ...
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -43,14 +65,22 @@ class MassConfig:
         heading_tolerance_deg: tolerance on headings (deg, modulo 180) for reliable boxes; an
             edge direction is also allowed the angle the distance tolerance subtends. None
             ignores headings (distance-only MASS).
-        max_anchors: the anchor list grows up to this many node pairs (>= 2).
+        max_anchors: the anchor list grows up to this many node pairs (>= 1; 1 is the
+            single-anchor search of the paper's ablation, "anchor-based search off").
         min_anchor_separation_m: a new anchor lies at least this far from every anchor (m).
         size_exponent: p in eps = sum(eps_e) / r^p; larger favours larger subgraphs.
         expansion_budget: the batch of K first anchors is sized so that K * n * m stays below
             this many elements (bounds time and memory).
         min_first_anchors: expand at least this many first anchors whatever the budget.
+        max_entries: the compatible (anchor, u, v) entries carried past the first anchor are
+            bounded by this: the first anchors beyond it (lowest ranked first) are dropped,
+            the best one always kept (bounds time on self-similar inputs, e.g. boxes stacked
+            on one point, where every edge agrees with every other).
         max_hypotheses: how many distinct subgraphs are finished and returned.
         max_descriptor_distance_m: edges longer than this do not enter the ranking descriptor.
+        feature_test: learned edge features that must also agree in the expansion and the
+            consistency pass (:class:`EdgeFeatureTest`, e.g. ``freealign.gnn.load_pretrained()``);
+            None (default) tests distances and headings only.
     """
 
     distance_tolerance_m: float = 0.5
@@ -60,8 +90,10 @@ class MassConfig:
     size_exponent: float = 3.0
     expansion_budget: int = 100_000
     min_first_anchors: int = 32
+    max_entries: int = 1_000_000
     max_hypotheses: int = 2
     max_descriptor_distance_m: float = 150.0
+    feature_test: EdgeFeatureTest | None = None
 
     def __post_init__(self) -> None:
         check_positive("distance_tolerance_m", self.distance_tolerance_m)
@@ -70,10 +102,17 @@ class MassConfig:
         check_positive("min_anchor_separation_m", self.min_anchor_separation_m)
         check_positive("size_exponent", self.size_exponent)
         check_positive("max_descriptor_distance_m", self.max_descriptor_distance_m)
-        if self.max_anchors < 2:
-            raise ValueError(f"max_anchors: expected >= 2, got {self.max_anchors}")
-        if self.expansion_budget < 1 or self.min_first_anchors < 1 or self.max_hypotheses < 1:
-            raise ValueError("expansion_budget, min_first_anchors, max_hypotheses must be >= 1")
+        if self.max_anchors < 1:
+            raise ValueError(f"max_anchors: expected >= 1, got {self.max_anchors}")
+        if self.feature_test is not None:
+            if not isinstance(self.feature_test, EdgeFeatureTest):
+                raise ValueError("feature_test: expected None or an object with edge_features() "
+                                 f"and threshold, got {type(self.feature_test).__name__}")
+            check_positive("feature_test.threshold", self.feature_test.threshold)
+        if (self.expansion_budget < 1 or self.min_first_anchors < 1 or self.max_hypotheses < 1
+                or self.max_entries < 1):
+            raise ValueError("expansion_budget, min_first_anchors, max_entries, max_hypotheses "
+                             "must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -185,6 +224,12 @@ class _Batch:
                 ga.heading_reliable[:, None] & gb.heading_reliable[None, :]
             )
 
+        self.features: tuple[NDArray[np.float32], NDArray[np.float32]] | None = None
+        if cfg.feature_test is not None:
+            self.features = (_checked_features(cfg.feature_test, ga, "ego"),
+                             _checked_features(cfg.feature_test, gb, "collaborator"))
+            self.feature_tol2 = np.float32(cfg.feature_test.threshold) ** 2
+
         n, m = ga.n_nodes, gb.n_nodes
         self.table: tuple[NDArray[np.bool_], NDArray[np.float32]] | None = None
         if (n * m) ** 2 <= cfg.expansion_budget:
@@ -214,6 +259,9 @@ class _Batch:
             ok &= ~anchor_rel | (half_turn_distance(ga.direction[a, u], gb.direction[b, v]) <= tol)
             ok &= ~self.pair_reliable[u, v] | (
                 half_turn_distance(ga.direction[u, a], gb.direction[v, b]) <= tol)
+        if self.features is not None:
+            Wa, Wb = self.features
+            ok &= ((Wa[a, u] - Wb[b, v]) ** 2).sum(axis=-1) <= self.feature_tol2
         return ok, diff
 
     def _compute(self, ia: NDArray[np.int64], ib: NDArray[np.int64]
@@ -233,10 +281,29 @@ class _Batch:
             ang = half_turn_distance(ga.direction[:, ia].T[:, :, None],
                                      gb.direction[:, ib].T[:, None, :])
             ok &= ~self.pair_reliable[None] | (ang <= tol_a)
+        if self.features is not None:
+            ok &= self._feature_distance2(ia, ib) <= self.feature_tol2
         k = np.arange(len(ia))
         ok[k, ia, :] = False
         ok[k, :, ib] = False
         return ok, diff
+
+    def _feature_distance2(self, ia: NDArray[np.int64], ib: NDArray[np.int64]
+                           ) -> NDArray[np.float32]:
+        """``(K, n, m)`` squared feature distance of edge (ia[k], u) to edge (ib[k], v)."""
+        Wa, Wb = self.features
+        Fa, Fb = Wa[ia], Wb[ib]
+        cross = np.matmul(Fa, Fb.transpose(0, 2, 1))
+        return (Fa**2).sum(-1)[:, :, None] + (Fb**2).sum(-1)[:, None, :] - 2.0 * cross
+
+
+def _checked_features(test: EdgeFeatureTest, g: SalientGraph, side: str) -> NDArray[np.float32]:
+    W = np.asarray(test.edge_features(g), dtype=np.float32)
+    n = g.n_nodes
+    if W.ndim != 3 or W.shape[:2] != (n, n):
+        raise ValueError(f"feature_test: expected {side} edge features of shape ({n}, {n}, k), "
+                         f"got {W.shape}")
+    return W
 
 
 def _finish(
@@ -254,6 +321,10 @@ def _finish(
         ang = half_turn_distance(ga.direction[u][:, u], gb.direction[v][:, v])
         rel = batch.pair_reliable[u, v]
         bad |= rel[:, None] & (ang > tol)
+        bad |= bad.T
+    if batch.features is not None:
+        Wa, Wb = batch.features
+        bad |= ((Wa[u][:, u] - Wb[v][:, v]) ** 2).sum(axis=-1) > batch.feature_tol2
         bad |= bad.T
     np.fill_diagonal(bad, False)
     keep = np.ones(len(pairs), dtype=bool)
@@ -342,6 +413,11 @@ def expand(
     batch = _Batch(ga, gb, node_ok, cfg)
 
     cand, disc = batch.compat(ia, ib)
+    per_anchor = cand.reshape(len(ia), -1).sum(axis=1)
+    if per_anchor.sum() > cfg.max_entries:
+        # first anchors come best ranked first: keep the prefix that fits (at least one)
+        keep = max(1, int(np.searchsorted(np.cumsum(per_anchor), cfg.max_entries, side="right")))
+        ia, ib, cand, disc = ia[:keep], ib[:keep], cand[:keep], disc[:keep]
     n_first = len(ia)
     # from here on only the compatible (anchor, u, v) entries are carried: a sparse list
     kk, uu, vv = np.nonzero(cand)

@@ -1,0 +1,70 @@
+"""``freealign train``: train the EdgeGAT edge-feature network and write its weights.
+
+``freealign train [--out weights.pt] [--preset P ...] [--data DIR] [--epochs E] [--seed S]``
+trains on the simulator presets plus the V2X-Sim scenes of ``--data`` (validation split by
+scene, see :mod:`freealign.gnn.data`) and writes ``weights.pt`` and ``weights.json`` (the
+record: data, command, seed, validation). Default output: the shipped weights of the package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+__all__ = ["add_parser", "run"]
+
+DEFAULT_PRESETS = ("opv2v", "dair", "v2xsim")
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``train`` to a ``freealign`` subparsers object (``run`` set to :func:`run`)."""
+    from freealign.gnn.train import TrainConfig
+
+    defaults = TrainConfig()
+    tr = subparsers.add_parser(
+        "train", help="train the GNN edge features (EdgeGAT, contrastive loss)",
+        description="Train the EdgeGAT edge-feature network on simulated pairs and V2X-Sim "
+                    "scenes, calibrate its threshold on validation scenes, write the weights "
+                    "and their record.")
+    tr.add_argument("--out", type=Path, default=None,
+                    help="weights file (.pt; the record goes beside it as .json; default: the "
+                         "package's shipped weights)")
+    tr.add_argument("--preset", dest="presets", nargs="*", default=None, metavar="P",
+                    help=f"simulator presets to train on (default: {' '.join(DEFAULT_PRESETS)};"
+                         " none: V2X-Sim only)")
+    tr.add_argument("--data", type=Path, default=None,
+                    help="folder of V2X-Sim scene_*.jsonl (default: simulator only)")
+    tr.add_argument("--sim-frames", type=int, default=defaults.sim_frames, metavar="N",
+                    help=f"frames per preset (default: {defaults.sim_frames})")
+    tr.add_argument("--epochs", type=int, default=defaults.epochs, metavar="E",
+                    help=f"passes over the training pairs (default: {defaults.epochs})")
+    tr.add_argument("--seed", type=int, default=defaults.seed, metavar="S",
+                    help=f"seed of torch, sampling and simulated scenes (default: {defaults.seed})")
+    tr.add_argument("--checkpoints", type=Path, default=None, metavar="DIR",
+                    help="write each epoch's weights and optimiser state here")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bars")
+    tr.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train with the parsed arguments, print the validation summary; exit status 0."""
+    from freealign.gnn import weights_path
+    from freealign.gnn.train import TrainConfig, train
+
+    presets = DEFAULT_PRESETS if args.presets is None else tuple(args.presets)
+    config = TrainConfig(presets=presets, sim_frames=args.sim_frames, epochs=args.epochs,
+                         seed=args.seed)
+    out = args.out if args.out is not None else weights_path()
+    argv = sys.argv[1:] if sys.argv and Path(sys.argv[0]).name == "freealign" else []
+    command = "freealign " + " ".join(shlex.quote(a) for a in argv) if argv else "freealign train"
+    record = train(out, config=config, data_dir=args.data, checkpoint_dir=args.checkpoints,
+                   command=command, progress=not args.no_progress)
+    val = record["validation"]
+    print(f"wrote {out} and {Path(out).with_suffix('.json')} "
+          f"({record['training']['seconds']:.0f} s)")
+    print(json.dumps({"without_gnn": val["without_gnn"], "with_gnn": val["chosen"],
+                      "best_epoch": val["best_epoch"]}, indent=2))
+    return 0
