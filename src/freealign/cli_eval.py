@@ -87,6 +87,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     help="write recall and false-accept rate per n_common bin as a PNG")
     sp.add_argument("--no-progress", action="store_true", help="no progress bar")
     sp.set_defaults(run=run)
+    from freealign import cli_detection
+
+    cli_detection.add_parser(sub)
 
 
 def _preset_frames(preset: str, n_frames: int, seed: int) -> Iterator:
