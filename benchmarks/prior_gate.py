@@ -28,8 +28,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import DEFAULT_DATA, machine_info, machine_markdown, markdown_table, shown_path, \
-    write_results
+from _common import (
+    DEFAULT_DATA,
+    machine_info,
+    machine_markdown,
+    markdown_table,
+    shown_path,
+    write_results,
+)
 from speed import pair_for
 from tqdm import tqdm
 

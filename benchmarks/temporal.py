@@ -36,8 +36,14 @@ from itertools import groupby
 from pathlib import Path
 
 import numpy as np
-from _common import DEFAULT_DATA, machine_info, machine_markdown, markdown_table, shown_path, \
-    write_results
+from _common import (
+    DEFAULT_DATA,
+    machine_info,
+    machine_markdown,
+    markdown_table,
+    shown_path,
+    write_results,
+)
 from tqdm import tqdm
 
 from freealign import align, align_temporal

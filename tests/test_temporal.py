@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from freealign import AlignConfig
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
 from freealign.metrics import pose_error
-from freealign import AlignConfig
 from freealign.temporal import TemporalAligner, align_temporal
 
 PERIOD_S = 0.1
@@ -219,3 +219,14 @@ def test_a_reported_pose_is_checked_in_the_temporal_search():
                            config=AlignConfig(prior_gate_m=3.0))
     assert gated.success and gated.lag == 1
     np.testing.assert_allclose(gated.transform, good.transform, atol=1e-6)
+
+
+def test_each_buffered_frame_raises_the_evidence_thresholds_by_ln_l():
+    from freealign.temporal import _corrected
+
+    cfg = AlignConfig()
+    assert _corrected(cfg, 1) is cfg
+    five = _corrected(cfg, 5).acceptance
+    assert five.min_margin == pytest.approx(cfg.acceptance.min_margin + np.log(5))
+    assert five.min_log_likelihood_ratio == pytest.approx(
+        cfg.acceptance.min_log_likelihood_ratio + np.log(5))

@@ -88,7 +88,7 @@ def test_velocities_of_an_older_frame_use_newer_and_older_frames():
 
 def test_a_box_without_a_track_has_nan_velocity():
     boxes, velocity = _moving_world(0)
-    history, odometry, orders, _ = _history(boxes, velocity, 3, 0)
+    history, odometry, _orders, _ = _history(boxes, velocity, 3, 0)
     lone = np.array([[200.0, 200.0, 0.8, 4.5, 1.9, 1.6, 0.0]])
     history[0] = np.concatenate([history[0], lone])
     v = estimate_velocities(history, odometry, period_s=PERIOD_S)

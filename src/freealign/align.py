@@ -57,7 +57,11 @@ class AlignConfig:
             (a wrong or spoofed prior), the full search runs as without a prior (unless
             ``prior_fallback`` is False). None (the default): the prior is only checked,
             never used to search. Set it to a few sigma of the prior's error at the range of
-            the boxes (translation plus range times the rotation error in rad).
+            the boxes (translation plus range times the rotation error in rad). Only for an
+            authenticated prior: the gated search measures its margin among the candidates
+            inside the gate, so a pose an attacker picks to land on a coincidence of the two
+            views can be accepted (``benchmarks/results/adversarial.md``: 100 of 1000 such
+            spoofs on V2X-Sim with a 5 m gate, none without the gate).
         prior_fallback: with ``prior_gate_m``, whether a gated search that accepts nothing is
             followed by the full search (True) or the message is rejected (False: faster, but
             a spoofed prior then makes the collaborator unusable instead of being caught).
@@ -299,9 +303,12 @@ def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
     if prior is not None and cfg.prior_gate_m is not None:
         gated = node_ok & prior_gate(ga, gb, prior, cfg.prior_gate_m)
-        # every gated pair is a first anchor; no table of all anchors (few are allowed)
-        mass_cfg = replace(cfg.mass_config(), expansion_budget=1,
-                           min_first_anchors=max(1, int(gated.sum())))
+        # as many first anchors as the full search would expand, all of them gated pairs, and
+        # no table of every anchor's compatibility (few anchors are allowed)
+        full = cfg.mass_config()
+        n_first = max(full.min_first_anchors, full.expansion_budget // (ga.n_nodes * gb.n_nodes))
+        mass_cfg = replace(full, expansion_budget=1,
+                           min_first_anchors=max(1, min(int(gated.sum()), n_first)))
         result = _search(ga, gb, gated, cfg, mass_cfg)
         if result.success or not cfg.prior_fallback:
             return replace(result, prior_gated=True)

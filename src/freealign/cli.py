@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from freealign import __version__, cli_eval, cli_simulate
+from freealign import __version__, cli_eval, cli_simulate, cli_train
 from freealign._validation import as_boxes, as_per_box
 from freealign.align import AlignConfig, AlignResult, align
 from freealign.evaluation import PairCase, v2xsim_cases
@@ -113,6 +113,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from freealign.plotting import save_alignment_plot
 
     source = Path(args.data) if args.data is not None else demo_path()
+    if args.fusion:
+        from freealign.cli_detection import demo_fusion
+
+        return demo_fusion(source, Path(args.out), noise_std=args.fusion_noise_std)
     config = AlignConfig(centre_noise_m=args.centre_noise_m)
     cases = list(v2xsim_cases(source))
     if not cases:
@@ -214,6 +218,11 @@ def _build_parser() -> argparse.ArgumentParser:
                       help="a V2X-Sim .jsonl file or folder instead of the embedded sample")
     demo.add_argument("--centre-noise-m", type=float, default=AlignConfig().centre_noise_m,
                       help="expected box-centre noise (m); thresholds derive from it")
+    demo.add_argument("--fusion", action="store_true",
+                      help="draw the fusion picture instead: ego view, a collaborator's view, "
+                           "boxes fused by noisy GNSS and by FreeAlign, with ground truth")
+    demo.add_argument("--fusion-noise-std", type=float, default=2.0, metavar="S",
+                      help="GNSS noise sigma (m and deg) of the --fusion picture (default 2)")
     demo.set_defaults(run=_cmd_demo)
 
     al = sub.add_parser("align", help="align two box files, print T_ego_from_collab")
@@ -232,6 +241,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
     cli_simulate.add_parser(sub)
     cli_eval.add_parser(sub)
+    cli_train.add_parser(sub)
     return parser
 
 

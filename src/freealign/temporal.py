@@ -4,6 +4,9 @@ The ego keeps its last frames ``t, t - tau, ..., t - l tau`` (or at their own ti
 odometry. A collaborator's message was sensed at an unknown time. MASS runs between the message
 and the newest buffered frame that aligns (the others are searched in turn only while none
 does); if no buffered frame yields an accepted alignment, the message is discarded, for safety.
+Each of the ``L`` frames is one more chance for a coincidental alignment, so every frame's
+evidence thresholds (``min_log_likelihood_ratio``, ``min_margin``) are raised by ``ln L`` nats:
+a message risks a wrong accept no more than one :func:`freealign.align` does.
 
 Then the lag. Beyond the paper, the ego's own buffered frames are associated into short tracks
 (:mod:`freealign.tracks`), and the matched frame's objects, moved along their velocities, are
@@ -112,7 +115,25 @@ class TemporalResult:
     matched_frame: int = -1
 
 
+def _check_sequence(value: object, name: str) -> None:
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or not hasattr(
+            value, "__getitem__"):
+        raise ValueError(f"{name}: expected a sequence (one entry per buffered frame), got "
+                         f"{type(value).__name__}")
+
+
+def _check_period(period_s: object) -> float:
+    try:
+        value = float(period_s)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        value = float("nan")
+    if isinstance(period_s, bool) or not (np.isfinite(value) and value > 0):
+        raise ValueError(f"period_s: expected a finite number > 0, got {period_s!r}")
+    return value
+
+
 def _check_odometry(ego_odometry: Sequence[ArrayLike], n: int) -> list[NDArray[np.float64]]:
+    _check_sequence(ego_odometry, "ego_odometry")
     if len(ego_odometry) != n:
         raise ValueError(f"ego_odometry: expected {n} transforms (one per buffered frame), "
                          f"got {len(ego_odometry)}")
@@ -130,6 +151,7 @@ def _check_odometry(ego_odometry: Sequence[ArrayLike], n: int) -> list[NDArray[n
 def _per_box(values: Sequence[ArrayLike | None] | None, n: int, name: str) -> list:
     if values is None:
         return [None] * n
+    _check_sequence(values, name)
     if len(values) != n:
         raise ValueError(f"{name}: expected {n} entries (one per buffered frame), got "
                          f"{len(values)}")
@@ -142,8 +164,8 @@ class _Buffer:
     def __init__(self, ego_graphs: list[SalientGraph], gb: SalientGraph,
                  odometry: list[NDArray], times: NDArray[np.float64], cfg: AlignConfig,
                  prior: NDArray | None):
-        self.graphs, self.gb, self.odometry, self.times, self.cfg = (
-            ego_graphs, gb, odometry, times, cfg)
+        self.graphs, self.gb, self.odometry, self.times = ego_graphs, gb, odometry, times
+        self.cfg = _corrected(cfg, len(ego_graphs))
         self.prior = prior
         self.period = float(np.abs(np.diff(times)).mean()) if len(times) > 1 else 0.0
         self.results: dict[int, AlignResult] = {}
@@ -185,6 +207,19 @@ class _Buffer:
         T_now = self.odometry[first] @ self.results[first].transform
         return np.array([evidence_under(g, self.gb, np.linalg.inv(odo) @ T_now, self.cfg)[2]
                          for g, odo in zip(self.graphs, self.odometry)])
+
+
+def _corrected(cfg: AlignConfig, n_frames: int) -> AlignConfig:
+    """``cfg`` with its evidence thresholds raised by ``ln(n_frames)`` nats: each buffered
+    frame is one more chance for a coincidental alignment, and the correction (Bonferroni on
+    likelihood ratios) keeps a message's risk of one at that of a single :func:`align`."""
+    if n_frames < 2:
+        return cfg
+    extra = float(np.log(n_frames))
+    acc = cfg.acceptance
+    return replace(cfg, acceptance=replace(
+        acc, min_log_likelihood_ratio=acc.min_log_likelihood_ratio + extra,
+        min_margin=acc.min_margin + extra))
 
 
 def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDArray],
@@ -297,10 +332,10 @@ def align_temporal(
         ValueError: empty history, odometry of the wrong length or not rigid, index 0 not the
             identity, non-positive period, or any bad box array (as :func:`freealign.align`).
     """
+    _check_sequence(ego_history, "ego_history")
     if not len(ego_history):
         raise ValueError("ego_history: expected at least the current frame, got none")
-    if not (np.isfinite(period_s) and period_s > 0):
-        raise ValueError(f"period_s: expected a finite number > 0, got {period_s!r}")
+    period_s = _check_period(period_s)
     cfg = check_config(config)
     n = len(ego_history)
     odometry = _check_odometry(ego_odometry, n)
@@ -338,10 +373,8 @@ class TemporalAligner:
                  config: AlignConfig | None = None):
         if buffer_size < 1:
             raise ValueError(f"buffer_size: expected >= 1, got {buffer_size}")
-        if not (np.isfinite(period_s) and period_s > 0):
-            raise ValueError(f"period_s: expected a finite number > 0, got {period_s!r}")
         self.config = check_config(config)
-        self.period_s = float(period_s)
+        self.period_s = _check_period(period_s)
         self._graphs: deque[SalientGraph] = deque(maxlen=buffer_size)
         self._poses: deque[NDArray[np.float64]] = deque(maxlen=buffer_size)
         self._times: deque[float | None] = deque(maxlen=buffer_size)
