@@ -9,11 +9,11 @@ from freealign.datasets import load_v2xsim
 from freealign.datasets.demo import demo_path
 from freealign.geometry import se2_inverse, se2_matrix
 from freealign.metrics import pose_error
+from freealign.pose_tracker import PoseTracker
 from freealign.sim import make_config, simulate
 from freealign.systems import (
     SYSTEMS,
     ExperimentConfig,
-    PoseTracker,
     build_cases,
     fuse_frame,
     run_systems,
