@@ -65,7 +65,23 @@ def test_large_pose_error_is_not_corrected() -> None:
     assert pose_error(res.transforms[1], T)[0] > 5.0
 
 
+def test_agents_linked_only_to_each_other_keep_their_reported_poses() -> None:
+    rng = np.random.default_rng(3)
+    world = _scene(rng, 8)
+    T1, T2 = se2_matrix(10.0, 4.0, 0.3), se2_matrix(-8.0, 12.0, -1.2)
+    c1 = transform_boxes(se2_inverse(T1), world)
+    c2 = transform_boxes(se2_inverse(T2), world)
+    lone = np.array([[200.0, 200.0, 0.0, 4.5, 1.9, 1.5, 0.0]])  # the ego sees none of them
+    starts = [np.eye(3), T1 @ se2_matrix(0.3, -0.2, 0.01), T2 @ se2_matrix(-0.3, 0.25, 0.0)]
+    res = coalign_refine([lone, c1, c2], starts)
+    assert res.refined.tolist() == [False, False, False]
+    for T_est, T_start in zip(res.transforms[1:], starts[1:], strict=True):
+        np.testing.assert_allclose(T_est, T_start)
+
+
 def test_bad_input() -> None:
+    with pytest.raises(ValueError, match="identity"):
+        coalign_refine([np.zeros((0, 7)), np.zeros((0, 7))], [se2_matrix(1, 0, 0), np.eye(3)])
     with pytest.raises(ValueError, match="one entry per agent"):
         coalign_refine([np.zeros((0, 7))], [np.eye(3), np.eye(3)])
     with pytest.raises(ValueError, match="association_radius_m"):

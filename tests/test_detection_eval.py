@@ -27,9 +27,11 @@ def test_rotated_iou_hand_computed() -> None:
     assert bev_iou_degenerate_safe([box(0, 0)], [box(10, 0)])[0, 0] == 0.0
 
 
-def test_thresholds_are_strict_and_per_threshold() -> None:
-    tp = match_frame([box(1, 0)], [0.9], [box(0, 0)], (0.3, 0.5, 0.6, 0.7))
-    assert tp.tolist() == [[True, True, False, False]]  # IoU 0.6 is not > 0.6
+def test_thresholds_include_equality_and_are_per_threshold() -> None:
+    iou = float(bev_iou_degenerate_safe([box(1, 0)], [box(0, 0)])[0, 0])
+    assert iou == pytest.approx(0.6)
+    tp = match_frame([box(1, 0)], [0.9], [box(0, 0)], (0.3, 0.5, iou, 0.7))
+    assert tp.tolist() == [[True, True, True, False]]  # IoU >= t, as OpenCOOD
 
 
 def test_ap_hand_computed_single_frame() -> None:

@@ -123,3 +123,16 @@ def test_bad_input() -> None:
     with pytest.raises(ValueError, match="scores"):
         bev_nms([box(0, 0)], [0.1, 0.2])
     assert late_fuse(Detections.empty(), []).detections.boxes.shape == (0, 7)
+
+
+def test_latency_and_velocities_are_validated() -> None:
+    from freealign.fusion import compensate_latency
+
+    boxes = np.array([[0.0, 0.0, 0.8, 4.5, 1.9, 1.6, 0.0]])
+    for bad in (None, "x", float("inf"), True):
+        with pytest.raises(ValueError, match="latency_s"):
+            compensate_latency(boxes, np.zeros((1, 2)), bad)
+    with pytest.raises(ValueError, match="velocities_mps"):
+        compensate_latency(boxes, np.array([[np.inf, 0.0]]), 0.1)
+    moved = compensate_latency(boxes, np.array([[2.0, -1.0]]), 0.5)
+    np.testing.assert_allclose(moved[0, :2], [1.0, -0.5])

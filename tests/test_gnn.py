@@ -205,3 +205,12 @@ def test_contrastive_loss_value_and_training_separates(rng):
     assert float(loss.detach()) < 0.5 * first
     assert stats["negative_distance"] > 2.0 * stats["positive_distance"]
     assert math.isfinite(stats["negatives_inside_margin"])
+
+
+def test_weights_that_do_not_fit_the_architecture_raise_value_error():
+    import freealign.gnn as gnn
+    from freealign.gnn.model import LearnedEdgeFeatures
+
+    model = gnn.load_pretrained()
+    with pytest.raises(ValueError, match="do not match the architecture"):
+        LearnedEdgeFeatures(architecture=model.architecture, state={}, threshold=0.3)

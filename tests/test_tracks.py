@@ -154,3 +154,9 @@ def test_a_track_that_jumps_between_objects_has_a_large_line_residual():
     assert motion.track_rmse_m[0] == pytest.approx(0.0, abs=1e-12)
     np.testing.assert_allclose(motion.velocities[0], [8.0, 0.0], atol=1e-9)
     np.testing.assert_allclose(motion.positions[0], [0.0, 0.0], atol=1e-9)
+
+
+def test_non_sequence_history_raises_value_error():
+    for bad in (5, None, "frames"):
+        with pytest.raises(ValueError, match="history|odometry"):
+            estimate_velocities(bad, [np.eye(3)], period_s=PERIOD_S)

@@ -85,3 +85,15 @@ def check_positive(name: str, value: float | None, *, optional: bool = False,
         bound = f" and < {upper}" if upper is not None else ""
         none = "None or " if optional else ""
         raise ValueError(f"{name}: expected {none}a finite number > 0{bound}, got {value!r}")
+
+
+def finite_float(value: object, name: str) -> float:
+    """``value`` as a finite float; ``ValueError`` naming ``name`` for anything else (None,
+    strings, booleans, NaN, inf)."""
+    try:
+        number = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        number = float("nan")
+    if isinstance(value, bool) or not np.isfinite(number):
+        raise ValueError(f"{name}: expected a finite number, got {value!r}")
+    return number

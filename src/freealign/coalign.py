@@ -11,7 +11,9 @@ point of comparing it with a global method).
 Here an object node has a BEV position and a heading; each detection contributes a residual on
 the object's position in the observing agent's frame (``position_sigma_m``) and on its heading
 modulo pi (``heading_sigma_deg``); scipy's ``least_squares`` minimises them under a Huber loss.
-An agent with fewer than ``min_associations`` associated objects keeps its reported pose.
+An agent keeps its reported pose unless a chain of agents, each pair sharing at least
+``min_associations`` objects, links it to the ego (agents tied only to each other could move
+together freely).
 """
 
 from __future__ import annotations
@@ -37,8 +39,8 @@ class CoAlignConfig:
     Attributes:
         association_radius_m: boxes of two agents closer than this (m, under the reported
             poses) are one object (CoAlign: 1.5 m).
-        min_associations: an agent needs at least this many objects shared with others to be
-            refined.
+        min_associations: two agents are linked when they share at least this many objects;
+            an agent is refined when linked to the ego, directly or through other agents.
         position_sigma_m: standard deviation of a detected centre (m).
         heading_sigma_deg: standard deviation of a detected heading (deg, modulo 180).
         huber_scale: Huber loss threshold, in standard deviations.
@@ -109,6 +111,29 @@ def _associate(placed: list[NDArray[np.float64]], radius_m: float
     return clusters
 
 
+def _connected_to_ego(clusters: list, n_agents: int, min_shared: int) -> list[int]:
+    """Agents (other than the ego, 0) linked to the ego through a chain of agents that share at
+    least ``min_shared`` objects pairwise: only those are fixed by the pose graph (agents tied
+    only to each other could move together freely)."""
+    shared = np.zeros((n_agents, n_agents), dtype=np.int64)
+    for cl in clusters:
+        members = sorted({a for a, _ in cl})
+        for i, a in enumerate(members):
+            for b in members[i + 1:]:
+                shared[a, b] += 1
+                shared[b, a] += 1
+    linked = shared >= min_shared
+    reached = {0}
+    frontier = [0]
+    while frontier:
+        a = frontier.pop()
+        for b in np.flatnonzero(linked[a]).tolist():
+            if b not in reached:
+                reached.add(b)
+                frontier.append(b)
+    return sorted(reached - {0})
+
+
 def coalign_refine(boxes: Sequence[ArrayLike], T_ego_from_agent: Sequence[ArrayLike], *,
                    config: CoAlignConfig | None = None) -> CoAlignResult:
     """Refine reported agent poses with an agent-object pose graph.
@@ -128,6 +153,9 @@ def coalign_refine(boxes: Sequence[ArrayLike], T_ego_from_agent: Sequence[ArrayL
                          f"{len(boxes)} and {len(T_ego_from_agent)}")
     B = [as_boxes(b, f"boxes[{a}]") for a, b in enumerate(boxes)]
     poses = [SE2.from_matrix(T) for T in T_ego_from_agent]
+    if not np.allclose(poses[0].as_matrix(), np.eye(3), atol=1e-9):
+        raise ValueError(f"T_ego_from_agent[0]: expected the identity (the ego), got "
+                         f"{poses[0].as_matrix().tolist()}")
     start = [se2_matrix(p.x, p.y, p.yaw) for p in poses]
     placed = [transform_boxes(T, b) for T, b in zip(start, B, strict=True)]
     clusters = _associate(placed, cfg.association_radius_m)
@@ -136,7 +164,7 @@ def coalign_refine(boxes: Sequence[ArrayLike], T_ego_from_agent: Sequence[ArrayL
     for cl in clusters:
         for a, _ in cl:
             n_assoc[a] += 1
-    free = [a for a in range(1, n_agents) if n_assoc[a] >= cfg.min_associations]
+    free = _connected_to_ego(clusters, n_agents, cfg.min_associations)
     if not free:
         return CoAlignResult(start, np.zeros(n_agents, dtype=bool), n_assoc, 0.0)
     free_set = set(free)

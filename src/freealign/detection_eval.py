@@ -1,7 +1,7 @@
 """Average precision of 3D detections in bird's-eye view (BEV), OpenCOOD / CoAlign style.
 
 A detection is a true positive at IoU threshold ``t`` when its rotated BEV IoU with the
-ground-truth box it is matched to is ``> t`` (strictly, as OpenCOOD). Within a frame detections
+ground-truth box it is matched to is ``>= t`` (as OpenCOOD; and above 0). Within a frame detections
 are matched in descending score order, each to the *unmatched* ground truth it overlaps most
 (a matched ground truth leaves the pool). The detections of every frame are then sorted by score
 *globally*, over the whole evaluation, and precision / recall are accumulated over that one
@@ -123,7 +123,7 @@ def match_frame(det_boxes: ArrayLike, det_scores: ArrayLike, gt_boxes: ArrayLike
 
     Detections are visited in descending score order (ties: input order); each takes the
     unmatched ground-truth box of highest IoU, and is a true positive when that IoU is
-    ``> threshold`` (the ground truth is then matched and leaves the pool).
+    ``>= threshold`` and above 0 (the ground truth is then matched and leaves the pool).
     """
     D = _eval_boxes(det_boxes, "det_boxes")
     G = _eval_boxes(gt_boxes, "gt_boxes")
@@ -141,7 +141,7 @@ def match_frame(det_boxes: ArrayLike, det_scores: ArrayLike, gt_boxes: ArrayLike
                 break
             cand = np.where(free, iou[i], -1.0)
             g = int(np.argmax(cand))
-            if cand[g] > t:
+            if cand[g] >= t and cand[g] > 0.0:
                 tp[i, j] = True
                 free[g] = False
     return tp

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from freealign._validation import as_boxes, as_finite_array, check_positive
+from freealign._validation import as_boxes, as_finite_array, check_positive, finite_float
 from freealign.geometry import box_corners_bev, se2_inverse
 
 if TYPE_CHECKING:
@@ -152,8 +152,7 @@ def motion_field(boxes: ArrayLike, velocities_mps: ArrayLike, latency_s: float,
     if V.shape != (len(B), 2) or np.any(np.isinf(V)):
         raise ValueError(f"velocities_mps: expected shape ({len(B)}, 2) (m/s, finite or NaN), "
                          f"got {np.asarray(velocities_mps).shape}")
-    if not np.isfinite(latency_s):
-        raise ValueError(f"latency_s: expected a finite number (s), got {latency_s!r}")
+    latency_s = finite_float(latency_s, "latency_s (s)")
     shift = np.where(np.isfinite(V), V, 0.0) * float(latency_s)
     moving = np.any(shift != 0.0, axis=1)
     moved = B.copy()

@@ -22,7 +22,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from freealign._validation import as_boxes, as_finite_array, as_per_box
+from freealign._validation import as_boxes, as_finite_array, as_per_box, finite_float
 from freealign.geometry import SE2, transform_boxes, wrap_angle
 
 __all__ = [
@@ -154,13 +154,13 @@ def compensate_latency(boxes: ArrayLike, velocities_mps: ArrayLike | None,
     ``latency_s`` (s): where the objects are now. Rows with NaN velocity, or no velocities at
     all, stay where they were sensed; yaw, z and sizes are unchanged."""
     B = as_boxes(boxes, "boxes").copy()
-    if not np.isfinite(latency_s):
-        raise ValueError(f"latency_s: expected a finite number (s), got {latency_s!r}")
+    latency_s = finite_float(latency_s, "latency_s (s)")
     if velocities_mps is None or len(B) == 0:
         return B
     V = np.asarray(velocities_mps, dtype=np.float64)
-    if V.shape != (len(B), 2):
-        raise ValueError(f"velocities_mps: expected shape ({len(B)}, 2) (m/s), got {V.shape}")
+    if V.shape != (len(B), 2) or np.isinf(V).any():
+        raise ValueError(f"velocities_mps: expected shape ({len(B)}, 2) (m/s, finite or NaN), "
+                         f"got shape {V.shape}")
     known = np.all(np.isfinite(V), axis=1)
     B[known, :2] += V[known] * float(latency_s)
     return B

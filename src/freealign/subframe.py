@@ -151,10 +151,12 @@ def refine_subframe(
                                labels_b=collab_labels)
         if len(new) < 3 or np.array_equal(new, matches):
             break
-        matches = new
-        fit = fit_subframe(ego_positions[matches[:, 0]], ego_velocities[matches[:, 0]],
-                           collab_centres[matches[:, 1]], T, sigma_floor_m=sigma_floor_m,
-                           outlier_m=gate_m)
+        refit = fit_subframe(ego_positions[new[:, 0]], ego_velocities[new[:, 0]],
+                             collab_centres[new[:, 1]], T, sigma_floor_m=sigma_floor_m,
+                             outlier_m=gate_m)
+        if not np.isfinite(refit.std_s):
+            break  # the new matches constrain nothing: keep the last constrained fit
+        fit, matches = refit, new
     return fit, matches
 
 

@@ -11,14 +11,14 @@ a message risks a wrong accept no more than one :func:`freealign.align` does.
 Then the lag. Beyond the paper, the ego's own buffered frames are associated into short tracks
 (:mod:`freealign.tracks`), and the matched frame's objects, moved along their velocities, are
 fitted to the message jointly with the pose (:mod:`freealign.subframe`). When the objects'
-relative motion constrains that offset (its standard deviation, with any single object left
-out, at most a quarter period), the frame nearest to it is aligned in its turn and fitted
-again. Otherwise the pose is moved into every buffered frame with the odometry and refined
+relative motion constrains that offset (its standard deviation at most a quarter period), the
+frame nearest to it is aligned in its turn and fitted again. Otherwise the pose is moved into every buffered frame with the odometry and refined
 there, and the frame with the most evidence is taken (it must pass the acceptance test
 itself), as in the paper. ``clock_offset_s`` is the matched frame's time plus the fitted
 offset, combined, precision-weighted, with the prior that the message lies within that frame's
-period (zero mean, ``period / sqrt(12)``); ``clock_offset_std_s`` is its standard deviation,
-and ``lag`` the frame nearest to it.
+period (zero mean, ``period / sqrt(12)``; not applied when the fit puts the message more than
+half a period away, in a frame that did not align); ``clock_offset_std_s`` is its standard
+deviation, and ``lag`` the frame nearest to it.
 
 Each buffered frame is aligned in its own frame (the salient-object graph is SE(2)-invariant, so
 it is built once per frame) and the result is moved into the current ego frame with the
@@ -26,8 +26,9 @@ odometry: ``T_egoNow_from_collab = T_egoNow_from_egoK @ T_egoK_from_collab``.
 
 A scene whose common objects all stand still (or all move together) carries no timing
 information: every buffered frame then aligns about equally well, and the result says the lag
-is not observable (``lag_observable=False``, ``clock_offset_std_s = inf``) instead of
-guessing; the pose is still usable.
+is not observable (``lag_observable=False``, ``clock_offset_std_s = inf``, or the finite but
+large standard deviation of a weak motion constraint) instead of guessing; the pose is still
+usable.
 """
 
 from __future__ import annotations
@@ -91,8 +92,9 @@ class TemporalResult:
             frame and refined there; NaN when nothing aligned, or when the objects' motion
             decided the lag without it.
         clock_offset_std_s: one standard deviation of ``clock_offset_s`` (s): from the
-            sub-frame fit; ``period / sqrt(12)`` (one frame's quantization) when only the
-            frame-level evidence fixes the lag; inf when the offset is not observable; NaN
+            sub-frame fit (above a quarter period when ``lag_observable`` is False: a weak
+            motion constraint); ``period / sqrt(12)`` (one frame's quantization) when only the
+            frame-level evidence fixes the lag; inf when nothing constrains the offset; NaN
             when rejected.
         prior_check: the verdict on a reported pose passed as ``prior`` (None without one).
         matched_frame: the buffered frame the message was aligned with (``matches`` index its
@@ -265,7 +267,11 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
     r = buf.results[best]
     T_k, offset, std = r.transform, float(times[best]), float("inf")
     if fit is not None and np.isfinite(fit.std_s):
-        delta, std = _shrunk(fit, buf.period / np.sqrt(12.0))
+        if abs(fit.delta_s) <= buf.period / 2:
+            delta, std = _shrunk(fit, buf.period / np.sqrt(12.0))
+        else:
+            # the fit puts the message nearer a frame that did not align: no within-frame prior
+            delta, std = fit.delta_s, fit.std_s
         T_k, offset = fit.transform, float(times[best]) + delta
     elif observable and n > 1:
         std = buf.period / np.sqrt(12.0)

@@ -89,6 +89,10 @@ def frame_times(n_frames: int, period_s: float | None, times_s: ArrayLike | None
 def _check_history(history: Sequence[ArrayLike], odometry: Sequence[ArrayLike],
                    labels_history: Sequence[ArrayLike | None] | None
                    ) -> tuple[list[NDArray], list[NDArray], list]:
+    for value, name in ((history, "history"), (odometry, "odometry")):
+        if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
+            raise ValueError(f"{name}: expected a sequence (one entry per frame), got "
+                             f"{type(value).__name__}")
     if not len(history):
         raise ValueError("history: expected at least the current frame, got none")
     if len(odometry) != len(history):

@@ -116,6 +116,14 @@ class LearnedEdgeFeatures:
     _layers: tuple[_Layer, ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        try:
+            layers = self._unpack()
+        except (KeyError, ValueError) as exc:
+            raise ValueError(f"state: the weights do not match the architecture {self.architecture}"
+                             f" ({type(exc).__name__}: {exc})") from exc
+        object.__setattr__(self, "_layers", layers)
+
+    def _unpack(self) -> tuple[_Layer, ...]:
         arch = self.architecture
         h, c = arch.heads, arch.hidden_channels
         layers = []
@@ -133,7 +141,7 @@ class LearnedEdgeFeatures:
                 attention=block,
                 node=self.state[p + "lin_node.weight"].T.copy(),
                 node_bias=self.state[p + "lin_node.bias"]))
-        object.__setattr__(self, "_layers", tuple(layers))
+        return tuple(layers)
 
     @classmethod
     def from_network(cls, network: torch.nn.Module, threshold: float,
