@@ -16,9 +16,8 @@ frame nearest to it is aligned in its turn and fitted again. Otherwise the pose 
 there, and the frame with the most evidence is taken (it must pass the acceptance test
 itself), as in the paper. ``clock_offset_s`` is the matched frame's time plus the fitted
 offset, combined, precision-weighted, with the prior that the message lies within that frame's
-period (zero mean, ``period / sqrt(12)``; not applied when the fit puts the message more than
-half a period away, in a frame that did not align); ``clock_offset_std_s`` is its standard
-deviation, and ``lag`` the frame nearest to it.
+period (zero mean, ``period / sqrt(12)``); ``clock_offset_std_s`` is its standard deviation,
+and ``lag`` the frame nearest to it.
 
 Each buffered frame is aligned in its own frame (the salient-object graph is SE(2)-invariant, so
 it is built once per frame) and the result is moved into the current ego frame with the
@@ -267,11 +266,9 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
     r = buf.results[best]
     T_k, offset, std = r.transform, float(times[best]), float("inf")
     if fit is not None and np.isfinite(fit.std_s):
-        if abs(fit.delta_s) <= buf.period / 2:
-            delta, std = _shrunk(fit, buf.period / np.sqrt(12.0))
-        else:
-            # the fit puts the message nearer a frame that did not align: no within-frame prior
-            delta, std = fit.delta_s, fit.std_s
+        # also when the fit points at a neighbouring frame that did not align: on the presets
+        # and V2X-Sim the matched frame is then more often right than the fit
+        delta, std = _shrunk(fit, buf.period / np.sqrt(12.0))
         T_k, offset = fit.transform, float(times[best]) + delta
     elif observable and n > 1:
         std = buf.period / np.sqrt(12.0)
