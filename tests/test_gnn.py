@@ -208,7 +208,7 @@ def test_contrastive_loss_value_and_training_separates(rng):
 
 
 def test_weights_that_do_not_fit_the_architecture_raise_value_error():
-    import freealign.gnn as gnn
+    from freealign import gnn
     from freealign.gnn.model import LearnedEdgeFeatures
 
     model = gnn.load_pretrained()
