@@ -172,3 +172,37 @@ def test_shipped_weights_load_and_align(noisy_planted_pair):
     assert dt < 0.3 and dr < 1.0
     with pytest.raises(FileNotFoundError, match="GNN weights not found"):
         load_pretrained(weights_path().with_name("missing.pt"))
+
+
+class _OnlyTheTruth:
+    """A feature test that keeps only edges consistent with one known transform: features are
+    edge midpoints, the collaborator's mapped into the ego frame (a stand-in for a learned test
+    that prunes a rival)."""
+
+    threshold = 0.5
+
+    def __init__(self, ego_n: int, T_ego_from_collab):
+        self.ego_n, self.T = ego_n, np.asarray(T_ego_from_collab)
+
+    def edge_features(self, graph):
+        c = graph.centres
+        if graph.n_nodes != self.ego_n:
+            c = c @ self.T[:2, :2].T + self.T[:2, 2]
+        return ((c[:, None, :] + c[None, :, :]) / 2.0).astype(np.float32)
+
+
+def test_pruning_by_the_feature_test_cannot_hide_a_rival_from_the_margin():
+    from freealign import AlignConfig, MassConfig, align
+    from freealign.geometry import se2_matrix
+
+    pair = make_pair(7, 0, 0, 0.03, 1, max_translation_m=10.0)
+    twin = pair.ego_boxes.copy()
+    twin[:, 0] += 40.0  # a repeated street: the collaborator's view fits twice
+    ego = np.concatenate([pair.ego_boxes, twin])
+    plain = align(ego, pair.collab_boxes)
+    assert not plain.success and plain.reason.startswith("ambiguous")
+    test = _OnlyTheTruth(len(ego), se2_matrix(40.0, 0.0, 0.0) @ pair.T_ego_from_collab)
+    lured = align(ego, pair.collab_boxes, config=AlignConfig(mass=MassConfig(feature_test=test)))
+    # the feature test keeps only the twin; the twin's margin is still measured against the
+    # truth the plain search grows, so it stays ambiguous
+    assert not lured.success and lured.reason.startswith("ambiguous")

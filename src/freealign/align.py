@@ -329,7 +329,13 @@ def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg:
     grown = expand(ga, gb, node_ok, mass_cfg)
     if grown is None or not (grown[0].size >= 2).any():
         return _rejected("no_common_subgraph: no two node pairs agree")
-    return _decide(_Scene(ga, gb, node_ok, cfg), *grown, cfg)
+    rivals = None
+    if mass_cfg.feature_test is not None:
+        # the learned-feature test prunes candidates: the margin is measured against the
+        # candidates grown without it too, so that pruning cannot hide a rival
+        plain = expand(ga, gb, node_ok, replace(mass_cfg, feature_test=None))
+        rivals = None if plain is None else plain[0]
+    return _decide(_Scene(ga, gb, node_ok, cfg), *grown, cfg, rivals)
 
 
 def evidence_under(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: AlignConfig
@@ -346,8 +352,10 @@ def evidence_under(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: A
     return T, matches, scene.log_likelihood_ratio(T, matches)
 
 
-def _decide(scene: _Scene, candidates: Candidates, batch, cfg: AlignConfig) -> AlignResult:
-    """Rank every MASS candidate by its evidence, finish the best, refine, judge."""
+def _decide(scene: _Scene, candidates: Candidates, batch, cfg: AlignConfig,
+            rival_candidates: Candidates | None = None) -> AlignResult:
+    """Rank every MASS candidate by its evidence, finish the best, refine, judge; the margin is
+    also measured against ``rival_candidates`` when given."""
     tables = scene.tables
     candidates = candidates.unique().largest(cfg.max_candidates)
     T_all = tables.transforms(candidates.partner)
@@ -372,8 +380,15 @@ def _decide(scene: _Scene, candidates: Candidates, batch, cfg: AlignConfig) -> A
                          score=score, estimate=T)
     best_llr = scene.log_likelihood_ratio(T, matches)
     centroid = scene.gb.centres[matches[:, 1]].mean(axis=0)
-    rivals = np.concatenate([llr_all[_differs(T_all, T, centroid, cfg.acceptance)],
-                             llr_h[_differs(T_h, T, centroid, cfg.acceptance)], [0.0]])
+    rivals = [llr_all[_differs(T_all, T, centroid, cfg.acceptance)],
+              llr_h[_differs(T_h, T, centroid, cfg.acceptance)], [0.0]]
+    if rival_candidates is not None:
+        extra = rival_candidates.unique().largest(cfg.max_candidates)
+        T_r = tables.transforms(extra.partner)
+        llr_r = np.where(extra.size >= 2, tables.log_likelihood_ratio(T_r, tables.associate(T_r)),
+                         -np.inf)
+        rivals.append(llr_r[_differs(T_r, T, centroid, cfg.acceptance)])
+    rivals = np.concatenate(rivals)
     evidence = scene.evidence(T, matches, fit.rmse_m, llr=best_llr,
                               margin=best_llr - float(rivals.max()))
     reason = judge(evidence, cfg.acceptance)
