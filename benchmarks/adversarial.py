@@ -436,7 +436,7 @@ def main(argv: list[str] | None = None) -> None:
             f"bound is the exact (Clopper-Pearson) one-sided upper bound of the false-accept "
             f"rate.\n{gate_note}\n" + "\n".join(sections))
     write_results("adversarial", {"machine": info, "settings": {
-        k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+        k: shown_path(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
         "gate_available": has_gate(), "sources": results}, text)
 
 

@@ -151,8 +151,8 @@ def main(argv: list[str] | None = None) -> None:
               f"Gate {args.gate} m; GNSS noise {GNSS_POS_STD_M} m / {GNSS_ROT_STD_DEG} deg per "
               f"agent; V2X-Sim every {args.stride}. pair of `{shown_path(args.data)}`; "
               f"{args.pairs} synthetic pairs per size.\n")
-    write_results("prior_gate", {"machine": info, "settings": {k: str(v) for k, v in
-                                                               vars(args).items()},
+    write_results("prior_gate", {"machine": info, "settings": {
+        k: shown_path(v) if isinstance(v, Path) else str(v) for k, v in vars(args).items()},
                                  "results": results}, header + text)
 
 

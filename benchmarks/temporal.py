@@ -248,7 +248,8 @@ def main(argv: list[str] | None = None) -> None:
     text = (f"# Temporal alignment: {source_text}\n{machine_markdown(info)}\n"
             f"Buffer {BUFFER} frames; message lag k uniform in 0..{BUFFER - 1}.\n\n"
             f"{summary_table(rows)}\n")
-    write_results(stem, {"machine": info, "settings": {k: str(v) for k, v in vars(args).items()},
+    write_results(stem, {"machine": info, "settings": {
+        k: shown_path(v) if isinstance(v, Path) else str(v) for k, v in vars(args).items()},
                          "rows": rows}, text)
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
-from freealign.tracks import associate_frames, estimate_velocities, track_indices
+from freealign.tracks import associate_frames, estimate_motion, estimate_velocities
 
 PERIOD_S = 0.1
 
@@ -68,7 +68,7 @@ def test_velocities_are_exact_for_constant_motion_under_ego_motion(seed):
 def test_tracks_follow_each_object_through_the_buffer():
     boxes, velocity = _moving_world(1)
     history, odometry, orders, _ = _history(boxes, velocity, 5, 1)
-    index = track_indices(history, odometry, period_s=PERIOD_S, gate_m=2.0)
+    index = estimate_motion(history, odometry, period_s=PERIOD_S, gate_m=2.0).track_index
     assert index.shape == (len(boxes), 5)
     for k in range(5):
         # the object behind current box i is orders[0][i]; in frame k it sits at position
@@ -132,8 +132,6 @@ def test_uneven_frame_times_give_exact_velocities():
 
 
 def test_a_track_that_jumps_between_objects_has_a_large_line_residual():
-    from freealign.tracks import estimate_motion
-
     boxes = np.zeros((2, 7))
     boxes[:, 3:6] = (4.5, 1.9, 1.6)
     boxes[1, 0] = 3.0

@@ -97,3 +97,11 @@ def finite_float(value: object, name: str) -> float:
     if isinstance(value, bool) or not np.isfinite(number):
         raise ValueError(f"{name}: expected a finite number, got {value!r}")
     return number
+
+
+def check_sequence(value: object, name: str) -> None:
+    """``ValueError`` unless ``value`` is a sized, indexable sequence (and not a string)."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or not hasattr(
+            value, "__getitem__"):
+        raise ValueError(f"{name}: expected a sequence (one entry per frame), got "
+                         f"{type(value).__name__}")

@@ -10,7 +10,15 @@ from numpy.typing import ArrayLike, NDArray
 from freealign._validation import check_positive
 from freealign.acceptance import AcceptanceConfig, Evidence, judge
 from freealign.graph import SalientGraph, build_graph, half_turn_distance, wrap_half_turn
-from freealign.mass import Candidates, MassConfig, expand, finish, node_compatibility, select
+from freealign.mass import (
+    Candidates,
+    MassConfig,
+    anchor_ranking,
+    expand,
+    finish,
+    node_compatibility,
+    select,
+)
 from freealign.pose import FitMethod, fit_rigid
 from freealign.prior import PriorCheck, PriorCheckConfig, as_prior, check_prior
 from freealign.scoring import PairTables, matches_from_partner, partner_from_matches
@@ -301,18 +309,15 @@ def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
         return _rejected(f"too_few_boxes: ego has {ga.n_nodes}, collaborator {gb.n_nodes}; "
                          "need at least 3 each")
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
+    mass_cfg = cfg.mass_config()
+    # one anchor ranking serves every search below (it does not depend on the allowed pairs)
+    ranking = anchor_ranking(ga, gb, mass_cfg)
     if prior is not None and cfg.prior_gate_m is not None:
         gated = node_ok & prior_gate(ga, gb, prior, cfg.prior_gate_m)
-        # as many first anchors as the full search would expand, all of them gated pairs, and
-        # no table of every anchor's compatibility (few anchors are allowed)
-        full = cfg.mass_config()
-        n_first = max(full.min_first_anchors, full.expansion_budget // (ga.n_nodes * gb.n_nodes))
-        mass_cfg = replace(full, expansion_budget=1,
-                           min_first_anchors=max(1, min(int(gated.sum()), n_first)))
-        result = _search(ga, gb, gated, cfg, mass_cfg)
+        result = _search(ga, gb, gated, cfg, ranking)
         if result.success or not cfg.prior_fallback:
             return replace(result, prior_gated=True)
-    return _search(ga, gb, node_ok, cfg, cfg.mass_config())
+    return _search(ga, gb, node_ok, cfg, ranking)
 
 
 def prior_gate(ga: SalientGraph, gb: SalientGraph, T_prior: NDArray, gate_m: float
@@ -325,15 +330,17 @@ def prior_gate(ga: SalientGraph, gb: SalientGraph, T_prior: NDArray, gate_m: flo
 
 
 def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: AlignConfig,
-            mass_cfg: MassConfig) -> AlignResult:
-    grown = expand(ga, gb, node_ok, mass_cfg)
+            ranking: NDArray[np.float32]) -> AlignResult:
+    """MASS over the node pairs ``node_ok`` allows, then :func:`_decide`."""
+    mass_cfg = cfg.mass_config()
+    grown = expand(ga, gb, node_ok, mass_cfg, ranking)
     if grown is None or not (grown[0].size >= 2).any():
         return _rejected("no_common_subgraph: no two node pairs agree")
     rivals = None
     if mass_cfg.feature_test is not None:
         # the learned-feature test prunes candidates: the margin is measured against the
         # candidates grown without it too, so that pruning cannot hide a rival
-        plain = expand(ga, gb, node_ok, replace(mass_cfg, feature_test=None))
+        plain = expand(ga, gb, node_ok, replace(mass_cfg, feature_test=None), ranking)
         rivals = None if plain is None else plain[0]
     return _decide(_Scene(ga, gb, node_ok, cfg), *grown, cfg, rivals)
 

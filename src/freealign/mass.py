@@ -398,13 +398,17 @@ class Candidates:
 
 
 def expand(
-    ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: MassConfig
+    ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: MassConfig,
+    ranking: NDArray[np.float32] | None = None,
 ) -> tuple[Candidates, _Batch] | None:
-    """Steps 1-3 of MASS for a batch of first anchors; None when nothing can anchor."""
+    """Steps 1-3 of MASS for a batch of first anchors; None when nothing can anchor.
+    ``ranking``: :func:`anchor_ranking` of these graphs under ``cfg``, when already computed
+    (it does not depend on ``node_ok``)."""
     n, m = ga.n_nodes, gb.n_nodes
     if n < 2 or m < 2 or not node_ok.any():
         return None
-    ranking = anchor_ranking(ga, gb, cfg)
+    if ranking is None:
+        ranking = anchor_ranking(ga, gb, cfg)
     ranking = np.where(node_ok, ranking, -1.0).astype(np.float32)
     n_first = int(min(node_ok.sum(), max(cfg.min_first_anchors, cfg.expansion_budget // (n * m))))
     flat = np.argsort(-ranking, axis=None, kind="stable")[:n_first]

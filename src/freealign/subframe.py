@@ -91,8 +91,7 @@ def fit_subframe(
     r = _residual(params, P, V, C)[keep]
     dof = max(1, 2 * int(keep.sum()) - 4)
     sigma = max(sigma_floor_m, float(np.sqrt((r**2).sum() / dof)))
-    A = _jacobian(params, V[keep], C[keep]).reshape(-1, 2, 4)
-    std = sigma * _delta_scale(A)
+    std = sigma * _delta_scale(_jacobian(params, V[keep], C[keep]))
     if not np.isfinite(std):
         return SubframeFit(delta_s=0.0, std_s=float("inf"), transform=T_init,
                            n_used=int(keep.sum()))
@@ -160,9 +159,9 @@ def refine_subframe(
     return fit, matches
 
 
-def _delta_scale(A: NDArray[np.float64]) -> float:
-    """``sqrt([(J^T J)^-1]_delta)`` for per-pair Jacobians ``(r, 2, 4)``; inf when singular."""
-    normal = np.einsum("rai,raj->ij", A, A)
+def _delta_scale(J: NDArray[np.float64]) -> float:
+    """``sqrt([(J^T J)^-1]_delta)`` for the ``(2r, 4)`` Jacobian; inf when singular."""
+    normal = J.T @ J
     if np.linalg.cond(normal) > 1e12:
         return float("inf")
     return float(np.sqrt(np.linalg.inv(normal)[3, 3]))

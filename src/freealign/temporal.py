@@ -39,7 +39,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from freealign._validation import as_finite_array
+from freealign._validation import as_finite_array, check_sequence, finite_float
 from freealign.acceptance import Evidence
 from freealign.align import AlignConfig, AlignResult, align_graphs, check_config, evidence_under
 from freealign.geometry import SE2
@@ -116,25 +116,15 @@ class TemporalResult:
     matched_frame: int = -1
 
 
-def _check_sequence(value: object, name: str) -> None:
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or not hasattr(
-            value, "__getitem__"):
-        raise ValueError(f"{name}: expected a sequence (one entry per buffered frame), got "
-                         f"{type(value).__name__}")
-
-
 def _check_period(period_s: object) -> float:
-    try:
-        value = float(period_s)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        value = float("nan")
-    if isinstance(period_s, bool) or not (np.isfinite(value) and value > 0):
+    value = finite_float(period_s, "period_s")
+    if value <= 0:
         raise ValueError(f"period_s: expected a finite number > 0, got {period_s!r}")
     return value
 
 
 def _check_odometry(ego_odometry: Sequence[ArrayLike], n: int) -> list[NDArray[np.float64]]:
-    _check_sequence(ego_odometry, "ego_odometry")
+    check_sequence(ego_odometry, "ego_odometry")
     if len(ego_odometry) != n:
         raise ValueError(f"ego_odometry: expected {n} transforms (one per buffered frame), "
                          f"got {len(ego_odometry)}")
@@ -152,7 +142,7 @@ def _check_odometry(ego_odometry: Sequence[ArrayLike], n: int) -> list[NDArray[n
 def _per_box(values: Sequence[ArrayLike | None] | None, n: int, name: str) -> list:
     if values is None:
         return [None] * n
-    _check_sequence(values, name)
+    check_sequence(values, name)
     if len(values) != n:
         raise ValueError(f"{name}: expected {n} entries (one per buffered frame), got "
                          f"{len(values)}")
@@ -335,7 +325,7 @@ def align_temporal(
         ValueError: empty history, odometry of the wrong length or not rigid, index 0 not the
             identity, non-positive period, or any bad box array (as :func:`freealign.align`).
     """
-    _check_sequence(ego_history, "ego_history")
+    check_sequence(ego_history, "ego_history")
     if not len(ego_history):
         raise ValueError("ego_history: expected at least the current frame, got none")
     period_s = _check_period(period_s)

@@ -17,17 +17,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
-from freealign._validation import as_boxes, as_finite_array, as_per_box, check_positive
+from freealign._validation import (
+    as_boxes,
+    as_finite_array,
+    as_per_box,
+    check_positive,
+    check_sequence,
+)
 from freealign.geometry import SE2
 
-__all__ = [
-    "Motion",
-    "associate_frames",
-    "estimate_motion",
-    "estimate_velocities",
-    "frame_times",
-    "track_indices",
-]
+__all__ = ["Motion", "associate_frames", "estimate_motion", "estimate_velocities", "frame_times"]
 
 
 def associate_frames(
@@ -89,10 +88,8 @@ def frame_times(n_frames: int, period_s: float | None, times_s: ArrayLike | None
 def _check_history(history: Sequence[ArrayLike], odometry: Sequence[ArrayLike],
                    labels_history: Sequence[ArrayLike | None] | None
                    ) -> tuple[list[NDArray], list[NDArray], list]:
-    for value, name in ((history, "history"), (odometry, "odometry")):
-        if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
-            raise ValueError(f"{name}: expected a sequence (one entry per frame), got "
-                             f"{type(value).__name__}")
+    check_sequence(history, "history")
+    check_sequence(odometry, "odometry")
     if not len(history):
         raise ValueError("history: expected at least the current frame, got none")
     if len(odometry) != len(history):
@@ -110,43 +107,6 @@ def _check_history(history: Sequence[ArrayLike], odometry: Sequence[ArrayLike],
         labels = [None if lab is None else as_per_box(lab, len(b), f"labels_history[{k}]", int)
                   for k, (b, lab) in enumerate(zip(boxes, labels_history))]
     return boxes, poses, labels
-
-
-def track_indices(
-    history: Sequence[ArrayLike],
-    odometry: Sequence[ArrayLike],
-    *,
-    period_s: float | None = None,
-    times_s: ArrayLike | None = None,
-    gate_m: float = 2.0,
-    labels_history: Sequence[ArrayLike | None] | None = None,
-    frame: int = 0,
-) -> NDArray[np.int64]:
-    """Associate every box of one buffered frame with the boxes of the other frames.
-
-    Tracks start at ``history[frame]`` and extend one frame at a time into the past, then into
-    the future; each step predicts the track's position with its velocity so far (zero at the
-    first step) and associates within ``gate_m`` of the prediction. A track ends, in each
-    direction, at its first missed frame.
-
-    Args:
-        history: ``L`` box arrays ``(N_k, 7)``, newest first, each in its own frame.
-        odometry: ``L`` transforms ``T_now_from_k`` (``(3, 3)`` or ``(4, 4)``) into one common
-            frame (index 0 the identity for the usual ``T_now_from_k``).
-        period_s: time between frames (s), for evenly spaced frames.
-        times_s: instead of ``period_s``, each frame's time (s, newest first).
-        gate_m: association gate around the predicted position (m).
-        labels_history: optional per-frame ``(N_k,)`` classes.
-        frame: which buffered frame the tracks start from.
-
-    Returns:
-        ``(N_frame, L)`` int: column k holds the index into ``history[k]`` of each box's track,
-        -1 where the track has no box in frame k.
-    """
-    check_positive("gate_m", gate_m)
-    boxes, poses, labels = _check_history(history, odometry, labels_history)
-    times = frame_times(len(boxes), period_s, times_s)
-    return _tracks(boxes, poses, labels, times, gate_m, _check_frame(frame, len(boxes)))[0]
 
 
 def _check_frame(frame: int, n_frames: int) -> int:
@@ -186,18 +146,27 @@ def _tracks(boxes: list[NDArray], poses: list[NDArray], labels: list, times: NDA
     return index, centres
 
 
+def _line(track: NDArray[np.int64], centres: list[NDArray], times: NDArray
+          ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
+    """Least-squares line through one track's centres: its times ``(K,)``, centres ``(K, 2)``
+    and velocity ``(2,)`` (m/s, forward in time); None for a track of one box."""
+    ks = np.flatnonzero(track >= 0)
+    if len(ks) < 2:
+        return None
+    t = times[ks]
+    p = np.stack([centres[k][track[k]] for k in ks])
+    tc = t - t.mean()
+    return t, p, (tc[:, None] * (p - p.mean(axis=0))).sum(axis=0) / (tc**2).sum()
+
+
 def _slopes(index: NDArray[np.int64], centres: list[NDArray], times: NDArray
             ) -> NDArray[np.float64]:
-    """Least-squares velocity ``(T, 2)`` (m/s, forward in time) of tracks ``(T, L)``."""
+    """Least-squares velocities ``(T, 2)`` (m/s) of tracks ``(T, L)``, NaN for one box."""
     out = np.full((len(index), 2), np.nan)
     for row, track in enumerate(index):
-        ks = np.flatnonzero(track >= 0)
-        if len(ks) < 2:
-            continue
-        t = times[ks]
-        p = np.stack([centres[k][track[k]] for k in ks])
-        tc = t - t.mean()
-        out[row] = (tc[:, None] * (p - p.mean(axis=0))).sum(axis=0) / (tc**2).sum()
+        line = _line(track, centres, times)
+        if line is not None:
+            out[row] = line[2]
     return out
 
 
@@ -209,15 +178,24 @@ class Motion:
         positions: ``(N, 2)`` centres (m) on the track's least-squares line at the frame's
             time (the detections smoothed over the track; the detection itself without one).
         velocities: ``(N, 2)`` ground velocities (m/s); NaN where the box has no track.
-        track_length: ``(N,)`` how many buffered frames the track spans (1 = no track).
+        track_index: ``(N, L)`` int: column k holds the index into ``history[k]`` of each
+            box's track, -1 where the track has no box in frame k. Tracks start at the box's
+            frame and extend one frame at a time into the past, then into the future, each
+            step associating within the gate of the position predicted with the velocity so
+            far; a track ends, in each direction, at its first missed frame.
         track_rmse_m: ``(N,)`` RMS distance (m) of the track's centres from its line: large
             for a track that jumped between objects; NaN for tracks of fewer than 3 boxes.
     """
 
     positions: NDArray[np.float64]
     velocities: NDArray[np.float64]
-    track_length: NDArray[np.int64]
+    track_index: NDArray[np.int64]
     track_rmse_m: NDArray[np.float64]
+
+    @property
+    def track_length(self) -> NDArray[np.int64]:
+        """``(N,)`` how many buffered frames each track spans (1 = no track)."""
+        return (self.track_index >= 0).sum(axis=1)
 
 
 def estimate_motion(
@@ -241,8 +219,7 @@ def estimate_motion(
     T_frame_from_common = np.linalg.inv(poses[ref])
     R = T_frame_from_common[:2, :2]
     return Motion(positions=position @ R.T + T_frame_from_common[:2, 2],
-                  velocities=velocity @ R.T, track_length=(index >= 0).sum(axis=1),
-                  track_rmse_m=rmse)
+                  velocities=velocity @ R.T, track_index=index, track_rmse_m=rmse)
 
 
 def _lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at: float
@@ -250,19 +227,20 @@ def _lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at:
     """Least-squares lines of tracks ``(T, L)``: velocities ``(T, 2)`` (m/s, NaN for a track of
     one box), positions ``(T, 2)`` at time ``at`` (the box itself for a track of one) and the
     RMS distance of the track's centres from the line ``(T,)`` (NaN below 3 boxes)."""
-    velocity = _slopes(index, centres, times)
+    velocity = np.full((len(index), 2), np.nan)
     position = np.zeros((len(index), 2))
     rmse = np.full(len(index), np.nan)
     for row, track in enumerate(index):
-        ks = np.flatnonzero(track >= 0)
-        p = np.stack([centres[k][track[k]] for k in ks])
-        if len(ks) < 2:
-            position[row] = p[0]
+        line = _line(track, centres, times)
+        if line is None:
+            k = int(np.flatnonzero(track >= 0)[0])
+            position[row] = centres[k][track[k]]
             continue
-        t_mean = times[ks].mean()
-        position[row] = p.mean(axis=0) + velocity[row] * (at - t_mean)
-        if len(ks) >= 3:
-            on_line = p.mean(axis=0) + velocity[row] * (times[ks] - t_mean)[:, None]
+        t, p, v = line
+        on_line = p.mean(axis=0) + (t - t.mean())[:, None] * v
+        velocity[row] = v
+        position[row] = p.mean(axis=0) + v * (at - t.mean())
+        if len(t) >= 3:
             rmse[row] = float(np.sqrt(((p - on_line) ** 2).sum(axis=1).mean()))
     return velocity, position, rmse
 
