@@ -2,7 +2,7 @@
 
 Real pairs come from the V2X-Sim detections of ``shared/data`` and / or simulator presets
 (``--sources v2xsim-data opv2v``, the default). For each attack type, ``--cases`` cases
-(default 1000) are drawn with a seeded generator (:mod:`freealign.attacks`) and aligned with
+(default 1000) are drawn with a seeded generator (:mod:`freealign.evaluation.attacks`) and aligned with
 the default configuration:
 
 * ``fabricated_random``: the ego's real frame against 3-30 random boxes (sizes and labels of
@@ -20,13 +20,13 @@ the default configuration:
   30-180 deg, with the prior-narrowed search off and, where ``AlignConfig`` has it, on
   (``prior_gate_m``, ``--gate-m``);
 * ``gnss_spoof_targeted``: the same, the prior being the wrong pose under which the two views
-  agree best (:func:`freealign.attacks.targeted_spoof`, 48 box pairs): an informed attacker luring
+  agree best (:func:`freealign.evaluation.attacks.targeted_spoof`, 48 box pairs): an informed attacker luring
   the prior-narrowed search onto a coincidence;
 * ``shifted`` (benign control): a solvable real pair whose message is moved as a whole by a
   random SE(2) (yaw uniform, translation within +-100 m); the transform must be recovered.
 
 A false accept (DESIGN.md section 5, sharpened for attacks;
-:func:`freealign.attacks.is_false_accept`): accepted, and the message has no real object
+:func:`freealign.evaluation.attacks.is_false_accept`): accepted, and the message has no real object
 (fabricated, foreign, replayed), or some real box of it (moved boxes and ghosts are not real)
 lands more than 3 m from where the true transform puts it. Target: 0 per attack type. The
 benign control reports recall (accepted with every real box within 3 m) against the same pairs
@@ -65,7 +65,9 @@ from _common import (
 from tqdm import tqdm
 
 from freealign import AlignConfig, align
-from freealign.attacks import (
+from freealign.datasets import AgentFrame, Frame, load_v2xsim
+from freealign.datasets.cases import count_common
+from freealign.evaluation.attacks import (
     AttackCase,
     fabricate_boxes,
     inject_ghosts,
@@ -78,9 +80,8 @@ from freealign.attacks import (
     spoof_pose,
     targeted_spoof,
 )
-from freealign.datasets import AgentFrame, Frame, load_v2xsim
+from freealign.evaluation.metrics import CORRECT_TRANSLATION_M
 from freealign.geometry import SE2, se2_inverse
-from freealign.metrics import CORRECT_TRANSLATION_M, count_common
 
 KINDS = ("fabricated_random", "foreign_layout", "replay_same_scene", "replay_earlier_scene",
          "ghosts", "moved", "gnss_spoof", "gnss_spoof_targeted", "shifted")

@@ -42,7 +42,7 @@ from _common import (
 )
 
 from freealign.align import AlignConfig
-from freealign.systems import SYSTEMS, ExperimentConfig, SystemsReport, run_systems
+from freealign.fusion.systems import SYSTEMS, ExperimentConfig, SystemsReport, run_systems
 
 SIGMAS = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0)
 ATTACKS = ("none", "offset", "ego_pose")

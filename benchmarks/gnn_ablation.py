@@ -53,12 +53,13 @@ from _common import (
 from tqdm import tqdm
 
 from freealign.align import AlignConfig, align
-from freealign.evaluation import PairCase, frame_cases
+from freealign.datasets.cases import PairCase, frame_cases
+from freealign.evaluation.metrics import PairOutcome, summarize_spatial
+from freealign.geometry import pose_error
 from freealign.gnn import load_pretrained
 from freealign.gnn.data import V2XSIM_TEST_SCENES
 from freealign.graph import build_graph
 from freealign.mass import MassConfig
-from freealign.metrics import PairOutcome, pose_error, summarize_spatial
 
 CONFIGS = ("anchors + GNN", "anchors", "single anchor + GNN", "single anchor")
 BASE_CENTRE_NOISE_M = {"opv2v": 0.045, "dair": 0.08}

@@ -2,7 +2,7 @@
 
 On ``shared/data/v2xsim`` (real detector output) and, when ``freealign.sim`` is installed, on
 the simulator presets ``opv2v`` and ``dair``, every method of ``--methods`` aligns the same
-ordered agent pairs (``freealign.evaluation.evaluate_methods``, each call timed in the process
+ordered agent pairs (``freealign.evaluation.spatial.evaluate_methods``, each call timed in the process
 that runs it). Reported per data set and method, with the DESIGN.md section 5 definitions:
 rotation error (deg) and translation error (m), mean and median over correct pairs; the error
 rate ((false accepts + rejections) on solvable pairs / solvable pairs, the paper's metric made
@@ -10,9 +10,9 @@ honest); and, which the paper leaves out, false accepts over all pairs and the t
 
 Methods: ``freealign`` (:func:`freealign.align`), ``oracle`` (rigid fit on the true
 correspondences, a bound), ``icp`` (from the identity), ``greedy`` (the authors' released
-search), ``rrwm`` / ``ipfp`` / ``sm`` (:mod:`freealign.baselines_gm`, pygmtools on a
+search), ``rrwm`` / ``ipfp`` / ``sm`` (:mod:`freealign.baselines.graph_matching`, pygmtools on a
 distance-consistency affinity, Hungarian, RANSAC, >= 3 inliers within 1 m) and ``pcagm``
-(:mod:`freealign.pcagm`, PCA-GM trained from scratch, same discretisation and fit).
+(:mod:`freealign.baselines.pcagm`, PCA-GM trained from scratch, same discretisation and fit).
 
 Usage::
 
@@ -47,15 +47,9 @@ from _common import (
 )
 
 from freealign.datasets import load_v2xsim
-from freealign.evaluation import (
-    METHODS,
-    N_COMMON_BINS,
-    PairCase,
-    by_n_common,
-    evaluate_methods,
-    frame_cases,
-)
-from freealign.metrics import PairOutcome, SpatialSummary, summarize_spatial
+from freealign.datasets.cases import PairCase, frame_cases
+from freealign.evaluation.metrics import PairOutcome, SpatialSummary, summarize_spatial
+from freealign.evaluation.spatial import METHODS, N_COMMON_BINS, by_n_common, evaluate_methods
 
 DEFAULT_PRESETS = ("opv2v", "dair")
 PAPER = {

@@ -40,9 +40,8 @@ from speed import pair_for
 from tqdm import tqdm
 
 from freealign import AlignConfig, align
-from freealign.evaluation import PairCase, v2xsim_cases
-from freealign.geometry import se2_matrix
-from freealign.metrics import count_common, pose_error
+from freealign.datasets.cases import PairCase, count_common, v2xsim_cases
+from freealign.geometry import pose_error, se2_matrix
 
 GNSS_POS_STD_M = 0.2
 GNSS_ROT_STD_DEG = 0.2

@@ -3,7 +3,7 @@
 For every n in ``--sizes``, ``--pairs`` planted pairs with n car-like boxes per agent, ~60 % of
 each agent's boxes common to both, 0.1 m per-axis centre noise on every detection and a random
 SE(2) between the agents (fixed seeds). Each pair is timed ``--repeats`` times with
-``freealign.align`` and, side by side on the same pair, ``freealign.baselines.greedy_align``
+``freealign.align`` and, side by side on the same pair, ``freealign.baselines.classic.greedy_align``
 (skipped above ``--greedy-max-n``). Reports median / p95 ms per call, recall, the fitted growth
 exponent, and pass / miss against the targets. ``--worst-case`` adds one ``align`` call each on
 512 boxes per side: two unrelated random layouts, and a dense regular parking-lot grid.
@@ -43,9 +43,9 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from freealign import AlignResult, align
-from freealign.baselines import greedy_align
-from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
-from freealign.metrics import CORRECT_TRANSLATION_M, pose_error
+from freealign.baselines.classic import greedy_align
+from freealign.evaluation.metrics import CORRECT_TRANSLATION_M
+from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
 
 # ---------------------------------------------------------------------------------------------
 # synthetic scenes (independent of tests/scenes.py; same ideas)

@@ -48,9 +48,9 @@ from tqdm import tqdm
 
 from freealign import align, align_temporal
 from freealign.datasets import AgentFrame
-from freealign.geometry import se2_from_4x4, se2_inverse
-from freealign.metrics import common_correspondences, count_common, pose_error
-from freealign.tracks import associate_frames
+from freealign.datasets.cases import common_correspondences, count_common
+from freealign.geometry import pose_error, se2_from_4x4, se2_inverse
+from freealign.temporal.tracks import associate_frames
 
 BUFFER = 5
 MOVING_MPS = 1.0

@@ -2,13 +2,13 @@
 
 Every ordered agent pair of every frame of the V2X-Sim JSON Lines (``--stride S`` keeps every S-th
 pair) is aligned by each method in ``--methods``, all on the same pairs, each call timed the same
-way (``freealign.evaluation.evaluate``):
+way (``freealign.evaluation.spatial.evaluate``):
 
 * ``freealign``: :func:`freealign.align` with its default configuration;
-* ``oracle``: :func:`freealign.baselines.oracle_align` on the true correspondences under the true
-  pose (:func:`~freealign.baselines.true_correspondences`, computed outside the timed call);
-* ``icp``: :func:`freealign.baselines.icp_align` from the identity;
-* ``greedy``: :func:`freealign.baselines.greedy_align`, the authors' released search.
+* ``oracle``: :func:`freealign.baselines.classic.oracle_align` on the true correspondences under the true
+  pose (:func:`~freealign.baselines.classic.true_correspondences`, computed outside the timed call);
+* ``icp``: :func:`freealign.baselines.classic.icp_align` from the identity;
+* ``greedy``: :func:`freealign.baselines.classic.greedy_align`, the authors' released search.
 
 Usage::
 
@@ -45,9 +45,10 @@ from _common import (
 from tqdm import tqdm
 
 from freealign import AlignResult, align
-from freealign.baselines import greedy_align, icp_align, oracle_align, true_correspondences
-from freealign.evaluation import PairCase, evaluate, v2xsim_cases
-from freealign.metrics import PairOutcome, SpatialSummary, summarize_spatial
+from freealign.baselines.classic import greedy_align, icp_align, oracle_align, true_correspondences
+from freealign.datasets.cases import PairCase, v2xsim_cases
+from freealign.evaluation.metrics import PairOutcome, SpatialSummary, summarize_spatial
+from freealign.evaluation.spatial import evaluate
 
 METHODS = ("freealign", "oracle", "icp", "greedy")
 BINS = (("0", 0, 0), ("1", 1, 1), ("2", 2, 2), ("3", 3, 3), ("4", 4, 4), ("5", 5, 5),

@@ -1,4 +1,4 @@
-"""freealign.attacks: the generators do what they claim, and align() does not fall for them on
+"""freealign.evaluation.attacks: the generators do what they claim, and align() does not fall for them on
 planted scenes (tests/scenes.py)."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from scenes import ATOL, make_layout, make_pair
 
 from freealign import AlignConfig, align
 from freealign.align import AlignResult, evidence_under
-from freealign.attacks import (
+from freealign.evaluation.attacks import (
     AttackCase,
     fabricate_boxes,
     inject_ghosts,
@@ -22,9 +22,8 @@ from freealign.attacks import (
     spoof_pose,
     targeted_spoof,
 )
-from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
+from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
 from freealign.graph import build_graph
-from freealign.metrics import pose_error
 
 SEEDS = range(4)
 

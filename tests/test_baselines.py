@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from freealign.align import AlignResult, align
-from freealign.baselines import (
+from freealign.baselines.classic import (
     GreedyConfig,
     IcpConfig,
     OracleConfig,
@@ -20,8 +20,8 @@ from freealign.baselines import (
     oracle_align,
     true_correspondences,
 )
-from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
-from freealign.metrics import count_common, pose_error
+from freealign.datasets.cases import count_common
+from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
 
 # tolerances, in one place
 TRANSLATION_TOL_M = 0.05  # noise-free recovery

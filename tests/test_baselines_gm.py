@@ -7,7 +7,7 @@ import pytest
 from scenes import make_layout, make_pair
 
 from freealign.align import AlignResult
-from freealign.baselines_gm import (
+from freealign.baselines.graph_matching import (
     GraphMatchingConfig,
     candidate_pairs,
     distance_affinity,
@@ -17,8 +17,7 @@ from freealign.baselines_gm import (
     select_nodes,
     sm_align,
 )
-from freealign.geometry import se2_matrix, transform_boxes
-from freealign.metrics import pose_error
+from freealign.geometry import pose_error, se2_matrix, transform_boxes
 
 pytest.importorskip("pygmtools")
 
@@ -185,7 +184,7 @@ def test_candidate_pairs_size_ratio():
 
 
 def test_pcagm_shipped_weights_load_offline_and_align(noisy_planted_pair):
-    pcagm = pytest.importorskip("freealign.pcagm")
+    pcagm = pytest.importorskip("freealign.baselines.pcagm")
     pytest.importorskip("torch")
     network, arch = pcagm.load_pcagm()
     assert arch.in_channel == pcagm.N_FEATURES
@@ -202,7 +201,7 @@ def test_pcagm_shipped_weights_load_offline_and_align(noisy_planted_pair):
 
 
 def test_pcagm_bad_input_and_missing_weights(planted_pair, tmp_path):
-    pcagm = pytest.importorskip("freealign.pcagm")
+    pcagm = pytest.importorskip("freealign.baselines.pcagm")
     ego, collab, _, _ = planted_pair
     with pytest.raises(ValueError):
         pcagm.pcagm_align(ego[:, :6], collab)
@@ -212,7 +211,7 @@ def test_pcagm_bad_input_and_missing_weights(planted_pair, tmp_path):
 
 
 def test_pcagm_features_are_se2_invariant(rng):
-    pcagm = pytest.importorskip("freealign.pcagm")
+    pcagm = pytest.importorskip("freealign.baselines.pcagm")
     boxes = make_layout(15, rng)
     M = se2_matrix(-30.0, 12.0, 2.5)
     np.testing.assert_allclose(pcagm.node_features(boxes),
@@ -223,7 +222,7 @@ def test_pcagm_features_are_se2_invariant(rng):
 
 
 def test_synthetic_pairs_plant_the_truth():
-    pcagm = pytest.importorskip("freealign.pcagm")
+    pcagm = pytest.importorskip("freealign.baselines.pcagm")
     for pair in pcagm.synthetic_pairs(5, rng=3):
         a = pair.ego_boxes[pair.true_matches[:, 0], :2]
         b = pair.collab_boxes[pair.true_matches[:, 1], :2]
@@ -234,7 +233,7 @@ def test_synthetic_pairs_plant_the_truth():
 
 def test_train_pcagm_smoke(tmp_path):
     """A few steps write loadable weights and a record (the shipped ones took minutes)."""
-    pcagm = pytest.importorskip("freealign.pcagm")
+    pcagm = pytest.importorskip("freealign.baselines.pcagm")
     arch = pcagm.PcaGmArchitecture(hidden_channel=8, out_channel=8)
     record = pcagm.train_pcagm(tmp_path / "w.pt", n_steps=3, batch_size=2, n_validation=3,
                                architecture=arch, seed=5, command="test")

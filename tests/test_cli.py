@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 
 from freealign import __version__
-from freealign.cli import main
+from freealign.cli.main import main
 from freealign.datasets import demo_path, load_v2xsim
-from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
-from freealign.metrics import pose_error
+from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

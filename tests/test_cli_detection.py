@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from freealign.cli import main
-from freealign.systems import SYSTEMS
+from freealign.cli.main import main
+from freealign.fusion.systems import SYSTEMS
 
 
 def test_eval_detection_prints_table_and_writes_json(tmp_path, capsys) -> None:
@@ -59,7 +59,7 @@ def test_demo_fusion_draws_picture(tmp_path, capsys) -> None:
 def test_fusion_plot_layers() -> None:
     import numpy as np
 
-    from freealign.plotting_fusion import FusionPanel, plot_fusion
+    from freealign.plotting.fusion import FusionPanel, plot_fusion
 
     boxes = np.array([[0.0, 0, 0, 4, 2, 1.5, 0], [10.0, 0, 0, 4, 2, 1.5, 1.0]])
     fig = plot_fusion([FusionPanel("ego", boxes[:1], boxes),

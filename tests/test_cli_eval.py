@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scenes import make_layout
 
-from freealign import cli_eval
+from freealign.cli import evaluate as cli_eval
 from freealign.datasets import load_v2xsim
 from freealign.geometry import se2_inverse, se2_matrix, se2_to_4x4, transform_boxes
 

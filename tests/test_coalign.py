@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from freealign.coalign import CoAlignConfig, coalign_refine
-from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
-from freealign.metrics import pose_error
+from freealign.baselines.coalign import CoAlignConfig, coalign_refine
+from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
 
 
 def _scene(rng: np.random.Generator, n: int = 12) -> np.ndarray:

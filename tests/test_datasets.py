@@ -12,8 +12,8 @@ import pytest
 from scenes import ATOL
 
 from freealign.datasets import agent_pairs, load_v2xsim
+from freealign.datasets.cases import common_correspondences, count_common
 from freealign.geometry import se2_from_4x4, se2_matrix, wrap_angle
-from freealign.metrics import common_correspondences, count_common
 
 
 def pose_4x4(x, y, z, yaw, pitch=0.0):

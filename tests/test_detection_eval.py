@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from freealign.detection_eval import (
+from freealign.evaluation.detection import (
     APAccumulator,
     average_precision,
     bev_iou_degenerate_safe,

@@ -1,4 +1,4 @@
-"""freealign.evaluation: pairs from frames, named methods side by side, n_common breakdown."""
+"""freealign.evaluation.spatial: pairs from frames, named methods side by side, n_common breakdown."""
 
 from __future__ import annotations
 
@@ -8,19 +8,17 @@ from scenes import make_pair
 
 from freealign.align import align
 from freealign.datasets import AgentFrame, Frame
-from freealign.evaluation import (
+from freealign.datasets.cases import PairCase, frame_cases, v2xsim_cases
+from freealign.evaluation.metrics import PairOutcome, summarize_spatial
+from freealign.evaluation.spatial import (
     METHODS,
     N_COMMON_BINS,
-    PairCase,
     aligner_for,
     by_n_common,
     evaluate,
     evaluate_methods,
-    frame_cases,
-    v2xsim_cases,
 )
 from freealign.geometry import se2_inverse, se2_matrix, se2_to_4x4, transform_boxes
-from freealign.metrics import PairOutcome, summarize_spatial
 
 
 def _agent(aid: str, pose: np.ndarray, boxes_global: np.ndarray) -> AgentFrame:

@@ -8,7 +8,7 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
-from freealign.features import BevGrid, motion_field, rasterize_boxes, warp_bev_features
+from freealign.fusion.warping import BevGrid, motion_field, rasterize_boxes, warp_bev_features
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
 
 GRID = BevGrid(x_min_m=-40.0, y_min_m=-30.0, resolution_m=0.25, height=240, width=320)
@@ -100,6 +100,6 @@ def test_import_freealign_does_not_import_torch() -> None:
     import subprocess
     import sys
 
-    code = "import sys, freealign, freealign.features; print('torch' in sys.modules)"
+    code = "import sys, freealign, freealign.fusion.warping; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

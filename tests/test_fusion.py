@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from freealign.fusion import (
+from freealign.fusion.late import (
     CollabMessage,
     Detections,
     FusionConfig,
@@ -126,7 +126,7 @@ def test_bad_input() -> None:
 
 
 def test_latency_and_velocities_are_validated() -> None:
-    from freealign.fusion import compensate_latency
+    from freealign.fusion.late import compensate_latency
 
     boxes = np.array([[0.0, 0.0, 0.8, 4.5, 1.9, 1.6, 0.0]])
     for bad in (None, "x", float("inf"), True):

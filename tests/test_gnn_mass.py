@@ -13,10 +13,9 @@ import pytest
 from scenes import make_pair, random_se2
 
 from freealign.align import AlignConfig, align
-from freealign.geometry import se2_inverse, transform_boxes
+from freealign.geometry import pose_error, se2_inverse, transform_boxes
 from freealign.graph import SalientGraph, build_graph
 from freealign.mass import MassConfig, expand, mass_search, node_compatibility
-from freealign.metrics import pose_error
 
 
 @dataclass(frozen=True, eq=False)

@@ -12,7 +12,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from freealign.align import AlignConfig
-from freealign.cli import main
+from freealign.cli.main import main
 from freealign.gnn import load_pretrained
 from freealign.gnn.calibrate import calibrate_threshold, downstream
 from freealign.gnn.data import augment, sim_training_pairs

@@ -1,4 +1,4 @@
-"""DESIGN.md section 5 metrics (freealign.metrics) on hand-made cases."""
+"""DESIGN.md section 5 metrics (freealign.evaluation.metrics) on hand-made cases."""
 
 from __future__ import annotations
 
@@ -8,16 +8,9 @@ import numpy as np
 import pytest
 from scenes import make_pair
 
-from freealign.geometry import se2_inverse, se2_matrix, transform_points
-from freealign.metrics import (
-    COMMON_RADIUS_M,
-    CORRECT_TRANSLATION_M,
-    PairOutcome,
-    common_correspondences,
-    count_common,
-    pose_error,
-    summarize_spatial,
-)
+from freealign.datasets.cases import COMMON_RADIUS_M, common_correspondences, count_common
+from freealign.evaluation.metrics import CORRECT_TRANSLATION_M, PairOutcome, summarize_spatial
+from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_points
 
 I3 = np.eye(3)
 

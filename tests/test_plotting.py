@@ -7,7 +7,7 @@ import pytest
 
 from freealign.align import AlignResult
 from freealign.geometry import box_corners_bev, se2_inverse, se2_matrix, transform_boxes
-from freealign.plotting import plot_alignment, save_alignment_plot
+from freealign.plotting.scene import plot_alignment, save_alignment_plot
 
 
 def _layout(rng: np.random.Generator, n: int) -> np.ndarray:

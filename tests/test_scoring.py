@@ -9,9 +9,9 @@ import pytest
 from scenes import make_pair
 
 from freealign import AcceptanceConfig, AlignConfig, MassConfig, align
+from freealign.geometry import pose_error
 from freealign.graph import build_graph
 from freealign.mass import _Batch, expand, node_compatibility
-from freealign.metrics import pose_error
 from freealign.pose import kabsch_2d
 from freealign.scoring import PairTables, matches_from_partner, partner_from_matches
 

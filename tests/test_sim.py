@@ -16,7 +16,8 @@ import sumolib  # noqa: F401
 
 import freealign
 from freealign.datasets import agent_pairs, load_v2xsim
-from freealign.metrics import count_common, pose_error
+from freealign.datasets.cases import count_common
+from freealign.geometry import pose_error
 from freealign.sim import (
     AttackConfig,
     GnssConfig,
@@ -447,7 +448,7 @@ def test_bad_options_are_value_errors():
 # --- CLI ---------------------------------------------------------------------------------------
 
 def _cli(argv: list[str]) -> int:
-    from freealign.cli import main
+    from freealign.cli.main import main
 
     return main(argv)
 

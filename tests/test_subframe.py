@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from freealign.geometry import se2_inverse, se2_matrix
-from freealign.metrics import pose_error
-from freealign.subframe import fit_subframe
+from freealign.geometry import pose_error, se2_inverse, se2_matrix
+from freealign.temporal.subframe import fit_subframe
 
 
 def _planted(seed: int, delta: float, n: int = 8, noise: float = 0.0):

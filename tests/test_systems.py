@@ -7,17 +7,16 @@ import pytest
 
 from freealign.datasets import load_v2xsim
 from freealign.datasets.demo import demo_path
-from freealign.geometry import se2_inverse, se2_matrix
-from freealign.metrics import pose_error
-from freealign.pose_tracker import PoseTracker
-from freealign.sim import make_config, simulate
-from freealign.systems import (
+from freealign.fusion.pose_tracker import PoseTracker
+from freealign.fusion.systems import (
     SYSTEMS,
     ExperimentConfig,
     build_cases,
     fuse_frame,
     run_systems,
 )
+from freealign.geometry import pose_error, se2_inverse, se2_matrix
+from freealign.sim import make_config, simulate
 
 PRESET = "dair"
 
@@ -119,7 +118,7 @@ def test_a_carried_pose_is_fused_only_when_current_boxes_confirm_it() -> None:
     from scenes import make_pair
 
     from freealign import AlignConfig
-    from freealign.fusion import Detections
+    from freealign.fusion.late import Detections
 
     pair = make_pair(12, 3, 3, 0.05, 5)
     tracker = PoseTracker(max_age_s=1.0)

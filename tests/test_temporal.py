@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 
 from freealign import AlignConfig
-from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
-from freealign.metrics import pose_error
-from freealign.temporal import TemporalAligner, align_temporal
+from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
+from freealign.temporal.search import TemporalAligner, align_temporal
 
 PERIOD_S = 0.1
 
@@ -222,7 +221,7 @@ def test_a_reported_pose_is_checked_in_the_temporal_search():
 
 
 def test_each_buffered_frame_raises_the_evidence_thresholds_by_ln_l():
-    from freealign.temporal import _corrected
+    from freealign.temporal.search import _corrected
 
     cfg = AlignConfig()
     assert _corrected(cfg, 1) is cfg

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
-from freealign.tracks import associate_frames, estimate_motion, estimate_velocities
+from freealign.temporal.tracks import associate_frames, estimate_motion, estimate_velocities
 
 PERIOD_S = 0.1
 

@@ -21,6 +21,8 @@ from freealign._validation import as_boxes, as_finite_array
 __all__ = [
     "SE2",
     "bev_iou",
+    "planar_se2",
+    "pose_error",
     "box_corners_bev",
     "boxes_from_corners",
     "se2_from_4x4",
@@ -201,3 +203,24 @@ def bev_iou(boxes_a: ArrayLike, boxes_b: ArrayLike) -> NDArray[np.float64]:
         union = shapely.area(polys_a[ia]) + shapely.area(polys_b[ib]) - inter
         out[ia, ib] = np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
     return out
+
+
+def planar_se2(T: ArrayLike, name: str) -> NDArray[np.float64]:
+    """``T`` as a ``(3, 3)`` SE(2) matrix, or a ``(4, 4)`` rigid transform projected onto the ground."""
+    M = as_finite_array(T, name)
+    if M.shape == (4, 4):
+        return se2_from_4x4(M)
+    if M.shape != (3, 3):
+        raise ValueError(
+            f"{name}: expected a (3, 3) SE(2) matrix or a (4, 4) transform, got shape {M.shape}"
+        )
+    return M
+
+
+def pose_error(T_est: ArrayLike, T_true: ArrayLike) -> tuple[float, float]:
+    """(translation error in m, absolute wrapped rotation error in degrees) of two ``(3, 3)``
+    SE(2) matrices (``(4, 4)`` transforms are projected onto the ground plane first)."""
+    E, G = planar_se2(T_est, "T_est"), planar_se2(T_true, "T_true")
+    dt = float(np.linalg.norm(E[:2, 2] - G[:2, 2]))
+    dyaw = wrap_angle(np.arctan2(E[1, 0], E[0, 0]) - np.arctan2(G[1, 0], G[0, 0]))
+    return dt, float(abs(np.degrees(dyaw)))

@@ -13,8 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from freealign._validation import as_finite_array, check_positive
-from freealign.geometry import SE2
-from freealign.metrics import pose_error
+from freealign.geometry import SE2, pose_error
 
 __all__ = ["PriorCheck", "PriorCheckConfig", "as_prior", "check_prior"]
 

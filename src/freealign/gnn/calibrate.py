@@ -17,9 +17,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from freealign.align import AlignConfig, align_graphs
+from freealign.evaluation.metrics import CORRECT_TRANSLATION_M
+from freealign.geometry import pose_error
 from freealign.gnn.data import TrainingPair
 from freealign.mass import EdgeFeatureTest
-from freealign.metrics import CORRECT_TRANSLATION_M, pose_error
 
 __all__ = ["Downstream", "calibrate_threshold", "downstream", "edge_distances"]
 

@@ -1,7 +1,7 @@
 """Training pairs for the edge-feature network: simulator presets and V2X-Sim, split by scene.
 
 A :class:`TrainingPair` is one ordered agent pair with its true correspondences (one-to-one
-within 1 m under the true transform, :func:`freealign.metrics.common_correspondences`). Pairs
+within 1 m under the true transform, :func:`freealign.datasets.cases.common_correspondences`). Pairs
 come from ``freealign.sim.generate`` (one seed for training, another for validation, others
 for benchmarks) and from the V2X-Sim scenes of ``shared/data`` split by scene
 (:data:`V2XSIM_VALIDATION_SCENES`, :data:`V2XSIM_TEST_SCENES`; every other scene trains).
@@ -18,9 +18,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from freealign._rng import as_generator
-from freealign.evaluation import PairCase, frame_cases
+from freealign.datasets.cases import PairCase, common_correspondences, frame_cases
 from freealign.graph import SalientGraph, build_graph
-from freealign.metrics import common_correspondences
 
 __all__ = [
     "MAX_TRAINING_BOXES",

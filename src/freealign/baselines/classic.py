@@ -24,8 +24,8 @@ from scipy.spatial import cKDTree
 
 from freealign._validation import as_boxes, as_per_box
 from freealign.align import AlignResult
+from freealign.datasets.cases import COMMON_RADIUS_M, common_correspondences
 from freealign.geometry import SE2
-from freealign.metrics import COMMON_RADIUS_M, common_correspondences
 from freealign.pose import kabsch_2d
 
 __all__ = [

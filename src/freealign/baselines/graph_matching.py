@@ -29,7 +29,7 @@ The pipeline, the same for the three solvers:
    ``success`` says little about correctness in repeated layouts.
 
 pygmtools is imported on first use (it takes about a second); nothing is ever downloaded
-(classic solvers have no weights; :mod:`freealign.pcagm` passes ``pretrain=False``).
+(classic solvers have no weights; :mod:`freealign.baselines.pcagm` passes ``pretrain=False``).
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ _NO_MATCHES = np.zeros((0, 2), dtype=np.int64)
 @dataclass(frozen=True, kw_only=True)
 class GraphMatchingConfig:
     """Configuration of the graph-matching baselines (:func:`rrwm_align`, :func:`ipfp_align`,
-    :func:`sm_align`, and :func:`freealign.pcagm.pcagm_align` for the fields past the solver).
+    :func:`sm_align`, and :func:`freealign.baselines.pcagm.pcagm_align` for the fields past the solver).
 
     Attributes:
         sigma_m: width of the distance-consistency affinity (m): two edges whose lengths differ

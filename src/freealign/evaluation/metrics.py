@@ -6,96 +6,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import linear_sum_assignment
-
-from freealign._validation import as_finite_array
-from freealign.geometry import se2_from_4x4, transform_points, wrap_angle
 
 __all__ = [
-    "COMMON_RADIUS_M",
     "CORRECT_TRANSLATION_M",
     "PairOutcome",
     "SpatialSummary",
-    "common_correspondences",
-    "count_common",
-    "pose_error",
     "summarize_spatial",
 ]
 
-COMMON_RADIUS_M = 1.0
-"""Two detections of the same object lie within this distance (m) under the true transform."""
-
 CORRECT_TRANSLATION_M = 3.0
 """An accepted alignment is correct when its translation error is at most this (m)."""
-
-
-def _centres(value: ArrayLike, name: str) -> NDArray[np.float64]:
-    """``(N, 2)`` BEV centres; empty input of any shape is ``(0, 2)``."""
-    arr = as_finite_array(value, name)
-    if arr.size == 0:
-        return np.zeros((0, 2))
-    if arr.ndim != 2 or arr.shape[1] != 2:
-        raise ValueError(f"{name}: expected shape (N, 2) BEV centres (m), got {arr.shape}")
-    return arr
-
-
-def _planar(T: ArrayLike, name: str) -> NDArray[np.float64]:
-    """A ``(3, 3)`` SE(2) matrix, or a ``(4, 4)`` rigid transform projected onto the ground."""
-    M = as_finite_array(T, name)
-    if M.shape == (4, 4):
-        return se2_from_4x4(M)
-    if M.shape != (3, 3):
-        raise ValueError(
-            f"{name}: expected a (3, 3) SE(2) matrix or a (4, 4) transform, got shape {M.shape}"
-        )
-    return M
-
-
-def common_correspondences(
-    ego_centres: ArrayLike, collab_centres: ArrayLike, T_ego_from_collab: ArrayLike,
-    radius_m: float = COMMON_RADIUS_M,
-) -> NDArray[np.int64]:
-    """A maximum one-to-one matching of ``(N, 2)`` ego centres and ``(M, 2)`` collaborator
-    centres (m) whose distance under ``T_ego_from_collab`` ``(3, 3)`` is ``<= radius_m``.
-
-    Among the matchings of maximum size, the one of least total distance is returned.
-
-    Returns:
-        ``(K, 2)`` int (ego index, collaborator index), sorted by ego index.
-    """
-    a = _centres(ego_centres, "ego_centres")
-    b = _centres(collab_centres, "collab_centres")
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((0, 2), dtype=np.int64)
-    d = np.linalg.norm(a[:, None] - transform_points(T_ego_from_collab, b)[None], axis=2)
-    close = d <= radius_m
-    if not close.any():
-        return np.zeros((0, 2), dtype=np.int64)
-    # a pair outside the radius costs more than any close matching can: size first, then distance
-    far_cost = min(len(a), len(b)) * float(radius_m) + 1.0
-    rows, cols = linear_sum_assignment(np.where(close, d, far_cost))
-    keep = close[rows, cols]
-    return np.stack([rows[keep], cols[keep]], axis=1).astype(np.int64)
-
-
-def count_common(
-    ego_centres: ArrayLike, collab_centres: ArrayLike, T_ego_from_collab: ArrayLike,
-    radius_m: float = COMMON_RADIUS_M,
-) -> int:
-    """``n_common``: the size of a maximum one-to-one matching of ``(N, 2)`` ego centres and
-    ``(M, 2)`` collaborator centres whose distance under the true transform is ``<= radius_m``
-    (see :func:`common_correspondences`)."""
-    return len(common_correspondences(ego_centres, collab_centres, T_ego_from_collab, radius_m))
-
-
-def pose_error(T_est: ArrayLike, T_true: ArrayLike) -> tuple[float, float]:
-    """(translation error in m, absolute wrapped rotation error in degrees) of two ``(3, 3)``
-    SE(2) matrices (``(4, 4)`` transforms are projected onto the ground plane first)."""
-    E, G = _planar(T_est, "T_est"), _planar(T_true, "T_true")
-    dt = float(np.linalg.norm(E[:2, 2] - G[:2, 2]))
-    dyaw = wrap_angle(np.arctan2(E[1, 0], E[0, 0]) - np.arctan2(G[1, 0], G[0, 0]))
-    return dt, float(abs(np.degrees(dyaw)))
 
 
 @dataclass(frozen=True)

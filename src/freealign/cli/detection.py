@@ -7,7 +7,7 @@
                              [--seed SEED] [--fusion nms|wbf] [--json OUT] [--no-progress]
 
 Frames are simulated with ``freealign.sim.simulate`` (``opv2v``, ``dair``, ``v2xsim``); every
-agent takes its turn as the ego and the systems of :mod:`freealign.systems` fuse the others'
+agent takes its turn as the ego and the systems of :mod:`freealign.fusion.systems` fuse the others'
 messages. ``--noise-std`` sets the reported-pose noise (m for x and y, deg for yaw);
 ``--attack`` makes one agent per scene spoof its reported pose (``offset``, the default, or
 ``ego_pose``); ``--clock-deviation-ms`` makes messages ``--latency-ms`` old (default 400 ms
@@ -24,8 +24,8 @@ import json
 import math
 from pathlib import Path
 
-from freealign.fusion import FusionConfig
-from freealign.systems import ExperimentConfig, SystemsReport, run_systems
+from freealign.fusion.late import FusionConfig
+from freealign.fusion.systems import ExperimentConfig, SystemsReport, run_systems
 
 __all__ = ["add_parser", "format_table", "report_json", "run"]
 
@@ -161,10 +161,10 @@ def demo_fusion(source: Path, out: Path, *, noise_std: float = 2.0, seed: int = 
     import numpy as np
 
     from freealign.datasets import load_v2xsim
-    from freealign.detection_eval import APAccumulator
+    from freealign.evaluation.detection import APAccumulator
+    from freealign.fusion.systems import fuse_frame
     from freealign.geometry import SE2
-    from freealign.plotting_fusion import FusionPanel, save_fusion_plot
-    from freealign.systems import fuse_frame
+    from freealign.plotting.fusion import FusionPanel, save_fusion_plot
 
     frames = [f for f in load_v2xsim(source) if len(f.agents) >= 2]
     if not frames:

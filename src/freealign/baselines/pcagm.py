@@ -13,7 +13,7 @@ Inputs of the network, SE(2)-invariant only (never absolute positions):
   distances of all the node's edges;
 * adjacency ``(N, N)`` (:func:`adjacency`): ``exp(-d_ij / ADJACENCY_SCALE_M)`` off the diagonal.
 
-:func:`pcagm_align` then follows the classic baselines of :mod:`freealign.baselines_gm`: node
+:func:`pcagm_align` then follows the classic baselines of :mod:`freealign.baselines.graph_matching`: node
 cap, label / size candidates, Hungarian on the network's doubly-stochastic output, RANSAC, and
 the same minimal acceptance (at least 3 inliers within 1 m), i.e. **no safety test beyond
 that**.
@@ -40,7 +40,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from freealign._rng import as_generator
 from freealign.align import AlignResult
-from freealign.baselines_gm import (
+from freealign.baselines.graph_matching import (
     GraphMatchingConfig,
     check_config,
     fit_assignment,
@@ -206,7 +206,7 @@ def _load(path: str) -> _Loaded:
     if not weights.is_file() or not record_file.is_file():
         raise FileNotFoundError(
             f"PCA-GM weights not found: expected {weights} and {record_file} (train them "
-            "with freealign.pcagm.train_pcagm)")
+            "with freealign.baselines.pcagm.train_pcagm)")
     record = json.loads(record_file.read_text())
     if "features" in record and record["features"] != _feature_record():
         raise ValueError(f"{record_file}: the weights were trained on other node features "
@@ -260,7 +260,7 @@ def pcagm_align(
     weights: str | Path | None = None,
 ) -> AlignResult:
     """Align by the trained PCA-GM: node cap and candidates as in
-    :func:`freealign.baselines_gm.graph_matching_align`, the network's matching matrix,
+    :func:`freealign.baselines.graph_matching.graph_matching_align`, the network's matching matrix,
     Hungarian, RANSAC, at least ``min_inliers`` inliers within ``inlier_threshold_m``.
 
     Args:
@@ -268,13 +268,13 @@ def pcagm_align(
         collab_boxes: ``(M, 7)`` in the collaborator's frame.
         ego_scores, collab_scores: optional ``(N,)`` / ``(M,)`` confidences (node cap only).
         ego_labels, collab_labels: optional ``(N,)`` / ``(M,)`` integer classes.
-        config: :class:`~freealign.baselines_gm.GraphMatchingConfig` (``sigma_m`` and
+        config: :class:`~freealign.baselines.graph_matching.GraphMatchingConfig` (``sigma_m`` and
             ``max_iterations`` are unused).
         weights: a ``.pt`` file with its ``.json`` record; the shipped weights by default.
 
     Returns:
         :class:`~freealign.align.AlignResult`, see
-        :func:`freealign.baselines_gm.fit_assignment`.
+        :func:`freealign.baselines.graph_matching.fit_assignment`.
 
     Raises:
         ValueError: bad boxes, scores, labels or config.
@@ -427,8 +427,8 @@ def sim_pairs(presets: Sequence[str], n_frames: int, rng: int | np.random.Genera
     except ImportError:
         log.warning("freealign.sim is not available: training on synthetic pairs only")
         return []
-    from freealign.baselines import true_correspondences
-    from freealign.evaluation import frame_cases
+    from freealign.baselines.classic import true_correspondences
+    from freealign.datasets.cases import frame_cases
 
     gen = as_generator(rng)
     out = []
@@ -580,7 +580,8 @@ def train_pcagm(
     _load.cache_clear()
     solvable = [p for p in validation if len(p.true_matches) >= 3]
     n_ok = n_fa = 0
-    from freealign.metrics import CORRECT_TRANSLATION_M, pose_error
+    from freealign.evaluation.metrics import CORRECT_TRANSLATION_M
+    from freealign.geometry import pose_error
 
     for p in validation:
         res = pcagm_align(p.ego_boxes, p.collab_boxes, ego_labels=p.ego_labels,
@@ -596,7 +597,7 @@ def train_pcagm(
         "architecture": asdict(arch),
         "features": _feature_record(),
         "training": {
-            "data": "freealign.pcagm.synthetic_pair (car-like boxes, random scatter or street "
+            "data": "freealign.baselines.pcagm.synthetic_pair (car-like boxes, random scatter or street "
                     "rows, random SE(2), range 40-100 m, misses, ~1 false positive per agent, "
                     "0.1 m centre noise), a fresh batch every step"
                     + (f"; freealign.sim presets {list(sim_presets)} x {sim_frames} frames, "
@@ -630,13 +631,13 @@ def train_pcagm(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m freealign.pcagm [--out PATH] [--steps N] [--seed S] [--sim-frames N]``:
+    """``python -m freealign.baselines.pcagm [--out PATH] [--steps N] [--seed S] [--sim-frames N]``:
     train and write the weights (default: the shipped ``freealign/weights/pcagm.pt``)."""
     import argparse
     import shlex
     import sys
 
-    parser = argparse.ArgumentParser(prog="python -m freealign.pcagm",
+    parser = argparse.ArgumentParser(prog="python -m freealign.baselines.pcagm",
                                      description="Train PCA-GM from scratch on simulated pairs.")
     parser.add_argument("--out", type=Path, default=weights_path())
     parser.add_argument("--steps", type=int, default=6000)
@@ -650,7 +651,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="frames per simulator preset to mix in (default 0: synthetic only)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    command = "python -m freealign.pcagm " + " ".join(
+    command = "python -m freealign.baselines.pcagm " + " ".join(
         shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
     record = train_pcagm(args.out, n_steps=args.steps, batch_size=args.batch_size,
                          learning_rate=args.learning_rate, max_grad_norm=args.max_grad_norm,

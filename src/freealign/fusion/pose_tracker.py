@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from freealign.align import AlignConfig, evidence_under
-from freealign.fusion import Detections
+from freealign.fusion.late import Detections
 from freealign.geometry import se2_inverse
 from freealign.graph import build_graph
 

@@ -7,7 +7,7 @@
   side on the same cases, optionally spread over processes (each call timed in its worker);
 * :func:`by_n_common` breaks outcomes down by ``n_common`` (:data:`N_COMMON_BINS`).
 
-The metrics themselves are :mod:`freealign.metrics`.
+The metrics themselves are :mod:`freealign.evaluation.metrics`.
 """
 
 from __future__ import annotations
@@ -17,86 +17,38 @@ import importlib.util
 import multiprocessing
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import NDArray
 from tqdm import tqdm
 
 from freealign.align import AlignResult
-from freealign.datasets import Frame, agent_pairs, load_v2xsim
-from freealign.metrics import PairOutcome, count_common, pose_error
+from freealign.datasets.cases import PairCase
+from freealign.evaluation.metrics import PairOutcome
+from freealign.geometry import pose_error
 
 __all__ = [
     "METHODS",
     "N_COMMON_BINS",
-    "PairCase",
     "aligner_for",
     "by_n_common",
     "evaluate",
     "evaluate_methods",
-    "frame_cases",
-    "v2xsim_cases",
 ]
 
 Aligner = Callable[..., AlignResult]
 
 METHODS = ("freealign", "oracle", "icp", "greedy", "rrwm", "ipfp", "sm", "pcagm")
 """Method names :func:`aligner_for` knows: :func:`freealign.align`; the baselines of
-:mod:`freealign.baselines` (``oracle`` on the true correspondences, ``icp`` from the identity,
-``greedy``, the authors' search); the graph-matching baselines of :mod:`freealign.baselines_gm`
-(``rrwm``, ``ipfp``, ``sm``) and :func:`freealign.pcagm.pcagm_align` (``pcagm``)."""
+:mod:`freealign.baselines.classic` (``oracle`` on the true correspondences, ``icp`` from the identity,
+``greedy``, the authors' search); the graph-matching baselines of :mod:`freealign.baselines.graph_matching`
+(``rrwm``, ``ipfp``, ``sm``) and :func:`freealign.baselines.pcagm.pcagm_align` (``pcagm``)."""
 
 N_COMMON_BINS: tuple[tuple[str, int, int | None], ...] = (
     ("0", 0, 0), ("1", 1, 1), ("2", 2, 2), ("3", 3, 3), ("4", 4, 4), ("5", 5, 5),
     ("6-9", 6, 9), (">=10", 10, None))
 """``n_common`` bins (label, lowest, highest or None) of the histogram and breakdowns."""
-
-
-@dataclass(frozen=True)
-class PairCase:
-    """One (ego, collaborator) pair with its truth.
-
-    Attributes:
-        ego_boxes, collab_boxes: ``(N, 7)`` / ``(M, 7)`` detections, each in its own frame.
-        ego_labels, collab_labels, ego_scores, collab_scores: per-box arrays.
-        T_true: ``(3, 3)`` true ``T_ego_from_collab``.
-        n_common: one-to-one detection correspondences within 1 m under ``T_true``.
-        name: where the pair comes from (scene, frame, agents).
-    """
-
-    ego_boxes: NDArray[np.float64]
-    collab_boxes: NDArray[np.float64]
-    ego_labels: NDArray[np.int64]
-    collab_labels: NDArray[np.int64]
-    ego_scores: NDArray[np.float64]
-    collab_scores: NDArray[np.float64]
-    T_true: NDArray[np.float64]
-    n_common: int
-    name: str
-
-
-def frame_cases(frames: Iterable[Frame]) -> Iterator[PairCase]:
-    """Every ordered agent pair of every frame (:func:`freealign.datasets.agent_pairs`), with
-    ``n_common`` counted under the true transform."""
-    for frame in frames:
-        for ego, collab, T in agent_pairs(frame):
-            yield PairCase(
-                ego_boxes=ego.boxes, collab_boxes=collab.boxes,
-                ego_labels=ego.labels, collab_labels=collab.labels,
-                ego_scores=ego.scores, collab_scores=collab.scores,
-                T_true=T,
-                n_common=count_common(ego.boxes[:, :2], collab.boxes[:, :2], T),
-                name=f"scene {frame.scene} frame {frame.frame} ego {ego.agent_id} "
-                     f"collab {collab.agent_id}",
-            )
-
-
-def v2xsim_cases(path: str | Path) -> Iterator[PairCase]:
-    """Every ordered agent pair of every frame of the V2X-Sim JSON Lines at ``path``."""
-    return frame_cases(load_v2xsim(path))
 
 
 def evaluate(aligner: Aligner, cases: Iterable[PairCase], *, progress: bool = True,
@@ -141,7 +93,7 @@ def aligner_for(method: str, case: PairCase) -> Aligner:
 
         return align
     if method in ("oracle", "icp", "greedy"):
-        from freealign import baselines
+        from freealign.baselines import classic as baselines
 
         if method == "oracle":
             matches = baselines.true_correspondences(case.ego_boxes, case.collab_boxes,
@@ -151,18 +103,18 @@ def aligner_for(method: str, case: PairCase) -> Aligner:
     if method in ("rrwm", "ipfp", "sm", "pcagm"):
         _require("pygmtools", method)
     if method in ("rrwm", "ipfp", "sm"):
-        from freealign import baselines_gm
+        from freealign.baselines import graph_matching as baselines_gm
 
         return {"rrwm": baselines_gm.rrwm_align, "ipfp": baselines_gm.ipfp_align,
                 "sm": baselines_gm.sm_align}[method]
     if method == "pcagm":
         _require("torch", method)
-        from freealign.pcagm import pcagm_align, weights_path
+        from freealign.baselines.pcagm import pcagm_align, weights_path
 
         weights = Path(weights_path())
         if not weights.is_file() or not weights.with_suffix(".json").is_file():
             raise ValueError(f"pcagm: no trained weights at {weights} (and its .json record); "
-                             "train them with python -m freealign.pcagm")
+                             "train them with python -m freealign.baselines.pcagm")
         return pcagm_align
     raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
 

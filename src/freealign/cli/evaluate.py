@@ -10,7 +10,7 @@
 ``shared/data/v2xsim`` and of what ``freealign simulate`` writes); ``--preset`` generates frames
 with ``freealign.sim.generate`` (``opv2v``, ``dair``, ``v2xsim``; seeded by ``--seed``). Every
 ordered agent pair of the first ``--frames`` frames, every ``--stride``-th of them, is aligned by
-each ``--method`` (names of :data:`freealign.evaluation.METHODS`); the table printed has
+each ``--method`` (names of :data:`freealign.evaluation.spatial.METHODS`); the table printed has
 recall, false accepts over all pairs and over solvable ones, the error rate, rotation /
 translation errors over correct pairs (mean / median), the time per call (median / 95th
 percentile, measured in the process that ran it) and the ``n_common`` histogram with recall
@@ -33,15 +33,9 @@ import os
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
-from freealign.evaluation import (
-    METHODS,
-    N_COMMON_BINS,
-    PairCase,
-    by_n_common,
-    evaluate_methods,
-    frame_cases,
-)
-from freealign.metrics import PairOutcome, SpatialSummary, summarize_spatial
+from freealign.datasets.cases import PairCase, frame_cases
+from freealign.evaluation.metrics import PairOutcome, SpatialSummary, summarize_spatial
+from freealign.evaluation.spatial import METHODS, N_COMMON_BINS, by_n_common, evaluate_methods
 
 __all__ = ["add_parser", "load_cases", "plot_by_n_common", "report", "run"]
 
@@ -87,7 +81,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     help="write recall and false-accept rate per n_common bin as a PNG")
     sp.add_argument("--no-progress", action="store_true", help="no progress bar")
     sp.set_defaults(run=run)
-    from freealign import cli_detection
+    from freealign.cli import detection as cli_detection
 
     cli_detection.add_parser(sub)
 
@@ -196,9 +190,9 @@ def _jsonable(x: object) -> object:
 def report(cases: Sequence[PairCase], outcomes: dict[str, list[PairOutcome]],
            settings: dict) -> dict:
     """The numbers of one run: ``settings``, ``methods``, ``n_pairs``, ``n_solvable``,
-    ``summaries`` (method -> :class:`~freealign.metrics.SpatialSummary` fields),
+    ``summaries`` (method -> :class:`~freealign.evaluation.metrics.SpatialSummary` fields),
     ``n_common_histogram`` (n_common -> pairs), ``by_n_common`` (method -> rows of
-    :func:`~freealign.evaluation.by_n_common`) and ``rejection_reasons_solvable`` (method ->
+    :func:`~freealign.evaluation.spatial.by_n_common`) and ``rejection_reasons_solvable`` (method ->
     reason up to its first colon -> pairs). NaN / inf are None."""
     histogram = collections.Counter(c.n_common for c in cases)
     summaries = {m: summarize_spatial(o) for m, o in outcomes.items()}

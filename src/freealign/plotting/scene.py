@@ -30,8 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import as_boxes
-from freealign.geometry import box_corners_bev, transform_boxes
-from freealign.metrics import pose_error
+from freealign.geometry import box_corners_bev, pose_error, transform_boxes
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

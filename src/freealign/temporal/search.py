@@ -9,8 +9,8 @@ evidence thresholds (``min_log_likelihood_ratio``, ``min_margin``) are raised by
 a message risks a wrong accept no more than one :func:`freealign.align` does.
 
 Then the lag. Beyond the paper, the ego's own buffered frames are associated into short tracks
-(:mod:`freealign.tracks`), and the matched frame's objects, moved along their velocities, are
-fitted to the message jointly with the pose (:mod:`freealign.subframe`). When the objects'
+(:mod:`freealign.temporal.tracks`), and the matched frame's objects, moved along their velocities, are
+fitted to the message jointly with the pose (:mod:`freealign.temporal.subframe`). When the objects'
 relative motion constrains that offset (its standard deviation at most a quarter period), the
 frame nearest to it is aligned in its turn and fitted again. Otherwise the pose is moved into every buffered frame with the odometry and refined
 there, and the frame with the most evidence is taken (it must pass the acceptance test
@@ -45,8 +45,8 @@ from freealign.align import AlignConfig, AlignResult, align_graphs, check_config
 from freealign.geometry import SE2
 from freealign.graph import SalientGraph, build_graph
 from freealign.prior import PriorCheck, as_prior, check_prior
-from freealign.subframe import SubframeFit, refine_subframe
-from freealign.tracks import estimate_motion, frame_times
+from freealign.temporal.subframe import SubframeFit, refine_subframe
+from freealign.temporal.tracks import estimate_motion, frame_times
 
 __all__ = ["TemporalAligner", "TemporalResult", "align_temporal"]
 

@@ -171,7 +171,7 @@ def collaborator_velocities(history: Sequence[ArrayLike], odometry: Sequence[Arr
                             labels_history: Sequence[ArrayLike | None] | None = None
                             ) -> NDArray[np.float64]:
     """BEV velocities ``(N0, 2)`` (m/s) of the collaborator's newest boxes, in its own frame,
-    from short tracks over its own recent frames (:func:`freealign.tracks.estimate_velocities`).
+    from short tracks over its own recent frames (:func:`freealign.temporal.tracks.estimate_velocities`).
 
     Args:
         history: the collaborator's box arrays ``(N_k, 7)``, newest first.
@@ -183,7 +183,7 @@ def collaborator_velocities(history: Sequence[ArrayLike], odometry: Sequence[Arr
     Returns:
         NaN rows for boxes without a track.
     """
-    from freealign.tracks import estimate_velocities
+    from freealign.temporal.tracks import estimate_velocities
 
     return estimate_velocities(history, odometry, period_s=period_s, gate_m=gate_m,
                                labels_history=labels_history)

@@ -25,11 +25,15 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from freealign import __version__, cli_eval, cli_simulate, cli_train
+from freealign import __version__
 from freealign._validation import as_boxes, as_per_box
 from freealign.align import AlignConfig, AlignResult, align
-from freealign.evaluation import PairCase, v2xsim_cases
-from freealign.metrics import PairOutcome, pose_error, summarize_spatial
+from freealign.cli import evaluate as cli_eval
+from freealign.cli import simulate as cli_simulate
+from freealign.cli import train as cli_train
+from freealign.datasets.cases import PairCase, v2xsim_cases
+from freealign.evaluation.metrics import PairOutcome, summarize_spatial
+from freealign.geometry import pose_error
 
 __all__ = ["load_boxes_file", "main"]
 
@@ -110,11 +114,11 @@ def _align_case(case: PairCase, config: AlignConfig) -> tuple[AlignResult, PairO
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from freealign.datasets import demo_path
-    from freealign.plotting import save_alignment_plot
+    from freealign.plotting.scene import save_alignment_plot
 
     source = Path(args.data) if args.data is not None else demo_path()
     if args.fusion:
-        from freealign.cli_detection import demo_fusion
+        from freealign.cli.detection import demo_fusion
 
         return demo_fusion(source, Path(args.out), noise_std=args.fusion_noise_std)
     config = AlignConfig(centre_noise_m=args.centre_noise_m)

@@ -3,7 +3,7 @@
 A collaborator's message matched to the ego's buffered frame k was captured at ``t_k + delta``,
 not exactly at ``t_k``: in the ego's frame k its objects then sit at ``p_i + v_i * delta``,
 where ``p_i`` is the matched ego box and ``v_i`` its ground velocity from the ego's own tracks
-(:mod:`freealign.tracks`). Pose and offset are fitted jointly, by Gauss-Newton on
+(:mod:`freealign.temporal.tracks`). Pose and offset are fitted jointly, by Gauss-Newton on
 
     R(theta) c_j + t = p_i + v_i * delta      for every matched pair (i, j) with a velocity.
 
@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from freealign.geometry import se2_matrix
-from freealign.tracks import associate_frames
+from freealign.temporal.tracks import associate_frames
 
 __all__ = ["SubframeFit", "fit_subframe", "refine_subframe"]
 

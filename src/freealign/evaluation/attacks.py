@@ -17,7 +17,7 @@ An :class:`AttackCase` holds what the ego receives plus the truth (which boxes a
 the true transform puts them); :func:`misplacement_m` and :func:`is_false_accept` state what
 "an accepted alignment puts the real objects in the wrong place" means: accepted, and either
 the message has no real object at all, or some real object lands more than
-``tolerance_m`` (3 m, :data:`freealign.metrics.CORRECT_TRANSLATION_M`) from where the true
+``tolerance_m`` (3 m, :data:`freealign.evaluation.metrics.CORRECT_TRANSLATION_M`) from where the true
 transform puts it.
 """
 
@@ -32,9 +32,9 @@ from numpy.typing import ArrayLike, NDArray
 from freealign._rng import as_generator
 from freealign._validation import as_boxes, as_finite_array
 from freealign.align import AlignConfig, AlignResult, check_config, evidence_under
+from freealign.evaluation.metrics import CORRECT_TRANSLATION_M
 from freealign.geometry import SE2, se2_matrix, transform_boxes, transform_points
 from freealign.graph import build_graph
-from freealign.metrics import CORRECT_TRANSLATION_M
 
 __all__ = [
     "AttackCase",

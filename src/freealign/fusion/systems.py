@@ -16,15 +16,15 @@ transform (and the latency) they fuse the message with:
   them (otherwise the message is dropped too);
 * ``late_true_pose``: the true relative pose (the upper bound);
 * ``coalign_like``: the reported poses refined by the CoAlign-style pose graph
-  (:func:`freealign.coalign.coalign_refine`);
+  (:func:`freealign.baselines.coalign.coalign_refine`);
 * ``late_freealign_timestamp`` (only when messages are late): FreeAlign's pose, the
   timestamps' latency.
 
-Latency compensation (:mod:`freealign.fusion`) moves each message's boxes by their velocity,
+Latency compensation (:mod:`freealign.fusion.late`) moves each message's boxes by their velocity,
 from short tracks over the collaborator's own recent frames (its odometry: its true poses), times
 the latency a system believes: the timestamps' (true latency plus ``clock_deviation_s``) for
 every system but FreeAlign's own. Fused boxes are evaluated by AP in the ego frame against the
-ego's ground truth within the preset's range (:mod:`freealign.detection_eval`).
+ego's ground truth within the preset's range (:mod:`freealign.evaluation.detection`).
 """
 
 from __future__ import annotations
@@ -40,10 +40,11 @@ from tqdm import tqdm
 
 from freealign._rng import as_generator
 from freealign.align import AlignConfig, align
-from freealign.coalign import CoAlignConfig, coalign_refine
+from freealign.baselines.coalign import CoAlignConfig, coalign_refine
 from freealign.datasets import AgentFrame, Frame
-from freealign.detection_eval import IOU_THRESHOLDS, APAccumulator, APResult
-from freealign.fusion import (
+from freealign.evaluation.detection import IOU_THRESHOLDS, APAccumulator, APResult
+from freealign.evaluation.metrics import CORRECT_TRANSLATION_M
+from freealign.fusion.late import (
     CollabMessage,
     Detections,
     FusionConfig,
@@ -51,12 +52,11 @@ from freealign.fusion import (
     collaborator_velocities,
     late_fuse,
 )
-from freealign.geometry import se2_from_4x4, se2_inverse
-from freealign.metrics import CORRECT_TRANSLATION_M, pose_error
-from freealign.pose_tracker import PoseTracker
+from freealign.fusion.pose_tracker import PoseTracker
+from freealign.geometry import pose_error, se2_from_4x4, se2_inverse
 from freealign.sim.gnss import AttackConfig, GnssConfig, noisy_pose, spoofed_pose
 from freealign.sim.records import SimFrame
-from freealign.temporal import align_temporal
+from freealign.temporal.search import align_temporal
 
 __all__ = [
     "SYSTEMS",

@@ -1,0 +1,7 @@
+"""``python -m freealign``: the command line."""
+
+import sys
+
+from freealign.cli import main
+
+sys.exit(main())
