@@ -1,10 +1,11 @@
-"""Shared fixtures. The planted-scene generator itself lives in ``tests/scenes.py``."""
+"""Shared fixtures. The planted-scene generator itself lives in ``freealign.evaluation.planted``."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from scenes import ScenePair, make_pair
+
+from freealign.evaluation.planted import ScenePair, make_pair
 
 
 @pytest.fixture

@@ -1,5 +1,6 @@
 """freealign: relative pose between two agents from the geometry of the objects both see."""
 
+from freealign._version import __version__
 from freealign.acceptance import AcceptanceConfig, Evidence
 from freealign.align import AlignConfig, AlignResult, align
 from freealign.geometry import SE2, boxes_from_corners, se2_from_4x4, se2_to_4x4
@@ -8,6 +9,7 @@ from freealign.prior import PriorCheck, PriorCheckConfig
 from freealign.temporal import TemporalAligner, TemporalResult, align_temporal
 
 __all__ = [
+    "__version__",
     "SE2",
     "AcceptanceConfig",
     "AlignConfig",
@@ -24,4 +26,3 @@ __all__ = [
     "se2_from_4x4",
     "se2_to_4x4",
 ]
-__version__ = "0.1.0"

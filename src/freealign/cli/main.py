@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from freealign import __version__
 from freealign._validation import as_boxes, as_per_box
+from freealign._version import __version__
 from freealign.align import AlignConfig, AlignResult, align
 from freealign.cli import evaluate as cli_eval
 from freealign.cli import simulate as cli_simulate

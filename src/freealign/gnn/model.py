@@ -23,7 +23,7 @@ from freealign.graph import SalientGraph
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["GnnArchitecture", "LearnedEdgeFeatures", "batch_inputs", "build_network"]
+__all__ = ["GnnArchitecture", "LearnedEdgeFeatures", "batch_inputs"]
 
 LEAKY_SLOPE = 0.01
 """Negative slope of the EdgeGAT edge update."""
@@ -57,13 +57,6 @@ class GnnArchitecture:
     def width(self) -> int:
         """Node / edge width between layers (heads * hidden_channels)."""
         return self.heads * self.hidden_channels
-
-
-def build_network(architecture: GnnArchitecture | None = None) -> torch.nn.Module:
-    """A fresh :class:`EdgeFeatureNet` (torch is imported here)."""
-    from freealign.gnn.network import EdgeFeatureNet
-
-    return EdgeFeatureNet(architecture if architecture is not None else GnnArchitecture())
 
 
 def batch_inputs(graphs: list[SalientGraph]) -> tuple[NDArray[np.float32], NDArray[np.float32],

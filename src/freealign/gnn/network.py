@@ -8,7 +8,7 @@ from freealign.gnn.features import EDGE_DIM, NODE_DIM
 from freealign.gnn.layers import EdgeGATConv, complete_adjacency
 from freealign.gnn.model import LEAKY_SLOPE, GnnArchitecture
 
-__all__ = ["EdgeFeatureNet"]
+__all__ = ["EdgeFeatureNet", "build_network"]
 
 
 class EdgeFeatureNet(nn.Module):
@@ -53,3 +53,9 @@ class EdgeFeatureNet(nn.Module):
         W = self.head(e)
         W = 0.5 * (W + W.transpose(1, 2))
         return W * adjacency[..., None]
+
+
+def build_network(architecture: GnnArchitecture | None = None) -> EdgeFeatureNet:
+    """A fresh :class:`EdgeFeatureNet`."""
+
+    return EdgeFeatureNet(architecture if architecture is not None else GnnArchitecture())

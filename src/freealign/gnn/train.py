@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from freealign._version import __version__
 from freealign.align import AlignConfig
 from freealign.gnn.calibrate import calibrate_threshold, downstream, edge_distances
 from freealign.gnn.data import (
@@ -37,7 +38,8 @@ from freealign.gnn.data import (
 )
 from freealign.gnn.features import feature_record
 from freealign.gnn.loss import contrastive_loss, sample_edges
-from freealign.gnn.model import GnnArchitecture, LearnedEdgeFeatures, batch_inputs, build_network
+from freealign.gnn.model import GnnArchitecture, LearnedEdgeFeatures, batch_inputs
+from freealign.gnn.network import build_network
 
 __all__ = ["TrainConfig", "train"]
 
@@ -231,8 +233,6 @@ def train(out: str | Path, *, config: TrainConfig | None = None,
                         "recall": res.recall, "n_correct": res.n_correct,
                         "n_false_accepts": res.n_false_accepts, "score": res.score()})
     chosen = max(choices, key=lambda c: (c["score"], c["keep"]))
-    import freealign
-
     record = {
         "architecture": asdict(cfg.architecture),
         "features": feature_record(),
@@ -248,7 +248,7 @@ def train(out: str | Path, *, config: TrainConfig | None = None,
                             "per agent",
             "command": command, "seed": cfg.seed,
             "seconds": round(time.perf_counter() - start, 1),
-            "torch": torch.__version__, "freealign": freealign.__version__,
+            "torch": torch.__version__, "freealign": __version__,
         },
         "validation": {
             "metric": "downstream: align() with the feature test on "

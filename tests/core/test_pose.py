@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scenes import ATOL, random_se2
+from tolerances import ATOL
 
+from freealign.evaluation.planted import random_se2
 from freealign.geometry import SE2, se2_matrix, transform_points, wrap_angle
 from freealign.pose import fit_rigid, kabsch_2d, lmeds_2d, ransac_2d
 

@@ -1,11 +1,11 @@
 """freealign.evaluation.attacks: the generators do what they claim, and align() does not fall for them on
-planted scenes (tests/scenes.py)."""
+planted scenes (freealign.evaluation.planted)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from scenes import ATOL, make_layout, make_pair
+from tolerances import ATOL
 
 from freealign import AlignConfig, align
 from freealign.align import AlignResult, evidence_under
@@ -22,6 +22,7 @@ from freealign.evaluation.attacks import (
     spoof_pose,
     targeted_spoof,
 )
+from freealign.evaluation.planted import make_layout, make_pair
 from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
 from freealign.graph import build_graph
 

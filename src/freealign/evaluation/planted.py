@@ -1,11 +1,7 @@
-"""Planted-truth scenes for tests: car-like layouts and ego/collaborator pairs with a known
-relative pose and known correspondences.
+"""Planted truth: car-like layouts and ego/collaborator pairs with a known relative pose and
+known correspondences, for tests, benchmarks, training and attacks.
 
-Import from any test module (``tests/`` is on ``sys.path`` under pytest's default import mode)::
-
-    from scenes import make_layout, make_pair
-
-Boxes follow DESIGN.md section 2: float64 ``(N, 7)`` ``[x, y, z, l, w, h, yaw]``.
+Boxes are float64 ``(N, 7)`` ``[x, y, z, l, w, h, yaw]`` (m, rad).
 """
 
 from __future__ import annotations
@@ -19,22 +15,11 @@ from freealign._rng import as_generator
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
 
 __all__ = [
-    "ATOL",
-    "ATOL_FLOAT32_M",
-    "ATOL_FLOAT32_RAD",
     "ScenePair",
     "make_layout",
     "make_pair",
     "random_se2",
 ]
-
-# Tolerances shared by the tests; loosen only with a reason written next to the change.
-ATOL = 1e-9
-"""float64 geometry (poses, boxes, corners) on coordinates up to ~1 km."""
-ATOL_FLOAT32_M = 1e-3
-"""Graph attributes stored as float32: distances up to ~1 km carry ~6e-5 m of rounding."""
-ATOL_FLOAT32_RAD = 1e-4
-"""Graph angles stored as float32 (~2e-7 rad rounding, plus arctan2 on rounded inputs)."""
 
 CAR_LENGTH_M = (3.8, 5.2)
 CAR_WIDTH_M = (1.7, 2.1)

@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 import pytest
-from scenes import make_pair
 
 from freealign.datasets.cases import COMMON_RADIUS_M, common_correspondences, count_common
 from freealign.evaluation.metrics import CORRECT_TRANSLATION_M, PairOutcome, summarize_spatial
+from freealign.evaluation.planted import make_pair
 from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_points
 
 I3 = np.eye(3)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scenes import make_layout, make_pair, random_se2
 
+from freealign.evaluation.planted import make_layout, make_pair, random_se2
 from freealign.geometry import transform_boxes
 from freealign.graph import build_graph
 from freealign.mass import MassConfig, mass_search, node_compatibility

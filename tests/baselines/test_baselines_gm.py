@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scenes import make_layout, make_pair
 
 from freealign.align import AlignResult
 from freealign.baselines.graph_matching import (
@@ -17,6 +16,7 @@ from freealign.baselines.graph_matching import (
     select_nodes,
     sm_align,
 )
+from freealign.evaluation.planted import make_layout, make_pair
 from freealign.geometry import pose_error, se2_matrix, transform_boxes
 
 pytest.importorskip("pygmtools")
@@ -222,8 +222,8 @@ def test_pcagm_features_are_se2_invariant(rng):
 
 
 def test_synthetic_pairs_plant_the_truth():
-    pcagm = pytest.importorskip("freealign.baselines.pcagm")
-    for pair in pcagm.synthetic_pairs(5, rng=3):
+    pcagm_train = pytest.importorskip("freealign.baselines.pcagm_train")
+    for pair in pcagm_train.synthetic_pairs(5, rng=3):
         a = pair.ego_boxes[pair.true_matches[:, 0], :2]
         b = pair.collab_boxes[pair.true_matches[:, 1], :2]
         moved = b @ pair.T_ego_from_collab[:2, :2].T + pair.T_ego_from_collab[:2, 2]
@@ -234,8 +234,9 @@ def test_synthetic_pairs_plant_the_truth():
 def test_train_pcagm_smoke(tmp_path):
     """A few steps write loadable weights and a record (the shipped ones took minutes)."""
     pcagm = pytest.importorskip("freealign.baselines.pcagm")
+    pcagm_train = pytest.importorskip("freealign.baselines.pcagm_train")
     arch = pcagm.PcaGmArchitecture(hidden_channel=8, out_channel=8)
-    record = pcagm.train_pcagm(tmp_path / "w.pt", n_steps=3, batch_size=2, n_validation=3,
+    record = pcagm_train.train_pcagm(tmp_path / "w.pt", n_steps=3, batch_size=2, n_validation=3,
                                architecture=arch, seed=5, command="test")
     assert record["training"]["steps_done"] == 3
     assert (tmp_path / "w.json").is_file()

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scenes import ATOL, make_layout
+from tolerances import ATOL
 
+from freealign.evaluation.planted import make_layout
 from freealign.geometry import (
     SE2,
     bev_iou,

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scenes import ATOL
+from tolerances import ATOL
 
 from freealign.datasets import agent_pairs, load_v2xsim
 from freealign.datasets.cases import common_correspondences, count_common
@@ -229,7 +229,7 @@ def test_missing_path_raises(tmp_path):
 
 def real_data_folder() -> Path:
     root = Path(os.environ.get(
-        "FREEALIGN_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"
+        "FREEALIGN_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"
     ))
     return root / "v2xsim" if (root / "v2xsim").is_dir() else root
 

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scenes import make_pair
 
 from freealign.align import align
 from freealign.datasets import AgentFrame, Frame
 from freealign.datasets.cases import PairCase, frame_cases, v2xsim_cases
 from freealign.evaluation.metrics import PairOutcome, summarize_spatial
+from freealign.evaluation.planted import make_pair
 from freealign.evaluation.spatial import (
     METHODS,
     N_COMMON_BINS,

@@ -6,9 +6,9 @@ import dataclasses
 
 import numpy as np
 import pytest
-from scenes import make_pair
 
 from freealign import AcceptanceConfig, AlignConfig, MassConfig, align
+from freealign.evaluation.planted import make_pair
 from freealign.geometry import pose_error
 from freealign.graph import build_graph
 from freealign.mass import _Batch, expand, node_compatibility

@@ -115,9 +115,8 @@ def test_pose_tracker_carries_pose_with_odometry() -> None:
 
 
 def test_a_carried_pose_is_fused_only_when_current_boxes_confirm_it() -> None:
-    from scenes import make_pair
-
     from freealign import AlignConfig
+    from freealign.evaluation.planted import make_pair
     from freealign.fusion.late import Detections
 
     pair = make_pair(12, 3, 3, 0.05, 5)

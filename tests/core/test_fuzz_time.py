@@ -33,9 +33,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import array_shapes, arrays
-from scenes import make_layout
 
 from freealign import AlignConfig, AlignResult, TemporalResult, align, align_temporal
+from freealign.evaluation.planted import make_layout
 from freealign.geometry import se2_matrix
 
 SMALL_MAX_BOXES = 48

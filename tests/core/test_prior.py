@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scenes import make_pair
 
 from freealign import AlignConfig, align
+from freealign.evaluation.planted import make_pair
 from freealign.geometry import se2_matrix, se2_to_4x4
 from freealign.prior import PriorCheckConfig, check_prior
 

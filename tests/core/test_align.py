@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scenes import ScenePair, make_layout, make_pair, random_se2
 
 from freealign import AcceptanceConfig, AlignConfig, AlignResult, MassConfig, align
 from freealign.acceptance import Evidence
+from freealign.evaluation.planted import ScenePair, make_layout, make_pair, random_se2
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes, wrap_angle
 
 # Tolerances of this module, in one place (DESIGN.md section 4); loosen only with a reason.

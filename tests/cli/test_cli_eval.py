@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scenes import make_layout
 
 from freealign.cli import evaluate as cli_eval
 from freealign.datasets import load_v2xsim
+from freealign.evaluation.planted import make_layout
 from freealign.geometry import se2_inverse, se2_matrix, se2_to_4x4, transform_boxes
 
 SUMMARY_KEYS = {"n_pairs", "n_solvable", "n_correct", "n_false_accepts",

@@ -8,7 +8,8 @@ import math
 
 import numpy as np
 import pytest
-from scenes import make_layout, make_pair, random_se2
+
+from freealign.evaluation.planted import make_layout, make_pair, random_se2
 
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
@@ -17,12 +18,8 @@ from freealign.geometry import transform_boxes
 from freealign.gnn.features import EDGE_DIM, NODE_DIM, edge_inputs, node_inputs
 from freealign.gnn.layers import EdgeGATConv, complete_adjacency
 from freealign.gnn.loss import contrastive_loss, sample_edges
-from freealign.gnn.model import (
-    GnnArchitecture,
-    LearnedEdgeFeatures,
-    batch_inputs,
-    build_network,
-)
+from freealign.gnn.model import GnnArchitecture, LearnedEdgeFeatures, batch_inputs
+from freealign.gnn.network import build_network
 from freealign.graph import build_graph
 
 ATOL = 1e-5

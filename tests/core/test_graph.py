@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scenes import ATOL_FLOAT32_M, ATOL_FLOAT32_RAD, make_layout, random_se2
+from tolerances import ATOL_FLOAT32_M, ATOL_FLOAT32_RAD
 
+from freealign.evaluation.planted import make_layout, random_se2
 from freealign.geometry import transform_boxes
 from freealign.graph import build_graph, wrap_half_turn
 

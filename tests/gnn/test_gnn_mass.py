@@ -10,9 +10,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
-from scenes import make_pair, random_se2
 
 from freealign.align import AlignConfig, align
+from freealign.evaluation.planted import make_pair, random_se2
 from freealign.geometry import pose_error, se2_inverse, transform_boxes
 from freealign.graph import SalientGraph, build_graph
 from freealign.mass import MassConfig, expand, mass_search, node_compatibility
