@@ -12,25 +12,27 @@ from freealign.acceptance import AcceptanceConfig, Evidence, judge
 from freealign.graph import SalientGraph, build_graph, half_turn_distance, wrap_half_turn
 from freealign.mass import (
     Candidates,
+    Hypothesis,
     MassConfig,
+    MassResult,
     anchor_ranking,
-    expand,
-    finish,
     node_compatibility,
-    select,
 )
-from freealign.pose import FitMethod, fit_rigid
+from freealign.mass import search as mass_search
+from freealign.pose import FitMethod, RigidFit, fit_rigid
 from freealign.prior import PriorCheck, PriorCheckConfig, as_prior, check_prior
-from freealign.scoring import PairTables, matches_from_partner, partner_from_matches
+from freealign.scoring import PairTables, Scored, matches_from_partner, partner_from_matches
 
 __all__ = [
     "AlignConfig",
     "AlignResult",
+    "Ranked",
     "align",
     "align_graphs",
     "check_config",
     "evidence_under",
     "prior_gate",
+    "rank_hypotheses",
 ]
 
 
@@ -178,60 +180,106 @@ def _rejected(reason: str, matches: NDArray | None = None, score: float = float(
     )
 
 
-class _Scene:
-    """Both graphs, their pair tables, and the pose stage on top of them."""
+def _tables(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: AlignConfig
+            ) -> PairTables:
+    return PairTables(ga, gb, node_ok, gate_m=cfg.gate_m,
+                      heading_tolerance_deg=cfg.heading_tolerance_deg, acceptance=cfg.acceptance)
 
-    def __init__(self, ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_],
-                 cfg: AlignConfig):
-        self.ga, self.gb, self.cfg = ga, gb, cfg
-        self.tables = PairTables(ga, gb, node_ok, gate_m=cfg.gate_m,
-                                 heading_tolerance_deg=cfg.heading_tolerance_deg,
-                                 acceptance=cfg.acceptance)
 
-    def associate(self, T: NDArray) -> NDArray[np.int64]:
-        """``(r, 2)`` matches under one transform (see :meth:`PairTables.associate`)."""
-        return matches_from_partner(self.tables.associate(T[None])[0])
+def _fit(tables: PairTables, matches: NDArray[np.int64], cfg: AlignConfig) -> RigidFit:
+    src = tables.gb.centres[matches[:, 1]]
+    dst = tables.ga.centres[matches[:, 0]]
+    method = cfg.fit_method if len(matches) >= 3 else "kabsch"
+    return fit_rigid(src, dst, method=method, inlier_threshold_m=cfg.gate_m, check_inputs=False)
 
-    def log_likelihood_ratio(self, T: NDArray, matches: NDArray[np.int64]) -> float:
-        partner = partner_from_matches(matches, self.ga.n_nodes)
-        return float(self.tables.log_likelihood_ratio(T[None], partner)[0])
 
-    def fit(self, matches: NDArray[np.int64]):
-        src = self.gb.centres[matches[:, 1]]
-        dst = self.ga.centres[matches[:, 0]]
-        method = self.cfg.fit_method if len(matches) >= 3 else "kabsch"
-        return fit_rigid(src, dst, method=method, inlier_threshold_m=self.cfg.gate_m,
-                         check_inputs=False)
+def _refine(tables: PairTables, matches: NDArray[np.int64], cfg: AlignConfig
+            ) -> tuple[RigidFit, NDArray[np.int64]]:
+    """Fit, then re-associate all boxes under the estimate and refit, until stable: the last
+    fit and its inlier matches ``(r, 2)``."""
+    fit = _fit(tables, matches, cfg)
+    fit_matches = matches[fit.inliers]
+    for _ in range(cfg.max_refinements):
+        new = matches_from_partner(tables.associate(fit.transform[None])[0])
+        if len(new) < 2:
+            break
+        same = np.array_equal(new, fit_matches[np.argsort(fit_matches[:, 0])])
+        fit = _fit(tables, new, cfg)
+        fit_matches = new[fit.inliers]
+        if same:
+            break
+    return fit, fit_matches
 
-    def refine(self, matches: NDArray[np.int64]):
-        """Fit, then re-associate all boxes under the estimate and refit, until stable."""
-        fit = self.fit(matches)
-        fit_matches = matches[fit.inliers]
-        for _ in range(self.cfg.max_refinements):
-            new = self.associate(fit.transform)
-            if len(new) < 2:
-                break
-            same = np.array_equal(new, fit_matches[np.argsort(fit_matches[:, 0])])
-            fit = self.fit(new)
-            fit_matches = new[fit.inliers]
-            if same:
-                break
-        return fit, fit_matches
 
-    def evidence(self, T: NDArray, matches: NDArray[np.int64], rmse: float, llr: float,
-                 margin: float) -> Evidence:
-        u, v = matches[:, 0], matches[:, 1]
-        rel = self.tables.pair_reliable[u, v]
-        if rel.any():
-            theta = np.arctan2(T[1, 0], T[0, 0])
-            res = half_turn_distance(self.tables.yaw_diff[u[rel], v[rel]], wrap_half_turn(theta))
-            heading = float(np.degrees(np.median(res)))
-        else:
-            heading = 0.0
-        partner = partner_from_matches(matches, self.ga.n_nodes)
-        unexplained = int(self.tables.n_unexplained(T[None], partner)[0])
-        return Evidence(n_matches=len(matches), rmse_m=rmse, heading_residual_deg=heading,
-                        n_unexplained=unexplained, log_likelihood_ratio=llr, margin=margin)
+def _llr(tables: PairTables, T: NDArray, matches: NDArray[np.int64]) -> float:
+    """Evidence (nats) of one transform ``(3, 3)`` with the given matches ``(r, 2)``."""
+    partner = partner_from_matches(matches, tables.ga.n_nodes)
+    return float(tables.log_likelihood_ratio(T[None], partner)[0])
+
+
+def _evidence(tables: PairTables, T: NDArray, matches: NDArray[np.int64], rmse: float,
+              llr: float, margin: float) -> Evidence:
+    u, v = matches[:, 0], matches[:, 1]
+    rel = tables.pair_reliable[u, v]
+    if rel.any():
+        theta = np.arctan2(T[1, 0], T[0, 0])
+        res = half_turn_distance(tables.yaw_diff[u[rel], v[rel]], wrap_half_turn(theta))
+        heading = float(np.degrees(np.median(res)))
+    else:
+        heading = 0.0
+    partner = partner_from_matches(matches, tables.ga.n_nodes)
+    unexplained = int(tables.n_unexplained(T[None], partner)[0])
+    return Evidence(n_matches=len(matches), rmse_m=rmse, heading_residual_deg=heading,
+                    n_unexplained=unexplained, log_likelihood_ratio=llr, margin=margin)
+
+
+@dataclass(frozen=True)
+class Ranked:
+    """The search's outcome before the decision: finished hypotheses ranked by evidence.
+
+    Attributes:
+        hypotheses: the finished common subgraphs, best first (highest evidence under their
+            own fit, then lowest MASS discrepancy).
+        scored: their fits and evidence, in that order.
+        candidates: the fits and evidence of every distinct candidate MASS grew (at most
+            ``max_candidates``, the largest), evidence ``-inf`` for those of fewer than two
+            pairs: the rivals of the margin test.
+    """
+
+    hypotheses: list[Hypothesis]
+    scored: Scored
+    candidates: Scored
+
+
+def rank_hypotheses(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_],
+                    cfg: AlignConfig, ranking: NDArray[np.float32] | None = None,
+                    tables: PairTables | None = None) -> Ranked | None:
+    """MASS over the node pairs ``node_ok`` ``(n, m)`` allows, its candidates ranked by their
+    evidence and the best ``cfg.mass.max_hypotheses`` finished and ranked again (the search of
+    :func:`align`). None when no two node pairs agree or no subgraph survives the
+    consistency pass. ``ranking``: MASS's :func:`~freealign.mass.anchor_ranking`, when known."""
+    grown = mass_search(ga, gb, node_ok, cfg.mass_config(), ranking)
+    if grown is None or not (grown.candidates.size >= 2).any():
+        return None
+    tables = _tables(ga, gb, node_ok, cfg) if tables is None else tables
+    candidates = grown.candidates.unique().largest(cfg.max_candidates)
+    scored = _scored_candidates(tables, candidates)
+    hypotheses = MassResult(candidates, grown.edges).hypotheses(scored.log_likelihood_ratio,
+                                                                cfg.mass.max_hypotheses)
+    if not hypotheses:
+        return None
+    h_scored = tables.score(np.concatenate([partner_from_matches(h.matches, ga.n_nodes)
+                                            for h in hypotheses]))
+    order = np.lexsort((np.array([h.score for h in hypotheses]), -h_scored.log_likelihood_ratio))
+    return Ranked([hypotheses[k] for k in order],
+                  Scored(h_scored.transforms[order], h_scored.partner[order],
+                         h_scored.log_likelihood_ratio[order]), scored)
+
+
+def _scored_candidates(tables: PairTables, candidates: Candidates) -> Scored:
+    scored = tables.score(candidates.partner)
+    llr = np.where(candidates.size >= 2, scored.log_likelihood_ratio, -np.inf)
+    return Scored(scored.transforms, scored.partner, llr)
 
 
 def _differs(Ts: NDArray, T: NDArray, centroid: NDArray, cfg: AcceptanceConfig
@@ -331,18 +379,21 @@ def prior_gate(ga: SalientGraph, gb: SalientGraph, T_prior: NDArray, gate_m: flo
 
 def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: AlignConfig,
             ranking: NDArray[np.float32]) -> AlignResult:
-    """MASS over the node pairs ``node_ok`` allows, then :func:`_decide`."""
-    mass_cfg = cfg.mass_config()
-    grown = expand(ga, gb, node_ok, mass_cfg, ranking)
-    if grown is None or not (grown[0].size >= 2).any():
-        return _rejected("no_common_subgraph: no two node pairs agree")
+    """The search (:func:`rank_hypotheses`), then :func:`_decide`."""
+    tables = _tables(ga, gb, node_ok, cfg)
+    ranked = rank_hypotheses(ga, gb, node_ok, cfg, ranking, tables)
+    if ranked is None:
+        return _rejected("no_common_subgraph: no subgraph of two or more agreeing node pairs")
     rivals = None
+    mass_cfg = cfg.mass_config()
     if mass_cfg.feature_test is not None:
         # the learned-feature test prunes candidates: the margin is measured against the
         # candidates grown without it too, so that pruning cannot hide a rival
-        plain = expand(ga, gb, node_ok, replace(mass_cfg, feature_test=None), ranking)
-        rivals = None if plain is None else plain[0]
-    return _decide(_Scene(ga, gb, node_ok, cfg), *grown, cfg, rivals)
+        plain = mass_search(ga, gb, node_ok, replace(mass_cfg, feature_test=None), ranking)
+        if plain is not None:
+            rivals = _scored_candidates(tables, plain.candidates.unique().largest(
+                cfg.max_candidates))
+    return _decide(tables, ranked, cfg, rivals)
 
 
 def evidence_under(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: AlignConfig
@@ -350,56 +401,36 @@ def evidence_under(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: A
     """Re-associate and refine from a known ``(3, 3)`` ``T_ego_from_collab`` (no search): the
     refined transform, the matches and their evidence (nats, higher is better)."""
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
-    scene = _Scene(ga, gb, node_ok, cfg)
+    tables = _tables(ga, gb, node_ok, cfg)
     T = np.asarray(T_init, dtype=np.float64)
-    matches = scene.associate(T)
+    matches = matches_from_partner(tables.associate(T[None])[0])
     if len(matches) >= 2:
-        fit, matches = scene.refine(matches)
+        fit, matches = _refine(tables, matches, cfg)
         T = fit.transform
-    return T, matches, scene.log_likelihood_ratio(T, matches)
+    return T, matches, _llr(tables, T, matches)
 
 
-def _decide(scene: _Scene, candidates: Candidates, batch, cfg: AlignConfig,
-            rival_candidates: Candidates | None = None) -> AlignResult:
-    """Rank every MASS candidate by its evidence, finish the best, refine, judge; the margin is
-    also measured against ``rival_candidates`` when given."""
-    tables = scene.tables
-    candidates = candidates.unique().largest(cfg.max_candidates)
-    T_all = tables.transforms(candidates.partner)
-    llr_all = tables.log_likelihood_ratio(T_all, tables.associate(T_all))
-    llr_all = np.where(candidates.size >= 2, llr_all, -np.inf)
-    chosen = select(llr_all, candidates, cfg.mass.max_hypotheses)
-    hypotheses = [finish(candidates, k, batch) for k in chosen]
-    hypotheses = [h for h in hypotheses if h.size >= 2]
-    if not hypotheses:
-        return _rejected("no_common_subgraph: no subgraph survives the consistency pass")
-    partner = np.concatenate([partner_from_matches(h.matches, scene.ga.n_nodes)
-                              for h in hypotheses])
-    T_h = tables.transforms(partner)
-    llr_h = tables.log_likelihood_ratio(T_h, tables.associate(T_h))
-    scores = np.array([h.score for h in hypotheses])
-    best = int(np.lexsort((scores, -llr_h))[0])
-    fit, matches = scene.refine(hypotheses[best].matches)
+def _decide(tables: PairTables, ranked: Ranked, cfg: AlignConfig,
+            rivals: Scored | None = None) -> AlignResult:
+    """Refine the best hypothesis and judge it; the margin is measured against every other
+    candidate and hypothesis whose transform differs, and against ``rivals`` when given."""
+    best = ranked.hypotheses[0]
+    fit, matches = _refine(tables, best.matches, cfg)
     T = fit.transform
-    score = hypotheses[best].score
     if len(matches) < 2:
         return _rejected("no_common_subgraph: the best subgraph does not survive the fit",
-                         score=score, estimate=T)
-    best_llr = scene.log_likelihood_ratio(T, matches)
-    centroid = scene.gb.centres[matches[:, 1]].mean(axis=0)
-    rivals = [llr_all[_differs(T_all, T, centroid, cfg.acceptance)],
-              llr_h[_differs(T_h, T, centroid, cfg.acceptance)], [0.0]]
-    if rival_candidates is not None:
-        extra = rival_candidates.unique().largest(cfg.max_candidates)
-        T_r = tables.transforms(extra.partner)
-        llr_r = np.where(extra.size >= 2, tables.log_likelihood_ratio(T_r, tables.associate(T_r)),
-                         -np.inf)
-        rivals.append(llr_r[_differs(T_r, T, centroid, cfg.acceptance)])
-    rivals = np.concatenate(rivals)
-    evidence = scene.evidence(T, matches, fit.rmse_m, llr=best_llr,
-                              margin=best_llr - float(rivals.max()))
+                         score=best.score, estimate=T)
+    best_llr = _llr(tables, T, matches)
+    centroid = tables.gb.centres[matches[:, 1]].mean(axis=0)
+    others = [s for s in (ranked.candidates, ranked.scored, rivals) if s is not None]
+    rival_llr = np.concatenate(
+        [s.log_likelihood_ratio[_differs(s.transforms, T, centroid, cfg.acceptance)]
+         for s in others] + [[0.0]])
+    evidence = _evidence(tables, T, matches, fit.rmse_m, llr=best_llr,
+                         margin=best_llr - float(rival_llr.max()))
     reason = judge(evidence, cfg.acceptance)
     if reason != "ok":
-        return _rejected(reason, matches=matches, score=score, evidence=evidence, estimate=T)
-    return AlignResult(success=True, transform=T, matches=matches, score=score, reason="ok",
-                       evidence=evidence, estimate=T)
+        return _rejected(reason, matches=matches, score=best.score, evidence=evidence,
+                         estimate=T)
+    return AlignResult(success=True, transform=T, matches=matches, score=best.score,
+                       reason="ok", evidence=evidence, estimate=T)

@@ -13,8 +13,12 @@ common subgraph: a one-to-one node correspondence whose edges agree.
    candidate at least ``min_anchor_separation_m`` from the anchors, up to ``max_anchors``.
 3. The common subgraph grows with every candidate pair consistent with all anchors (one-to-one,
    lowest discrepancy first), then drops pairs inconsistent with what was already added.
-4. Each subgraph is scored by ``eps = sum of edge discrepancies (m) / r ** p`` (r its size, p
-   ``size_exponent``); lower is better. Hypotheses come back best first.
+4. Each finished subgraph is scored by ``eps = sum of edge discrepancies (m) / r ** p`` (r its
+   size, p ``size_exponent``); lower is better.
+
+:func:`search` runs steps 1-3 and returns a :class:`MassResult`; :func:`freealign.align` ranks its
+candidates by their evidence (:class:`freealign.scoring.PairTables`) and finishes the best ones
+(:meth:`MassResult.hypotheses`: the consistency pass and step 4).
 
 Optionally (``MassConfig.feature_test``, off by default) every edge test of steps 2 and 3 also
 requires learned edge features to agree: ``||W_ego[i, u] - W_collab[j, v]|| <= threshold``,
@@ -37,7 +41,17 @@ from freealign._segments import first_per_group
 from freealign._validation import check_positive
 from freealign.graph import SalientGraph, half_turn_distance
 
-__all__ = ["EdgeFeatureTest", "Hypothesis", "MassConfig", "mass_search", "node_compatibility"]
+__all__ = [
+    "Candidates",
+    "EdgeFeatureTest",
+    "EdgeTests",
+    "Hypothesis",
+    "MassConfig",
+    "MassResult",
+    "anchor_ranking",
+    "node_compatibility",
+    "search",
+]
 
 
 @runtime_checkable
@@ -207,8 +221,11 @@ def anchor_ranking(ga: SalientGraph, gb: SalientGraph, cfg: MassConfig) -> NDArr
     return score
 
 
-class _Batch:
-    """Edge-compatibility of every node pair with a batch of anchors (K, n, m)."""
+class EdgeTests:
+    """The edge tests of one graph pair: which (u, v) agree with anchors (ia, ib), in batches
+    ``(K, n, m)`` or entry by entry, under the distance, heading and optional feature tests.
+
+    Small graphs keep a table of every anchor (computed once); large ones compute each batch."""
 
     def __init__(self, ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_],
                  cfg: MassConfig):
@@ -307,24 +324,24 @@ def _checked_features(test: EdgeFeatureTest, g: SalientGraph, side: str) -> NDAr
 
 
 def _finish(
-    anchors: list[tuple[int, int]], grown: NDArray[np.int64], batch: _Batch
+    anchors: list[tuple[int, int]], grown: NDArray[np.int64], edges: EdgeTests
 ) -> Hypothesis:
     """Drop grown pairs inconsistent with the rest (worst first) and score the subgraph."""
-    ga, gb, cfg = batch.ga, batch.gb, batch.cfg
+    ga, gb, cfg = edges.ga, edges.gb, edges.cfg
     pairs = np.concatenate([np.asarray(anchors, dtype=np.int64).reshape(-1, 2), grown])
     n_anchor = len(anchors)
     u, v = pairs[:, 0], pairs[:, 1]
     diff = np.abs(ga.distance[u][:, u] - gb.distance[v][:, v])
-    bad = diff > batch.tol
-    if batch.use_heading:
-        tol = batch.angle_tol_a[u][:, u]
+    bad = diff > edges.tol
+    if edges.use_heading:
+        tol = edges.angle_tol_a[u][:, u]
         ang = half_turn_distance(ga.direction[u][:, u], gb.direction[v][:, v])
-        rel = batch.pair_reliable[u, v]
+        rel = edges.pair_reliable[u, v]
         bad |= rel[:, None] & (ang > tol)
         bad |= bad.T
-    if batch.features is not None:
-        Wa, Wb = batch.features
-        bad |= ((Wa[u][:, u] - Wb[v][:, v]) ** 2).sum(axis=-1) > batch.feature_tol2
+    if edges.features is not None:
+        Wa, Wb = edges.features
+        bad |= ((Wa[u][:, u] - Wb[v][:, v]) ** 2).sum(axis=-1) > edges.feature_tol2
         bad |= bad.T
     np.fill_diagonal(bad, False)
     keep = np.ones(len(pairs), dtype=bool)
@@ -397,13 +414,63 @@ class Candidates:
         return self._subset(np.sort(first))
 
 
-def expand(
+@dataclass(frozen=True)
+class MassResult:
+    """What :func:`search` grew: the candidate subgraphs and the edge tests that grew them.
+
+    Attributes:
+        candidates: the K subgraphs, one per first anchor kept.
+        edges: the edge tests of this graph pair (reused by the consistency pass).
+    """
+
+    candidates: Candidates
+    edges: EdgeTests
+
+    def finish(self, k: int) -> Hypothesis:
+        """Step 3's consistency pass and step 4's score for candidate subgraph ``k``."""
+        c = self.candidates
+        na = int(c.n_anchor[k])
+        anchors = list(zip(c.anchors_a[k, :na].tolist(), c.anchors_b[k, :na].tolist()))
+        grown_mask = c.partner[k] >= 0
+        grown_mask[c.anchors_a[k, :na]] = False
+        us = np.flatnonzero(grown_mask)
+        order = np.argsort(c.discrepancy[k, us], kind="stable")
+        grown = np.stack([us[order], c.partner[k, us[order]]], axis=1).reshape(-1, 2)
+        return _finish(anchors, grown.astype(np.int64), self.edges)
+
+    def hypotheses(self, priority: NDArray, limit: int) -> list[Hypothesis]:
+        """Up to ``limit`` distinct candidates (as match sets) of two or more pairs, highest
+        ``priority`` ``(K,)`` first, finished; those that keep two or more pairs, in that order."""
+        chosen: list[int] = []
+        seen: set[bytes] = set()
+        size = self.candidates.size
+        for k in np.argsort(-priority, kind="stable"):
+            if len(chosen) >= limit:
+                break
+            if size[k] < 2:
+                continue
+            key = self.candidates.partner[k].tobytes()
+            if key not in seen:
+                seen.add(key)
+                chosen.append(int(k))
+        finished = [self.finish(k) for k in chosen]
+        return [h for h in finished if h.size >= 2]
+
+
+def search(
     ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: MassConfig,
     ranking: NDArray[np.float32] | None = None,
-) -> tuple[Candidates, _Batch] | None:
-    """Steps 1-3 of MASS for a batch of first anchors; None when nothing can anchor.
-    ``ranking``: :func:`anchor_ranking` of these graphs under ``cfg``, when already computed
-    (it does not depend on ``node_ok``)."""
+) -> MassResult | None:
+    """Steps 1-3 of MASS for a batch of first anchors: the subgraphs grown, before the
+    consistency pass (:meth:`MassResult.finish`); None when nothing can anchor.
+
+    Args:
+        ga, gb: the ego's (n nodes) and the collaborator's (m nodes) graphs.
+        node_ok: ``(n, m)`` node pairs allowed to match (:func:`node_compatibility`).
+        cfg: the search parameters.
+        ranking: ``(n, m)`` :func:`anchor_ranking` of these graphs under ``cfg``, when already
+            computed (it does not depend on ``node_ok``).
+    """
     n, m = ga.n_nodes, gb.n_nodes
     if n < 2 or m < 2 or not node_ok.any():
         return None
@@ -414,9 +481,9 @@ def expand(
     flat = np.argsort(-ranking, axis=None, kind="stable")[:n_first]
     ia, ib = np.unravel_index(flat, (n, m))
     ia, ib = ia.astype(np.int64), ib.astype(np.int64)
-    batch = _Batch(ga, gb, node_ok, cfg)
+    edges = EdgeTests(ga, gb, node_ok, cfg)
 
-    cand, disc = batch.compat(ia, ib)
+    cand, disc = edges.compat(ia, ib)
     per_anchor = cand.reshape(len(ia), -1).sum(axis=1)
     if per_anchor.sum() > cfg.max_entries:
         # first anchors come best ranked first: keep the prefix that fits (at least one)
@@ -444,7 +511,7 @@ def expand(
         nv = np.full(n_first, -1, dtype=np.int64)
         nu[kk[pick]], nv[kk[pick]] = uu[pick], vv[pick]
         moving = found[kk]
-        ok, diff = batch.compat_entries(nu[kk[moving]], nv[kk[moving]], uu[moving], vv[moving])
+        ok, diff = edges.compat_entries(nu[kk[moving]], nv[kk[moving]], uu[moving], vv[moving])
         keep = ~moving
         keep[moving] = ok
         dd[moving] += diff
@@ -470,52 +537,4 @@ def expand(
     valid = A >= 0
     partner[rows[valid], A[valid]] = B[valid]
     discrepancy[rows[valid], A[valid]] = 0.0
-    return Candidates(partner, A, B, n_anchor, discrepancy), batch
-
-
-def finish(candidates: Candidates, k: int, batch: _Batch) -> Hypothesis:
-    """Step 3's consistency pass and step 4's score for candidate subgraph ``k``."""
-    na = int(candidates.n_anchor[k])
-    anchors = list(zip(candidates.anchors_a[k, :na].tolist(),
-                       candidates.anchors_b[k, :na].tolist()))
-    grown_mask = candidates.partner[k] >= 0
-    grown_mask[candidates.anchors_a[k, :na]] = False
-    us = np.flatnonzero(grown_mask)
-    order = np.argsort(candidates.discrepancy[k, us], kind="stable")
-    grown = np.stack([us[order], candidates.partner[k, us[order]]], axis=1).reshape(-1, 2)
-    return _finish(anchors, grown.astype(np.int64), batch)
-
-
-def select(priority: NDArray, candidates: Candidates, limit: int) -> list[int]:
-    """Indices of up to ``limit`` distinct candidates (as match sets), highest priority first."""
-    chosen: list[int] = []
-    seen: set[bytes] = set()
-    for k in np.argsort(-priority, kind="stable"):
-        if len(chosen) >= limit:
-            break
-        if candidates.size[k] < 2:
-            continue
-        key = candidates.partner[k].tobytes()
-        if key not in seen:
-            seen.add(key)
-            chosen.append(int(k))
-    return chosen
-
-
-def mass_search(
-    ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: MassConfig
-) -> list[Hypothesis]:
-    """Run MASS; return up to ``cfg.max_hypotheses`` distinct common subgraphs, best (lowest
-    ``score``) first. The subgraphs finished are the largest ones grown (ties: lowest mean
-    discrepancy). Empty when no node pair can anchor a subgraph of two or more nodes."""
-    grown = expand(ga, gb, node_ok, cfg)
-    if grown is None:
-        return []
-    candidates, batch = grown
-    size = candidates.size
-    mean = np.where(candidates.partner >= 0, candidates.discrepancy, 0.0).sum(axis=1)
-    priority = size - mean / np.maximum(size, 1) / (cfg.distance_tolerance_m * 2.0)
-    chosen = select(priority, candidates, cfg.max_hypotheses)
-    hypotheses = [finish(candidates, k, batch) for k in chosen]
-    hypotheses.sort(key=lambda h: h.score)
-    return hypotheses
+    return MassResult(Candidates(partner, A, B, n_anchor, discrepancy), edges)

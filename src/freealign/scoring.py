@@ -9,6 +9,8 @@ each ego node, -1 where none.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -20,7 +22,7 @@ from freealign.acceptance import (
 )
 from freealign.graph import SalientGraph, half_turn_distance, wrap_half_turn
 
-__all__ = ["PairTables", "matches_from_partner", "partner_from_matches"]
+__all__ = ["PairTables", "Scored", "matches_from_partner", "partner_from_matches"]
 
 
 def partner_from_matches(matches: NDArray[np.int64], n: int) -> NDArray[np.int64]:
@@ -34,6 +36,22 @@ def matches_from_partner(partner: NDArray[np.int64]) -> NDArray[np.int64]:
     """``(n,)`` partner array -> ``(r, 2)`` matches, ego index ascending."""
     rows = np.flatnonzero(partner >= 0)
     return np.stack([rows, partner[rows]], axis=1).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class Scored:
+    """K candidate alignments and their evidence.
+
+    Attributes:
+        transforms: ``(K, 3, 3)`` ``T_ego_from_collab``.
+        partner: ``(K, n)`` the correspondences re-associated under each transform.
+        log_likelihood_ratio: ``(K,)`` evidence (nats) of each transform with those
+            correspondences (:meth:`PairTables.log_likelihood_ratio`).
+    """
+
+    transforms: NDArray[np.float64]
+    partner: NDArray[np.int64]
+    log_likelihood_ratio: NDArray[np.float64]
 
 
 class PairTables:
@@ -59,6 +77,16 @@ class PairTables:
         self.pair_reliable = ga.heading_reliable[:, None] & gb.heading_reliable[None, :]
         self.yaw_diff = wrap_half_turn(ga.boxes[:, 6][:, None] - gb.boxes[:, 6][None, :])
         self.size_diff = np.abs(ga.boxes[:, None, 3:6] - gb.boxes[None, :, 3:6]).sum(axis=2)
+
+    def score(self, partner: NDArray[np.int64]) -> Scored:
+        """Fit each correspondence set ``(K, n)`` (:meth:`transforms`), re-associate under the
+        fit (:meth:`associate`) and weigh the evidence (:meth:`log_likelihood_ratio`)."""
+        return self.score_transforms(self.transforms(partner))
+
+    def score_transforms(self, T: NDArray[np.float64]) -> Scored:
+        """Re-associate under each of ``T`` ``(K, 3, 3)`` and weigh the evidence."""
+        partner = self.associate(T)
+        return Scored(T, partner, self.log_likelihood_ratio(T, partner))
 
     def transforms(self, partner: NDArray[np.int64]) -> NDArray[np.float64]:
         """``(K, 3, 3)`` least-squares rigid ``T_ego_from_collab`` of each correspondence set

@@ -9,13 +9,29 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from freealign.align import AlignConfig, rank_hypotheses
 from freealign.evaluation.planted import make_layout, make_pair, random_se2
 from freealign.geometry import transform_boxes
 from freealign.graph import build_graph
-from freealign.mass import MassConfig, mass_search, node_compatibility
+from freealign.mass import MassConfig, node_compatibility, search
 
 TOLERANCE_M = 0.5
 DISTANCE_ONLY = MassConfig(heading_tolerance_deg=None, distance_tolerance_m=TOLERANCE_M)
+
+
+def hypotheses_of(ga, gb, ok, cfg: MassConfig):
+    """The production search (MASS, candidates ranked by evidence, the best finished) under
+    ``cfg``'s tolerances; [] when it finds nothing."""
+    align_cfg = AlignConfig(distance_tolerance_m=cfg.distance_tolerance_m,
+                            heading_tolerance_deg=cfg.heading_tolerance_deg, mass=cfg)
+    ranked = rank_hypotheses(ga, gb, ok, align_cfg)
+    return [] if ranked is None else ranked.hypotheses
+
+
+def every_finished(ga, gb, ok, cfg: MassConfig):
+    """Every candidate MASS grew, through its consistency pass."""
+    grown = search(ga, gb, ok, cfg)
+    return [] if grown is None else [grown.finish(k) for k in range(len(grown.candidates.partner))]
 
 
 def association_graph(ga, gb, node_ok, tolerance_m: float = TOLERANCE_M) -> nx.Graph:
@@ -73,7 +89,7 @@ def test_mass_finds_the_unique_maximum_common_subgraph(seed):
     assert maxima == [planted], f"seed {seed}: planted set is not the unique maximum"
     assert size == len(planted)
 
-    hypotheses = mass_search(ga, gb, ok, DISTANCE_ONLY)
+    hypotheses = hypotheses_of(ga, gb, ok, DISTANCE_ONLY)
     assert hypotheses
     assert hypotheses[0].size == size
     assert max(h.size for h in hypotheses) == size
@@ -92,8 +108,9 @@ def test_mass_finds_the_unique_maximum_common_subgraph(seed):
 
 @pytest.mark.parametrize("seed", range(30))
 def test_mass_reaches_the_maximum_size_in_dense_scenes(seed):
-    """Crowded 20 m scenes, 2-6 common objects: ties may exist, but the largest returned
-    common subgraph is as large as the exact maximum."""
+    """Crowded 20 m scenes, 2-6 common objects: ties may exist, but the largest common
+    subgraph MASS grows is as large as the exact maximum (which one the evidence then prefers
+    is the scoring's business)."""
     rng = np.random.default_rng(1000 + seed)
     n_common = int(rng.integers(2, 7))
     pair = make_pair(n_common, int(rng.integers(0, 9 - n_common)),
@@ -101,8 +118,7 @@ def test_mass_reaches_the_maximum_size_in_dense_scenes(seed):
     ga, gb, ok = graphs(pair)
     size, _ = oracle(ga, gb, ok)
     assert size >= n_common
-    hypotheses = mass_search(ga, gb, ok, DISTANCE_ONLY)
-    assert max(h.size for h in hypotheses) == size
+    assert max(h.size for h in every_finished(ga, gb, ok, DISTANCE_ONLY)) == size
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -113,7 +129,7 @@ def test_mass_with_small_noise_matches_planted(seed):
     size, maxima = oracle(ga, gb, ok)
     planted = as_set(pair.true_matches)
     assert maxima == [planted]
-    hypotheses = mass_search(ga, gb, ok, DISTANCE_ONLY)
+    hypotheses = hypotheses_of(ga, gb, ok, DISTANCE_ONLY)
     # With noise the eps = sum / r^p ranking can put a spurious 2-node subgraph whose single
     # edge happens to agree closely ahead of the planted one (align() re-ranks hypotheses by
     # likelihood), so only assert that the largest hypothesis is exactly the planted set.
@@ -127,7 +143,7 @@ def test_mass_with_small_noise_matches_planted(seed):
 def test_mass_with_headings_matches_planted(seed):
     pair = unique_case(seed)
     ga, gb, ok = graphs(pair)
-    hypotheses = mass_search(ga, gb, ok, MassConfig(distance_tolerance_m=TOLERANCE_M))
+    hypotheses = hypotheses_of(ga, gb, ok, MassConfig(distance_tolerance_m=TOLERANCE_M))
     assert as_set(hypotheses[0].matches) == as_set(pair.true_matches)
 
 
@@ -137,11 +153,11 @@ def test_correspondences_invariant_to_moving_and_permuting_one_side(seed):
     rng = np.random.default_rng(seed)
     pair = make_pair(5, 2, 2, 0.0, rng)
     ga, gb, ok = graphs(pair)
-    before = mass_search(ga, gb, ok, DISTANCE_ONLY)
+    before = hypotheses_of(ga, gb, ok, DISTANCE_ONLY)
     perm = rng.permutation(len(pair.collab_boxes))
     moved = transform_boxes(random_se2(rng, 200.0), pair.collab_boxes)[perm]
     gm = build_graph(moved)
-    after = mass_search(ga, gm, node_compatibility(ga, gm), DISTANCE_ONLY)
+    after = hypotheses_of(ga, gm, node_compatibility(ga, gm), DISTANCE_ONLY)
     inverse = np.argsort(perm)  # old collab index -> new position
     mapped = {(u, int(inverse[v])) for u, v in as_set(before[0].matches)}
     assert as_set(after[0].matches) == mapped == {
@@ -163,7 +179,7 @@ def test_labels_forbid_matching_different_classes():
     size, maxima = oracle(ga, gb, ok)
     assert size == 5
     assert maxima == [expected]
-    hypotheses = mass_search(ga, gb, ok, DISTANCE_ONLY)
+    hypotheses = hypotheses_of(ga, gb, ok, DISTANCE_ONLY)
     assert as_set(hypotheses[0].matches) == expected
     for h in hypotheses:
         u, v = h.matches[:, 0], h.matches[:, 1]
@@ -192,18 +208,18 @@ def test_fewer_than_two_nodes_gives_no_hypothesis():
     empty = build_graph(np.zeros((0, 7)))
     for ga, gb in [(one, five), (five, one), (empty, five), (one, one), (empty, empty)]:
         ok = node_compatibility(ga, gb)
-        assert mass_search(ga, gb, ok, DISTANCE_ONLY) == []
-        assert mass_search(ga, gb, ok, MassConfig()) == []
+        assert hypotheses_of(ga, gb, ok, DISTANCE_ONLY) == []
+        assert hypotheses_of(ga, gb, ok, MassConfig()) == []
     # two nodes a side but nothing allowed to match
     two_a = build_graph(make_layout(2, 2), labels=[1, 1])
     two_b = build_graph(make_layout(2, 3), labels=[2, 2])
-    assert mass_search(two_a, two_b, node_compatibility(two_a, two_b), DISTANCE_ONLY) == []
+    assert hypotheses_of(two_a, two_b, node_compatibility(two_a, two_b), DISTANCE_ONLY) == []
 
 
 def test_two_common_nodes_found():
     pair = make_pair(2, 0, 0, 0.0, np.random.default_rng(8))
     ga, gb, ok = graphs(pair)
-    hypotheses = mass_search(ga, gb, ok, DISTANCE_ONLY)
+    hypotheses = hypotheses_of(ga, gb, ok, DISTANCE_ONLY)
     # two boxes and their distance: (0,0)(1,1) and (0,1)(1,0) are equally good
     assert hypotheses and hypotheses[0].size == 2
     assert as_set(pair.true_matches) in [as_set(h.matches) for h in hypotheses]
@@ -224,13 +240,11 @@ def test_mass_config_rejects_bad_values(kwargs, match):
 
 
 def test_max_entries_keeps_the_best_ranked_first_anchors():
-    from freealign.mass import expand
-
     pair = make_pair(20, 5, 5, 0.05, 3)
     ga, gb = build_graph(pair.ego_boxes), build_graph(pair.collab_boxes)
     ok = node_compatibility(ga, gb)
-    full = expand(ga, gb, ok, MassConfig())[0]
-    one = expand(ga, gb, ok, MassConfig(max_entries=1))[0]
+    full = search(ga, gb, ok, MassConfig()).candidates
+    one = search(ga, gb, ok, MassConfig(max_entries=1)).candidates
     assert len(one.partner) == 1 < len(full.partner)
     np.testing.assert_array_equal(one.anchors_a[0], full.anchors_a[0])
     np.testing.assert_array_equal(one.partner[0], full.partner[0])

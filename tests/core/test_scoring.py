@@ -11,7 +11,7 @@ from freealign import AcceptanceConfig, AlignConfig, MassConfig, align
 from freealign.evaluation.planted import make_pair
 from freealign.geometry import pose_error
 from freealign.graph import build_graph
-from freealign.mass import _Batch, expand, node_compatibility
+from freealign.mass import EdgeTests, node_compatibility, search
 from freealign.pose import kabsch_2d
 from freealign.scoring import PairTables, matches_from_partner, partner_from_matches
 
@@ -29,7 +29,7 @@ def _tables(pair, cfg=None):
 def test_batched_transforms_equal_kabsch_per_row(seed):
     pair = make_pair(10, 3, 3, 0.1, seed)
     ga, gb, ok, tables = _tables(pair)
-    cands, _ = expand(ga, gb, ok, AlignConfig().mass_config())
+    cands = search(ga, gb, ok, AlignConfig().mass_config()).candidates
     Ts = tables.transforms(cands.partner)
     for k in range(0, len(cands.partner), 7):
         m = matches_from_partner(cands.partner[k])
@@ -44,7 +44,7 @@ def test_batched_transforms_equal_kabsch_per_row(seed):
 def test_batch_of_many_equals_batches_of_one(seed):
     pair = make_pair(8, 4, 4, 0.1, seed)
     ga, gb, ok, tables = _tables(pair)
-    cands, _ = expand(ga, gb, ok, AlignConfig().mass_config())
+    cands = search(ga, gb, ok, AlignConfig().mass_config()).candidates
     Ts = tables.transforms(cands.partner)
     partners = tables.associate(Ts)
     llr = tables.log_likelihood_ratio(Ts, partners)
@@ -100,8 +100,8 @@ def test_compat_table_equals_on_the_fly_batches(seed):
     pair = make_pair(9, 3, 2, 0.1, seed)
     ga, gb = build_graph(pair.ego_boxes), build_graph(pair.collab_boxes)
     ok = node_compatibility(ga, gb)
-    with_table = _Batch(ga, gb, ok, MassConfig())
-    without = _Batch(ga, gb, ok, MassConfig(expansion_budget=1))
+    with_table = EdgeTests(ga, gb, ok, MassConfig())
+    without = EdgeTests(ga, gb, ok, MassConfig(expansion_budget=1))
     assert with_table.table is not None and without.table is None
     ia = np.array([0, 3, 5, 8])
     ib = np.array([1, 0, 4, 2])
@@ -115,7 +115,7 @@ def test_compat_table_equals_on_the_fly_batches(seed):
 def test_candidates_unique_matches_numpy_unique(seed):
     pair = make_pair(7, 5, 5, 0.2, seed)
     ga, gb = build_graph(pair.ego_boxes), build_graph(pair.collab_boxes)
-    cands, _ = expand(ga, gb, node_compatibility(ga, gb), MassConfig())
+    cands = search(ga, gb, node_compatibility(ga, gb), MassConfig()).candidates
     uniq = cands.unique()
     np.testing.assert_array_equal(np.unique(uniq.partner, axis=0),
                                   np.unique(cands.partner, axis=0))

@@ -11,11 +11,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pytest
 
-from freealign.align import AlignConfig, align
+from freealign.align import AlignConfig, align, rank_hypotheses
 from freealign.evaluation.planted import make_pair, random_se2
 from freealign.geometry import pose_error, se2_inverse, transform_boxes
 from freealign.graph import SalientGraph, build_graph
-from freealign.mass import MassConfig, expand, mass_search, node_compatibility
+from freealign.mass import MassConfig, node_compatibility, search
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,6 +44,20 @@ class OracleFeatures:
         return W
 
 
+def hypotheses_of(ga, gb, ok, cfg: MassConfig):
+    """The production search under ``cfg`` (MASS, evidence ranking, the best finished)."""
+    align_cfg = AlignConfig(distance_tolerance_m=cfg.distance_tolerance_m,
+                            heading_tolerance_deg=cfg.heading_tolerance_deg, mass=cfg)
+    ranked = rank_hypotheses(ga, gb, ok, align_cfg)
+    return [] if ranked is None else ranked.hypotheses
+
+
+def every_finished(ga, gb, ok, cfg: MassConfig):
+    """Every candidate MASS grew, through its consistency pass."""
+    grown = search(ga, gb, ok, cfg)
+    return [] if grown is None else [grown.finish(k) for k in range(len(grown.candidates.partner))]
+
+
 def _graphs(pair):
     ga, gb = build_graph(pair.ego_boxes), build_graph(pair.collab_boxes)
     return ga, gb, node_compatibility(ga, gb)
@@ -57,10 +71,10 @@ def test_always_agreeing_features_change_nothing(n_common, extra, seed):
     ga, gb, ok = _graphs(pair)
     for cfg in (MassConfig(), MassConfig(heading_tolerance_deg=None), MassConfig(max_anchors=1)):
         on = replace(cfg, feature_test=ConstantFeatures())
-        plain, with_test = expand(ga, gb, ok, cfg)[0], expand(ga, gb, ok, on)[0]
+        plain, with_test = search(ga, gb, ok, cfg).candidates, search(ga, gb, ok, on).candidates
         for name in ("partner", "anchors_a", "anchors_b", "n_anchor", "discrepancy"):
             np.testing.assert_array_equal(getattr(plain, name), getattr(with_test, name))
-        a, b = mass_search(ga, gb, ok, cfg), mass_search(ga, gb, ok, on)
+        a, b = hypotheses_of(ga, gb, ok, cfg), hypotheses_of(ga, gb, ok, on)
         assert [h.score for h in a] == [h.score for h in b]
         for x, y in zip(a, b, strict=True):
             np.testing.assert_array_equal(x.matches, y.matches)
@@ -97,15 +111,15 @@ def test_oracle_features_resolve_a_symmetric_grid(side, seed):
     ga, gb = build_graph(ego), build_graph(collab)
     ok = node_compatibility(ga, gb)
     cfg = MassConfig(heading_tolerance_deg=None, max_hypotheses=8)
-    plain = mass_search(ga, gb, ok, cfg)
+    plain = every_finished(ga, gb, ok, cfg)
     # distances alone: several different maximum subgraphs (the grid's rotations)
     largest = max(h.size for h in plain)
-    assert sum(h.size == largest for h in plain) >= 2
+    assert len({tuple(map(tuple, h.matches.tolist())) for h in plain if h.size == largest}) >= 2
     oracle = OracleFeatures({id(ga): ids_a, id(gb): ids_b})
     on = MassConfig(heading_tolerance_deg=None, max_hypotheses=8, feature_test=oracle)
-    found = mass_search(ga, gb, ok, on)
+    found = every_finished(ga, gb, ok, on)
     assert found
-    assert {tuple(x) for x in found[0].matches.tolist()} == truth
+    assert {tuple(x) for x in max(found, key=lambda h: h.size).matches.tolist()} == truth
     for h in found:  # every subgraph left is part of the truth (a lone edge may be swapped:
         if h.size >= 3:  # symmetric edge features cannot orient one edge)
             assert {tuple(x) for x in h.matches.tolist()} <= truth
@@ -129,13 +143,13 @@ def test_feature_test_is_validated(rng):
     pair = make_pair(5, 1, 1, 0.0, rng)
     ga, gb, ok = _graphs(pair)
     with pytest.raises(ValueError, match=r"feature_test: expected ego edge features of shape"):
-        mass_search(ga, gb, ok, MassConfig(feature_test=WrongShape()))
+        hypotheses_of(ga, gb, ok, MassConfig(feature_test=WrongShape()))
 
 
 def test_single_anchor_search_finds_the_planted_subgraph(rng):
     pair = make_pair(7, 3, 3, 0.0, rng)
     ga, gb, ok = _graphs(pair)
-    hypotheses = mass_search(ga, gb, ok, MassConfig(max_anchors=1))
+    hypotheses = hypotheses_of(ga, gb, ok, MassConfig(max_anchors=1))
     assert all(h.n_anchors == 1 for h in hypotheses)
     best = max(hypotheses, key=lambda h: h.size)
     assert {tuple(x) for x in best.matches.tolist()} == {tuple(x)

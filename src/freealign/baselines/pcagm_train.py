@@ -14,7 +14,7 @@ import warnings
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,9 +35,6 @@ from freealign.baselines.pcagm import (
     weights_path,
 )
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
-
-if TYPE_CHECKING:
-    pass
 
 __all__ = ["SyntheticPair", "sim_pairs", "synthetic_pair", "synthetic_pairs", "train_pcagm"]
 
