@@ -5,6 +5,7 @@ computed under the estimated transform after re-association:
 
 * ``n_matches``: size of the associated common subgraph;
 * ``rmse_m``: inlier root mean square residual of the matched centres;
+* ``noise_m``: the centre noise ``sigma`` (m) the evidence was weighed with;
 * ``heading_residual_deg``: median wrapped (mod 180 deg) heading disagreement of matched boxes
   whose headings are reliable;
 * ``log_likelihood_ratio``: the sum over matched pairs of log p(pair | same object) /
@@ -38,18 +39,23 @@ __all__ = [
 
 @dataclass(frozen=True, kw_only=True)
 class AcceptanceConfig:
-    """Thresholds and noise models of the acceptance test (tuned on ``shared/data/v2xsim``).
+    """Thresholds and noise models of the acceptance test. Distances are in units of the
+    centre noise ``sigma`` in use (:attr:`freealign.AlignConfig.centre_noise_m`, or the level
+    the self-calibration chose), so that they follow the detector.
 
     Attributes:
         min_matches: fewest associated common objects.
-        max_rmse_m: largest inlier RMSE (m).
+        max_rmse_noise: largest inlier RMSE, in units of ``sigma``.
         max_heading_residual_deg: largest median heading disagreement (deg, modulo 180).
         min_log_likelihood_ratio: smallest total evidence (nats).
         min_margin: smallest lead in evidence (nats) over the best candidate alignment with a
             different transform; on V2X-Sim this is the test that separates right alignments
             from coincidences of repeated street layouts.
-        position_sigma_m: per-axis spread of a true match's centre residual (m).
+        position_sigma_noise: per-axis spread of a true match's centre residual, in units of
+            ``sigma`` (both boxes are noisy, and the fit leaves some of it).
         heading_sigma_deg: spread of a true match's heading residual (deg).
+        heading_outlier_rate: share of true matches whose heading is wrong whatever its
+            noise (a detector's bad yaw): a heavy tail, uniform over [0, pi/2).
         size_difference_true_m, size_difference_chance_m: mean of |dl| + |dw| + |dh| (m) for
             the same object seen twice, and for two unrelated objects.
         visibility_radius_m: a box within this distance (m) of the other agent should be seen
@@ -65,12 +71,13 @@ class AcceptanceConfig:
     """
 
     min_matches: int = 3
-    max_rmse_m: float = 0.5
+    max_rmse_noise: float = 5.0
     max_heading_residual_deg: float = 10.0
     min_log_likelihood_ratio: float = 6.0
     min_margin: float = 9.0
-    position_sigma_m: float = 0.2
+    position_sigma_noise: float = 2.0
     heading_sigma_deg: float = 3.0
+    heading_outlier_rate: float = 0.05
     size_difference_true_m: float = 0.3
     size_difference_chance_m: float = 1.3
     min_match_llr: float = -3.0
@@ -85,8 +92,8 @@ class AcceptanceConfig:
             raise ValueError(
                 f"min_matches: expected >= 3 (two points fix any rigid fit), got {self.min_matches}"
             )
-        for name in ("max_rmse_m", "max_heading_residual_deg",
-                     "position_sigma_m", "heading_sigma_deg", "size_difference_true_m",
+        for name in ("max_rmse_noise", "max_heading_residual_deg",
+                     "position_sigma_noise", "heading_sigma_deg", "size_difference_true_m",
                      "size_difference_chance_m", "different_translation_m",
                      "visibility_radius_m", "miss_rate_true", "miss_rate_chance",
                      "different_rotation_deg"):
@@ -94,6 +101,9 @@ class AcceptanceConfig:
         for name in ("min_log_likelihood_ratio", "min_margin", "min_match_llr"):
             if not np.isfinite(getattr(self, name)):
                 raise ValueError(f"{name}: expected a finite number, got {getattr(self, name)}")
+        if not 0.0 <= self.heading_outlier_rate < 1.0:
+            raise ValueError("heading_outlier_rate: expected a number in [0, 1), got "
+                             f"{self.heading_outlier_rate}")
         if not self.miss_rate_true < self.miss_rate_chance < 1.0:
             raise ValueError(
                 f"miss_rate_true, miss_rate_chance: expected 0 < true < chance < 1, got "
@@ -103,23 +113,30 @@ class AcceptanceConfig:
 
 def match_log_likelihood_ratio(
     residual_m: NDArray[np.float64], heading_residual_rad: NDArray[np.float64],
-    size_difference_m: NDArray[np.float64], gate_m: float, cfg: AcceptanceConfig,
+    size_difference_m: NDArray[np.float64], gate_m: float, noise_m: float,
+    cfg: AcceptanceConfig,
 ) -> NDArray[np.float64]:
     """Per matched pair ``(K,)``: log p(observations | same object) / p(... | coincidence), nats.
 
     Args:
         residual_m: ``(K,)`` centre distance under the estimate (m); a true match is a 2D
-            Gaussian of per-axis ``position_sigma_m``, a coincidence uniform over the gate disk.
+            Gaussian of per-axis ``position_sigma_noise * noise_m``, a coincidence uniform over
+            the gate disk.
         heading_residual_rad: ``(K,)`` heading disagreement modulo pi (rad), NaN where a heading
-            is not reliable (no heading term); true: half-normal, coincidence: uniform on
-            [0, pi/2).
+            is not reliable (no heading term); true: half-normal with a uniform share
+            ``heading_outlier_rate``, coincidence: uniform on [0, pi/2).
         size_difference_m: ``(K,)`` |dl| + |dw| + |dh| (m); exponential under both hypotheses.
         gate_m: the association gate (m).
+        noise_m: the centre noise ``sigma`` in use (m).
     """
-    s2 = cfg.position_sigma_m**2
+    s2 = (cfg.position_sigma_noise * noise_m) ** 2
     llr = np.log(gate_m**2 / (2.0 * s2)) - residual_m**2 / (2.0 * s2)
     sh = np.radians(cfg.heading_sigma_deg)
-    head = np.log(np.pi / (np.sqrt(2.0 * np.pi) * sh)) - heading_residual_rad**2 / (2.0 * sh**2)
+    eps = cfg.heading_outlier_rate
+    with np.errstate(invalid="ignore"):
+        ratio = (np.pi / (np.sqrt(2.0 * np.pi) * sh)) * np.exp(
+            -heading_residual_rad**2 / (2.0 * sh**2))
+        head = np.log((1.0 - eps) * ratio + eps)
     llr = llr + np.where(np.isnan(heading_residual_rad), 0.0, head)
     t, c = cfg.size_difference_true_m, cfg.size_difference_chance_m
     llr = llr + np.log(c / t) - size_difference_m * (1.0 / t - 1.0 / c)
@@ -143,6 +160,7 @@ class Evidence:
     n_unexplained: int
     log_likelihood_ratio: float
     margin: float
+    noise_m: float
 
 
 def judge(evidence: Evidence, cfg: AcceptanceConfig) -> str:
@@ -150,8 +168,10 @@ def judge(evidence: Evidence, cfg: AcceptanceConfig) -> str:
     e = evidence
     if e.n_matches < cfg.min_matches:
         return f"too_few_matches: {e.n_matches} < {cfg.min_matches}"
-    if e.rmse_m > cfg.max_rmse_m:
-        return f"high_residual: rmse {e.rmse_m:.3f} m > {cfg.max_rmse_m} m"
+    max_rmse_m = cfg.max_rmse_noise * e.noise_m
+    if e.rmse_m > max_rmse_m:
+        return (f"high_residual: rmse {e.rmse_m:.3f} m > {max_rmse_m:.3g} m "
+                f"({cfg.max_rmse_noise:g} x {e.noise_m:.3g} m noise)")
     if e.heading_residual_deg > cfg.max_heading_residual_deg:
         return (f"inconsistent_headings: {e.heading_residual_deg:.1f} deg > "
                 f"{cfg.max_heading_residual_deg} deg")

@@ -9,6 +9,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import check_positive
 from freealign.acceptance import AcceptanceConfig, Evidence, judge
+from freealign.geometry import transform_points
 from freealign.graph import SalientGraph, build_graph, half_turn_distance, wrap_half_turn
 from freealign.mass import (
     Candidates,
@@ -19,6 +20,7 @@ from freealign.mass import (
     node_compatibility,
 )
 from freealign.mass import search as mass_search
+from freealign.noise import noise_from_residuals
 from freealign.pose import FitMethod, RigidFit, fit_rigid
 from freealign.prior import PriorCheck, PriorCheckConfig, as_prior, check_prior
 from freealign.scoring import PairTables, Scored, matches_from_partner, partner_from_matches
@@ -41,12 +43,20 @@ class AlignConfig:
     """Configuration of :func:`align`. Thresholds in metres derive from ``centre_noise_m``.
 
     Attributes:
-        centre_noise_m: expected per-axis standard deviation of a detected box centre (m). The
-            edge tolerance of MASS is ``6 * centre_noise_m`` (a difference of two noisy distances
-            has about twice one centre's noise; three standard deviations of it).
+        centre_noise_m: expected per-axis standard deviation of a detected box centre (m), the
+            first noise level tried. The edge tolerance of MASS is ``6 * centre_noise_m`` (a
+            difference of two noisy distances has about twice one centre's noise; three
+            standard deviations of it); the acceptance test's distances scale with it too.
+        max_centre_noise_m: self-calibration: an alignment rejected at ``centre_noise_m`` is
+            searched again once at this noise level (m), every tolerance and threshold that
+            derives from the noise following it; the result reports the level that answered
+            (``AlignResult.noise_m``) and the noise its residuals show
+            (``AlignResult.noise_estimate_m``). None, or a value not above
+            ``centre_noise_m``: only ``centre_noise_m`` is tried.
         distance_tolerance_m: overrides the derived edge tolerance (m).
         association_gate_m: re-association gate under the estimated transform (m); default
-            ``max(1.0, 10 * centre_noise_m)``.
+            ``10 * centre_noise_m`` within [1, 2] m (a wider gate reaches the neighbouring
+            car of a parked row).
         heading_tolerance_deg: heading tolerance (deg, modulo 180) for elongated boxes; None
             ignores headings everywhere (distance-only search).
         max_size_ratio: boxes whose length or width differ by more than this factor never match;
@@ -78,6 +88,7 @@ class AlignConfig:
     """
 
     centre_noise_m: float = 0.1
+    max_centre_noise_m: float | None = 0.4
     distance_tolerance_m: float | None = None
     association_gate_m: float | None = None
     heading_tolerance_deg: float | None = 12.0
@@ -94,6 +105,7 @@ class AlignConfig:
 
     def __post_init__(self) -> None:
         check_positive("centre_noise_m", self.centre_noise_m)
+        check_positive("max_centre_noise_m", self.max_centre_noise_m, optional=True)
         check_positive("prior_gate_m", self.prior_gate_m, optional=True)
         check_positive("distance_tolerance_m", self.distance_tolerance_m, optional=True)
         check_positive("association_gate_m", self.association_gate_m, optional=True)
@@ -125,7 +137,14 @@ class AlignConfig:
         """The re-association gate in use (m)."""
         if self.association_gate_m is not None:
             return self.association_gate_m
-        return max(1.0, 10.0 * self.centre_noise_m)
+        return min(max(1.0, 10.0 * self.centre_noise_m), 2.0)
+
+    @property
+    def noise_levels_m(self) -> tuple[float, ...]:
+        """The centre-noise levels (m) the self-calibration tries, in order."""
+        if self.max_centre_noise_m is None or self.max_centre_noise_m <= self.centre_noise_m:
+            return (self.centre_noise_m,)
+        return (self.centre_noise_m, self.max_centre_noise_m)
 
     def mass_config(self) -> MassConfig:
         """The search configuration with this config's tolerances."""
@@ -150,6 +169,11 @@ class AlignResult:
         prior_check: the verdict on the reported pose passed as ``prior`` (None without one).
         prior_gated: True when the result came from the prior-gated search
             (``AlignConfig.prior_gate_m``), False when from the full search.
+        noise_m: the centre-noise level (m) whose search answered (one of
+            ``AlignConfig.noise_levels_m``).
+        noise_estimate_m: the per-axis centre noise (m) estimated from the matched pairs'
+            residuals, with the level in use as prior (:func:`freealign.noise.noise_from_residuals`);
+            nan when there are fewer than two matches.
     """
 
     success: bool
@@ -161,6 +185,8 @@ class AlignResult:
     estimate: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
     prior_check: PriorCheck | None = None
     prior_gated: bool = False
+    noise_m: float = float("nan")
+    noise_estimate_m: float = float("nan")
 
     @property
     def n_matches(self) -> int:
@@ -168,7 +194,9 @@ class AlignResult:
 
 
 def _rejected(reason: str, matches: NDArray | None = None, score: float = float("inf"),
-              evidence: Evidence | None = None, estimate: NDArray | None = None) -> AlignResult:
+              evidence: Evidence | None = None, estimate: NDArray | None = None,
+              noise_m: float = float("nan"), noise_estimate_m: float = float("nan")
+              ) -> AlignResult:
     return AlignResult(
         success=False,
         transform=np.eye(3),
@@ -177,12 +205,14 @@ def _rejected(reason: str, matches: NDArray | None = None, score: float = float(
         reason=reason,
         evidence=evidence,
         estimate=np.eye(3) if estimate is None else estimate,
+        noise_m=noise_m,
+        noise_estimate_m=noise_estimate_m,
     )
 
 
 def _tables(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: AlignConfig
             ) -> PairTables:
-    return PairTables(ga, gb, node_ok, gate_m=cfg.gate_m,
+    return PairTables(ga, gb, node_ok, gate_m=cfg.gate_m, noise_m=cfg.centre_noise_m,
                       heading_tolerance_deg=cfg.heading_tolerance_deg, acceptance=cfg.acceptance)
 
 
@@ -230,7 +260,8 @@ def _evidence(tables: PairTables, T: NDArray, matches: NDArray[np.int64], rmse: 
     partner = partner_from_matches(matches, tables.ga.n_nodes)
     unexplained = int(tables.n_unexplained(T[None], partner)[0])
     return Evidence(n_matches=len(matches), rmse_m=rmse, heading_residual_deg=heading,
-                    n_unexplained=unexplained, log_likelihood_ratio=llr, margin=margin)
+                    n_unexplained=unexplained, log_likelihood_ratio=llr, margin=margin,
+                    noise_m=tables.noise_m)
 
 
 @dataclass(frozen=True)
@@ -357,6 +388,20 @@ def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
         return _rejected(f"too_few_boxes: ego has {ga.n_nodes}, collaborator {gb.n_nodes}; "
                          "need at least 3 each")
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
+    first = None
+    for sigma in cfg.noise_levels_m:
+        level = cfg if sigma == cfg.centre_noise_m else replace(cfg, centre_noise_m=sigma)
+        result = _align_level(ga, gb, node_ok, level, prior)
+        if result.success:
+            return result
+        first = result if first is None else first
+    return first
+
+
+def _align_level(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_],
+                 cfg: AlignConfig, prior: NDArray[np.float64] | None) -> AlignResult:
+    """One noise level: the prior-gated search when asked for, else (or after it) the full
+    search."""
     mass_cfg = cfg.mass_config()
     # one anchor ranking serves every search below (it does not depend on the allowed pairs)
     ranking = anchor_ranking(ga, gb, mass_cfg)
@@ -428,9 +473,13 @@ def _decide(tables: PairTables, ranked: Ranked, cfg: AlignConfig,
          for s in others] + [[0.0]])
     evidence = _evidence(tables, T, matches, fit.rmse_m, llr=best_llr,
                          margin=best_llr - float(rival_llr.max()))
+    residuals = np.linalg.norm(transform_points(T, tables.gb.centres[matches[:, 1]])
+                               - tables.ga.centres[matches[:, 0]], axis=1)
+    noise = noise_from_residuals(residuals, prior_m=cfg.centre_noise_m, cap_m=cfg.gate_m)
     reason = judge(evidence, cfg.acceptance)
     if reason != "ok":
         return _rejected(reason, matches=matches, score=best.score, evidence=evidence,
-                         estimate=T)
+                         estimate=T, noise_m=cfg.centre_noise_m, noise_estimate_m=noise)
     return AlignResult(success=True, transform=T, matches=matches, score=best.score,
-                       reason="ok", evidence=evidence, estimate=T)
+                       reason="ok", evidence=evidence, estimate=T, noise_m=cfg.centre_noise_m,
+                       noise_estimate_m=noise)

@@ -61,16 +61,18 @@ class PairTables:
         ga, gb: the two graphs (n and m nodes).
         node_ok: ``(n, m)`` pairs allowed to match.
         gate_m: association gate (m).
+        noise_m: the centre noise ``sigma`` in use (m).
         heading_tolerance_deg: association heading tolerance (deg, modulo 180) for reliable
             headings, or None.
         acceptance: noise models of the evidence.
     """
 
     def __init__(self, ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], *,
-                 gate_m: float, heading_tolerance_deg: float | None,
+                 gate_m: float, noise_m: float, heading_tolerance_deg: float | None,
                  acceptance: AcceptanceConfig):
         self.ga, self.gb, self.node_ok = ga, gb, node_ok
         self.gate_m = gate_m
+        self.noise_m = noise_m
         self.heading_tol = (None if heading_tolerance_deg is None
                             else np.radians(heading_tolerance_deg))
         self.acceptance = acceptance
@@ -171,7 +173,7 @@ class PairTables:
         heading = half_turn_distance(self.yaw_diff[u, v], theta)
         heading = np.where(self.pair_reliable[u, v], heading, np.nan)
         per_pair = match_log_likelihood_ratio(residual, heading, self.size_diff[u, v],
-                                              self.gate_m, self.acceptance)
+                                              self.gate_m, self.noise_m, self.acceptance)
         total = np.bincount(k, weights=per_pair, minlength=len(T))
         unexplained = self.n_unexplained(T, partner)
         return total + unexplained_log_likelihood_ratio(unexplained, self.acceptance)

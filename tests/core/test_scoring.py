@@ -20,7 +20,7 @@ def _tables(pair, cfg=None):
     cfg = AlignConfig() if cfg is None else cfg
     ga, gb = build_graph(pair.ego_boxes), build_graph(pair.collab_boxes)
     ok = node_compatibility(ga, gb)
-    return ga, gb, ok, PairTables(ga, gb, ok, gate_m=cfg.gate_m,
+    return ga, gb, ok, PairTables(ga, gb, ok, gate_m=cfg.gate_m, noise_m=cfg.centre_noise_m,
                                   heading_tolerance_deg=cfg.heading_tolerance_deg,
                                   acceptance=cfg.acceptance)
 

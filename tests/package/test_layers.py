@@ -26,6 +26,7 @@ LAYERS = (
     "freealign.acceptance",
     "freealign.scoring",
     "freealign.pose",
+    "freealign.noise",
     "freealign.prior",
     "freealign.align",
     "freealign.datasets",

@@ -1,0 +1,77 @@
+"""The centre noise of a detector, estimated from the residuals of alignments.
+
+A true match's centre residual under the fitted transform has, per axis, variance
+``2 sigma^2`` (both boxes carry the detector's per-axis noise ``sigma``). ``K`` matched pairs in
+2D with a 3-parameter rigid fit leave ``2K - 3`` degrees of freedom, so
+``sum(r_i^2) / 2`` estimates ``(2K - 3) sigma^2``. A scaled inverse-chi-square prior of
+``prior_weight`` pseudo-degrees of freedom at ``prior_m`` keeps one pair's few residuals from
+swinging the estimate: the posterior mean of ``sigma^2`` is
+``(w * prior^2 + sum(r^2) / 2) / (w + 2K - 3)``.
+
+:class:`NoiseEstimate` accumulates the same over the accepted alignments of a link (robust: each
+residual is capped at the association gate, and an alignment contributes only its inliers).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from freealign._validation import as_finite_array, check_positive
+
+__all__ = ["NoiseEstimate", "noise_from_residuals"]
+
+
+def noise_from_residuals(residuals_m: ArrayLike, *, prior_m: float, prior_weight: float = 4.0,
+                         cap_m: float | None = None) -> float:
+    """Posterior mean per-axis centre noise ``sigma`` (m) from ``(K,)`` centre residuals (m)
+    of one rigid fit's matched pairs, with a prior at ``prior_m`` worth ``prior_weight``
+    degrees of freedom; residuals above ``cap_m`` (m) count as ``cap_m``."""
+    check_positive("prior_m", prior_m)
+    if not (np.isfinite(prior_weight) and prior_weight > 0):
+        raise ValueError(f"prior_weight: expected a finite number > 0, got {prior_weight!r}")
+    r = as_finite_array(residuals_m, "residuals_m").reshape(-1)
+    if cap_m is not None:
+        r = np.minimum(np.abs(r), cap_m)
+    dof = max(2 * len(r) - 3, 0)
+    ss = float((r**2).sum()) / 2.0 if dof else 0.0
+    return float(np.sqrt((prior_weight * prior_m**2 + ss) / (prior_weight + dof)))
+
+
+@dataclass
+class NoiseEstimate:
+    """The running estimate of one link's centre noise (m) over its accepted alignments.
+
+    Attributes:
+        prior_m: the noise assumed before any alignment (m).
+        prior_weight: the prior's weight in degrees of freedom.
+        sum_squares: accumulated ``sum(r^2) / 2`` of the accepted residuals (m^2).
+        dof: accumulated degrees of freedom (``2K - 3`` per alignment).
+    """
+
+    prior_m: float = 0.1
+    prior_weight: float = 4.0
+    sum_squares: float = 0.0
+    dof: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_positive("prior_m", self.prior_m)
+        check_positive("prior_weight", self.prior_weight)
+
+    def add(self, residuals_m: ArrayLike, cap_m: float | None = None) -> None:
+        """Add one accepted alignment's ``(K,)`` inlier centre residuals (m)."""
+        r = as_finite_array(residuals_m, "residuals_m").reshape(-1)
+        if cap_m is not None:
+            r = np.minimum(np.abs(r), cap_m)
+        dof = 2 * len(r) - 3
+        if dof > 0:
+            self.sum_squares += float((r**2).sum()) / 2.0
+            self.dof += dof
+
+    @property
+    def noise_m(self) -> float:
+        """Posterior mean per-axis centre noise (m)."""
+        return float(np.sqrt((self.prior_weight * self.prior_m**2 + self.sum_squares)
+                             / (self.prior_weight + self.dof)))
