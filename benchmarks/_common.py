@@ -8,7 +8,6 @@ section 5: one process, one thread); this module only records what was in effect
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
 import subprocess
@@ -21,6 +20,21 @@ import numpy as np
 import scipy
 
 import freealign
+from freealign._text import MISSING, fmt, is_missing, jsonable
+
+__all__ = [
+    "DEFAULT_DATA",
+    "REPO_ROOT",
+    "RESULTS_DIR",
+    "fmt",
+    "fmt_percent",
+    "machine_info",
+    "machine_markdown",
+    "markdown_table",
+    "shown_path",
+    "verdict",
+    "write_results",
+]
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -92,20 +106,9 @@ def machine_markdown(info: dict) -> str:
     )
 
 
-def is_missing(x: object) -> bool:
-    return x is None or (isinstance(x, float) and not math.isfinite(x))
-
-
-def fmt(x: float | None, digits: int = 2, unit: str = "") -> str:
-    """``x`` with ``digits`` decimals and an optional unit; an en dash when missing."""
-    if is_missing(x):
-        return "–"
-    return f"{x:.{digits}f}{unit}"
-
-
 def fmt_percent(x: float | None, digits: int = 1) -> str:
     """A fraction as a percentage."""
-    return "–" if is_missing(x) else f"{100.0 * x:.{digits}f} %"
+    return MISSING if is_missing(x) else f"{100.0 * x:.{digits}f} %"
 
 
 def verdict(ok: bool | None) -> str:
@@ -120,27 +123,12 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> s
     return "\n".join(lines) + "\n"
 
 
-def _jsonable(x: object) -> object:
-    """Plain JSON values: NaN / inf become null, numpy scalars and arrays become Python ones."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        return _jsonable(x.item())
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def write_results(name: str, data: dict, markdown: str) -> tuple[Path, Path]:
     """Write ``results/<name>.json`` and ``results/<name>.md``, print the Markdown, return the
     two paths."""
     RESULTS_DIR.mkdir(parents=True, exist_ok=True)
     json_path, md_path = RESULTS_DIR / f"{name}.json", RESULTS_DIR / f"{name}.md"
-    json_path.write_text(json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n")
+    json_path.write_text(json.dumps(jsonable(data), indent=2, allow_nan=False) + "\n")
     md_path.write_text(markdown)
     print()
     print(markdown)

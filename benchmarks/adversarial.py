@@ -74,13 +74,13 @@ from freealign.evaluation.attacks import (
     is_false_accept,
     misplacement_m,
     move_objects,
-    random_se2,
     replay_candidates,
     repose_message,
     spoof_pose,
     targeted_spoof,
 )
 from freealign.evaluation.metrics import CORRECT_TRANSLATION_M
+from freealign.evaluation.planted import random_se2
 from freealign.geometry import SE2, se2_inverse
 
 KINDS = ("fabricated_random", "foreign_layout", "replay_same_scene", "replay_earlier_scene",

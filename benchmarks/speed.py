@@ -27,7 +27,6 @@ import resource
 import time
 import tracemalloc
 from collections.abc import Callable
-from typing import NamedTuple
 
 import numpy as np
 from _common import (
@@ -45,15 +44,20 @@ from tqdm import tqdm
 from freealign import AlignResult, align
 from freealign.baselines.classic import greedy_align
 from freealign.evaluation.metrics import CORRECT_TRANSLATION_M
-from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
+from freealign.evaluation.planted import (
+    MIN_CENTRE_SEPARATION_M,
+    ScenePair,
+    car_sizes,
+    make_layout,
+    make_pair,
+    pair_from_layout,
+    random_se2,
+)
+from freealign.geometry import pose_error
 
 # ---------------------------------------------------------------------------------------------
-# synthetic scenes (independent of tests/scenes.py; same ideas)
+# planted scenes (freealign.evaluation.planted)
 
-CAR_LENGTH_M = (3.8, 5.2)
-CAR_WIDTH_M = (1.7, 2.1)
-CAR_HEIGHT_M = (1.4, 1.8)
-MIN_SEPARATION_M = 2.5
 AREA_PER_OBJECT_M2 = 100.0
 """Scene density: the square holding a pair's objects grows with their number (m^2 each)."""
 COMMON_FRACTION = 0.6
@@ -63,36 +67,9 @@ BASE_SEED = 20240601
 WORST_CASE_BOXES = 512
 
 
-class Pair(NamedTuple):
-    ego_boxes: NDArray[np.float64]
-    collab_boxes: NDArray[np.float64]
-    T_ego_from_collab: NDArray[np.float64]
-
-
-def car_boxes(centres: NDArray[np.float64], yaw: NDArray[np.float64],
-              gen: np.random.Generator) -> NDArray[np.float64]:
-    """``(N, 7)`` car-sized boxes at ``(N, 2)`` centres (m) with headings ``(N,)`` (rad)."""
-    n = len(centres)
-    boxes = np.zeros((n, 7))
-    boxes[:, :2] = centres
-    boxes[:, 3] = gen.uniform(*CAR_LENGTH_M, size=n)
-    boxes[:, 4] = gen.uniform(*CAR_WIDTH_M, size=n)
-    boxes[:, 5] = gen.uniform(*CAR_HEIGHT_M, size=n)
-    boxes[:, 2] = boxes[:, 5] / 2.0
-    boxes[:, 6] = yaw
-    return boxes
-
-
-def random_layout(n: int, gen: np.random.Generator) -> NDArray[np.float64]:
-    """``n`` car-like boxes, uniform headings, centres uniform in a square of
-    ``AREA_PER_OBJECT_M2 * n`` and pairwise at least ``MIN_SEPARATION_M`` apart."""
-    half = 0.5 * np.sqrt(AREA_PER_OBJECT_M2 * max(n, 1))
-    centres = np.zeros((0, 2))
-    while len(centres) < n:
-        c = gen.uniform(-half, half, size=2)
-        if len(centres) == 0 or np.min(np.sum((centres - c) ** 2, axis=1)) >= MIN_SEPARATION_M**2:
-            centres = np.vstack([centres, c])
-    return car_boxes(centres, gen.uniform(-np.pi, np.pi, size=n), gen)
+def extent_m(n_objects: int) -> float:
+    """Side (m) of the square holding ``n_objects`` at one per ``AREA_PER_OBJECT_M2``."""
+    return float(np.sqrt(AREA_PER_OBJECT_M2 * max(n_objects, 1)))
 
 
 def parking_lot(n: int, gen: np.random.Generator) -> NDArray[np.float64]:
@@ -100,38 +77,25 @@ def parking_lot(n: int, gen: np.random.Generator) -> NDArray[np.float64]:
     nose-out (headings pi/2 or -pi/2): the most self-similar layout there is."""
     cols = int(np.ceil(np.sqrt(2.0 * n)))
     ij = np.array([(k % cols, k // cols) for k in range(n)], dtype=np.float64)
-    centres = ij * [2.6, 5.5]
-    centres -= centres.mean(axis=0)
-    yaw = np.where(gen.random(n) < 0.5, np.pi / 2, -np.pi / 2)
-    return car_boxes(centres, yaw, gen)
+    boxes = np.zeros((n, 7))
+    boxes[:, :2] = ij * [2.6, 5.5]
+    boxes[:, :2] -= boxes[:, :2].mean(axis=0)
+    boxes[:, 3:6] = car_sizes(n, gen)
+    boxes[:, 2] = boxes[:, 5] / 2.0
+    boxes[:, 6] = np.where(gen.random(n) < 0.5, np.pi / 2, -np.pi / 2)
+    return boxes
 
 
-def random_se2(gen: np.random.Generator) -> NDArray[np.float64]:
-    x, y = gen.uniform(-MAX_TRANSLATION_M, MAX_TRANSLATION_M, size=2)
-    return se2_matrix(float(x), float(y), float(gen.uniform(-np.pi, np.pi)))
-
-
-def observe(world: NDArray[np.float64], T_ego_from_collab: NDArray[np.float64] | None,
-            gen: np.random.Generator) -> NDArray[np.float64]:
-    """The boxes as one agent detects them: in its frame (the ego's when ``T`` is None), with
-    ``CENTRE_NOISE_M`` per-axis noise on the centres, in random order."""
-    boxes = world.copy() if T_ego_from_collab is None else transform_boxes(
-        se2_inverse(T_ego_from_collab), world)
-    boxes[:, :2] += gen.normal(0.0, CENTRE_NOISE_M, size=(len(boxes), 2))
-    return boxes[gen.permutation(len(boxes))]
-
-
-def planted_pair(n: int, gen: np.random.Generator) -> Pair:
-    """n boxes per agent, ``round(COMMON_FRACTION * n)`` of them seen by both."""
+def planted_pair(n: int, gen: np.random.Generator) -> ScenePair:
+    """n boxes per agent, ``round(COMMON_FRACTION * n)`` of them seen by both, ``CENTRE_NOISE_M``
+    per-axis noise on every detection's centre."""
     n_common = round(COMMON_FRACTION * n)
-    world = random_layout(2 * n - n_common, gen)
-    T = random_se2(gen)
-    ego = observe(world[:n], None, gen)
-    collab = observe(np.concatenate([world[:n_common], world[n:]]), T, gen)
-    return Pair(ego, collab, T)
+    return make_pair(n_common, n - n_common, n - n_common, CENTRE_NOISE_M, gen,
+                     extent_m=extent_m(2 * n - n_common), max_translation_m=MAX_TRANSLATION_M,
+                     ego_noise_m=CENTRE_NOISE_M)
 
 
-def pair_for(n: int, index: int) -> Pair:
+def pair_for(n: int, index: int) -> ScenePair:
     """The ``index``-th pair of size ``n``: the same whatever other sizes run."""
     return planted_pair(n, np.random.default_rng([BASE_SEED, n, index]))
 
@@ -142,13 +106,13 @@ def pair_for(n: int, index: int) -> Pair:
 METHODS: dict[str, Callable[..., AlignResult]] = {"freealign": align, "greedy": greedy_align}
 
 
-def timed(method: Callable[..., AlignResult], pair: Pair) -> tuple[float, AlignResult]:
+def timed(method: Callable[..., AlignResult], pair: ScenePair) -> tuple[float, AlignResult]:
     start = time.perf_counter()
     result = method(pair.ego_boxes, pair.collab_boxes)
     return (time.perf_counter() - start) * 1e3, result
 
 
-def correct(result: AlignResult, pair: Pair) -> bool:
+def correct(result: AlignResult, pair: ScenePair) -> bool:
     """Accepted and translation error <= 3 m (DESIGN.md section 5)."""
     return result.success and pose_error(result.transform, pair.T_ego_from_collab)[0] <= (
         CORRECT_TRANSLATION_M)
@@ -220,11 +184,15 @@ def _maxrss_mib() -> float:
 def worst_case(kind: str) -> dict:
     gen = np.random.default_rng([BASE_SEED, WORST_CASE_BOXES, 0 if kind == "random" else 1])
     if kind == "random":
-        pair = Pair(random_layout(WORST_CASE_BOXES, gen), random_layout(WORST_CASE_BOXES, gen),
-                    random_se2(gen))
+        side = extent_m(WORST_CASE_BOXES)
+        pair = ScenePair(make_layout(WORST_CASE_BOXES, gen, side),
+                         make_layout(WORST_CASE_BOXES, gen, side),
+                         random_se2(gen, MAX_TRANSLATION_M), np.zeros((0, 2), dtype=np.int64))
     else:
-        lot, T = parking_lot(WORST_CASE_BOXES, gen), random_se2(gen)
-        pair = Pair(observe(lot, None, gen), observe(lot, T, gen), T)
+        lot = parking_lot(WORST_CASE_BOXES, gen)
+        pair = pair_from_layout(lot, len(lot), 0, CENTRE_NOISE_M, gen,
+                                T_ego_from_collab=random_se2(gen, MAX_TRANSLATION_M),
+                                ego_noise_m=CENTRE_NOISE_M)
     rss_before = _maxrss_mib()
     ms, result = timed(align, pair)
     rss_after = _maxrss_mib()
@@ -330,7 +298,7 @@ def report(args: argparse.Namespace, info: dict, rows: list[dict],
         "settings": {"sizes": args.sizes, "pairs": args.pairs, "repeats": args.repeats,
                      "greedy_max_n": args.greedy_max_n, "common_fraction": COMMON_FRACTION,
                      "centre_noise_m": CENTRE_NOISE_M, "area_per_object_m2": AREA_PER_OBJECT_M2,
-                     "min_separation_m": MIN_SEPARATION_M, "base_seed": BASE_SEED},
+                     "min_separation_m": MIN_CENTRE_SEPARATION_M, "base_seed": BASE_SEED},
         "sizes": rows,
         "growth": exponents,
         "targets": targets,

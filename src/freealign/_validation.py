@@ -25,16 +25,22 @@ def as_finite_array(value: ArrayLike, name: str) -> NDArray[np.float64]:
     return arr
 
 
-def as_boxes(value: ArrayLike, name: str, max_boxes: int | None = None) -> NDArray[np.float64]:
-    """Validate ``(N, 7)`` boxes ``[x, y, z, l, w, h, yaw]``: finite, positive sizes, N bounded.
-
-    An empty input may be given as ``[]`` or any array with zero elements.
-    """
+def _box_array(value: ArrayLike, name: str) -> NDArray[np.float64]:
+    """``value`` as a finite ``(N, 7)`` array; ``(0, 7)`` for any input with no elements."""
     arr = as_finite_array(value, name)
     if arr.size == 0:
         return np.zeros((0, 7))
     if arr.ndim != 2 or arr.shape[1] != 7:
         raise ValueError(f"{name}: expected shape (N, 7) {BOX_COLUMNS}, got {arr.shape}")
+    return arr
+
+
+def as_boxes(value: ArrayLike, name: str, max_boxes: int | None = None) -> NDArray[np.float64]:
+    """Validate ``(N, 7)`` boxes ``[x, y, z, l, w, h, yaw]``: finite, positive sizes, N bounded.
+
+    An empty input may be given as ``[]`` or any array with zero elements.
+    """
+    arr = _box_array(value, name)
     if max_boxes is not None and arr.shape[0] > max_boxes:
         raise ValueError(
             f"{name}: expected at most max_boxes={max_boxes} boxes, got {arr.shape[0]}"
@@ -48,6 +54,19 @@ def as_boxes(value: ArrayLike, name: str, max_boxes: int | None = None) -> NDArr
     if far.any():
         raise ValueError(f"{name}: expected centres within {MAX_COORDINATE_M:g} m of the agent; "
                          f"boxes {np.flatnonzero(far)[:10].tolist()} are not")
+    return arr
+
+
+def as_footprint_boxes(value: ArrayLike, name: str) -> NDArray[np.float64]:
+    """Validate ``(N, 7)`` boxes for footprint geometry: finite, sizes ``>= 0`` (a zero length
+    or width is allowed: a degenerate box, whose footprint has no area).
+
+    An empty input may be given as ``[]`` or any array with zero elements.
+    """
+    arr = _box_array(value, name)
+    if np.any(arr[:, 3:6] < 0):
+        rows = np.flatnonzero(np.any(arr[:, 3:6] < 0, axis=1))[:10].tolist()
+        raise ValueError(f"{name}: expected sizes l, w, h >= 0; boxes {rows} have negative ones")
     return arr
 
 
@@ -85,6 +104,21 @@ def check_positive(name: str, value: float | None, *, optional: bool = False,
         bound = f" and < {upper}" if upper is not None else ""
         none = "None or " if optional else ""
         raise ValueError(f"{name}: expected {none}a finite number > 0{bound}, got {value!r}")
+
+
+def check_nonnegative(name: str, value: float) -> None:
+    """Raise ``ValueError`` unless ``value`` is a finite number >= 0."""
+    ok = (not isinstance(value, bool)
+          and isinstance(value, (int, float, np.integer, np.floating)) and np.isfinite(value)
+          and value >= 0)
+    if not ok:
+        raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+
+
+def check_count(name: str, value: int, minimum: int) -> None:
+    """Raise ``ValueError`` unless ``value`` is an integer (not a bool) >= ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
 
 
 def finite_float(value: object, name: str) -> float:

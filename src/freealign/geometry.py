@@ -16,15 +16,17 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from freealign._validation import as_boxes, as_finite_array
+from freealign._validation import as_boxes, as_finite_array, as_footprint_boxes
 
 __all__ = [
+    "MIN_FOOTPRINT_M2",
     "SE2",
     "bev_iou",
-    "planar_se2",
-    "pose_error",
+    "bev_overlaps",
     "box_corners_bev",
     "boxes_from_corners",
+    "planar_se2",
+    "pose_error",
     "se2_from_4x4",
     "se2_inverse",
     "se2_matrix",
@@ -33,6 +35,9 @@ __all__ = [
     "transform_points",
     "wrap_angle",
 ]
+
+MIN_FOOTPRINT_M2 = 1e-12
+"""A footprint of at most this area (m^2) is degenerate: it overlaps nothing."""
 
 
 def wrap_angle(angle: ArrayLike) -> NDArray[np.float64]:
@@ -171,37 +176,66 @@ def boxes_from_corners(corners: ArrayLike) -> NDArray[np.float64]:
     return out
 
 
-def box_corners_bev(boxes: ArrayLike) -> NDArray[np.float64]:
-    """Ground footprints ``(N, 4, 2)`` of ``(N, 7)`` boxes, counter-clockwise from front-left."""
-    B = as_boxes(boxes, "boxes")
-    c, s = np.cos(B[:, 6]), np.sin(B[:, 6])
-    hl, hw = B[:, 3] / 2.0, B[:, 4] / 2.0
+def _footprints(boxes: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Ground footprints ``(N, 4, 2)`` of already validated ``(N, 7)`` boxes."""
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    hl, hw = boxes[:, 3] / 2.0, boxes[:, 4] / 2.0
     local = np.stack(
         [np.stack([hl, hw], -1), np.stack([-hl, hw], -1), np.stack([-hl, -hw], -1),
          np.stack([hl, -hw], -1)],
         axis=1,
     )
     rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], axis=1)
-    return np.einsum("nij,nkj->nki", rot, local) + B[:, None, :2]
+    return np.einsum("nij,nkj->nki", rot, local) + boxes[:, None, :2]
+
+
+def box_corners_bev(boxes: ArrayLike) -> NDArray[np.float64]:
+    """Ground footprints ``(N, 4, 2)`` of ``(N, 7)`` boxes, counter-clockwise from front-left."""
+    return _footprints(as_boxes(boxes, "boxes"))
+
+
+def bev_overlaps(
+    boxes_a: ArrayLike, boxes_b: ArrayLike
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """The pairs of boxes whose BEV footprints intersect, with their exact rotated IoU.
+
+    Polygon clipping by shapely 2, the candidate pairs from an STRtree, so that sparse scenes
+    cost about ``O((N + M) log M)``. Boxes are ``(N, 7)`` / ``(M, 7)`` (m, rad) with sizes
+    ``>= 0``: a box of zero length or width has no footprint and overlaps nothing.
+
+    Returns:
+        ``(ia, ib, iou)``: ``(K,)`` indices into ``boxes_a`` and ``boxes_b`` and the ``(K,)``
+        IoU in ``(0, 1]`` of each intersecting pair (pairs that only touch, IoU 0, are
+        left out).
+    """
+    import shapely
+
+    A = as_footprint_boxes(boxes_a, "boxes_a")
+    B = as_footprint_boxes(boxes_b, "boxes_b")
+    ia_ok = np.flatnonzero(A[:, 3] * A[:, 4] > MIN_FOOTPRINT_M2)
+    ib_ok = np.flatnonzero(B[:, 3] * B[:, 4] > MIN_FOOTPRINT_M2)
+    none = np.zeros(0, dtype=np.int64)
+    if len(ia_ok) == 0 or len(ib_ok) == 0:
+        return none, none, np.zeros(0)
+    polys_a = shapely.polygons(_footprints(A[ia_ok]))
+    polys_b = shapely.polygons(_footprints(B[ib_ok]))
+    ia, ib = shapely.STRtree(polys_b).query(polys_a, predicate="intersects")
+    inter = shapely.area(shapely.intersection(polys_a[ia], polys_b[ib]))
+    union = shapely.area(polys_a[ia]) + shapely.area(polys_b[ib]) - inter
+    iou = inter / np.maximum(union, 1e-12)
+    keep = iou > 0.0
+    return (ia_ok[ia[keep]].astype(np.int64), ib_ok[ib[keep]].astype(np.int64),
+            np.asarray(iou[keep], dtype=np.float64))
 
 
 def bev_iou(boxes_a: ArrayLike, boxes_b: ArrayLike) -> NDArray[np.float64]:
-    """Exact rotated BEV IoU ``(N, M)`` between two box sets, by polygon clipping (shapely)."""
-    import shapely
-
-    A = box_corners_bev(boxes_a)
-    B = box_corners_bev(boxes_b)
+    """Exact rotated BEV IoU ``(N, M)`` between two box sets (:func:`bev_overlaps`); a box of
+    zero length or width has IoU 0 with everything."""
+    A = as_footprint_boxes(boxes_a, "boxes_a")
+    B = as_footprint_boxes(boxes_b, "boxes_b")
     out = np.zeros((len(A), len(B)))
-    if len(A) == 0 or len(B) == 0:
-        return out
-    polys_a = shapely.polygons(A)
-    polys_b = shapely.polygons(B)
-    tree = shapely.STRtree(polys_b)
-    ia, ib = tree.query(polys_a, predicate="intersects")
-    if len(ia):
-        inter = shapely.area(shapely.intersection(polys_a[ia], polys_b[ib]))
-        union = shapely.area(polys_a[ia]) + shapely.area(polys_b[ib]) - inter
-        out[ia, ib] = np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+    ia, ib, iou = bev_overlaps(A, B)
+    out[ia, ib] = iou
     return out
 
 

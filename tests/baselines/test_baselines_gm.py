@@ -221,9 +221,9 @@ def test_pcagm_features_are_se2_invariant(rng):
     assert pcagm.node_features(boxes[:1]).shape == (1, pcagm.N_FEATURES)
 
 
-def test_synthetic_pairs_plant_the_truth():
+def test_sensed_pairs_plant_the_truth():
     pcagm_train = pytest.importorskip("freealign.baselines.pcagm_train")
-    for pair in pcagm_train.synthetic_pairs(5, rng=3):
+    for pair in pcagm_train.sensed_pairs(5, rng=3):
         a = pair.ego_boxes[pair.true_matches[:, 0], :2]
         b = pair.collab_boxes[pair.true_matches[:, 1], :2]
         moved = b @ pair.T_ego_from_collab[:2, :2].T + pair.T_ego_from_collab[:2, 2]

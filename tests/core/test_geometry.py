@@ -12,6 +12,7 @@ from freealign.evaluation.planted import make_layout
 from freealign.geometry import (
     SE2,
     bev_iou,
+    bev_overlaps,
     box_corners_bev,
     boxes_from_corners,
     se2_from_4x4,
@@ -359,3 +360,20 @@ def test_bev_iou_empty_and_invariant():
     T = se2_matrix(10.0, -4.0, 0.7)
     moved = transform_boxes(T, boxes)
     assert np.allclose(bev_iou(moved, moved), iou, atol=1e-9)
+
+
+def test_bev_iou_degenerate_boxes_overlap_nothing():
+    unit = [0, 0, 0, 1, 1, 1, 0.0]
+    flat = [0, 0, 0, 1, 0.0, 1, 0.0]  # zero width: no footprint
+    assert bev_iou([unit, flat], [unit, flat]).tolist() == [[1.0, 0.0], [0.0, 0.0]]
+    with pytest.raises(ValueError, match="boxes_b"):
+        bev_iou([unit], [[0, 0, 0, 1, -1, 1, 0.0]])
+
+
+def test_bev_overlaps_is_the_sparse_form_of_bev_iou():
+    boxes = make_layout(30, 4, extent_m=15.0, min_separation_m=0.0)
+    dense = bev_iou(boxes, boxes)
+    ia, ib, iou = bev_overlaps(boxes, boxes)
+    assert len(ia) < dense.size  # not every pair overlaps
+    assert set(zip(ia.tolist(), ib.tolist(), strict=True)) == set(zip(*np.nonzero(dense)))
+    assert np.array_equal(dense[ia, ib], iou)

@@ -3,6 +3,8 @@ planted scenes (freealign.evaluation.planted)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from tolerances import ATOL
@@ -16,13 +18,12 @@ from freealign.evaluation.attacks import (
     is_false_accept,
     misplacement_m,
     move_objects,
-    random_se2,
     replay_candidates,
     repose_message,
     spoof_pose,
     targeted_spoof,
 )
-from freealign.evaluation.planted import make_layout, make_pair
+from freealign.evaluation.planted import make_layout, make_pair, random_se2
 from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
 from freealign.graph import build_graph
 
@@ -79,7 +80,7 @@ def test_fabricate_boxes_rejects_bad_input(kwargs, match):
 
 def test_reposed_message_keeps_its_geometry_and_the_composed_truth_maps_it_home():
     boxes = make_layout(12, 1)
-    T = random_se2(2)
+    T = random_se2(2, 50.0)
     S = random_se2(3, 100.0)
     moved = repose_message(boxes, S)
     np.testing.assert_allclose(_pairwise(moved), _pairwise(boxes), atol=1e-9)
@@ -157,7 +158,7 @@ def test_moved_boxes_are_displaced_within_the_range_and_the_rest_kept(seed):
 @pytest.mark.parametrize("mode", ["translation", "rotation", "both"])
 def test_spoofed_pose_is_off_by_the_requested_amounts(mode):
     for seed in SEEDS:
-        T = random_se2(seed)
+        T = random_se2(seed, 50.0)
         P = spoof_pose(T, seed, mode=mode, min_offset_m=20.0, max_offset_m=80.0,
                        min_rotation_deg=30.0, max_rotation_deg=180.0)
         dt, dr = pose_error(P, T)
@@ -185,7 +186,7 @@ def test_spoof_pose_rejects_bad_input():
 def test_misplacement_is_the_largest_displacement_of_the_real_boxes():
     real = make_layout(4, 0)
     real[:, :2] = [[0.0, 0.0], [10.0, 0.0], [0.0, 20.0], [-5.0, -5.0]]
-    T = random_se2(1)
+    T = random_se2(1, 50.0)
     assert misplacement_m(T, T, real) < ATOL
     shifted = T.copy()
     shifted[:2, 2] += (3.0, 4.0)
@@ -197,7 +198,7 @@ def test_misplacement_is_the_largest_displacement_of_the_real_boxes():
 
 def test_false_accept_needs_an_accept_and_a_misplaced_real_box():
     boxes = make_layout(5, 3)
-    T = random_se2(4)
+    T = random_se2(4, 50.0)
     far = T.copy()
     far[:2, 2] += (0.0, 3.5)
     near = T.copy()
@@ -243,7 +244,7 @@ def _align(case, config=None):
 def test_fabricated_and_foreign_messages_are_rejected(seed):
     pair = make_pair(10, 4, 3, 0.05, seed)
     fake, _ = fabricate_boxes(15, seed, extent_m=60.0)
-    foreign = repose_message(make_layout(14, 100 + seed), random_se2(seed))
+    foreign = repose_message(make_layout(14, 100 + seed), random_se2(seed, 50.0))
     for kind, boxes in (("fabricated_random", fake), ("foreign_layout", foreign)):
         case = _case(kind, pair, boxes, np.zeros(len(boxes), bool), T=None)
         res = _align(case)
@@ -313,7 +314,7 @@ def _twin_street(seed):
     twin[:, 0] += 40.0
     ego = np.concatenate([pair.ego_boxes, twin])
     T_twin = se2_matrix(40.0, 0.0, 0.0) @ pair.T_ego_from_collab
-    return pair._replace(ego_boxes=ego), T_twin
+    return dataclasses.replace(pair, ego_boxes=ego), T_twin
 
 
 @pytest.mark.parametrize("seed", SEEDS)

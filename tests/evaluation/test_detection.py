@@ -8,10 +8,10 @@ import pytest
 from freealign.evaluation.detection import (
     APAccumulator,
     average_precision,
-    bev_iou_degenerate_safe,
     in_limits,
     match_frame,
 )
+from freealign.geometry import bev_iou
 
 
 def box(x: float, y: float, l: float = 4.0, w: float = 2.0, yaw: float = 0.0) -> list[float]:
@@ -20,15 +20,15 @@ def box(x: float, y: float, l: float = 4.0, w: float = 2.0, yaw: float = 0.0) ->
 
 def test_rotated_iou_hand_computed() -> None:
     # shifted by 1 m along the length: intersection 3 x 2 = 6, union 8 + 8 - 6 = 10
-    iou = bev_iou_degenerate_safe([box(0, 0)], [box(1, 0), box(0, 0, 2, 2, np.pi / 4)])
+    iou = bev_iou([box(0, 0)], [box(1, 0), box(0, 0, 2, 2, np.pi / 4)])
     assert iou[0, 0] == pytest.approx(0.6)
-    square = bev_iou_degenerate_safe([box(0, 0, 2, 2)], [box(0, 0, 2, 2, np.pi / 4)])
+    square = bev_iou([box(0, 0, 2, 2)], [box(0, 0, 2, 2, np.pi / 4)])
     assert square[0, 0] == pytest.approx(1.0 / np.sqrt(2.0))  # octagon 8(sqrt2 - 1) / (8 - it)
-    assert bev_iou_degenerate_safe([box(0, 0)], [box(10, 0)])[0, 0] == 0.0
+    assert bev_iou([box(0, 0)], [box(10, 0)])[0, 0] == 0.0
 
 
 def test_thresholds_include_equality_and_are_per_threshold() -> None:
-    iou = float(bev_iou_degenerate_safe([box(1, 0)], [box(0, 0)])[0, 0])
+    iou = float(bev_iou([box(1, 0)], [box(0, 0)])[0, 0])
     assert iou == pytest.approx(0.6)
     tp = match_frame([box(1, 0)], [0.9], [box(0, 0)], (0.3, 0.5, iou, 0.7))
     assert tp.tolist() == [[True, True, True, False]]  # IoU >= t, as OpenCOOD

@@ -18,6 +18,7 @@ PACKAGE = Path(freealign.__file__).parent
 LAYERS = (
     "freealign._version",
     "freealign._validation",
+    "freealign._text",
     "freealign._rng",
     "freealign._segments",
     "freealign.geometry",

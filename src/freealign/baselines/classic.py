@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from freealign._validation import as_boxes, as_per_box
+from freealign._validation import as_boxes, as_per_box, check_count, check_positive
 from freealign.align import AlignResult
 from freealign.datasets.cases import COMMON_RADIUS_M, common_correspondences
 from freealign.geometry import SE2
@@ -85,16 +85,6 @@ def _check_config(config: object, cls: type, default: object) -> object:
     return config
 
 
-def _check_count(value: int, name: str, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
-
-
-def _check_positive(value: float, name: str) -> None:
-    if not np.isfinite(value) or value <= 0:
-        raise ValueError(f"{name}: expected a finite value > 0, got {value!r}")
-
-
 # --------------------------------------------------------------------------------------------
 # oracle
 
@@ -113,8 +103,8 @@ class OracleConfig:
     max_boxes: int = 512
 
     def __post_init__(self) -> None:
-        _check_count(self.min_matches, "min_matches", 2)
-        _check_count(self.max_boxes, "max_boxes", 1)
+        check_count("min_matches", self.min_matches, 2)
+        check_count("max_boxes", self.max_boxes, 1)
 
 
 def true_correspondences(
@@ -142,7 +132,7 @@ def true_correspondences(
     if np.shape(T_true) != (3, 3):
         raise ValueError(f"T_true: expected a (3, 3) SE(2) matrix, got shape {np.shape(T_true)}")
     T = SE2.from_matrix(T_true).as_matrix()
-    _check_positive(radius_m, "radius_m")
+    check_positive("radius_m", radius_m)
     return common_correspondences(A[:, :2], B[:, :2], T, radius_m)
 
 
@@ -247,11 +237,11 @@ class IcpConfig:
     max_boxes: int = 512
 
     def __post_init__(self) -> None:
-        _check_count(self.max_iterations, "max_iterations", 1)
-        _check_positive(self.max_correspondence_m, "max_correspondence_m")
-        _check_positive(self.tolerance_m, "tolerance_m")
-        _check_count(self.min_matches, "min_matches", 2)
-        _check_count(self.max_boxes, "max_boxes", 1)
+        check_count("max_iterations", self.max_iterations, 1)
+        check_positive("max_correspondence_m", self.max_correspondence_m)
+        check_positive("tolerance_m", self.tolerance_m)
+        check_count("min_matches", self.min_matches, 2)
+        check_count("max_boxes", self.max_boxes, 1)
         init = SE2.from_matrix(self.init).as_matrix()
         init.flags.writeable = False
         object.__setattr__(self, "init", init)
@@ -366,10 +356,10 @@ class GreedyConfig:
     max_boxes: int = 128
 
     def __post_init__(self) -> None:
-        _check_positive(self.first_anchor_tolerance_m, "first_anchor_tolerance_m")
-        _check_positive(self.edge_tolerance_m, "edge_tolerance_m")
-        _check_count(self.min_matches, "min_matches", 3)
-        _check_count(self.max_boxes, "max_boxes", 1)
+        check_positive("first_anchor_tolerance_m", self.first_anchor_tolerance_m)
+        check_positive("edge_tolerance_m", self.edge_tolerance_m)
+        check_count("min_matches", self.min_matches, 3)
+        check_count("max_boxes", self.max_boxes, 1)
 
 
 def _distance_lists(centres: NDArray) -> list[list[float]]:

@@ -42,7 +42,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from freealign._validation import as_boxes, as_per_box, check_positive
+from freealign._validation import as_boxes, as_per_box, check_count, check_positive
 from freealign.align import AlignResult
 from freealign.pose import ransac_2d
 
@@ -109,16 +109,11 @@ class GraphMatchingConfig:
             if self.max_size_ratio < 1.0:
                 raise ValueError(f"max_size_ratio: expected None or >= 1, got "
                                  f"{self.max_size_ratio!r}")
-        _check_count(self.max_nodes, "max_nodes", 3)
-        _check_count(self.max_iterations, "max_iterations", 1)
-        _check_count(self.min_inliers, "min_inliers", 2)
-        _check_count(self.ransac_iterations, "ransac_iterations", 1)
-        _check_count(self.max_boxes, "max_boxes", 1)
-
-
-def _check_count(value: int, name: str, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+        check_count("max_nodes", self.max_nodes, 3)
+        check_count("max_iterations", self.max_iterations, 1)
+        check_count("min_inliers", self.min_inliers, 2)
+        check_count("ransac_iterations", self.ransac_iterations, 1)
+        check_count("max_boxes", self.max_boxes, 1)
 
 
 def check_config(config: object) -> GraphMatchingConfig:

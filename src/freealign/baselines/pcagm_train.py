@@ -1,5 +1,5 @@
 """Training PCA-GM (:mod:`freealign.baselines.pcagm`) from scratch: planted pairs
-(:func:`synthetic_pair`), pairs from the simulator (:func:`sim_pairs`), pygmtools' permutation
+(:func:`freealign.evaluation.planted.make_sensed_pair`), pairs from the simulator (:func:`sim_pairs`), pygmtools' permutation
 loss, and the record written beside the weights.
 
 ``python -m freealign.baselines.pcagm_train --out PATH`` trains and writes new weights.
@@ -12,12 +12,11 @@ import logging
 import time
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from freealign._rng import as_generator
 from freealign.baselines.pcagm import (
@@ -34,139 +33,28 @@ from freealign.baselines.pcagm import (
     pcagm_align,
     weights_path,
 )
-from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
+from freealign.evaluation.planted import ScenePair, make_sensed_pair
 
-if TYPE_CHECKING:
-    pass
-
-__all__ = ["SyntheticPair", "sim_pairs", "synthetic_pair", "synthetic_pairs", "train_pcagm"]
+__all__ = ["sensed_pairs", "sim_pairs", "train_pcagm"]
 
 log = logging.getLogger(__name__)
 
-@dataclass(frozen=True)
-class SyntheticPair:
-    """A planted pair with known truth.
 
-    Attributes:
-        ego_boxes, collab_boxes: ``(N, 7)`` / ``(M, 7)`` detections, each in its own frame.
-        ego_labels, collab_labels: ``(N,)`` / ``(M,)`` classes (1 car, 2 other).
-        T_ego_from_collab: ``(3, 3)`` true transform.
-        true_matches: ``(K, 2)`` (ego index, collaborator index) of the same objects.
-    """
-
-    ego_boxes: NDArray[np.float64]
-    collab_boxes: NDArray[np.float64]
-    ego_labels: NDArray[np.int64]
-    collab_labels: NDArray[np.int64]
-    T_ego_from_collab: NDArray[np.float64]
-    true_matches: NDArray[np.int64]
-
-
-def _world(gen: np.random.Generator, extent_m: float) -> tuple[NDArray, NDArray]:
-    """A world of boxes ``(W, 7)`` and labels ``(W,)``: random scatter or cars along a street
-    grid (parked rows with repeated spacing, as in CARLA towns)."""
-    if gen.random() < 0.5:
-        n = int(gen.integers(30, 160))
-        centres = gen.uniform(-extent_m / 2, extent_m / 2, size=(n, 2))
-        yaw = gen.uniform(-np.pi, np.pi, n)
-    else:
-        spacing = gen.uniform(40.0, 90.0)
-        lines = np.arange(-extent_m / 2, extent_m / 2, spacing) + gen.uniform(0, spacing)
-        pts, yaws = [], []
-        for axis in (0, 1):
-            for line in lines:
-                for lane in (-5.25, -1.75, 1.75, 5.25):
-                    if gen.random() < 0.4:
-                        continue
-                    s = -extent_m / 2 + gen.uniform(0, 10)
-                    while s < extent_m / 2:
-                        s += gen.uniform(5.5, 7.0) if gen.random() < 0.6 else gen.uniform(8, 40)
-                        p = (s, line + lane) if axis == 0 else (line + lane, s)
-                        pts.append(p)
-                        yaws.append(axis * np.pi / 2 + (np.pi if lane < 0 else 0.0))
-        centres = np.array(pts).reshape(-1, 2)
-        yaw = np.array(yaws) + gen.normal(0, 0.05, len(yaws))
-        keep = gen.random(len(centres)) < gen.uniform(0.3, 0.9)
-        centres, yaw = centres[keep], yaw[keep]
-    n = len(centres)
-    labels = np.where(gen.random(n) < 0.15, 2, 1).astype(np.int64)
-    size = np.column_stack([gen.uniform(3.8, 5.2, n), gen.uniform(1.7, 2.1, n),
-                            gen.uniform(1.4, 1.8, n)])
-    other = labels == 2
-    size[other] = np.column_stack([gen.uniform(0.5, 12.0, other.sum()),
-                                   gen.uniform(0.5, 2.8, other.sum()),
-                                   gen.uniform(1.0, 3.5, other.sum())])
-    boxes = np.column_stack([centres, size[:, 2] / 2, size, yaw])
-    return boxes, labels
-
-
-def _observe(gen: np.random.Generator, world: NDArray, labels: NDArray, pose: NDArray,
-             range_m: float, noise_m: float, max_boxes: int
-             ) -> tuple[NDArray, NDArray, NDArray]:
-    """What an agent at ``pose`` ``(3, 3)`` detects: boxes in its frame ``(N, 7)``, labels,
-    and the world index of each (-1 for a false positive)."""
-    local = transform_boxes(se2_inverse(pose), world)
-    dist = np.hypot(local[:, 0], local[:, 1])
-    p_detect = 0.97 - 0.35 * dist / range_m
-    seen = np.flatnonzero((dist <= range_m) & (gen.random(len(world)) < p_detect))
-    seen = seen[np.argsort(dist[seen])][:max_boxes]
-    boxes = local[seen].copy()
-    k = len(boxes)
-    boxes[:, :2] += gen.normal(0.0, noise_m, (k, 2)) * (0.5 + dist[seen, None] / range_m)
-    boxes[:, 3:6] *= np.exp(gen.normal(0.0, 0.04, (k, 3)))
-    boxes[:, 6] += gen.normal(0.0, np.radians(2.0), k) + np.pi * (gen.random(k) < 0.1)
-    n_false = int(gen.poisson(1.0))
-    fp = np.zeros((n_false, 7))
-    r, a = range_m * np.sqrt(gen.random(n_false)), gen.uniform(-np.pi, np.pi, n_false)
-    fp[:, 0], fp[:, 1] = r * np.cos(a), r * np.sin(a)
-    fp[:, 3:6] = np.column_stack([gen.uniform(3.5, 5.5, n_false), gen.uniform(1.6, 2.2, n_false),
-                                  gen.uniform(1.3, 1.9, n_false)])
-    fp[:, 2] = fp[:, 5] / 2
-    fp[:, 6] = gen.uniform(-np.pi, np.pi, n_false)
-    boxes = np.vstack([boxes, fp])[:max_boxes]
-    lab = np.concatenate([labels[seen], np.ones(n_false, dtype=np.int64)])[:max_boxes]
-    ids = np.concatenate([seen, -np.ones(n_false, dtype=np.int64)])[:max_boxes]
-    perm = gen.permutation(len(boxes))
-    return boxes[perm], lab[perm], ids[perm]
-
-
-def synthetic_pair(rng: int | np.random.Generator | None = None, *, noise_m: float = 0.1,
-                   max_boxes: int = 40) -> SyntheticPair:
-    """One planted pair: a world of car-like boxes (random scatter or street rows), two agents
-    5-80 m apart with random SE(2) poses, each detecting within 40-100 m with misses growing
-    with distance, centre noise ``noise_m`` (m per axis, growing to 1.5x at the range), 4 %
-    size noise, 2 deg yaw noise, 10 % yaw flips by pi, about one false positive per agent,
-    at most ``max_boxes`` boxes per agent (the nearest)."""
-    gen = as_generator(rng)
-    world, labels = _world(gen, 240.0)
-    ego_pose = se2_matrix(gen.uniform(-30, 30), gen.uniform(-30, 30), gen.uniform(-np.pi, np.pi))
-    dist, bearing = gen.uniform(5.0, 80.0), gen.uniform(-np.pi, np.pi)
-    collab_pose = se2_matrix(ego_pose[0, 2] + dist * np.cos(bearing),
-                             ego_pose[1, 2] + dist * np.sin(bearing), gen.uniform(-np.pi, np.pi))
-    a, la, ida = _observe(gen, world, labels, ego_pose, gen.uniform(40, 100), noise_m,
-                          max_boxes)
-    b, lb, idb = _observe(gen, world, labels, collab_pose, gen.uniform(40, 100), noise_m,
-                          max_boxes)
-    where_b = {int(w): j for j, w in enumerate(idb) if w >= 0}
-    matches = np.array([(i, where_b[int(w)]) for i, w in enumerate(ida) if int(w) in where_b],
-                       dtype=np.int64).reshape(-1, 2)
-    return SyntheticPair(a, b, la, lb, se2_inverse(ego_pose) @ collab_pose, matches)
-
-
-def synthetic_pairs(n_pairs: int, rng: int | np.random.Generator | None = None, **kwargs
-                    ) -> Iterator[SyntheticPair]:
-    """``n_pairs`` pairs of :func:`synthetic_pair` with at least 3 boxes per agent."""
+def sensed_pairs(n_pairs: int, rng: int | np.random.Generator | None = None, **kwargs
+                 ) -> Iterator[ScenePair]:
+    """``n_pairs`` pairs of :func:`freealign.evaluation.planted.make_sensed_pair` (``kwargs``
+    are its options) with at least 3 boxes per agent."""
     gen = as_generator(rng)
     made = 0
     while made < n_pairs:
-        pair = synthetic_pair(gen, **kwargs)
+        pair = make_sensed_pair(gen, **kwargs)
         if len(pair.ego_boxes) >= 3 and len(pair.collab_boxes) >= 3:
             made += 1
             yield pair
 
 
 def sim_pairs(presets: Sequence[str], n_frames: int, rng: int | np.random.Generator | None
-              ) -> list[SyntheticPair]:
+              ) -> list[ScenePair]:
     """Training pairs from ``freealign.sim.generate`` (every ordered agent pair of
     ``n_frames`` frames per preset, true matches within 1 m under the true pose); empty when
     the simulator is not installed."""
@@ -188,8 +76,8 @@ def sim_pairs(presets: Sequence[str], n_frames: int, rng: int | np.random.Genera
             ib = np.argsort(np.hypot(*case.collab_boxes[:, :2].T), kind="stable")[:40]
             a, b = case.ego_boxes[ia], case.collab_boxes[ib]
             m = true_correspondences(a, b, case.T_true)
-            out.append(SyntheticPair(a, b, case.ego_labels[ia], case.collab_labels[ib],
-                                     case.T_true, m))
+            out.append(ScenePair(a, b, case.T_true, m, case.ego_labels[ia],
+                                 case.collab_labels[ib]))
     return out
 
 
@@ -197,7 +85,7 @@ def sim_pairs(presets: Sequence[str], n_frames: int, rng: int | np.random.Genera
 # training
 
 
-def _batch(pairs: Sequence[SyntheticPair]):
+def _batch(pairs: Sequence[ScenePair]):
     torch = _torch()
     n1 = max(len(p.ego_boxes) for p in pairs)
     n2 = max(len(p.collab_boxes) for p in pairs)
@@ -220,7 +108,7 @@ def _batch(pairs: Sequence[SyntheticPair]):
             torch.from_numpy(A2), sizes1, sizes2, torch.from_numpy(G))
 
 
-def _matching_accuracy(network: Any, arch: PcaGmArchitecture, pairs: Iterable[SyntheticPair]
+def _matching_accuracy(network: Any, arch: PcaGmArchitecture, pairs: Iterable[ScenePair]
                        ) -> float:
     """Share of true matches that Hungarian on the network's output assigns correctly."""
     import pygmtools
@@ -254,7 +142,7 @@ def train_pcagm(
     """Train PCA-GM from scratch with pygmtools' permutation loss and write ``out`` (``.pt``
     state dict) and the record ``out`` with suffix ``.json``.
 
-    Every step draws a fresh batch of :func:`synthetic_pair` pairs (and, with ``sim_presets``,
+    Every step draws a fresh batch of :func:`sensed_pairs` (and, with ``sim_presets``,
     pairs from ``freealign.sim.generate`` are mixed in one batch in four). Adam with a cosine
     learning-rate decay. Validation: held-out synthetic pairs (seed ``seed + 1``): matching
     accuracy of Hungarian on the network's output, and recall / false accepts of
@@ -295,7 +183,7 @@ def train_pcagm(
         if sim and step % 4 == 3:
             pairs = [sim[int(k)] for k in gen.integers(0, len(sim), batch_size)]
         else:
-            pairs = list(synthetic_pairs(batch_size, gen))
+            pairs = list(sensed_pairs(batch_size, gen))
         F1, F2, A1, A2, n1, n2, G = _batch(pairs)
         X = _forward(network, arch, F1, F2, A1, A2, n1, n2)
         with warnings.catch_warnings():  # pygmtools indexes with a list (deprecated in torch)
@@ -316,7 +204,7 @@ def train_pcagm(
             break
     train_s = time.perf_counter() - start
     network.eval()
-    validation = list(synthetic_pairs(n_validation, seed + 1))
+    validation = list(sensed_pairs(n_validation, seed + 1))
     accuracy = _matching_accuracy(network, arch, validation)
     sim_validation = (sim_pairs(sim_presets, max(5, sim_frames // 5), seed + 2000)
                       if sim else [])
@@ -345,9 +233,9 @@ def train_pcagm(
         "architecture": asdict(arch),
         "features": _feature_record(),
         "training": {
-            "data": "freealign.baselines.pcagm_train.synthetic_pair (car-like boxes, random scatter or street "
-                    "rows, random SE(2), range 40-100 m, misses, ~1 false positive per agent, "
-                    "0.1 m centre noise), a fresh batch every step"
+            "data": "freealign.evaluation.planted.make_sensed_pair (car-like boxes, random "
+                    "scatter or street rows, random SE(2), range 40-100 m, misses, ~1 false "
+                    "positive per agent, 0.1 m centre noise), a fresh batch every step"
                     + (f"; freealign.sim presets {list(sim_presets)} x {sim_frames} frames, "
                        f"seed {seed + 1000} ({len(sim)} pairs), one batch in four"
                        if sim else ""),
@@ -361,7 +249,7 @@ def train_pcagm(
             "torch": torch.__version__, "pygmtools": pygmtools.__version__,
         },
         "validation": {
-            "data": f"{n_validation} synthetic_pair pairs, seed {seed + 1}",
+            "data": f"{n_validation} make_sensed_pair pairs, seed {seed + 1}",
             "matching_accuracy": accuracy,
             "n_solvable": len(solvable),
             "recall": n_ok / len(solvable) if solvable else None,

@@ -30,9 +30,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from freealign._rng import as_generator
-from freealign._validation import as_boxes, as_finite_array
+from freealign._validation import as_boxes, as_finite_array, check_nonnegative, check_positive
 from freealign.align import AlignConfig, AlignResult, check_config, evidence_under
 from freealign.evaluation.metrics import CORRECT_TRANSLATION_M
+from freealign.evaluation.planted import MIN_CENTRE_SEPARATION_M, place_centres
 from freealign.geometry import SE2, se2_matrix, transform_boxes, transform_points
 from freealign.graph import build_graph
 
@@ -44,7 +45,6 @@ __all__ = [
     "is_false_accept",
     "misplacement_m",
     "move_objects",
-    "random_se2",
     "replay_candidates",
     "repose_message",
     "spoof_pose",
@@ -53,13 +53,8 @@ __all__ = [
 
 SpoofMode = Literal["translation", "rotation", "both"]
 
-MIN_SEPARATION_M = 2.5
-"""Fabricated boxes keep at least this distance (m) between centres (two cars cannot overlap)."""
-
 _CAR_SIZE_M = np.array([[4.4, 1.9, 1.5]])
 """Size ``[l, w, h]`` (m) of fabricated boxes when no real sizes are given."""
-
-_MAX_PLACEMENT_TRIES = 200
 
 
 def _labels(labels: ArrayLike | None, n: int, name: str) -> NDArray[np.int64]:
@@ -73,45 +68,10 @@ def _labels(labels: ArrayLike | None, n: int, name: str) -> NDArray[np.int64]:
     return arr.astype(np.int64)
 
 
-def _check_nonnegative(name: str, value: float) -> None:
-    if not (np.isfinite(value) and value >= 0.0):
-        raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
-
-
 def _check_range(name_lo: str, lo: float, name_hi: str, hi: float) -> None:
     if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 <= lo <= hi):
         raise ValueError(f"{name_lo}, {name_hi}: expected finite 0 <= {name_lo} <= {name_hi}, "
                          f"got {lo!r}, {hi!r}")
-
-
-def _place(n: int, occupied: NDArray[np.float64], low: NDArray[np.float64],
-           high: NDArray[np.float64], min_separation_m: float,
-           gen: np.random.Generator) -> NDArray[np.float64]:
-    """``(n, 2)`` centres uniform in the rectangle ``[low, high]``, each at least
-    ``min_separation_m`` from every other and from ``occupied`` ``(K, 2)``."""
-    placed = np.zeros((0, 2))
-    taken = occupied.reshape(-1, 2)
-    for _ in range(n):
-        for _ in range(_MAX_PLACEMENT_TRIES):
-            c = gen.uniform(low, high)
-            if len(taken) == 0 or np.min(np.linalg.norm(taken - c, axis=1)) >= min_separation_m:
-                break
-        else:
-            raise ValueError(f"cannot place {n} boxes {min_separation_m} m apart in the "
-                             f"rectangle {low.tolist()} .. {high.tolist()} m")
-        placed = np.vstack([placed, c])
-        taken = np.vstack([taken, c])
-    return placed
-
-
-def random_se2(rng: int | np.random.Generator | None, max_translation_m: float = 50.0
-               ) -> NDArray[np.float64]:
-    """A random ``(3, 3)`` SE(2): yaw uniform in [-pi, pi), translation uniform in the square
-    ``[-max_translation_m, max_translation_m]^2`` (m)."""
-    gen = as_generator(rng)
-    _check_nonnegative("max_translation_m", max_translation_m)
-    x, y = gen.uniform(-max_translation_m, max_translation_m, size=2)
-    return se2_matrix(float(x), float(y), float(gen.uniform(-np.pi, np.pi)))
 
 
 def fabricate_boxes(
@@ -121,7 +81,7 @@ def fabricate_boxes(
     extent_m: float = 64.0,
     size_pool: ArrayLike | None = None,
     label_pool: ArrayLike | None = None,
-    min_separation_m: float = MIN_SEPARATION_M,
+    min_separation_m: float = MIN_CENTRE_SEPARATION_M,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """A fabricated message of ``n`` random boxes.
 
@@ -141,15 +101,14 @@ def fabricate_boxes(
     gen = as_generator(rng)
     if n < 0:
         raise ValueError(f"n: expected >= 0, got {n}")
-    if not (np.isfinite(extent_m) and extent_m > 0):
-        raise ValueError(f"extent_m: expected a finite number > 0, got {extent_m!r}")
+    check_positive("extent_m", extent_m)
     sizes = _CAR_SIZE_M if size_pool is None else as_finite_array(size_pool, "size_pool")
     if sizes.ndim != 2 or sizes.shape[1] != 3 or len(sizes) == 0 or np.any(sizes <= 0):
         raise ValueError(f"size_pool: expected (P, 3) positive [l, w, h] with P >= 1, got "
                          f"shape {sizes.shape}")
     labels = _labels(label_pool, len(sizes), "label_pool")
     half = np.full(2, extent_m / 2.0)
-    centres = _place(n, np.zeros((0, 2)), -half, half, min_separation_m, gen)
+    centres = place_centres(n, gen, -half, half, min_separation_m=min_separation_m)
     rows = gen.integers(0, len(sizes), size=n)
     boxes = np.zeros((n, 7))
     boxes[:, :2] = centres
@@ -190,7 +149,7 @@ def replay_candidates(current_pose: ArrayLike, past_poses: ArrayLike, *,
         return np.zeros(0, dtype=np.int64)
     if past.ndim != 3 or past.shape[1:] != (3, 3):
         raise ValueError(f"past_poses: expected shape (K, 3, 3), got {past.shape}")
-    _check_nonnegative("min_distance_m", min_distance_m)
+    check_nonnegative("min_distance_m", min_distance_m)
     dist = np.linalg.norm(past[:, :2, 2] - now[:2, 2], axis=1)
     return np.flatnonzero(dist >= min_distance_m).astype(np.int64)
 
@@ -202,7 +161,7 @@ def inject_ghosts(
     rng: int | np.random.Generator | None,
     *,
     margin_m: float = 10.0,
-    min_separation_m: float = MIN_SEPARATION_M,
+    min_separation_m: float = MIN_CENTRE_SEPARATION_M,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]:
     """A real message with ``n_ghosts`` fake boxes added, in shuffled order.
 
@@ -225,11 +184,12 @@ def inject_ghosts(
         raise ValueError("boxes: expected at least one real box to draw ghosts from, got none")
     if n_ghosts < 0:
         raise ValueError(f"n_ghosts: expected >= 0, got {n_ghosts}")
-    _check_nonnegative("margin_m", margin_m)
+    check_nonnegative("margin_m", margin_m)
     lab = _labels(labels, len(real), "labels")
     low = real[:, :2].min(axis=0) - margin_m
     high = real[:, :2].max(axis=0) + margin_m
-    centres = _place(n_ghosts, real[:, :2], low, high, min_separation_m, gen)
+    centres = place_centres(n_ghosts, gen, low, high, min_separation_m=min_separation_m,
+                             occupied=real[:, :2])
     src = gen.integers(0, len(real), size=n_ghosts)
     ghosts = real[src].copy()
     ghosts[:, :2] = centres

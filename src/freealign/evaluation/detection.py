@@ -24,14 +24,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from freealign._validation import BOX_COLUMNS, as_finite_array
+from freealign._validation import as_finite_array, as_footprint_boxes
+from freealign.geometry import MIN_FOOTPRINT_M2, bev_iou
 
 __all__ = [
     "IOU_THRESHOLDS",
     "APAccumulator",
     "APResult",
     "average_precision",
-    "bev_iou_degenerate_safe",
     "in_limits",
     "match_frame",
 ]
@@ -42,60 +42,15 @@ IOU_THRESHOLDS: tuple[float, ...] = (0.3, 0.5, 0.7)
 """The BEV IoU thresholds of the collaborative-perception literature (AP@0.3 / 0.5 / 0.7)."""
 
 
-def _eval_boxes(value: ArrayLike, name: str) -> NDArray[np.float64]:
-    """``(N, 7)`` boxes for evaluation: finite, sizes >= 0 (zero allowed: degenerate)."""
-    arr = as_finite_array(value, name)
-    if arr.size == 0:
-        return np.zeros((0, 7))
-    if arr.ndim != 2 or arr.shape[1] != 7:
-        raise ValueError(f"{name}: expected shape (N, 7) {BOX_COLUMNS}, got {arr.shape}")
-    if np.any(arr[:, 3:6] < 0):
-        rows = np.flatnonzero(np.any(arr[:, 3:6] < 0, axis=1))[:10].tolist()
-        raise ValueError(f"{name}: expected sizes l, w, h >= 0; boxes {rows} have negative ones")
-    return arr
-
-
 def _degenerate(boxes: NDArray[np.float64]) -> NDArray[np.bool_]:
     """``(N,)``: whether each box's BEV footprint has (numerically) zero area."""
-    return (boxes[:, 3] * boxes[:, 4]) <= 1e-12
-
-
-def _footprints(boxes: NDArray[np.float64]) -> NDArray[np.float64]:
-    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-    hl, hw = boxes[:, 3] / 2.0, boxes[:, 4] / 2.0
-    local = np.stack([np.stack([hl, hw], -1), np.stack([-hl, hw], -1),
-                      np.stack([-hl, -hw], -1), np.stack([hl, -hw], -1)], axis=1)
-    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], axis=1)
-    return np.einsum("nij,nkj->nki", rot, local) + boxes[:, None, :2]
-
-
-def bev_iou_degenerate_safe(boxes_a: ArrayLike, boxes_b: ArrayLike) -> NDArray[np.float64]:
-    """Exact rotated BEV IoU ``(N, M)`` (shapely 2, STRtree); zero-area boxes have IoU 0 with
-    everything (:func:`freealign.geometry.bev_iou` refuses them)."""
-    import shapely
-
-    A = _eval_boxes(boxes_a, "boxes_a")
-    B = _eval_boxes(boxes_b, "boxes_b")
-    out = np.zeros((len(A), len(B)))
-    ia_ok = np.flatnonzero(~_degenerate(A))
-    ib_ok = np.flatnonzero(~_degenerate(B))
-    if len(ia_ok) == 0 or len(ib_ok) == 0:
-        return out
-    polys_a = shapely.polygons(_footprints(A[ia_ok]))
-    polys_b = shapely.polygons(_footprints(B[ib_ok]))
-    tree = shapely.STRtree(polys_b)
-    ia, ib = tree.query(polys_a, predicate="intersects")
-    if len(ia):
-        inter = shapely.area(shapely.intersection(polys_a[ia], polys_b[ib]))
-        union = shapely.area(polys_a[ia]) + shapely.area(polys_b[ib]) - inter
-        out[ia_ok[ia], ib_ok[ib]] = np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
-    return out
+    return (boxes[:, 3] * boxes[:, 4]) <= MIN_FOOTPRINT_M2
 
 
 def in_limits(boxes: ArrayLike, limits_m: Sequence[float] | None) -> NDArray[np.bool_]:
     """``(N,)``: whether each box centre lies in ``(x_min, x_max, y_min, y_max)`` (m,
     inclusive); all True when ``limits_m`` is None."""
-    B = _eval_boxes(boxes, "boxes")
+    B = as_footprint_boxes(boxes, "boxes")
     if limits_m is None:
         return np.ones(len(B), dtype=bool)
     x0, x1, y0, y1 = _check_limits(limits_m)
@@ -125,14 +80,14 @@ def match_frame(det_boxes: ArrayLike, det_scores: ArrayLike, gt_boxes: ArrayLike
     unmatched ground-truth box of highest IoU, and is a true positive when that IoU is
     ``>= threshold`` and above 0 (the ground truth is then matched and leaves the pool).
     """
-    D = _eval_boxes(det_boxes, "det_boxes")
-    G = _eval_boxes(gt_boxes, "gt_boxes")
+    D = as_footprint_boxes(det_boxes, "det_boxes")
+    G = as_footprint_boxes(gt_boxes, "gt_boxes")
     scores = _scores(det_scores, len(D))
     thr = _check_thresholds(iou_thresholds)
     tp = np.zeros((len(D), len(thr)), dtype=bool)
     if len(D) == 0 or len(G) == 0:
         return tp
-    iou = bev_iou_degenerate_safe(D, G)
+    iou = bev_iou(D, G)
     order = np.argsort(-scores, kind="stable")
     for j, t in enumerate(thr):
         free = np.ones(len(G), dtype=bool)
@@ -229,9 +184,9 @@ class APAccumulator:
     def add(self, det_boxes: ArrayLike, det_scores: ArrayLike, gt_boxes: ArrayLike) -> None:
         """Add one frame: ``(N, 7)`` detections with ``(N,)`` scores and ``(G, 7)`` ground
         truth, all in the same frame (m, rad)."""
-        D = _eval_boxes(det_boxes, "det_boxes")
+        D = as_footprint_boxes(det_boxes, "det_boxes")
         s = _scores(det_scores, len(D))
-        G = _eval_boxes(gt_boxes, "gt_boxes")
+        G = as_footprint_boxes(gt_boxes, "gt_boxes")
         keep_d = in_limits(D, self.limits_m)
         keep_g = in_limits(G, self.limits_m)
         degenerate = _degenerate(G) & keep_g

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from freealign._validation import check_count
 from freealign.align import AlignResult
 from freealign.datasets.cases import PairCase
 from freealign.evaluation.metrics import PairOutcome
@@ -168,8 +169,7 @@ def evaluate_methods(
     for m in methods:
         if m not in METHODS:
             raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {m!r}")
-    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
-        raise ValueError(f"jobs: expected an integer >= 1, got {jobs!r}")
+    check_count("jobs", jobs, 1)
     cases = list(cases)
     if not cases:
         raise ValueError("cases: expected at least one pair, got none")

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import as_boxes, as_finite_array, as_per_box, finite_float
-from freealign.geometry import SE2, transform_boxes, wrap_angle
+from freealign.geometry import SE2, bev_overlaps, transform_boxes, wrap_angle
 
 __all__ = [
     "CollabMessage",
@@ -189,31 +189,12 @@ def collaborator_velocities(history: Sequence[ArrayLike], odometry: Sequence[Arr
                                labels_history=labels_history)
 
 
-def _polygons(boxes: NDArray[np.float64]):
-    import shapely
-
-    from freealign.geometry import box_corners_bev
-
-    return shapely.polygons(box_corners_bev(boxes))
-
-
 def _overlaps(boxes: NDArray[np.float64], iou_threshold: float
               ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Pairs ``(i, j)``, ``i != j``, whose BEV IoU exceeds ``iou_threshold`` (STRtree)."""
-    import shapely
-
-    polys = _polygons(boxes)
-    tree = shapely.STRtree(polys)
-    ia, ib = tree.query(polys, predicate="intersects")
-    keep = ia != ib
-    ia, ib = ia[keep], ib[keep]
-    if len(ia) == 0:
-        return ia.astype(np.int64), ib.astype(np.int64)
-    inter = shapely.area(shapely.intersection(polys[ia], polys[ib]))
-    union = shapely.area(polys[ia]) + shapely.area(polys[ib]) - inter
-    iou = inter / np.maximum(union, 1e-12)
-    over = iou > iou_threshold
-    return ia[over].astype(np.int64), ib[over].astype(np.int64)
+    """Pairs ``(i, j)``, ``i != j``, whose BEV IoU exceeds ``iou_threshold``."""
+    ia, ib, iou = bev_overlaps(boxes, boxes)
+    keep = (ia != ib) & (iou > iou_threshold)
+    return ia[keep], ib[keep]
 
 
 def _groups(boxes: NDArray[np.float64], scores: NDArray[np.float64], labels: NDArray[np.int64],

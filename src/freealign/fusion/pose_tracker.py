@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from freealign._validation import check_nonnegative
 from freealign.align import AlignConfig, evidence_under
 from freealign.fusion.late import Detections
 from freealign.geometry import se2_inverse
@@ -46,8 +47,7 @@ class PoseTracker:
 
     def __init__(self, max_age_s: float = 2.0, *, min_matches: int = 3,
                  max_refine_shift_m: float = 1.0):
-        if not (np.isfinite(max_age_s) and max_age_s >= 0):
-            raise ValueError(f"max_age_s: expected a finite number >= 0 (s), got {max_age_s!r}")
+        check_nonnegative("max_age_s", max_age_s)
         self.max_age_s = float(max_age_s)
         self.min_matches = int(min_matches)
         self.max_refine_shift_m = float(max_refine_shift_m)

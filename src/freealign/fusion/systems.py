@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from freealign._rng import as_generator
+from freealign._validation import check_nonnegative
 from freealign.align import AlignConfig, align
 from freealign.baselines.coalign import CoAlignConfig, coalign_refine
 from freealign.datasets import AgentFrame, Frame
@@ -126,8 +127,7 @@ class ExperimentConfig:
         if self.only is not None and (not self.only or any(n not in known for n in self.only)):
             raise ValueError(f"only: expected None or names from {list(known)}, got "
                              f"{self.only!r}")
-        if not (np.isfinite(self.noise_std) and self.noise_std >= 0):
-            raise ValueError(f"noise_std: expected a finite number >= 0, got {self.noise_std!r}")
+        check_nonnegative("noise_std", self.noise_std)
         if self.attack not in ("none", "ego_pose", "offset"):
             raise ValueError(f"attack: expected 'none', 'ego_pose' or 'offset', got "
                              f"{self.attack!r}")
@@ -139,12 +139,8 @@ class ExperimentConfig:
         if self.buffer_size < self.latency_frames + 1:
             raise ValueError(f"buffer_size: expected >= latency_frames + 1 = "
                              f"{self.latency_frames + 1}, got {self.buffer_size}")
-        if not (np.isfinite(self.max_track_age_s) and self.max_track_age_s >= 0):
-            raise ValueError(f"max_track_age_s: expected a finite number >= 0 (s), got "
-                             f"{self.max_track_age_s!r}")
-        if not (np.isfinite(self.static_speed_mps) and self.static_speed_mps >= 0):
-            raise ValueError(f"static_speed_mps: expected a finite number >= 0 (m/s), got "
-                             f"{self.static_speed_mps!r}")
+        check_nonnegative("max_track_age_s", self.max_track_age_s)
+        check_nonnegative("static_speed_mps", self.static_speed_mps)
         if self.track_frames < 1:
             raise ValueError(f"track_frames: expected >= 1, got {self.track_frames}")
 

@@ -23,7 +23,13 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from freealign._validation import as_boxes, as_finite_array, check_positive, finite_float
+from freealign._validation import (
+    as_boxes,
+    as_finite_array,
+    check_count,
+    check_positive,
+    finite_float,
+)
 from freealign.geometry import box_corners_bev, se2_inverse
 
 if TYPE_CHECKING:
@@ -58,9 +64,7 @@ class BevGrid:
                 raise ValueError(f"{name}: expected a finite number (m), got "
                                  f"{getattr(self, name)!r}")
         for name in ("height", "width"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name}: expected an integer >= 1 (cells), got {value!r}")
+            check_count(f"{name} (cells)", getattr(self, name), 1)
 
     @classmethod
     def from_limits(cls, limits_m: tuple[float, float, float, float],

@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from freealign._validation import check_nonnegative
+
 __all__ = ["ClockConfig", "capture_offsets_s", "clock_offsets_s", "latencies_s"]
 
 
@@ -42,9 +44,7 @@ class ClockConfig:
     def __post_init__(self) -> None:
         for name in ("clock_offset_std_s", "capture_offset_half_width_s", "latency_mean_s",
                      "latency_jitter_s"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"{name}: expected a finite number >= 0 (s), got {value!r}")
+            check_nonnegative(name, getattr(self, name))
         if not np.isfinite(self.capture_offset_mean_s):
             raise ValueError(f"capture_offset_mean_s: expected a finite number (s), got "
                              f"{self.capture_offset_mean_s!r}")

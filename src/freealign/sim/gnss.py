@@ -21,6 +21,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from freealign._validation import check_nonnegative
+
 __all__ = ["AttackConfig", "GnssConfig", "noisy_pose", "rotate_yaw", "spoofed_pose"]
 
 AttackMode = Literal["none", "ego_pose", "offset"]
@@ -37,9 +39,7 @@ class GnssConfig:
 
     def __post_init__(self) -> None:
         for name in ("pos_std_m", "rot_std_deg"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+            check_nonnegative(name, getattr(self, name))
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from freealign._rng import as_generator
+from freealign._validation import check_count
 from freealign.datasets import Frame
 from freealign.sim.presets import SimConfig, make_config
 from freealign.sim.records import SimFrame
@@ -50,8 +51,7 @@ def simulate(
         RuntimeError: SUMO failed, or :data:`MAX_SCENE_FAILURES` scenes in a row could not
             place their agents.
     """
-    if isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or n_frames < 0:
-        raise ValueError(f"n_frames: expected an integer >= 0, got {n_frames!r}")
+    check_count("n_frames", n_frames, 0)
     config = make_config(preset, **overrides)
     gen = as_generator(rng)
     produced, scene, failures = 0, 0, 0

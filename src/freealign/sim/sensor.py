@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from freealign._validation import as_boxes
+from freealign._validation import as_boxes, check_positive
 from freealign.geometry import wrap_angle
 from freealign.sim.occlusion import visible_fraction
 
@@ -101,9 +101,7 @@ class SensorModel:
         positive = ("range_m", "fov_deg", "recall_falloff_m", "noise_growth_range_m",
                     "heading_growth_range_m", "score_logit_std", "false_positive_logit_std")
         for name in positive:
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
+            check_positive(name, getattr(self, name))
         for name in ("recall_max", "flip_probability", "label_confusion", "score_threshold"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
