@@ -362,15 +362,17 @@ def test_empty_inputs_in_any_empty_form(empty):
         assert result.reason.startswith("too_few_boxes"), result.reason
 
 
-def test_exactly_three_common_boxes_is_not_an_error():
-    """The minimal solvable case: whatever the verdict, a well-formed result."""
-    pair = make_pair(3, 0, 0, 0.0, 3)
-    result = align(pair.ego_boxes, pair.collab_boxes)
-    assert isinstance(result, AlignResult)
-    if result.success:
-        assert translation_error_m(result.transform, pair.T_ego_from_collab) < FALSE_ACCEPT_M
-    else:
-        assert_rejected(result)
+@pytest.mark.parametrize("seed", range(5))
+def test_three_common_boxes_the_minimum_are_recovered_exactly(seed):
+    """Three noise-free common boxes and nothing else (``min_matches`` = 3) are enough: the
+    pose and all three correspondences; two are too few."""
+    pair = make_pair(3, 0, 0, 0.0, seed)
+    assert_recovers(align(pair.ego_boxes, pair.collab_boxes), pair, exact=True,
+                    label=f"seed {seed}")
+    two = make_pair(2, 0, 0, 0.0, seed)
+    result = align(two.ego_boxes, two.collab_boxes)
+    assert_rejected(result, f"seed {seed}, two boxes")
+    assert result.reason.startswith("too_few_boxes"), result.reason
 
 
 # --------------------------------------------------------------------------- 5. mirror
@@ -435,9 +437,9 @@ def test_labels_of_different_classes_never_match(seed):
                    collab_labels=collab_labels)
     mu, mv = result.matches[:, 0], result.matches[:, 1]
     assert np.all(ego_labels[mu] == collab_labels[mv]), f"seed {6000 + seed}"
-    if result.success:
-        assert translation_error_m(result.transform, pair.T_ego_from_collab) < \
-            MAX_TRANSLATION_ERROR_M
+    # the two thirds that keep their class (6 or more objects) still give the pose
+    assert_recovers(result, dataclasses.replace(pair, true_matches=pair.true_matches[~relabel]),
+                    label=f"seed {6000 + seed}")
 
 
 def test_labels_that_agree_do_not_hurt():
@@ -698,19 +700,15 @@ def test_align_is_deterministic():
 # --------------------------------------------------------------------------- 10. worst case
 
 
-def test_worst_case_512_boxes_per_side_completes():
-    """The bound ``max_boxes`` allows: 64 common objects among 512 a side in a 300 m square,
-    and 512 unrelated boxes a side. No timing assertion (timing belongs in benchmarks)."""
+def test_worst_case_512_boxes_per_side_found_or_rejected():
+    """The bound ``max_boxes`` allows: 64 common objects among 512 a side in a 300 m square are
+    found, 512 unrelated boxes a side are rejected. No timing assertion here (the time bound is
+    tests/core/test_fuzz.py's)."""
     rng = np.random.default_rng(9000)
     pair = make_pair(64, 448, 448, 0.05, rng, extent_m=300.0,
                      T_ego_from_collab=random_se2(rng, 100.0))
     assert pair.ego_boxes.shape == pair.collab_boxes.shape == (512, 7)
-    result = align(pair.ego_boxes, pair.collab_boxes)
-    assert isinstance(result, AlignResult)
-    if result.success:
-        assert translation_error_m(result.transform, pair.T_ego_from_collab) < FALSE_ACCEPT_M
-    else:
-        assert_rejected(result, "512 planted")
+    assert_recovers(align(pair.ego_boxes, pair.collab_boxes), pair, label="512 planted")
 
     unrelated = align(make_layout(512, rng, 300.0), make_layout(512, rng, 300.0))
     assert isinstance(unrelated, AlignResult)
