@@ -16,12 +16,15 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from freealign._validation import as_boxes, as_finite_array
+from freealign._validation import as_boxes, as_finite_array, as_footprint_boxes
 
 __all__ = [
+    "MIN_FOOTPRINT_M2",
     "SE2",
     "bev_iou",
+    "bev_overlaps",
     "box_corners_bev",
+    "convex_intersection_area",
     "boxes_from_corners",
     "planar_se2",
     "pose_error",
@@ -33,6 +36,9 @@ __all__ = [
     "transform_points",
     "wrap_angle",
 ]
+
+MIN_FOOTPRINT_M2 = 1e-12
+"""A footprint of at most this area (m^2) is degenerate: it overlaps nothing."""
 
 
 def wrap_angle(angle: ArrayLike) -> NDArray[np.float64]:
@@ -171,37 +177,119 @@ def boxes_from_corners(corners: ArrayLike) -> NDArray[np.float64]:
     return out
 
 
-def box_corners_bev(boxes: ArrayLike) -> NDArray[np.float64]:
-    """Ground footprints ``(N, 4, 2)`` of ``(N, 7)`` boxes, counter-clockwise from front-left."""
-    B = as_boxes(boxes, "boxes")
-    c, s = np.cos(B[:, 6]), np.sin(B[:, 6])
-    hl, hw = B[:, 3] / 2.0, B[:, 4] / 2.0
+def _footprints(boxes: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Ground footprints ``(N, 4, 2)`` of already validated ``(N, 7)`` boxes."""
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    hl, hw = boxes[:, 3] / 2.0, boxes[:, 4] / 2.0
     local = np.stack(
         [np.stack([hl, hw], -1), np.stack([-hl, hw], -1), np.stack([-hl, -hw], -1),
          np.stack([hl, -hw], -1)],
         axis=1,
     )
     rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], axis=1)
-    return np.einsum("nij,nkj->nki", rot, local) + B[:, None, :2]
+    return np.einsum("nij,nkj->nki", rot, local) + boxes[:, None, :2]
+
+
+def box_corners_bev(boxes: ArrayLike) -> NDArray[np.float64]:
+    """Ground footprints ``(N, 4, 2)`` of ``(N, 7)`` boxes, counter-clockwise from front-left."""
+    return _footprints(as_boxes(boxes, "boxes"))
+
+
+def _cross(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def convex_intersection_area(P: ArrayLike, Q: ArrayLike) -> NDArray[np.float64]:
+    """Areas ``(K,)`` (m^2) of the intersections of convex quadrilaterals ``P`` and ``Q``, each
+    ``(K, 4, 2)`` counter-clockwise (:func:`box_corners_bev`).
+
+    The intersection of two convex polygons is the convex polygon whose vertices are the
+    corners of each inside the other and the crossings of their edges; those points are put
+    in order by their angle around their centroid and the area follows from the shoelace
+    formula. Plain arithmetic, so that collinear or touching edges cannot make it fail
+    (GEOS's polygon overlay, shapely's ``intersection``, returns an empty polygon for some
+    nearly coincident boxes)."""
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    k = len(P)
+    if k == 0:
+        return np.zeros(0)
+    eps = 1e-9
+
+    def inside(points: NDArray, poly: NDArray) -> NDArray[np.bool_]:
+        """``(K, n)``: which points lie in (or on) the convex polygon ``(K, 4, 2)``."""
+        start = poly[:, None, :, :]
+        edge = np.roll(poly, -1, axis=1)[:, None] - start
+        return (_cross(edge, points[:, :, None, :] - start) >= -eps).all(axis=2)
+
+    a0, a1 = P[:, :, None, :], np.roll(P, -1, axis=1)[:, :, None, :]
+    b0, b1 = Q[:, None, :, :], np.roll(Q, -1, axis=1)[:, None, :, :]
+    da, db = a1 - a0, b1 - b0
+    denom = _cross(da, db)
+    parallel = np.abs(denom) < eps
+    safe = np.where(parallel, 1.0, denom)
+    t = _cross(b0 - a0, db) / safe
+    u = _cross(b0 - a0, da) / safe
+    crossing = ~parallel & (t >= -eps) & (t <= 1 + eps) & (u >= -eps) & (u <= 1 + eps)
+    crossings = (a0 + t[..., None] * da).reshape(k, 16, 2)
+    points = np.concatenate([P, Q, crossings], axis=1)
+    valid = np.concatenate([inside(P, Q), inside(Q, P), crossing.reshape(k, 16)], axis=1)
+    count = valid.sum(axis=1)
+    centroid = (points * valid[..., None]).sum(axis=1) / np.maximum(count, 1)[:, None]
+    rel = points - centroid[:, None, :]
+    angle = np.where(valid, np.arctan2(rel[..., 1], rel[..., 0]), np.inf)
+    order = np.argsort(angle, axis=1)
+    ordered = np.take_along_axis(rel, order[..., None], axis=1)
+    ok = np.take_along_axis(valid, order, axis=1)
+    last = np.take_along_axis(ordered, np.maximum(count - 1, 0)[:, None, None], axis=1)
+    ordered = np.where(ok[..., None], ordered, last)
+    area = 0.5 * _cross(ordered, np.roll(ordered, -1, axis=1)).sum(axis=1)
+    return np.where(count >= 3, np.abs(area), 0.0)
+
+
+def bev_overlaps(
+    boxes_a: ArrayLike, boxes_b: ArrayLike
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """The pairs of boxes whose BEV footprints overlap, with their exact rotated IoU.
+
+    Candidate pairs are those whose bounding rectangles meet (a shapely 2 STRtree, so that
+    sparse scenes cost about ``O((N + M) log M)``); their overlap is
+    :func:`convex_intersection_area`. Boxes are ``(N, 7)`` / ``(M, 7)`` (m, rad) with sizes
+    ``>= 0``: a box of zero length or width has no footprint and overlaps nothing.
+
+    Returns:
+        ``(ia, ib, iou)``: ``(K,)`` indices into ``boxes_a`` and ``boxes_b`` and the ``(K,)``
+        IoU in ``(0, 1]`` of each overlapping pair (pairs that only touch, IoU 0, are left
+        out).
+    """
+    import shapely
+
+    A = as_footprint_boxes(boxes_a, "boxes_a")
+    B = as_footprint_boxes(boxes_b, "boxes_b")
+    ia_ok = np.flatnonzero(A[:, 3] * A[:, 4] > MIN_FOOTPRINT_M2)
+    ib_ok = np.flatnonzero(B[:, 3] * B[:, 4] > MIN_FOOTPRINT_M2)
+    none = np.zeros(0, dtype=np.int64)
+    if len(ia_ok) == 0 or len(ib_ok) == 0:
+        return none, none, np.zeros(0)
+    corners_a, corners_b = _footprints(A[ia_ok]), _footprints(B[ib_ok])
+    ia, ib = shapely.STRtree(shapely.polygons(corners_b)).query(shapely.polygons(corners_a))
+    inter = convex_intersection_area(corners_a[ia], corners_b[ib])
+    area_a = A[ia_ok[ia], 3] * A[ia_ok[ia], 4]
+    area_b = B[ib_ok[ib], 3] * B[ib_ok[ib], 4]
+    iou = np.clip(inter / np.maximum(area_a + area_b - inter, 1e-12), 0.0, 1.0)
+    keep = iou > 1e-12
+    return (ia_ok[ia[keep]].astype(np.int64), ib_ok[ib[keep]].astype(np.int64),
+            np.asarray(iou[keep], dtype=np.float64))
 
 
 def bev_iou(boxes_a: ArrayLike, boxes_b: ArrayLike) -> NDArray[np.float64]:
-    """Exact rotated BEV IoU ``(N, M)`` between two box sets, by polygon clipping (shapely)."""
-    import shapely
-
-    A = box_corners_bev(boxes_a)
-    B = box_corners_bev(boxes_b)
+    """Exact rotated BEV IoU ``(N, M)`` between two box sets (:func:`bev_overlaps`); a box of
+    zero length or width has IoU 0 with everything."""
+    A = as_footprint_boxes(boxes_a, "boxes_a")
+    B = as_footprint_boxes(boxes_b, "boxes_b")
     out = np.zeros((len(A), len(B)))
-    if len(A) == 0 or len(B) == 0:
-        return out
-    polys_a = shapely.polygons(A)
-    polys_b = shapely.polygons(B)
-    tree = shapely.STRtree(polys_b)
-    ia, ib = tree.query(polys_a, predicate="intersects")
-    if len(ia):
-        inter = shapely.area(shapely.intersection(polys_a[ia], polys_b[ib]))
-        union = shapely.area(polys_a[ia]) + shapely.area(polys_b[ib]) - inter
-        out[ia, ib] = np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+    ia, ib, iou = bev_overlaps(A, B)
+    out[ia, ib] = iou
     return out
 
 

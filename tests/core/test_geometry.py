@@ -12,7 +12,9 @@ from freealign.evaluation.planted import make_layout
 from freealign.geometry import (
     SE2,
     bev_iou,
+    bev_overlaps,
     box_corners_bev,
+    convex_intersection_area,
     boxes_from_corners,
     se2_from_4x4,
     se2_inverse,
@@ -359,3 +361,41 @@ def test_bev_iou_empty_and_invariant():
     T = se2_matrix(10.0, -4.0, 0.7)
     moved = transform_boxes(T, boxes)
     assert np.allclose(bev_iou(moved, moved), iou, atol=1e-9)
+
+
+def test_bev_iou_degenerate_boxes_overlap_nothing():
+    unit = [0, 0, 0, 1, 1, 1, 0.0]
+    flat = [0, 0, 0, 1, 0.0, 1, 0.0]  # zero width: no footprint
+    assert bev_iou([unit, flat], [unit, flat]).tolist() == [[1.0, 0.0], [0.0, 0.0]]
+    with pytest.raises(ValueError, match="boxes_b"):
+        bev_iou([unit], [[0, 0, 0, 1, -1, 1, 0.0]])
+
+
+def test_bev_overlaps_is_the_sparse_form_of_bev_iou():
+    boxes = make_layout(30, 4, extent_m=15.0, min_separation_m=0.0)
+    dense = bev_iou(boxes, boxes)
+    ia, ib, iou = bev_overlaps(boxes, boxes)
+    assert len(ia) < dense.size  # not every pair overlaps
+    assert set(zip(ia.tolist(), ib.tolist(), strict=True)) == set(zip(*np.nonzero(dense)))
+    assert np.array_equal(dense[ia, ib], iou)
+
+
+def test_bev_iou_of_nearly_coincident_boxes():
+    """GEOS's overlay returns an empty intersection for these two boxes (same centre and yaw,
+    lengths 3.5 and 3.59375 m); the IoU is the shorter box's share of the longer one."""
+    a = np.array([[0.0, 1.0, 0.0, 3.5, 0.5, 1.5, 1.3457245490628305]])
+    b = a.copy()
+    b[0, 3] = 3.59375
+    assert bev_iou(a, b)[0, 0] == pytest.approx(3.5 / 3.59375, abs=1e-12)
+
+
+def test_convex_intersection_area_by_hand():
+    square = box_corners_bev([[0, 0, 0, 2, 2, 1, 0.0]])
+    shifted = box_corners_bev([[1, 1, 0, 2, 2, 1, 0.0]])
+    diamond = box_corners_bev([[0, 0, 0, 2, 2, 1, np.pi / 4]])
+    far = box_corners_bev([[5, 0, 0, 2, 2, 1, 0.0]])
+    got = convex_intersection_area(np.concatenate([square, square, square, square]),
+                                   np.concatenate([square, shifted, diamond, far]))
+    # the square with itself, a quarter, the octagon of a square and its 45 deg turn, nothing
+    octagon = 8 * (np.sqrt(2) - 1)
+    np.testing.assert_allclose(got, [4.0, 1.0, octagon, 0.0], atol=1e-12)
