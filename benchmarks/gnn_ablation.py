@@ -206,7 +206,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--stride", type=int, default=2,
                         help="keep every S-th held-out V2X-Sim pair (default: 2)")
     parser.add_argument("--weights", type=Path, default=None,
-                        help="GNN weights (.pt with its .json; default: the shipped ones)")
+                        help="GNN weights (.npz with its .json; default: the shipped ones)")
     parser.add_argument("--seed", type=int, default=1000,
                         help="seed of the presets (default 1000; training used 0-2, 100-102)")
     args = parser.parse_args(argv)

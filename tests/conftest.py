@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 
@@ -24,3 +26,16 @@ def planted_pair(rng: np.random.Generator) -> ScenePair:
 def noisy_planted_pair(rng: np.random.Generator) -> ScenePair:
     """Pair with 0.1 m centre noise: 10 common objects, 4 ego-only, 4 collaborator-only."""
     return make_pair(10, 4, 4, 0.1, rng)
+
+
+@pytest.fixture
+def hide_modules(monkeypatch: pytest.MonkeyPatch):
+    """``hide_modules("libsumo", ...)``: those packages look uninstalled for the rest of the
+    test (``import`` raises ``ModuleNotFoundError``, ``importlib.util.find_spec`` finds
+    nothing), as in a core-only install."""
+
+    def hide(*modules: str) -> None:
+        for module in modules:
+            monkeypatch.setitem(sys.modules, module, None)
+
+    return hide

@@ -9,7 +9,6 @@ from freealign.prior import PriorCheck, PriorCheckConfig
 from freealign.temporal import TemporalAligner, TemporalResult, align_temporal
 
 __all__ = [
-    "__version__",
     "SE2",
     "AcceptanceConfig",
     "AlignConfig",
@@ -20,6 +19,7 @@ __all__ = [
     "PriorCheckConfig",
     "TemporalAligner",
     "TemporalResult",
+    "__version__",
     "align",
     "align_temporal",
     "boxes_from_corners",

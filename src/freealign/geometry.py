@@ -21,10 +21,10 @@ from freealign._validation import as_boxes, as_finite_array
 __all__ = [
     "SE2",
     "bev_iou",
-    "planar_se2",
-    "pose_error",
     "box_corners_bev",
     "boxes_from_corners",
+    "planar_se2",
+    "pose_error",
     "se2_from_4x4",
     "se2_inverse",
     "se2_matrix",

@@ -206,7 +206,7 @@ def test_pcagm_bad_input_and_missing_weights(planted_pair, tmp_path):
     with pytest.raises(ValueError):
         pcagm.pcagm_align(ego[:, :6], collab)
     with pytest.raises(FileNotFoundError):
-        pcagm.pcagm_align(ego, collab, weights=tmp_path / "none.pt")
+        pcagm.pcagm_align(ego, collab, weights=tmp_path / "none.npz")
     assert not pcagm.pcagm_align(ego[:2], collab).success
 
 
@@ -236,9 +236,23 @@ def test_train_pcagm_smoke(tmp_path):
     pcagm = pytest.importorskip("freealign.baselines.pcagm")
     pcagm_train = pytest.importorskip("freealign.baselines.pcagm_train")
     arch = pcagm.PcaGmArchitecture(hidden_channel=8, out_channel=8)
-    record = pcagm_train.train_pcagm(tmp_path / "w.pt", n_steps=3, batch_size=2, n_validation=3,
+    record = pcagm_train.train_pcagm(tmp_path / "w.npz", n_steps=3, batch_size=2, n_validation=3,
                                architecture=arch, seed=5, command="test")
     assert record["training"]["steps_done"] == 3
     assert (tmp_path / "w.json").is_file()
-    _, loaded = pcagm.load_pcagm(tmp_path / "w.pt")
+    _, loaded = pcagm.load_pcagm(tmp_path / "w.npz")
     assert loaded == arch
+
+
+def test_pcagm_training_entry_point_never_replaces_the_shipped_weights_unasked(capsys):
+    pcagm = pytest.importorskip("freealign.baselines.pcagm")
+    pcagm_train = pytest.importorskip("freealign.baselines.pcagm_train")
+    shipped = pcagm.weights_path()
+    before = shipped.read_bytes()
+    for argv, message in (([], "replaced only with --overwrite-shipped"),
+                          (["--out", str(shipped)], "shipped weights folder")):
+        with pytest.raises(SystemExit) as info:
+            pcagm_train.main([*argv, "--steps", "1"])
+        assert info.value.code == 2
+        assert message in capsys.readouterr().err
+    assert shipped.read_bytes() == before

@@ -146,6 +146,7 @@ def test_missing_file_exits_2(tmp_path, capsys):
 
 
 def test_demo_prints_table_summary_and_writes_png(tmp_path, capsys):
+    pytest.importorskip("matplotlib", reason="draws: pip install 'freealign[plot]'")
     frames = list(load_v2xsim(demo_path()))
     n_pairs = sum(len(f.agents) * (len(f.agents) - 1) for f in frames)
     out = tmp_path / "scene.png"
@@ -168,6 +169,7 @@ def test_demo_prints_table_summary_and_writes_png(tmp_path, capsys):
 
 
 def test_demo_with_data_file(tmp_path, capsys):
+    pytest.importorskip("matplotlib", reason="draws: pip install 'freealign[plot]'")
     first = demo_path().read_text().splitlines()[0]
     data = tmp_path / "one.jsonl"
     data.write_text(first + "\n")

@@ -11,6 +11,7 @@ from freealign.fusion.systems import SYSTEMS
 
 
 def test_eval_detection_prints_table_and_writes_json(tmp_path, capsys) -> None:
+    pytest.importorskip("libsumo", reason="needs the simulator: pip install 'freealign[sim]'")
     out = tmp_path / "det.json"
     code = main(["eval", "detection", "--preset", "dair", "--frames", "8", "--noise-std", "4",
                  "--attack", "--json", str(out), "--no-progress"])
@@ -30,6 +31,7 @@ def test_eval_detection_prints_table_and_writes_json(tmp_path, capsys) -> None:
 
 
 def test_clock_deviation_makes_messages_late(tmp_path, capsys) -> None:
+    pytest.importorskip("libsumo", reason="needs the simulator: pip install 'freealign[sim]'")
     out = tmp_path / "clock.json"
     code = main(["eval", "detection", "--preset", "dair", "--frames", "7",
                  "--clock-deviation-ms", "200", "--json", str(out), "--no-progress"])
@@ -48,6 +50,7 @@ def test_bad_arguments_exit_2(capsys) -> None:
 
 
 def test_demo_fusion_draws_picture(tmp_path, capsys) -> None:
+    pytest.importorskip("matplotlib", reason="draws: pip install 'freealign[plot]'")
     out = tmp_path / "fusion.png"
     assert main(["demo", "--fusion", "--out", str(out)]) == 0
     text = capsys.readouterr().out
@@ -57,6 +60,7 @@ def test_demo_fusion_draws_picture(tmp_path, capsys) -> None:
 
 
 def test_fusion_plot_layers() -> None:
+    pytest.importorskip("matplotlib", reason="draws: pip install 'freealign[plot]'")
     import numpy as np
 
     from freealign.plotting.fusion import FusionPanel, plot_fusion

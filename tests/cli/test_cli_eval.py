@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from freealign._extras import MissingExtraError
 from freealign.cli import evaluate as cli_eval
+from freealign.cli.main import main
 from freealign.datasets import load_v2xsim
 from freealign.evaluation.planted import make_layout
 from freealign.geometry import se2_inverse, se2_matrix, se2_to_4x4, transform_boxes
@@ -71,6 +73,7 @@ def tiny(tmp_path: Path) -> Path:
 
 
 def test_table_and_json(tiny, tmp_path, capsys):
+    pytest.importorskip("pygmtools", reason="pip install 'freealign[baselines]'")
     out = tmp_path / "out.json"
     status = _run(["eval", "spatial", "--data", str(tiny), "--method", "freealign", "oracle",
                    "--method", "icp", "rrwm", "--json", str(out), "--no-progress"])
@@ -97,6 +100,7 @@ def test_table_and_json(tiny, tmp_path, capsys):
 
 
 def test_jobs_two_gives_the_numbers_of_jobs_one(tiny, tmp_path):
+    pytest.importorskip("pygmtools", reason="pip install 'freealign[baselines]'")
     outs = []
     for jobs in (1, 2):
         out = tmp_path / f"jobs{jobs}.json"
@@ -113,6 +117,7 @@ def test_jobs_two_gives_the_numbers_of_jobs_one(tiny, tmp_path):
 
 
 def test_frames_stride_and_plot(tiny, tmp_path, capsys):
+    pytest.importorskip("matplotlib", reason="draws: pip install 'freealign[plot]'")
     plot = tmp_path / "bins.png"
     assert _run(["eval", "spatial", "--data", str(tiny), "--frames", "1", "--stride", "2",
                  "--plot", str(plot), "--no-progress"]) == 0
@@ -138,15 +143,51 @@ def test_bad_values_raise_value_error(tiny, tmp_path):
         _run(["eval", "spatial", "--data", str(tmp_path / "missing")])
 
 
-def test_preset_without_simulator_is_a_clear_error(monkeypatch, tiny):
-    monkeypatch.setitem(sys.modules, "freealign.sim", None)  # import fails
-    with pytest.raises(ValueError, match="freealign.sim"):
-        _run(["eval", "spatial", "--preset", "opv2v", "--no-progress"])
+def test_preset_without_simulator_names_the_extra(hide_modules, capsys):
+    hide_modules("libsumo")
+    assert main(["eval", "spatial", "--preset", "opv2v", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == ("freealign eval spatial --preset opv2v needs the simulator (SUMO): "
+                   "pip install 'freealign[sim]'")
+    with pytest.raises(MissingExtraError, match=r"--preset opv2v needs the simulator"):
+        cli_eval.load_cases(preset="opv2v")
+
+
+def test_graph_matching_methods_without_pygmtools_name_the_extra(hide_modules, tiny, capsys):
+    hide_modules("pygmtools")
+    for method in ("rrwm", "pcagm"):
+        assert main(["eval", "spatial", "--data", str(tiny), "--method", "freealign", method,
+                     "--no-progress"]) == 2
+        captured = capsys.readouterr()
+        assert captured.out == ""  # nothing was aligned
+        assert captured.err.strip() == (
+            f"freealign eval spatial --method {method} needs the graph-matching baselines "
+            "(pygmtools, torch): pip install 'freealign[baselines]'")
+
+
+def test_outputs_are_checked_before_the_work(tiny, tmp_path, capsys):
+    missing = tmp_path / "no" / "such" / "folder"
+    for option in ("--json", "--plot"):
+        assert main(["eval", "spatial", "--data", str(tiny), option, str(missing / "x"),
+                     "--no-progress"]) == 2
+        captured = capsys.readouterr()
+        assert captured.out == ""
+        assert f"{option}: the folder {missing} of {missing / 'x'} does not exist" in captured.err
+
+
+def test_no_thread_warning_when_the_data_is_missing(tmp_path, monkeypatch, capsys, caplog):
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")
+    assert main(["eval", "spatial", "--data", str(tmp_path / "missing.jsonl")]) == 2
+    captured = capsys.readouterr()
+    assert "OMP_NUM_THREADS" not in captured.err + caplog.text
+    assert "missing.jsonl" in captured.err
 
 
 def test_preset_uses_the_simulator_interface(monkeypatch, tiny, capsys):
     """A stand-in for ``freealign.sim.generate`` (test only): the command asks it for
-    ``--frames`` frames with ``--seed`` and evaluates what it yields."""
+    ``--frames`` frames with ``--seed`` and evaluates what it yields. The command checks
+    that the simulator is installed before it starts, so this needs the ``sim`` extra."""
+    pytest.importorskip("libsumo")
     calls = {}
 
     def generate(preset, *, n_frames, rng=None, **overrides):

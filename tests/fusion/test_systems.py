@@ -23,6 +23,7 @@ PRESET = "dair"
 
 @pytest.fixture(scope="module")
 def frames():
+    pytest.importorskip("libsumo", reason="needs the simulator: pip install 'freealign[sim]'")
     return list(simulate(PRESET, n_frames=24, rng=3, frames_per_scene=24))
 
 
@@ -73,6 +74,7 @@ def test_noise_and_attack_hurt_gnss_not_freealign(frames) -> None:
 def test_latency_compensation_helps_and_deviation_hurts() -> None:
     """400 ms old messages on opv2v traffic: compensating with the true latency beats not
     compensating, and a 300 ms clock deviation loses part of the gain."""
+    pytest.importorskip("libsumo", reason="needs the simulator: pip install 'freealign[sim]'")
     cfg = make_config("opv2v")
     frames = list(simulate(cfg, n_frames=40, rng=5, frames_per_scene=40))
     only = ("single", "late_true_pose")

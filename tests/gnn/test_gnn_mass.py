@@ -142,14 +142,20 @@ def test_single_anchor_search_finds_the_planted_subgraph(rng):
                                                           for x in pair.true_matches.tolist()}
 
 
-def test_import_without_torch():
-    code = ("import sys, freealign, freealign.mass, freealign.gnn, freealign.align; "
-            "assert 'torch' not in sys.modules, 'torch was imported'")
+def test_import_and_load_without_torch():
+    """The shipped weights load and run with numpy alone (torch made unimportable)."""
+    code = ("import sys; sys.modules['torch'] = None; "
+            "import numpy as np, freealign, freealign.mass, freealign.align; "
+            "import freealign.gnn as g; from freealign.graph import build_graph; "
+            "from freealign.evaluation.planted import make_layout; "
+            "t = g.load_pretrained(); "
+            "W = t.edge_features(build_graph(make_layout(12, np.random.default_rng(0)))); "
+            "assert W.shape == (12, 12, t.architecture.out_channels), W.shape; "
+            "assert np.isfinite(W).all() and np.abs(W).max() > 0")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_shipped_weights_load_and_align(noisy_planted_pair):
-    pytest.importorskip("torch")
     from freealign.gnn import load_pretrained, weights_path
 
     test = load_pretrained()
@@ -170,7 +176,7 @@ def test_shipped_weights_load_and_align(noisy_planted_pair):
     dt, dr = pose_error(res.transform, T)
     assert dt < 0.3 and dr < 1.0
     with pytest.raises(FileNotFoundError, match="GNN weights not found"):
-        load_pretrained(weights_path().with_name("missing.pt"))
+        load_pretrained(weights_path().with_name("missing.npz"))
 
 
 class _OnlyTheTruth:

@@ -11,6 +11,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from freealign._weights import load_state
 from freealign.align import AlignConfig
 from freealign.cli.main import main
 from freealign.gnn import load_pretrained
@@ -24,7 +25,7 @@ TINY = TrainConfig(presets=("opv2v",), sim_frames=12, epochs=1, batch_size=8,
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    out = tmp_path_factory.mktemp("gnn") / "tiny.pt"
+    out = tmp_path_factory.mktemp("gnn") / "tiny.npz"
     record = train(out, config=TINY, checkpoint_dir=out.parent / "ckpt", command="test",
                    progress=False)
     return out, record
@@ -49,17 +50,18 @@ def test_tiny_training_writes_a_loadable_record(trained):
 
 def test_training_is_deterministic(trained, tmp_path):
     out, record = trained
-    again = train(tmp_path / "again.pt", config=TINY, command="test", progress=False)
-    first = torch.load(out, weights_only=True)
-    second = torch.load(tmp_path / "again.pt", weights_only=True)
+    again = train(tmp_path / "again.npz", config=TINY, command="test", progress=False)
+    first = load_state(out)
+    second = load_state(tmp_path / "again.npz")
     assert first.keys() == second.keys()
     for k in first:
-        assert torch.equal(first[k], second[k]), k
+        assert first[k].dtype == np.float32
+        np.testing.assert_array_equal(first[k], second[k], err_msg=k)
     assert again["threshold"] == record["threshold"]
 
 
 def test_cli_train(tmp_path, capsys):
-    out = tmp_path / "cli.pt"
+    out = tmp_path / "cli.npz"
     code = main(["train", "--out", str(out), "--preset", "dair", "--sim-frames", "10",
                  "--epochs", "1", "--seed", "1", "--no-progress"])
     printed = capsys.readouterr().out

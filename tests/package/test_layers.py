@@ -20,6 +20,8 @@ LAYERS = (
     "freealign._validation",
     "freealign._rng",
     "freealign._segments",
+    "freealign._extras",
+    "freealign._weights",
     "freealign.geometry",
     "freealign.graph",
     "freealign.mass",

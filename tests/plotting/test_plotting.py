@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+pytest.importorskip("matplotlib", reason="draws: pip install 'freealign[plot]'")
+
 from freealign.align import AlignResult
 from freealign.geometry import box_corners_bev, se2_inverse, se2_matrix, transform_boxes
 from freealign.plotting.scene import plot_alignment, save_alignment_plot

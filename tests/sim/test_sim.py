@@ -1,7 +1,8 @@
 """freealign.sim on SUMO: conversions, sensor model, timing, GNSS, presets, determinism, CLI.
 
-SUMO (eclipse-sumo, libsumo, sumolib) is a declared dependency: these tests import it at module
-level and fail, not skip, when it is missing.
+SUMO (eclipse-sumo, libsumo, sumolib) is the ``sim`` extra: without it this module is skipped
+(a core-only install); CI's full stage checks that it is installed there
+(``tests/package/test_extras.py``), so the skip cannot hide a broken full install.
 """
 
 from __future__ import annotations
@@ -9,10 +10,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import libsumo  # a missing SUMO must fail this module loudly
 import numpy as np
 import pytest
-import sumolib  # noqa: F401
+
+libsumo = pytest.importorskip("libsumo",
+                              reason="needs the simulator: pip install 'freealign[sim]'")
+pytest.importorskip("sumolib", reason="needs the simulator: pip install 'freealign[sim]'")
 
 import freealign
 from freealign.datasets import agent_pairs, load_v2xsim

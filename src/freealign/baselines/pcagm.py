@@ -3,7 +3,7 @@
 The network is pygmtools' ``pca_gm`` on the pytorch backend, always built with
 ``pretrain=False`` (pygmtools' own pretrained weights are for image keypoints and are never
 downloaded). It is trained here with pygmtools' permutation loss on simulated pairs and its
-weights ship with the package (``freealign/weights/pcagm.pt``, with ``pcagm.json`` recording the
+weights ship with the package (``freealign/weights/pcagm.npz``, with ``pcagm.json`` recording the
 architecture, the training data, the command, the seed and the validation results).
 
 Inputs of the network, SE(2)-invariant only (never absolute positions):
@@ -18,8 +18,9 @@ cap, label / size candidates, Hungarian on the network's doubly-stochastic outpu
 the same minimal acceptance (at least 3 inliers within 1 m), i.e. **no safety test beyond
 that**.
 
-torch and pygmtools are imported on first use; ``torch.set_num_threads(1)`` is applied then
-(DESIGN.md section 5: one thread).
+torch and pygmtools (``pip install 'freealign[baselines]'``) are imported on first use; the
+weights are read with numpy. Nothing here changes torch's thread settings: the command line and
+the benchmarks run torch on one thread (DESIGN.md section 5).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from freealign._weights import load_state
 from freealign.align import AlignResult
 from freealign.baselines.graph_matching import (
     GraphMatchingConfig,
@@ -77,7 +79,7 @@ CAR_SIZE_M = np.array([4.5, 1.9, 1.6])
 N_FEATURES = 3 + N_NEAREST + len(HISTOGRAM_BINS_M)
 """Node feature width F."""
 
-_WEIGHTS = "pcagm.pt"
+_WEIGHTS = "pcagm.npz"
 _RECORD = "pcagm.json"
 
 
@@ -144,17 +146,9 @@ def adjacency(boxes: NDArray[np.float64]) -> NDArray[np.float32]:
 # network
 
 
-def _torch() -> Any:
-    import torch
-
-    torch.set_num_threads(1)
-    return torch
-
-
 def _build_network(arch: PcaGmArchitecture) -> torch.nn.Module:
     import pygmtools
 
-    _torch()
     # pretrain=False: a fresh network, nothing is downloaded
     return pygmtools.utils.get_network(
         pygmtools.pca_gm, in_channel=arch.in_channel, hidden_channel=arch.hidden_channel,
@@ -171,7 +165,7 @@ def _forward(network: torch.nn.Module, arch: PcaGmArchitecture, feat1, feat2, A1
 
 
 def weights_path() -> Path:
-    """Path of the shipped weights ``freealign/weights/pcagm.pt`` (may not exist in a
+    """Path of the shipped weights ``freealign/weights/pcagm.npz`` (may not exist in a
     checkout that has not trained them)."""
     return Path(str(resources.files("freealign").joinpath("weights", _WEIGHTS)))
 
@@ -192,7 +186,8 @@ class _Loaded:
 
 @functools.lru_cache(maxsize=4)
 def _load(path: str) -> _Loaded:
-    torch = _torch()
+    import torch
+
     weights = Path(path)
     record_file = weights.with_suffix(".json")
     if not weights.is_file() or not record_file.is_file():
@@ -206,8 +201,8 @@ def _load(path: str) -> _Loaded:
                          f"({_feature_record()}); retrain them")
     arch = PcaGmArchitecture(**record["architecture"])
     network = _build_network(arch)
-    state = torch.load(weights, map_location="cpu", weights_only=True)
-    network.load_state_dict(state)
+    state = load_state(weights)
+    network.load_state_dict({k: torch.from_numpy(v) for k, v in state.items()})
     network.eval()
     return _Loaded(network, arch)
 
@@ -229,7 +224,8 @@ def match_scores(network: Any, arch: PcaGmArchitecture, ego_boxes: NDArray[np.fl
                  collab_boxes: NDArray[np.float64]) -> NDArray[np.float64]:
     """The network's doubly-stochastic matching matrix ``(N, M)`` for ``(N, 7)`` ego and
     ``(M, 7)`` collaborator boxes (higher is more alike)."""
-    torch = _torch()
+    import torch
+
     with torch.no_grad():
         X = _forward(network, arch,
                      torch.from_numpy(node_features(ego_boxes))[None],
@@ -262,7 +258,7 @@ def pcagm_align(
         ego_labels, collab_labels: optional ``(N,)`` / ``(M,)`` integer classes.
         config: :class:`~freealign.baselines.graph_matching.GraphMatchingConfig` (``sigma_m`` and
             ``max_iterations`` are unused).
-        weights: a ``.pt`` file with its ``.json`` record; the shipped weights by default.
+        weights: an ``.npz`` file with its ``.json`` record; the shipped weights by default.
 
     Returns:
         :class:`~freealign.align.AlignResult`, see

@@ -2,7 +2,8 @@
 (:func:`synthetic_pair`), pairs from the simulator (:func:`sim_pairs`), pygmtools' permutation
 loss, and the record written beside the weights.
 
-``python -m freealign.baselines.pcagm_train --out PATH`` trains and writes new weights.
+``python -m freealign.baselines.pcagm_train --out PATH.npz`` trains and writes new weights (the
+shipped ones only with ``--overwrite-shipped``); it runs torch on one thread.
 """
 
 from __future__ import annotations
@@ -14,12 +15,13 @@ import warnings
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from freealign._rng import as_generator
+from freealign._weights import save_state
 from freealign.baselines.pcagm import (
     N_FEATURES,
     PcaGmArchitecture,
@@ -27,7 +29,6 @@ from freealign.baselines.pcagm import (
     _feature_record,
     _forward,
     _load,
-    _torch,
     adjacency,
     match_scores,
     node_features,
@@ -36,12 +37,10 @@ from freealign.baselines.pcagm import (
 )
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
 
-if TYPE_CHECKING:
-    pass
-
 __all__ = ["SyntheticPair", "sim_pairs", "synthetic_pair", "synthetic_pairs", "train_pcagm"]
 
 log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class SyntheticPair:
@@ -168,13 +167,14 @@ def synthetic_pairs(n_pairs: int, rng: int | np.random.Generator | None = None, 
 def sim_pairs(presets: Sequence[str], n_frames: int, rng: int | np.random.Generator | None
               ) -> list[SyntheticPair]:
     """Training pairs from ``freealign.sim.generate`` (every ordered agent pair of
-    ``n_frames`` frames per preset, true matches within 1 m under the true pose); empty when
-    the simulator is not installed."""
-    try:
-        from freealign.sim import generate
-    except ImportError:
-        log.warning("freealign.sim is not available: training on synthetic pairs only")
-        return []
+    ``n_frames`` frames per preset, true matches within 1 m under the true pose).
+
+    Raises:
+        MissingExtraError: the simulator (``pip install 'freealign[sim]'``) is not installed.
+    """
+    from freealign.sim import generate, require_simulator
+
+    require_simulator("PCA-GM training on simulated pairs")
     from freealign.baselines.classic import true_correspondences
     from freealign.datasets.cases import frame_cases
 
@@ -198,7 +198,8 @@ def sim_pairs(presets: Sequence[str], n_frames: int, rng: int | np.random.Genera
 
 
 def _batch(pairs: Sequence[SyntheticPair]):
-    torch = _torch()
+    import torch
+
     n1 = max(len(p.ego_boxes) for p in pairs)
     n2 = max(len(p.collab_boxes) for p in pairs)
     b = len(pairs)
@@ -251,8 +252,8 @@ def train_pcagm(
     command: str = "",
     max_seconds: float | None = None,
 ) -> dict:
-    """Train PCA-GM from scratch with pygmtools' permutation loss and write ``out`` (``.pt``
-    state dict) and the record ``out`` with suffix ``.json``.
+    """Train PCA-GM from scratch with pygmtools' permutation loss and write ``out`` (``.npz``
+    weights, :mod:`freealign._weights`) and the record ``out`` with suffix ``.json``.
 
     Every step draws a fresh batch of :func:`synthetic_pair` pairs (and, with ``sim_presets``,
     pairs from ``freealign.sim.generate`` are mixed in one batch in four). Adam with a cosine
@@ -277,8 +278,11 @@ def train_pcagm(
         The record written to the ``.json`` file.
     """
     import pygmtools
+    import torch
 
-    torch = _torch()
+    out = Path(out)
+    if out.suffix != ".npz":
+        raise ValueError(f"out: expected a .npz weights file, got {out}")
     arch = architecture if architecture is not None else PcaGmArchitecture()
     torch.manual_seed(seed)
     gen = np.random.default_rng(seed)
@@ -321,9 +325,7 @@ def train_pcagm(
     sim_validation = (sim_pairs(sim_presets, max(5, sim_frames // 5), seed + 2000)
                       if sim else [])
     sim_accuracy = _matching_accuracy(network, arch, sim_validation) if sim else None
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(network.state_dict(), out)
+    save_state(out, {k: v.detach().cpu().numpy() for k, v in network.state_dict().items()})
     out.with_suffix(".json").write_text(json.dumps({"architecture": asdict(arch)}) + "\n")
     _load.cache_clear()
     solvable = [p for p in validation if len(p.true_matches) >= 3]
@@ -379,15 +381,19 @@ def train_pcagm(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m freealign.baselines.pcagm_train [--out PATH] [--steps N] [--seed S] [--sim-frames N]``:
-    train and write the weights (default: the shipped ``freealign/weights/pcagm.pt``)."""
+    """``python -m freealign.baselines.pcagm_train (--out PATH.npz | --overwrite-shipped)
+    [--steps N] [--seed S] [--sim-frames N]``: train and write the weights (the shipped
+    ``freealign/weights/pcagm.npz`` only with ``--overwrite-shipped``)."""
     import argparse
     import shlex
     import sys
 
     parser = argparse.ArgumentParser(prog="python -m freealign.baselines.pcagm_train",
                                      description="Train PCA-GM from scratch on simulated pairs.")
-    parser.add_argument("--out", type=Path, default=weights_path())
+    parser.add_argument("--out", type=Path, default=None,
+                        help="weights file to write (.npz; required unless --overwrite-shipped)")
+    parser.add_argument("--overwrite-shipped", action="store_true",
+                        help="allow replacing the shipped weights (the default --out then)")
     parser.add_argument("--steps", type=int, default=6000)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--learning-rate", type=float, default=3e-3)
@@ -398,10 +404,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--sim-frames", type=int, default=0,
                         help="frames per simulator preset to mix in (default 0: synthetic only)")
     args = parser.parse_args(argv)
+    shipped = weights_path()
+    if args.out is None and not args.overwrite_shipped:
+        parser.error("--out: expected the weights file to write (.npz); the shipped weights "
+                     "are replaced only with --overwrite-shipped")
+    out = shipped if args.out is None else args.out
+    if out.resolve().parent == shipped.resolve().parent and not args.overwrite_shipped:
+        parser.error(f"--out: {out} is in the package's shipped weights folder; pass "
+                     "--overwrite-shipped to replace them")
+    import torch
+
+    torch.set_num_threads(1)  # the entry point's choice (DESIGN.md section 5: one thread)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     command = "python -m freealign.baselines.pcagm_train " + " ".join(
         shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
-    record = train_pcagm(args.out, n_steps=args.steps, batch_size=args.batch_size,
+    record = train_pcagm(out, n_steps=args.steps, batch_size=args.batch_size,
                          learning_rate=args.learning_rate, max_grad_norm=args.max_grad_norm,
                          n_validation=args.validation,
                          sim_presets=args.sim_presets, sim_frames=args.sim_frames,

@@ -13,7 +13,8 @@ messages. ``--noise-std`` sets the reported-pose noise (m for x and y, deg for y
 ``ego_pose``); ``--clock-deviation-ms`` makes messages ``--latency-ms`` old (default 400 ms
 when a deviation is given) and the timestamps' latency wrong by the deviation. The table has
 AP@0.3 / 0.5 / 0.7 per system; ``--json`` writes ``{"systems": {name: {"ap30", "ap50",
-"ap70"}}, "config": {...}, "counts": {...}}``.
+"ap70"}}, "config": {...}, "counts": {...}}``. Needs the simulator (``pip install
+'freealign[sim]'``); ``--json`` and the extra are checked before anything is simulated.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import json
 import math
 from pathlib import Path
 
+from freealign.cli._checks import check_output_file, require_extra
 from freealign.fusion.late import FusionConfig
 from freealign.fusion.systems import ExperimentConfig, SystemsReport, run_systems
 
@@ -126,6 +128,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--frames: expected an integer >= 1, got {args.frames}")
     sim_cfg = make_config(args.preset)
     experiment = experiment_from_args(args, sim_cfg.frame_period_s)
+    if args.json is not None:
+        check_output_file(args.json, "--json")
+    require_extra("eval detection", "sim")
     frames = list(simulate(sim_cfg, n_frames=args.frames, rng=args.seed))
     report = run_systems(frames, experiment, period_s=sim_cfg.frame_period_s,
                          limits_m=sim_cfg.gt_limits_m, rng=args.seed,

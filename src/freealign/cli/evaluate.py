@@ -17,6 +17,11 @@ percentile, measured in the process that ran it) and the ``n_common`` histogram 
 and false accepts per bin. ``--jobs`` spreads pairs over processes; ``--json`` writes the
 numbers, ``--plot`` a PNG of recall and false-accept rate per ``n_common`` bin.
 
+Extras: ``--preset`` needs the simulator (``pip install 'freealign[sim]'``), the graph-matching
+methods and PCA-GM ``freealign[baselines]``, ``--plot`` matplotlib (``freealign[plot]``). The
+arguments, the data, the output paths and the extras are checked before the first pair is
+aligned; the methods that use torch run it on one thread.
+
 The command line wires this module in with :func:`add_parser`; :func:`run` does the work.
 """
 
@@ -33,9 +38,18 @@ import os
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
+from freealign._extras import require
+from freealign.cli._checks import check_output_file, require_extra
 from freealign.datasets.cases import PairCase, frame_cases
 from freealign.evaluation.metrics import PairOutcome, SpatialSummary, summarize_spatial
-from freealign.evaluation.spatial import METHODS, N_COMMON_BINS, by_n_common, evaluate_methods
+from freealign.evaluation.spatial import (
+    METHOD_MODULES,
+    METHODS,
+    N_COMMON_BINS,
+    by_n_common,
+    evaluate_methods,
+    require_method,
+)
 
 __all__ = ["add_parser", "load_cases", "plot_by_n_common", "report", "run"]
 
@@ -87,11 +101,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _preset_frames(preset: str, n_frames: int, seed: int) -> Iterator:
-    try:
-        from freealign.sim import generate
-    except ImportError as exc:
-        raise ValueError(f"--preset {preset}: the simulator freealign.sim is not available "
-                         f"({exc}); use --data with V2X-Sim JSON Lines instead") from exc
+    require(f"--preset {preset}", "sim")
+    from freealign.sim import generate
+
     return generate(preset, n_frames=n_frames, rng=seed)
 
 
@@ -101,7 +113,8 @@ def load_cases(*, data: str | Path | None = None, preset: str | None = None,
     ordered agent pair of the first ``frames`` frames, every ``stride``-th pair.
 
     Raises:
-        ValueError: neither or both sources, bad counts, unreadable data, no simulator.
+        ValueError: neither or both sources, bad counts, unreadable data.
+        MissingExtraError: ``preset`` without the simulator installed.
     """
     if (data is None) == (preset is None):
         raise ValueError("expected exactly one of --data and --preset")
@@ -261,12 +274,25 @@ def run(args: argparse.Namespace) -> int:
     methods = list(dict.fromkeys(args.methods or ["freealign"]))
     if args.jobs < 1:
         raise ValueError(f"--jobs: expected an integer >= 1, got {args.jobs}")
+    if args.json is not None:
+        check_output_file(args.json, "--json")
+    if args.plot is not None:
+        check_output_file(args.plot, "--plot")
+        require_extra("eval spatial --plot", "plot")
+    for m in methods:
+        require_method(m, f"freealign eval spatial --method {m}")
+    if args.preset is not None:
+        require_extra(f"eval spatial --preset {args.preset}", "sim")
+    cases = load_cases(data=args.data, preset=args.preset, frames=args.frames,
+                       stride=args.stride, seed=args.seed)
+    if any("torch" in METHOD_MODULES.get(m, ()) for m in methods):
+        import torch
+
+        torch.set_num_threads(1)  # the entry point's choice (DESIGN.md section 5: one thread)
     if os.environ.get("OMP_NUM_THREADS") != "1":
         log.warning("OMP_NUM_THREADS is not 1: numpy's BLAS was loaded with several threads, "
                     "so times are not the single-thread times of DESIGN.md section 5; run "
                     "as OMP_NUM_THREADS=1 freealign eval ...")
-    cases = load_cases(data=args.data, preset=args.preset, frames=args.frames,
-                       stride=args.stride, seed=args.seed)
     source = f"{args.data}" if args.data is not None else f"preset {args.preset} seed {args.seed}"
     print(f"{len(cases)} ordered agent pairs from {source} "
           f"({sum(c.n_common >= 3 for c in cases)} solvable: n_common >= 3); "

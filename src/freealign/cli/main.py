@@ -4,11 +4,25 @@ Subcommands:
 
 * ``freealign demo [--out scene.png] [--data FILE]`` aligns every ordered agent pair of the
   embedded V2X-Sim sample (or of a V2X-Sim ``.jsonl`` file / folder), prints a table against the
-  truth and the DESIGN.md section 5 summary, and draws the pair with the most matches.
+  truth and the DESIGN.md section 5 summary, and draws the pair with the most matches (the
+  picture needs matplotlib, ``pip install 'freealign[plot]'``; without it the table is printed
+  and a line says the picture was not drawn).
 * ``freealign align EGO COLLAB [--json]`` aligns two box files (``.json`` or ``.npy``) and prints
   ``T_ego_from_collab``.
+* ``freealign simulate``, ``freealign eval spatial`` / ``eval detection``, ``freealign train``:
+  :mod:`freealign.cli.simulate`, :mod:`freealign.cli.evaluate`, :mod:`freealign.cli.detection`,
+  :mod:`freealign.cli.train`.
 
-Bad input files end with a message on stderr and exit status 2.
+Inputs, output paths and the extras a command needs are checked before its work starts.
+
+Exit status:
+
+* 0: done;
+* 1: an internal error: the library failed on valid input (``RuntimeError``, e.g. the
+  simulator crashed); the message on stderr reads ``freealign COMMAND: failed: ...``;
+* 2: bad usage, an unreadable or malformed input, an output that cannot be written
+  (``freealign COMMAND: error: ...``), or a missing extra (``freealign COMMAND needs ...: pip
+  install 'freealign[EXTRA]'``).
 """
 
 from __future__ import annotations
@@ -25,12 +39,14 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from freealign._validation import as_boxes, as_per_box
+from freealign._extras import EXTRAS, MODULE_EXTRAS, MissingExtraError, missing_extra
+from freealign._validation import BOX_COLUMNS, as_boxes, as_per_box
 from freealign._version import __version__
 from freealign.align import AlignConfig, AlignResult, align
 from freealign.cli import evaluate as cli_eval
 from freealign.cli import simulate as cli_simulate
 from freealign.cli import train as cli_train
+from freealign.cli._checks import check_output_file, require_extra
 from freealign.datasets.cases import PairCase, v2xsim_cases
 from freealign.evaluation.metrics import PairOutcome, summarize_spatial
 from freealign.geometry import pose_error
@@ -60,38 +76,89 @@ def load_boxes_file(
     suffix = path.suffix.lower()
     labels = scores = None
     if suffix == ".npy":
-        try:
-            data = np.load(path, allow_pickle=False)
-        except ValueError as exc:
-            raise ValueError(f"{path}: not a numeric .npy array of shape (N, 7) ({exc})") from exc
+        data = _load_npy(path)
     elif suffix == ".json":
         try:
             content = json.loads(path.read_text())
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from exc
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"{path}: not a UTF-8 text file ({exc.reason})") from exc
         if isinstance(content, dict):
             if "boxes" not in content:
                 raise ValueError(f"{path}: expected a list of boxes or an object with a "
                                  f"'boxes' field, got an object with {sorted(content)}")
             data = content["boxes"]
+            if not isinstance(data, list):  # malformed file content: ValueError, exit 2
+                raise ValueError(  # noqa: TRY004
+                    f"{path}: 'boxes' is {_json_type(data)}; expected a list of rows "
+                    f"{BOX_COLUMNS}")
             labels, scores = content.get("labels"), content.get("scores")
+            _check_json_numbers(labels, f"{path}: labels")
+            _check_json_numbers(scores, f"{path}: scores")
         elif isinstance(content, list):
             data = content
         else:
             raise ValueError(f"{path}: expected a list of boxes or an object with a 'boxes' "
-                             f"field, got {type(content).__name__}")
+                             f"field, got {_json_type(content)}")
+        _check_rows(data, path)
     else:
         raise ValueError(f"{path}: expected a .json or .npy file, got suffix {suffix!r}")
-    if isinstance(data, list):
-        for k, row in enumerate(data):
-            if not isinstance(row, list) or len(row) != 7:
-                got = f"{len(row)} values" if isinstance(row, list) else type(row).__name__
-                raise ValueError(f"{path}: expected rows of 7 numbers [x, y, z, l, w, h, yaw], "
-                                 f"row {k} has {got}")
     boxes = as_boxes(data, str(path))
     n = len(boxes)
     return (boxes, as_per_box(labels, n, f"{path}: labels", int),
             as_per_box(scores, n, f"{path}: scores", float))
+
+
+def _json_type(value: object) -> str:
+    names = {type(None): "null", bool: "a boolean", str: "a string", dict: "an object",
+             list: "a list", int: "a number", float: "a number"}
+    return names.get(type(value), type(value).__name__)
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _check_rows(data: list, path: Path) -> None:
+    """Every row a list of 7 JSON numbers (``true`` / ``false`` are not numbers)."""
+    for k, row in enumerate(data):
+        if not isinstance(row, list) or len(row) != 7:
+            got = f"{len(row)} values" if isinstance(row, list) else _json_type(row)
+            raise ValueError(f"{path}: expected rows of 7 numbers {BOX_COLUMNS}, row {k} has "
+                             f"{got}")
+        for column, value in enumerate(row):
+            if not _is_number(value):
+                raise ValueError(f"{path}: row {k}, column {column}: expected a number, got "
+                                 f"{json.dumps(value)}")
+
+
+def _check_json_numbers(values: object, name: str) -> None:
+    """``values`` (labels or scores, optional) a list of JSON numbers."""
+    if values is None:
+        return
+    if not isinstance(values, list):  # malformed file content: ValueError, exit 2
+        raise ValueError(  # noqa: TRY004
+            f"{name}: expected a list with one number per box, got {_json_type(values)}")
+    for k, value in enumerate(values):
+        if not _is_number(value):
+            raise ValueError(f"{name}: entry {k}: expected a number, got {json.dumps(value)}")
+
+
+def _load_npy(path: Path) -> NDArray[np.float64]:
+    """A numeric ``.npy`` array (never unpickled)."""
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (ValueError, EOFError) as exc:
+        reason = "the file is empty or cut short" if isinstance(exc, EOFError) else str(exc)
+        raise ValueError(f"{path}: not a numeric .npy array of shape (N, 7) ({reason})") from exc
+    if not isinstance(data, np.ndarray):  # malformed file content: ValueError, exit 2
+        raise ValueError(  # noqa: TRY004
+            f"{path}: an .npz archive, expected a .npy array of shape (N, 7)")
+    if data.dtype.kind not in "iuf":
+        raise ValueError(f"{path}: expected a numeric array of shape (N, 7), got dtype "
+                         f"{data.dtype}")
+    return data
 
 
 def _fmt(value: float, digits: int) -> str:
@@ -114,13 +181,16 @@ def _align_case(case: PairCase, config: AlignConfig) -> tuple[AlignResult, PairO
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from freealign.datasets import demo_path
-    from freealign.plotting.scene import save_alignment_plot
 
+    out = check_output_file(args.out, "--out")
     source = Path(args.data) if args.data is not None else demo_path()
+    if args.data is not None and not source.exists():
+        raise ValueError(f"--data: {source} does not exist")
     if args.fusion:
+        require_extra("demo --fusion", "plot")
         from freealign.cli.detection import demo_fusion
 
-        return demo_fusion(source, Path(args.out), noise_std=args.fusion_noise_std)
+        return demo_fusion(source, out, noise_std=args.fusion_noise_std)
     config = AlignConfig(centre_noise_m=args.centre_noise_m)
     cases = list(v2xsim_cases(source))
     if not cases:
@@ -155,7 +225,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     pool = accepted if accepted else list(range(len(results)))
     best = max(pool, key=lambda k: results[k].n_matches)
     case = cases[best]
-    out = save_alignment_plot(args.out, case.ego_boxes, case.collab_boxes, results[best],
+    if missing_extra("plot") is not None:
+        print(f"picture: not drawn: {MissingExtraError('freealign demo', 'plot')}")
+        return 0
+    from freealign.plotting.scene import save_alignment_plot
+
+    out = save_alignment_plot(out, case.ego_boxes, case.collab_boxes, results[best],
                               T_true=case.T_true, title=case.name)
     print(f"picture: {case.name} ({results[best].n_matches} matches) -> {out}")
     return 0
@@ -253,7 +328,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``freealign`` command line with ``argv`` (``sys.argv[1:]`` when None).
 
     Returns:
-        The exit status: 0 on success, 2 for bad usage or unreadable / malformed input.
+        The exit status (module docstring): 0 on success, 1 when the library failed on valid
+        input, 2 for bad usage, unreadable / malformed input, an output that cannot be written
+        or a missing extra.
     """
     parser = _build_parser()
     try:
@@ -262,11 +339,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    command = args.command
     try:
         return int(args.run(args))
-    except (ValueError, OSError, RuntimeError) as exc:
-        print(f"freealign {args.command}: error: {exc}", file=sys.stderr)
+    except MissingExtraError as exc:
+        print(exc, file=sys.stderr)
         return 2
+    except ModuleNotFoundError as exc:
+        extra = MODULE_EXTRAS.get((exc.name or "").partition(".")[0])
+        if extra is None:
+            raise
+        if extra == "train" and command != "train":
+            extra = "baselines"
+        print(f"freealign {command} needs {EXTRAS[extra][0]}: pip install "
+              f"'freealign[{extra}]'", file=sys.stderr)
+        return 2
+    except (ValueError, OSError) as exc:
+        print(f"freealign {command}: error: {exc}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:
+        print(f"freealign {command}: failed: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

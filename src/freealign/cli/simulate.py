@@ -5,7 +5,9 @@ simulates ``N`` frames of preset ``P`` (``opv2v``, ``dair``, ``v2xsim``) and wri
 ``scene_XXX.jsonl`` per scene into ``DIR`` (layout: :mod:`freealign.sim.io`), with a progress
 bar on stderr. ``--set`` overrides configuration fields (``--set comm_range_m=50
 --set gnss__pos_std_m=1.0 --set attack__mode=offset``); values are parsed as JSON where they
-can be, else taken as strings.
+can be, else taken as strings, and must have the field's type (:mod:`freealign.sim.presets`).
+Needs the simulator (``pip install 'freealign[sim]'``); options and the output folder are
+checked before anything is simulated.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from freealign.cli._checks import check_output_dir, require_extra
 
 __all__ = ["add_parser", "parse_overrides", "run"]
 
@@ -61,20 +65,23 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``freealign simulate``; returns the exit status (0, or 2 for bad input)."""
+    """Run ``freealign simulate``; returns the exit status 0.
+
+    Raises:
+        ValueError: bad options or output folder (exit status 2 from the command line).
+        MissingExtraError: the simulator is not installed (exit status 2).
+    """
     from tqdm import tqdm
 
     from freealign.sim import make_config, simulate
     from freealign.sim.io import write_scenes
 
-    try:
-        if args.frames < 0:
-            raise ValueError(f"--frames: expected >= 0, got {args.frames}")
-        overrides = parse_overrides(args.overrides)
-        make_config(args.preset, **overrides)  # fail on bad options before simulating
-    except ValueError as exc:
-        print(f"freealign simulate: error: {exc}", file=sys.stderr)
-        return 2
+    if args.frames < 0:
+        raise ValueError(f"--frames: expected >= 0, got {args.frames}")
+    overrides = parse_overrides(args.overrides)
+    make_config(args.preset, **overrides)  # fail on bad options before simulating
+    check_output_dir(args.out, "--out")
+    require_extra("simulate", "sim")
     start = time.perf_counter()
     files: set[Path] = set()
     frames = simulate(args.preset, n_frames=args.frames, rng=args.seed, **overrides)

@@ -1,9 +1,12 @@
 """``freealign train``: train the EdgeGAT edge-feature network and write its weights.
 
-``freealign train [--out weights.pt] [--preset P ...] [--data DIR] [--epochs E] [--seed S]``
+``freealign train --out weights.npz [--preset P ...] [--data DIR] [--epochs E] [--seed S]``
 trains on the simulator presets plus the V2X-Sim scenes of ``--data`` (validation split by
-scene, see :mod:`freealign.gnn.data`) and writes ``weights.pt`` and ``weights.json`` (the
-record: data, command, seed, validation). Default output: the shipped weights of the package.
+scene, see :mod:`freealign.gnn.data`) and writes ``weights.npz`` and ``weights.json`` (the
+record: data, command, seed, validation). The shipped weights of the package are replaced only
+with ``--overwrite-shipped`` (then ``--out`` may be left out). Needs torch (``pip install
+'freealign[train]'``) and, for the presets, the simulator (``freealign[sim]``); torch runs on
+one thread. The arguments, the output paths and the extras are checked before training starts.
 """
 
 from __future__ import annotations
@@ -13,6 +16,8 @@ import json
 import shlex
 import sys
 from pathlib import Path
+
+from freealign.cli._checks import check_output_dir, require_extra
 
 __all__ = ["add_parser", "run"]
 
@@ -30,8 +35,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     "scenes, calibrate its threshold on validation scenes, write the weights "
                     "and their record.")
     tr.add_argument("--out", type=Path, default=None,
-                    help="weights file (.pt; the record goes beside it as .json; default: the "
-                         "package's shipped weights)")
+                    help="weights file to write (.npz; the record goes beside it as .json; "
+                         "required unless --overwrite-shipped)")
+    tr.add_argument("--overwrite-shipped", action="store_true",
+                    help="allow writing the package's shipped weights (the default --out then)")
     tr.add_argument("--preset", dest="presets", nargs="*", default=None, metavar="P",
                     help=f"simulator presets to train on (default: {' '.join(DEFAULT_PRESETS)};"
                          " none: V2X-Sim only)")
@@ -49,15 +56,57 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     tr.set_defaults(run=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Train with the parsed arguments, print the validation summary; exit status 0."""
+def output_path(out: Path | None, overwrite_shipped: bool) -> Path:
+    """The weights file ``freealign train`` writes: ``out``, or the shipped weights with
+    ``overwrite_shipped``.
+
+    Raises:
+        ValueError: no ``out`` without ``overwrite_shipped``; ``out`` inside the package's
+            weights folder without ``overwrite_shipped``; not an ``.npz`` path; a folder.
+    """
     from freealign.gnn import weights_path
+
+    shipped = weights_path()
+    if out is None:
+        if not overwrite_shipped:
+            raise ValueError("--out: expected the weights file to write (.npz); the shipped "
+                             "weights are replaced only with --overwrite-shipped")
+        return shipped
+    out = Path(out)
+    if out.suffix != ".npz":
+        raise ValueError(f"--out: expected a .npz file, got {out}")
+    if out.is_dir():
+        raise ValueError(f"--out: {out} is a folder, expected a file to write")
+    if out.resolve().parent == shipped.resolve().parent and not overwrite_shipped:
+        raise ValueError(f"--out: {out} is in the package's shipped weights folder; pass "
+                         "--overwrite-shipped to replace them")
+    check_output_dir(out.parent, "--out")
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train with the parsed arguments, print the validation summary; exit status 0.
+
+    Raises:
+        ValueError: bad arguments or output paths (exit status 2 from the command line).
+        MissingExtraError: torch, or the simulator for the presets, is not installed.
+    """
     from freealign.gnn.train import TrainConfig, train
 
     presets = DEFAULT_PRESETS if args.presets is None else tuple(args.presets)
     config = TrainConfig(presets=presets, sim_frames=args.sim_frames, epochs=args.epochs,
                          seed=args.seed)
-    out = args.out if args.out is not None else weights_path()
+    out = output_path(args.out, args.overwrite_shipped)
+    if args.checkpoints is not None:
+        check_output_dir(args.checkpoints, "--checkpoints")
+    if args.data is not None and not args.data.is_dir():
+        raise ValueError(f"--data: expected a folder of V2X-Sim scene_*.jsonl, got {args.data}")
+    require_extra("train", "train")
+    if config.presets and config.sim_frames > 0:
+        require_extra("train on simulator presets", "sim")
+    import torch
+
+    torch.set_num_threads(1)  # the entry point's choice (DESIGN.md section 5: one thread)
     argv = sys.argv[1:] if sys.argv and Path(sys.argv[0]).name == "freealign" else []
     command = "freealign " + " ".join(shlex.quote(a) for a in argv) if argv else "freealign train"
     record = train(out, config=config, data_dir=args.data, checkpoint_dir=args.checkpoints,

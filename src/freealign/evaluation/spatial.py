@@ -13,7 +13,6 @@ The metrics themselves are :mod:`freealign.evaluation.metrics`.
 from __future__ import annotations
 
 import functools
-import importlib.util
 import multiprocessing
 import sys
 import time
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from freealign._extras import require
 from freealign.align import AlignResult
 from freealign.datasets.cases import PairCase
 from freealign.evaluation.metrics import PairOutcome
@@ -30,11 +30,13 @@ from freealign.geometry import pose_error
 
 __all__ = [
     "METHODS",
+    "METHOD_MODULES",
     "N_COMMON_BINS",
     "aligner_for",
     "by_n_common",
     "evaluate",
     "evaluate_methods",
+    "require_method",
 ]
 
 Aligner = Callable[..., AlignResult]
@@ -44,6 +46,11 @@ METHODS = ("freealign", "oracle", "icp", "greedy", "rrwm", "ipfp", "sm", "pcagm"
 :mod:`freealign.baselines.classic` (``oracle`` on the true correspondences, ``icp`` from the identity,
 ``greedy``, the authors' search); the graph-matching baselines of :mod:`freealign.baselines.graph_matching`
 (``rrwm``, ``ipfp``, ``sm``) and :func:`freealign.baselines.pcagm.pcagm_align` (``pcagm``)."""
+
+METHOD_MODULES: dict[str, tuple[str, ...]] = {
+    "rrwm": ("pygmtools",), "ipfp": ("pygmtools",), "sm": ("pygmtools",),
+    "pcagm": ("pygmtools", "torch")}
+"""The optional packages a method needs (the ``baselines`` extra); other methods need none."""
 
 N_COMMON_BINS: tuple[tuple[str, int, int | None], ...] = (
     ("0", 0, 0), ("1", 1, 1), ("2", 2, 2), ("3", 3, 3), ("4", 4, 4), ("5", 5, 5),
@@ -74,10 +81,19 @@ def evaluate(aligner: Aligner, cases: Iterable[PairCase], *, progress: bool = Tr
 # named methods side by side
 
 
-def _require(module: str, method: str) -> None:
-    if importlib.util.find_spec(module) is None:
-        raise ValueError(f"method {method!r} needs the package {module!r}: install the "
-                         "graph-matching extra, pip install 'freealign[gm]'")
+def require_method(method: str, feature: str | None = None) -> None:
+    """Check that the packages of ``method`` (:data:`METHOD_MODULES`) are installed.
+
+    Args:
+        method: a name of :data:`METHODS`.
+        feature: what needs it, in words (default: ``method 'NAME'``).
+
+    Raises:
+        MissingExtraError: one is not; the message names the extra (``freealign[baselines]``).
+    """
+    modules = METHOD_MODULES.get(method, ())
+    if modules:
+        require(feature or f"method {method!r}", "baselines", modules)
 
 
 def aligner_for(method: str, case: PairCase) -> Aligner:
@@ -86,7 +102,8 @@ def aligner_for(method: str, case: PairCase) -> Aligner:
     timed call). Modules are imported on first use (pygmtools, torch).
 
     Raises:
-        ValueError: an unknown method, or one whose package (pygmtools, torch) is missing.
+        ValueError: an unknown method, or no PCA-GM weights.
+        MissingExtraError: the method's packages (pygmtools, torch) are missing.
     """
     if method == "freealign":
         from freealign.align import align
@@ -100,21 +117,19 @@ def aligner_for(method: str, case: PairCase) -> Aligner:
                                                      case.T_true)
             return functools.partial(baselines.oracle_align, true_matches=matches)
         return baselines.icp_align if method == "icp" else baselines.greedy_align
-    if method in ("rrwm", "ipfp", "sm", "pcagm"):
-        _require("pygmtools", method)
+    require_method(method)
     if method in ("rrwm", "ipfp", "sm"):
         from freealign.baselines import graph_matching as baselines_gm
 
         return {"rrwm": baselines_gm.rrwm_align, "ipfp": baselines_gm.ipfp_align,
                 "sm": baselines_gm.sm_align}[method]
     if method == "pcagm":
-        _require("torch", method)
         from freealign.baselines.pcagm import pcagm_align, weights_path
 
         weights = Path(weights_path())
         if not weights.is_file() or not weights.with_suffix(".json").is_file():
             raise ValueError(f"pcagm: no trained weights at {weights} (and its .json record); "
-                             "train them with python -m freealign.baselines.pcagm")
+                             "train them with python -m freealign.baselines.pcagm_train")
         return pcagm_align
     raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
 
@@ -163,11 +178,13 @@ def evaluate_methods(
 
     Raises:
         ValueError: an unknown method, ``jobs < 1`` or no cases.
+        MissingExtraError: a method's packages are not installed.
     """
     methods = tuple(dict.fromkeys(methods))
     for m in methods:
         if m not in METHODS:
             raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {m!r}")
+        require_method(m)
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs: expected an integer >= 1, got {jobs!r}")
     cases = list(cases)

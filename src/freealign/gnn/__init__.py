@@ -7,10 +7,10 @@ edge-feature tensor W ``(N, N, k)``; it is trained with the paper's contrastive 
 ``||W_ego[i, u] - W_collab[j, v]||`` against a calibrated threshold
 (:mod:`freealign.gnn.calibrate`) when ``MassConfig(feature_test=load_pretrained())``.
 
-The trained weights ship in the package (``freealign/weights/gnn.pt`` with ``gnn.json``, the
-record of data, command, seed and validation). torch is needed to train and to load the
-``.pt`` file; inference itself is numpy (:class:`LearnedEdgeFeatures`). Importing this module
-does not import torch.
+The trained weights ship in the package (``freealign/weights/gnn.npz`` with ``gnn.json``, the
+record of data, command, seed and validation). Loading them and inference are numpy
+(:class:`LearnedEdgeFeatures`); torch is needed to train only (``pip install
+'freealign[train]'``). Nothing here imports torch.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import json
 from importlib import resources
 from pathlib import Path
 
+from freealign._weights import load_state
 from freealign.gnn.features import edge_inputs, feature_record, node_inputs
 from freealign.gnn.model import GnnArchitecture, LearnedEdgeFeatures
 
@@ -32,19 +33,16 @@ __all__ = [
     "weights_path",
 ]
 
-_WEIGHTS = "gnn.pt"
+_WEIGHTS = "gnn.npz"
 
 
 def weights_path() -> Path:
-    """Path of the shipped weights ``freealign/weights/gnn.pt``."""
+    """Path of the shipped weights ``freealign/weights/gnn.npz``."""
     return Path(str(resources.files("freealign").joinpath("weights", _WEIGHTS)))
 
 
 @functools.lru_cache(maxsize=4)
 def _load(path: str) -> LearnedEdgeFeatures:
-    import torch
-
-    torch.set_num_threads(1)
     weights = Path(path)
     record_file = weights.with_suffix(".json")
     if not weights.is_file() or not record_file.is_file():
@@ -56,9 +54,8 @@ def _load(path: str) -> LearnedEdgeFeatures:
                          f"({record.get('features')}) than this module computes "
                          f"({feature_record()}); retrain them")
     arch = GnnArchitecture(**record["architecture"])
-    state = torch.load(weights, map_location="cpu", weights_only=True)
-    arrays = {k: v.numpy().copy() for k, v in state.items()}
-    return LearnedEdgeFeatures(arch, arrays, float(record["threshold"]), record)
+    state = load_state(weights)
+    return LearnedEdgeFeatures(arch, state, float(record["threshold"]), record)
 
 
 def load_pretrained(path: str | Path | None = None, *,
@@ -68,12 +65,14 @@ def load_pretrained(path: str | Path | None = None, *,
     ``MassConfig(feature_test=load_pretrained())``.
 
     Args:
-        path: a ``.pt`` state dict written by ``freealign train`` (None: the shipped one).
+        path: an ``.npz`` file of weights written by ``freealign train`` (None: the shipped
+            one).
         threshold: overrides the calibrated threshold of the record.
 
     Raises:
         FileNotFoundError: the weights or their record are missing.
-        ValueError: the record's input constants differ from this module's.
+        ValueError: the file is not an ``.npz`` of weights, the weights do not fit the
+            record's architecture, or the record's input constants differ from this module's.
     """
     loaded = _load(str(Path(path) if path is not None else weights_path()))
     return loaded if threshold is None else loaded.with_threshold(threshold)

@@ -8,8 +8,10 @@ contrastive loss (:mod:`freealign.gnn.loss`) with Adam. After every epoch the th
 calibrated on the validation positives and the downstream metric (recall and false accepts of
 ``align`` with the feature test on, :func:`freealign.gnn.calibrate.downstream`) is measured;
 the best epoch is kept, its threshold is then chosen among :attr:`TrainConfig.keep_choices`
-by the same metric, and the weights (``.pt``) and their record (``.json``: data, command,
-seed, validation) are written. Deterministic for a seed (one thread).
+by the same metric, and the weights (``.npz``, :mod:`freealign._weights`) and their record
+(``.json``: data, command, seed, validation) are written. Deterministic for a seed at a given
+torch thread count (``freealign train`` runs torch on one thread; :func:`train` leaves the
+caller's thread settings alone).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from freealign._version import __version__
+from freealign._weights import save_state
 from freealign.align import AlignConfig
 from freealign.gnn.calibrate import calibrate_threshold, downstream, edge_distances
 from freealign.gnn.data import (
@@ -39,7 +42,6 @@ from freealign.gnn.data import (
 from freealign.gnn.features import feature_record
 from freealign.gnn.loss import contrastive_loss, sample_edges
 from freealign.gnn.model import GnnArchitecture, LearnedEdgeFeatures, batch_inputs
-from freealign.gnn.network import build_network
 
 __all__ = ["TrainConfig", "train"]
 
@@ -138,23 +140,29 @@ def _datasets(cfg: TrainConfig, data_dir: Path | None
 def train(out: str | Path, *, config: TrainConfig | None = None,
           data_dir: str | Path | None = None, checkpoint_dir: str | Path | None = None,
           command: str = "", progress: bool = True) -> dict:
-    """Train the edge-feature network, write ``out`` (``.pt`` state dict) and ``out`` with the
-    suffix ``.json`` (the record), and return the record.
+    """Train the edge-feature network, write ``out`` (``.npz`` weights, numpy arrays of the
+    ``state_dict``) and ``out`` with the suffix ``.json`` (the record), and return the record.
 
     Args:
         out: weights file to write (its folder is created).
         config: :class:`TrainConfig` (defaults otherwise).
         data_dir: folder of V2X-Sim ``scene_*.jsonl`` (None: simulator only).
-        checkpoint_dir: where each epoch's weights and optimiser state go (None: nowhere).
+        checkpoint_dir: where each epoch's weights and optimiser state go (torch ``.pt``
+            files; None: nowhere).
         command: how this was run (recorded).
         progress: show tqdm bars.
 
     Raises:
-        ValueError: no training or validation pairs, bad settings.
+        ValueError: ``out`` is not an ``.npz`` path, no training or validation pairs, bad
+            settings.
     """
     import torch
 
-    torch.set_num_threads(1)
+    from freealign.gnn.network import build_network
+
+    out = Path(out)
+    if out.suffix != ".npz":
+        raise ValueError(f"out: expected a .npz weights file, got {out}")
     cfg = config if config is not None else TrainConfig()
     torch.manual_seed(cfg.seed)
     gen = np.random.default_rng(cfg.seed)
@@ -263,9 +271,7 @@ def train(out: str | Path, *, config: TrainConfig | None = None,
             "chosen": chosen,
         },
     }
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(network.state_dict(), out)
+    save_state(out, {k: v.detach().cpu().numpy() for k, v in network.state_dict().items()})
     out.with_suffix(".json").write_text(json.dumps(record, indent=2) + "\n")
     from freealign.gnn import _load
 

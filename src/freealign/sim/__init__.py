@@ -7,6 +7,10 @@ reports in the agent's frame, the ground truth, and the true pose. ``simulate`` 
 GNSS pose of each agent as well. Presets: ``opv2v``, ``dair``, ``v2xsim``
 (:mod:`freealign.sim.presets`).
 
+SUMO is the ``sim`` extra (``pip install 'freealign[sim]'``). This package imports without it
+(configurations, presets, records); a simulation checks for it when it starts
+(:func:`require_simulator`).
+
 Modules: ``network`` (road networks), ``roads`` (lanes, intersections), ``vehicles`` (type
 mix), ``traffic`` (libsumo run), ``parking``, ``conversion`` (SUMO poses to boxes),
 ``occlusion``, ``sensor`` (detector model), ``agents``, ``clock``, ``gnss``, ``presets``,
@@ -16,6 +20,7 @@ generators), ``io`` (JSON Lines files).
 
 from freealign.sim.clock import ClockConfig
 from freealign.sim.gnss import AttackConfig, GnssConfig
+from freealign.sim.network import require_simulator
 from freealign.sim.parking import ParkingConfig
 from freealign.sim.presets import PRESETS, SimConfig, make_config
 from freealign.sim.records import AgentTruth, SimFrame
@@ -36,5 +41,6 @@ __all__ = [
     "TrafficConfig",
     "generate",
     "make_config",
+    "require_simulator",
     "simulate",
 ]

@@ -3,7 +3,9 @@
 The networks shipped with eclipse-sumo under ``tools/game/`` are SUMO's game scenarios, whose
 traffic lights wait for a player (phases of 1,000-10,000 s). Any such network gets fixed-time
 programs rebuilt by ``netconvert --tls.rebuild`` before it is used. Install paths come from the
-``sumo`` package (``sumo.SUMO_HOME``), never from hard-coded locations.
+``sumo`` package (``sumo.SUMO_HOME``), never from hard-coded locations. SUMO is the ``sim``
+extra (``pip install 'freealign[sim]'``): nothing imports it before a simulation starts, and
+:func:`require_simulator` says what to install when it is missing.
 """
 
 from __future__ import annotations
@@ -14,15 +16,20 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
+
+from freealign._extras import require
 
 __all__ = [
     "GAME_NETWORKS",
     "GENERATED_NETWORKS",
     "MAX_FIXED_PHASE_S",
     "NETWORKS",
+    "import_libsumo",
     "prepare_network",
+    "require_simulator",
     "sumo_binary",
     "sumo_home",
 ]
@@ -47,8 +54,34 @@ MAX_FIXED_PHASE_S = 120.0
 """A traffic-light phase longer than this (s) marks a program that waits for a player."""
 
 
+def require_simulator(feature: str = "freealign.sim") -> None:
+    """Check that SUMO (libsumo, sumolib, eclipse-sumo) is installed, without importing it.
+
+    Raises:
+        MissingExtraError: it is not; the message starts with ``feature`` and names the extra.
+    """
+    require(feature, "sim")
+
+
+def import_libsumo() -> ModuleType:
+    """The ``libsumo`` module, imported on first use (a simulation starting).
+
+    Raises:
+        MissingExtraError: libsumo is not installed.
+    """
+    require("the SUMO traffic simulation", "sim", ("libsumo",))
+    import libsumo
+
+    return libsumo
+
+
 def sumo_home() -> Path:
-    """The eclipse-sumo install folder (``sumo.SUMO_HOME``)."""
+    """The eclipse-sumo install folder (``sumo.SUMO_HOME``).
+
+    Raises:
+        MissingExtraError: eclipse-sumo is not installed.
+    """
+    require("the SUMO tools", "sim", ("sumo",))
     import sumo
 
     return Path(sumo.SUMO_HOME)
@@ -90,6 +123,7 @@ def _generated_args(name: str, rng: np.random.Generator) -> list[str]:
 
 
 def _longest_phase_s(net: Path) -> float:
+    require("reading a SUMO network", "sim", ("sumolib",))
     import sumolib
 
     durations = [float(p.duration) for p in sumolib.xml.parse_fast(str(net), "phase",

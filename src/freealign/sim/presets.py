@@ -12,12 +12,16 @@
 
 Overrides: any field of :class:`SimConfig` by name, and fields of its nested configurations
 with a double underscore (``vehicle_sensor__centre_noise_m=0.2``, ``gnss__pos_std_m=1.0``,
-``attack__mode="offset"``).
+``attack__mode="offset"``). Each value must have the field's type (a number for a float
+field, ``true`` / ``false`` for a flag, a list for a tuple, one of the names for a choice);
+lists become tuples and integers floats where the field says so.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import types
+import typing
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -157,17 +161,62 @@ PRESETS: dict[str, SimConfig] = {
 """The presets by name (see the module docstring)."""
 
 
-def _coerce(current: Any, value: Any, name: str) -> Any:
-    """Lists from JSON / the command line become tuples where the field holds a tuple."""
-    if isinstance(current, tuple) and isinstance(value, list):
+def _coerce(hint: Any, value: Any) -> Any:
+    """``value`` with lists as tuples and integers as floats where ``hint`` says so."""
+    origin = typing.get_origin(hint)
+    if origin in (types.UnionType, typing.Union):
+        for option in typing.get_args(hint):
+            converted = _coerce(option, value)
+            if _conforms(option, converted):
+                return converted
+        return value
+    if origin is tuple and isinstance(value, (list, tuple)):
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v) for v in value)
+        if len(args) == len(value):
+            return tuple(_coerce(h, v) for h, v in zip(args, value, strict=True))
         return tuple(value)
-    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     return value
 
 
+def _conforms(hint: Any, value: Any) -> bool:
+    """Whether ``value`` has the type ``hint`` (bools are not numbers)."""
+    origin = typing.get_origin(hint)
+    if origin in (types.UnionType, typing.Union):
+        return any(_conforms(option, value) for option in typing.get_args(hint))
+    if origin is typing.Literal:
+        return any(type(value) is type(c) and value == c for c in typing.get_args(hint))
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(value, tuple):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_conforms(args[0], v) for v in value)
+        return len(args) == len(value) and all(
+            _conforms(h, v) for h, v in zip(args, value, strict=True))
+    if hint is float:
+        return isinstance(value, float)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if isinstance(hint, type):
+        return isinstance(value, hint)
+    return True
+
+
+def _describe(hint: Any) -> str:
+    if typing.get_origin(hint) is typing.Literal:
+        return "one of " + ", ".join(repr(c) for c in typing.get_args(hint))
+    if isinstance(hint, type) and typing.get_origin(hint) is None:
+        return "None" if hint is type(None) else hint.__name__
+    return str(hint).replace("typing.", "").replace("NoneType", "None")
+
+
 def _apply(obj: Any, overrides: dict[str, Any], where: str) -> Any:
     names = {f.name for f in dataclasses.fields(obj)}
+    hints = typing.get_type_hints(type(obj))
     direct: dict[str, Any] = {}
     nested: dict[str, dict[str, Any]] = {}
     for key, value in overrides.items():
@@ -177,7 +226,15 @@ def _apply(obj: Any, overrides: dict[str, Any], where: str) -> Any:
         if rest:
             nested.setdefault(head, {})[rest] = value
         else:
-            direct[head] = _coerce(getattr(obj, head), value, key)
+            hint = hints[head]
+            if dataclasses.is_dataclass(hint):
+                raise ValueError(f"{where}: option {key!r} holds settings; set its fields "
+                                 f"with {key}__FIELD=VALUE")
+            converted = _coerce(hint, value)
+            if not _conforms(hint, converted):
+                raise ValueError(f"{where}: option {key!r}: expected {_describe(hint)}, got "
+                                 f"{value!r}")
+            direct[head] = converted
     for head, sub in nested.items():
         inner = direct.get(head, getattr(obj, head))
         if not dataclasses.is_dataclass(inner):

@@ -7,9 +7,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import libsumo
 import numpy as np
 from numpy.typing import NDArray
+
+from freealign.sim.network import import_libsumo
 
 __all__ = ["Intersection", "Lane", "RoadMap", "read_road_map", "resample_polyline"]
 
@@ -90,6 +91,7 @@ def resample_polyline(shape: NDArray[np.float64], spacing_m: float) -> NDArray[n
 
 
 def _allowed(lane_id: str) -> frozenset[str]:
+    libsumo = import_libsumo()
     allowed = libsumo.lane.getAllowed(lane_id)
     if allowed:
         return frozenset(allowed)
@@ -100,6 +102,7 @@ def _allowed(lane_id: str) -> frozenset[str]:
 
 def read_road_map() -> RoadMap:
     """Read lanes and intersections of the network libsumo has loaded."""
+    libsumo = import_libsumo()
     lanes = []
     for lane_id in libsumo.lane.getIDList():
         edge_id = libsumo.lane.getEdgeID(lane_id)

@@ -12,6 +12,7 @@ import numpy as np
 
 from freealign._rng import as_generator
 from freealign.datasets import Frame
+from freealign.sim.network import require_simulator
 from freealign.sim.presets import SimConfig, make_config
 from freealign.sim.records import SimFrame
 from freealign.sim.scene import SceneSetupError
@@ -47,12 +48,14 @@ def simulate(
 
     Raises:
         ValueError: unknown preset or option, bad value, negative ``n_frames``.
+        MissingExtraError: SUMO is not installed (``pip install 'freealign[sim]'``).
         RuntimeError: SUMO failed, or :data:`MAX_SCENE_FAILURES` scenes in a row could not
             place their agents.
     """
     if isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or n_frames < 0:
         raise ValueError(f"n_frames: expected an integer >= 0, got {n_frames!r}")
     config = make_config(preset, **overrides)
+    require_simulator("freealign.sim.simulate")
     gen = as_generator(rng)
     produced, scene, failures = 0, 0, 0
     with tempfile.TemporaryDirectory(prefix="freealign-sim-") as workdir:

@@ -20,11 +20,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Self
 
-import libsumo
 import numpy as np
 from numpy.typing import NDArray
 
 from freealign.sim.conversion import centre_from_front_bumper
+from freealign.sim.network import import_libsumo
 from freealign.sim.objects import ObjectStates
 from freealign.sim.roads import RoadMap, read_road_map
 from freealign.sim.vehicles import DEFAULT_MIX, VehicleClass, VehicleType, sample_vehicle_types
@@ -32,9 +32,6 @@ from freealign.sim.vehicles import DEFAULT_MIX, VehicleClass, VehicleType, sampl
 __all__ = ["TrafficConfig", "TrafficSim"]
 
 log = logging.getLogger(__name__)
-
-_SUBSCRIBED = (libsumo.VAR_POSITION3D, libsumo.VAR_ANGLE, libsumo.VAR_SPEED)
-
 
 @dataclass(frozen=True, kw_only=True)
 class TrafficConfig:
@@ -79,6 +76,9 @@ class TrafficSim:
         self.net_file = Path(net_file)
         self.config = config
         self.rng = rng
+        self._sumo = import_libsumo()
+        self._subscribed = (self._sumo.VAR_POSITION3D, self._sumo.VAR_ANGLE,
+                            self._sumo.VAR_SPEED)
         self.types: list[VehicleType] = []
         self._type_p = np.zeros(0)
         self._vehicle_type: dict[str, VehicleType] = {}
@@ -94,11 +94,11 @@ class TrafficSim:
 
     # -- lifecycle ---------------------------------------------------------------------------
     def __enter__(self) -> Self:
-        if libsumo.simulation.isLoaded():
+        if self._sumo.simulation.isLoaded():
             raise RuntimeError("a libsumo simulation is already running in this process; "
                                "freealign.sim runs one scene at a time")
         seed = int(self.rng.integers(0, 2**31 - 1))
-        libsumo.start([
+        self._sumo.start([
             "sumo", "--net-file", str(self.net_file), "--step-length",
             str(self.config.step_length_s), "--seed", str(seed), "--no-step-log", "true",
             "--no-warnings", "true", "--duration-log.disable", "true",
@@ -109,13 +109,13 @@ class TrafficSim:
         self.types, self._type_p = sample_vehicle_types(
             self.rng, self.config.mix, self.config.variants_per_class)
         for vt in self.types:
-            libsumo.vehicletype.copy("DEFAULT_VEHTYPE", vt.type_id)
-            libsumo.vehicletype.setVehicleClass(vt.type_id, vt.vehicle_class.sumo_vclass)
-            libsumo.vehicletype.setLength(vt.type_id, vt.length_m)
-            libsumo.vehicletype.setWidth(vt.type_id, vt.width_m)
-            libsumo.vehicletype.setHeight(vt.type_id, vt.height_m)
-            libsumo.vehicletype.setMaxSpeed(vt.type_id, vt.vehicle_class.max_speed_mps)
-            libsumo.vehicletype.setSpeedFactor(vt.type_id, float(self.rng.uniform(0.85, 1.1)))
+            self._sumo.vehicletype.copy("DEFAULT_VEHTYPE", vt.type_id)
+            self._sumo.vehicletype.setVehicleClass(vt.type_id, vt.vehicle_class.sumo_vclass)
+            self._sumo.vehicletype.setLength(vt.type_id, vt.length_m)
+            self._sumo.vehicletype.setWidth(vt.type_id, vt.width_m)
+            self._sumo.vehicletype.setHeight(vt.type_id, vt.height_m)
+            self._sumo.vehicletype.setMaxSpeed(vt.type_id, vt.vehicle_class.max_speed_mps)
+            self._sumo.vehicletype.setSpeedFactor(vt.type_id, float(self.rng.uniform(0.85, 1.1)))
         self.road_map = read_road_map()
         return self
 
@@ -124,13 +124,13 @@ class TrafficSim:
 
     def close(self) -> None:
         if self._open:
-            libsumo.close()
+            self._sumo.close()
             self._open = False
 
     # -- demand ------------------------------------------------------------------------------
     @property
     def time_s(self) -> float:
-        return float(libsumo.simulation.getTime())
+        return float(self._sumo.simulation.getTime())
 
     def populate(self, centre: NDArray[np.float64]) -> int:
         """Restrict routes to the region around ``centre`` ``(2,)`` (m) and insert the
@@ -185,10 +185,10 @@ class TrafficSim:
                 continue
             vid = f"veh{self._counter}"
             self._counter += 1
-            libsumo.route.add(f"route_{vid}", edges)
-            libsumo.vehicle.add(vid, f"route_{vid}", typeID=vt.type_id, depart="now",
+            self._sumo.route.add(f"route_{vid}", edges)
+            self._sumo.vehicle.add(vid, f"route_{vid}", typeID=vt.type_id, depart="now",
                                 departLane="best", departPos=depart_pos, departSpeed="max")
-            libsumo.vehicle.subscribe(vid, _SUBSCRIBED)
+            self._sumo.vehicle.subscribe(vid, self._subscribed)
             self._vehicle_type[vid] = vt
             return True
         return False
@@ -203,7 +203,7 @@ class TrafficSim:
         for stop in stops:
             if stop == edges[-1]:
                 continue
-            leg = libsumo.simulation.findRoute(edges[-1], stop, type_id).edges
+            leg = self._sumo.simulation.findRoute(edges[-1], stop, type_id).edges
             if len(leg) < 2:
                 continue
             edges.extend(leg[1:])
@@ -212,13 +212,13 @@ class TrafficSim:
     def _far_from(self, edge_id: str, avoid: NDArray[np.float64]) -> bool:
         shape = self._edge_xy.get(edge_id)
         if shape is None:
-            shape = np.asarray(libsumo.lane.getShape(f"{edge_id}_0"), dtype=np.float64)[:, :2]
+            shape = np.asarray(self._sumo.lane.getShape(f"{edge_id}_0"), dtype=np.float64)[:, :2]
         d = np.linalg.norm(shape[:, None, :] - avoid[None, :, :], axis=2)
         return bool(d.min() >= self.config.insert_clearance_m)
 
     def _top_up(self, avoid: NDArray[np.float64] | None) -> None:
-        missing = self._target_count - libsumo.vehicle.getIDCount() - len(
-            libsumo.simulation.getPendingVehicles())
+        missing = self._target_count - self._sumo.vehicle.getIDCount() - len(
+            self._sumo.simulation.getPendingVehicles())
         for _ in range(max(0, missing)):
             self._add_vehicle(depart_pos="base", avoid=avoid)
 
@@ -228,16 +228,16 @@ class TrafficSim:
         near which no vehicle is inserted (the agents)."""
         eps = 1e-6
         while self.time_s + eps < time_s:
-            libsumo.simulationStep()
+            self._sumo.simulationStep()
             if self.time_s + eps >= self._next_top_up_s:
                 self._top_up(avoid)
                 self._next_top_up_s = self.time_s + self.config.top_up_interval_s
 
     def states(self) -> ObjectStates:
         """Every vehicle in the network now (geometric centres, see :class:`ObjectStates`)."""
-        results = libsumo.vehicle.getAllSubscriptionResults()
+        results = self._sumo.vehicle.getAllSubscriptionResults()
         # pending (not yet inserted) vehicles report invalid values: keep the running ones
-        ids = [vid for vid in libsumo.vehicle.getIDList() if vid in results]
+        ids = [vid for vid in self._sumo.vehicle.getIDList() if vid in results]
         n = len(ids)
         pos = np.zeros((n, 3))
         angle = np.zeros(n)
@@ -246,9 +246,9 @@ class TrafficSim:
         labels = np.zeros(n, dtype=np.int64)
         for k, vid in enumerate(ids):
             r = results[vid]
-            pos[k] = r[libsumo.VAR_POSITION3D]
-            angle[k] = r[libsumo.VAR_ANGLE]
-            speed[k] = r[libsumo.VAR_SPEED]
+            pos[k] = r[self._sumo.VAR_POSITION3D]
+            angle[k] = r[self._sumo.VAR_ANGLE]
+            speed[k] = r[self._sumo.VAR_SPEED]
             vt = self._vehicle_type[vid]
             size[k] = (vt.length_m, vt.width_m, vt.height_m)
             labels[k] = vt.vehicle_class.label
@@ -260,8 +260,8 @@ class TrafficSim:
 
     def upcoming_edges(self, vehicle_id: str, n: int = 6) -> list[str]:
         """The next ``n`` edges of a running vehicle's route (its current edge first)."""
-        route = libsumo.vehicle.getRoute(vehicle_id)
-        k = libsumo.vehicle.getRouteIndex(vehicle_id)
+        route = self._sumo.vehicle.getRoute(vehicle_id)
+        k = self._sumo.vehicle.getRouteIndex(vehicle_id)
         return list(route[max(k, 0): max(k, 0) + n])
 
     def vehicle_type(self, vehicle_id: str) -> VehicleType:
