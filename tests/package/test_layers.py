@@ -21,6 +21,8 @@ LAYERS = (
     "freealign._text",
     "freealign._rng",
     "freealign._segments",
+    "freealign._extras",
+    "freealign._weights",
     "freealign.geometry",
     "freealign.graph",
     "freealign.mass",

@@ -13,6 +13,7 @@ import numpy as np
 from freealign._rng import as_generator
 from freealign._validation import check_count
 from freealign.datasets import Frame
+from freealign.sim.network import require_simulator
 from freealign.sim.presets import SimConfig, make_config
 from freealign.sim.records import SimFrame
 from freealign.sim.scene import SceneSetupError
@@ -48,11 +49,13 @@ def simulate(
 
     Raises:
         ValueError: unknown preset or option, bad value, negative ``n_frames``.
+        MissingExtraError: SUMO is not installed (``pip install 'freealign[sim]'``).
         RuntimeError: SUMO failed, or :data:`MAX_SCENE_FAILURES` scenes in a row could not
             place their agents.
     """
     check_count("n_frames", n_frames, 0)
     config = make_config(preset, **overrides)
+    require_simulator("freealign.sim.simulate")
     gen = as_generator(rng)
     produced, scene, failures = 0, 0, 0
     with tempfile.TemporaryDirectory(prefix="freealign-sim-") as workdir:
