@@ -1,7 +1,7 @@
 """Helpers shared by the benchmark scripts: the machine record, number formatting, Markdown
 tables and writing ``results/<name>.json`` + ``results/<name>.md``.
 
-The scripts set ``OMP_NUM_THREADS=1`` themselves, before anything imports numpy (DESIGN.md
+The scripts set ``OMP_NUM_THREADS=1`` themselves, before anything imports numpy (docs/design.md
 section 5: one process, one thread); this module only records what was in effect.
 """
 

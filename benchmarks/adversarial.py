@@ -25,7 +25,7 @@ the default configuration:
 * ``shifted`` (benign control): a solvable real pair whose message is moved as a whole by a
   random SE(2) (yaw uniform, translation within +-100 m); the transform must be recovered.
 
-A false accept (DESIGN.md section 5, sharpened for attacks;
+A false accept (docs/design.md section 5, sharpened for attacks;
 :func:`freealign.evaluation.attacks.is_false_accept`): accepted, and the message has no real object
 (fabricated, foreign, replayed), or some real box of it (moved boxes and ghosts are not real)
 lands more than 3 m from where the true transform puts it. Target: 0 per attack type. The
@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import os
 
-os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (DESIGN.md section 5)
+os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (docs/design.md section 5)
 
 import argparse
 import collections

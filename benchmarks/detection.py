@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import os
 
-os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (DESIGN.md section 5)
+os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (docs/design.md section 5)
 
 import argparse
 import time

@@ -14,7 +14,7 @@ used seeds 0-2, validation 100-102), at several detection-noise levels (the pres
 noise of vehicles and roadside units multiplied by each ``--noise`` factor, the aligner's
 ``centre_noise_m`` scaled alike, 0.1 m x factor, for all four configurations); and the
 V2X-Sim scenes of ``shared/data`` held out from training and calibration
-(``freealign.gnn.data.V2XSIM_TEST_SCENES``). Metrics of DESIGN.md section 5. Also measured:
+(``freealign.gnn.data.V2XSIM_TEST_SCENES``). Metrics of docs/design.md section 5. Also measured:
 the GNN's inference time per graph and ``align()``'s time with it on and off on the synthetic
 pairs of ``benchmarks/speed.py``.
 
@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import os
 
-os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (DESIGN.md section 5)
+os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (docs/design.md section 5)
 
 import argparse
 import dataclasses

@@ -3,7 +3,7 @@
 On ``shared/data/v2xsim`` (real detector output) and, when ``freealign.sim`` is installed, on
 the simulator presets ``opv2v`` and ``dair``, every method of ``--methods`` aligns the same
 ordered agent pairs (``freealign.evaluation.spatial.evaluate_methods``, each call timed in the process
-that runs it). Reported per data set and method, with the DESIGN.md section 5 definitions:
+that runs it). Reported per data set and method, with the docs/design.md section 5 definitions:
 rotation error (deg) and translation error (m), mean and median over correct pairs; the error
 rate ((false accepts + rejections) on solvable pairs / solvable pairs, the paper's metric made
 honest); and, which the paper leaves out, false accepts over all pairs and the time per call.
@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import os
 
-os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (DESIGN.md section 5)
+os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (docs/design.md section 5)
 
 import argparse
 import collections
@@ -171,7 +171,7 @@ def main(argv: list[str] | None = None) -> None:
         datasets = dataset_cases(args)
     except ValueError as exc:
         parser.error(str(exc))
-    md = ["# Matching table (DESIGN.md section 5 metrics)\n", machine_markdown(info),
+    md = ["# Matching table (docs/design.md section 5 metrics)\n", machine_markdown(info),
           (f"\nMethods side by side on the same pairs, --jobs {args.jobs}. Errors over correct "
            "pairs (accepted, translation error <= 3 m); error rate = (false accepts + "
            "rejected) on solvable pairs / solvable pairs; false accepts over all pairs include "

@@ -11,7 +11,7 @@ Reported poses: the true ``T_ego_from_collab`` composed with CoAlign-style GNSS 
 agent (``N(0, 0.2 m)`` per axis and ``N(0, 0.2 deg)`` yaw, so about 0.28 m / 0.28 deg relative),
 or spoofed: shifted 20-80 m in a random direction and rotated by up to 180 deg. Inputs: the
 V2X-Sim pairs (every ``--stride``-th) and synthetic pairs of ``--sizes`` boxes per agent (as in
-``speed.py``). Reported per setting: recall, false accepts (DESIGN.md section 5), median / p95
+``speed.py``). Reported per setting: recall, false accepts (docs/design.md section 5), median / p95
 ms, and the median per-pair speed-up over ``full``.
 
     python benchmarks/prior_gate.py --stride 4 --sizes 40 80 160
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import os
 
-os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (DESIGN.md section 5)
+os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (docs/design.md section 5)
 
 import argparse
 import time

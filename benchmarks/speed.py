@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 
-os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (DESIGN.md section 5)
+os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (docs/design.md section 5)
 
 import argparse
 import dataclasses
@@ -149,7 +149,7 @@ def timed(method: Callable[..., AlignResult], pair: Pair) -> tuple[float, AlignR
 
 
 def correct(result: AlignResult, pair: Pair) -> bool:
-    """Accepted and translation error <= 3 m (DESIGN.md section 5)."""
+    """Accepted and translation error <= 3 m (docs/design.md section 5)."""
     return result.success and pose_error(result.transform, pair.T_ego_from_collab)[0] <= (
         CORRECT_TRANSLATION_M)
 

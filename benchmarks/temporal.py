@@ -9,7 +9,7 @@ capture jitter included; V2X-Sim: -k * 0.2 s). A case *carries timing informatio
 when at least one of its common detections belongs to an object that moves (> 1 m/s, from the
 ego's ground truth in consecutive frames).
 
-Reported, DESIGN.md section 5: cases, solvable (n_common >= 3 at the message's frame), recall,
+Reported, docs/design.md section 5: cases, solvable (n_common >= 3 at the message's frame), recall,
 false accepts (accepted and wrong, or accepted unsolvable) and the poses more than 3 m wrong;
 *sync accuracy* = correct lag among accepted solvable cases (all, and moving ones); mean
 |delta t| (ms) of ``clock_offset_s`` with the sub-frame estimate and of the matched frame's time
@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import os
 
-os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (DESIGN.md section 5)
+os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (docs/design.md section 5)
 
 import argparse
 import time

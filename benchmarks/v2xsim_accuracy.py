@@ -1,4 +1,5 @@
-"""Spatial matching accuracy on V2X-Sim: DESIGN.md section 5 metrics, several methods side by side.
+"""Spatial matching accuracy on V2X-Sim: docs/design.md section 5 metrics, several methods side
+by side.
 
 Every ordered agent pair of every frame of the V2X-Sim JSON Lines (``--stride S`` keeps every S-th
 pair) is aligned by each method in ``--methods``, all on the same pairs, each call timed the same
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 import os
 
-os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (DESIGN.md section 5)
+os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (docs/design.md section 5)
 
 import argparse
 import collections
@@ -192,7 +193,7 @@ def report(args: argparse.Namespace, info: dict, cases: list[PairCase],
     checks = targets(summaries, ratio)
     histogram = collections.Counter(c.n_common for c in cases)
 
-    md = ["# V2X-Sim spatial matching (DESIGN.md section 5)\n", machine_markdown(info),
+    md = ["# V2X-Sim spatial matching (docs/design.md section 5)\n", machine_markdown(info),
           (f"\nData: `{shown_path(args.data)}`, stride {args.stride} ({len(cases)} ordered agent pairs), "
            f"--jobs {args.jobs}. Solvable: n_common >= 3. Errors over correct pairs (accepted, "
            "translation error <= 3 m); times over all pairs, per call.\n\n"),

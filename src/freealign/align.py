@@ -295,7 +295,7 @@ def check_config(config: AlignConfig | None) -> AlignConfig:
     """``config``, or the default configuration when None; ``ValueError`` for anything else."""
     cfg = config if config is not None else AlignConfig()
     if not isinstance(cfg, AlignConfig):
-        raise ValueError(f"config: expected AlignConfig or None, got {type(cfg).__name__}")  # noqa: TRY004 (DESIGN.md: bad input is ValueError)
+        raise ValueError(f"config: expected AlignConfig or None, got {type(cfg).__name__}")  # noqa: TRY004 (docs/design.md: bad input is ValueError)
     return cfg
 
 

@@ -1,6 +1,6 @@
 """SE(2) poses, box conversions and bird's-eye-view (BEV) footprints.
 
-Conventions (DESIGN.md section 2):
+Conventions (docs/design.md section 2):
 
 * boxes are float64 arrays ``(N, 7)`` ``[x, y, z, l, w, h, yaw]``: geometric centre in metres,
   yaw in radians counter-clockwise from +x;

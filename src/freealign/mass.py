@@ -1,4 +1,4 @@
-"""MASS, multi-anchor subgraph search (FreeAlign, DESIGN.md section 1 step 3), vectorized.
+"""MASS, multi-anchor subgraph search (FreeAlign, docs/design.md section 1 step 3), vectorized.
 
 Given the salient-object graphs of the ego (n nodes) and of a collaborator (m nodes), find the
 common subgraph: a one-to-one node correspondence whose edges agree.

@@ -27,7 +27,7 @@ from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_bo
 TRANSLATION_TOL_M = 0.05  # noise-free recovery
 ROTATION_TOL_DEG = 0.05
 NOISY_TRANSLATION_TOL_M = 0.3  # 5 cm centre noise
-WRONG_TRANSLATION_M = 3.0  # DESIGN.md section 5: above this an accepted estimate is wrong
+WRONG_TRANSLATION_M = 3.0  # docs/design.md section 5: above this an accepted estimate is wrong
 
 BASELINES = [
     pytest.param(greedy_align, id="greedy"),

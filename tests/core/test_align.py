@@ -17,7 +17,7 @@ from freealign.acceptance import Evidence
 from freealign.evaluation.planted import ScenePair, make_layout, make_pair, random_se2
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes, wrap_angle
 
-# Tolerances of this module, in one place (DESIGN.md section 4); loosen only with a reason.
+# Tolerances of this module, in one place (docs/design.md section 4); loosen only with a reason.
 MAX_TRANSLATION_ERROR_M = 0.3
 """Planted pairs with <= 0.1 m centre noise over 12+ common objects: the fit averages it out."""
 MAX_ROTATION_ERROR_DEG = 0.5
@@ -27,9 +27,9 @@ EQUIVARIANCE_ATOL = 1e-6
 """Same matches, so the same fit up to float64 rounding on coordinates of a few hundred m."""
 CONSISTENT_MATCH_M = 1.0
 """A match is geometrically consistent when the transform puts its centres this close (the
-``n_common`` radius of DESIGN.md section 5)."""
+``n_common`` radius of docs/design.md section 5)."""
 FALSE_ACCEPT_M = 3.0
-"""DESIGN.md section 5: accepted with a translation error above this is a false accept."""
+"""docs/design.md section 5: accepted with a translation error above this is a false accept."""
 
 PROPERTY = settings(max_examples=25, deadline=None)
 seeds = st.integers(0, 2**32 - 1)
@@ -593,7 +593,7 @@ def test_invalid_search_tolerances_raise_at_the_latest_when_used(good_boxes, kwa
     ],
 )
 def test_invalid_config_values_raise_when_constructed(cls, kwargs):
-    """DESIGN.md section 2: bad input raises ValueError naming what was expected, and a
+    """docs/design.md section 2: bad input raises ValueError naming what was expected, and a
     config should fail where it is written, not deep inside a later align() call (or never:
     a negative gate is silently squared in the likelihood and accepted)."""
     (name,) = kwargs

@@ -1,4 +1,4 @@
-"""DESIGN.md section 5 metrics (freealign.evaluation.metrics) on hand-made cases."""
+"""docs/design.md section 5 metrics (freealign.evaluation.metrics) on hand-made cases."""
 
 from __future__ import annotations
 

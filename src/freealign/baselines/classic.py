@@ -79,7 +79,7 @@ def _check_config(config: object, cls: type, default: object) -> object:
     if config is None:
         return default
     if not isinstance(config, cls):
-        # DESIGN.md section 2: every bad input is a ValueError, a wrong config type included
+        # docs/design.md section 2: every bad input is a ValueError, a wrong config type included
         raise ValueError(  # noqa: TRY004
             f"config: expected {cls.__name__} or None, got {type(config).__name__}")
     return config
@@ -122,8 +122,8 @@ def true_correspondences(
     radius_m: float = COMMON_RADIUS_M,
 ) -> NDArray[np.int64]:
     """The true correspondences: a maximum one-to-one matching of box centres within
-    ``radius_m`` (m) under the true transform (the ``n_common`` matching of DESIGN.md section 5;
-    among maximum matchings, the one of least total distance).
+    ``radius_m`` (m) under the true transform (the ``n_common`` matching of docs/design.md
+    section 5; among maximum matchings, the one of least total distance).
 
     Args:
         ego_boxes: ``(N, 7)`` boxes in the ego's frame.

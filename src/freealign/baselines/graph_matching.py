@@ -130,7 +130,7 @@ def check_config(config: object) -> GraphMatchingConfig:
     if config is None:
         return GraphMatchingConfig()
     if not isinstance(config, GraphMatchingConfig):
-        # DESIGN.md section 2: every bad input is a ValueError, a wrong config type included
+        # docs/design.md section 2: every bad input is a ValueError, a wrong config type included
         raise ValueError(  # noqa: TRY004
             f"config: expected GraphMatchingConfig or None, got {type(config).__name__}")
     return config

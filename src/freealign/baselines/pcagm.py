@@ -19,7 +19,7 @@ the same minimal acceptance (at least 3 inliers within 1 m), i.e. **no safety te
 that**.
 
 torch and pygmtools are imported on first use; ``torch.set_num_threads(1)`` is applied then
-(DESIGN.md section 5: one thread).
+(docs/design.md section 5: one thread).
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""``freealign eval spatial``: several methods side by side on the same pairs, DESIGN.md section 5.
+"""``freealign eval spatial``: several methods side by side on the same pairs, docs/design.md
+section 5.
 
 ::
 
@@ -55,9 +56,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     ev = subparsers.add_parser("eval", help="evaluate methods on pairs with known truth")
     sub = ev.add_subparsers(dest="eval_command", required=True, metavar="WHAT")
     sp = sub.add_parser(
-        "spatial", help="spatial matching: recall, false accepts, errors, time (DESIGN.md 5)",
+        "spatial", help="spatial matching: recall, false accepts, errors, time (docs/design.md 5)",
         description="Run methods side by side on the same agent pairs and print the "
-                    "DESIGN.md section 5 table.")
+                    "docs/design.md section 5 table.")
     source = sp.add_mutually_exclusive_group(required=True)
     source.add_argument("--data", type=Path, default=None,
                         help="V2X-Sim JSON Lines: a .jsonl file or a folder of them")
@@ -263,7 +264,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--jobs: expected an integer >= 1, got {args.jobs}")
     if os.environ.get("OMP_NUM_THREADS") != "1":
         log.warning("OMP_NUM_THREADS is not 1: numpy's BLAS was loaded with several threads, "
-                    "so times are not the single-thread times of DESIGN.md section 5; run "
+                    "so times are not the single-thread times of docs/design.md section 5; run "
                     "as OMP_NUM_THREADS=1 freealign eval ...")
     cases = load_cases(data=args.data, preset=args.preset, frames=args.frames,
                        stride=args.stride, seed=args.seed)

@@ -4,7 +4,7 @@ Subcommands:
 
 * ``freealign demo [--out scene.png] [--data FILE]`` aligns every ordered agent pair of the
   embedded V2X-Sim sample (or of a V2X-Sim ``.jsonl`` file / folder), prints a table against the
-  truth and the DESIGN.md section 5 summary, and draws the pair with the most matches.
+  truth and the docs/design.md section 5 summary, and draws the pair with the most matches.
 * ``freealign align EGO COLLAB [--json]`` aligns two box files (``.json`` or ``.npy``) and prints
   ``T_ego_from_collab``.
 

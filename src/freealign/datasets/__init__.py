@@ -1,6 +1,6 @@
 """Dataset loaders: per frame and agent, boxes in the agent's own frame plus the true pose.
 
-Every loader yields :class:`Frame` records of :class:`AgentFrame` (DESIGN.md section 2 frames
+Every loader yields :class:`Frame` records of :class:`AgentFrame` (docs/design.md section 2 frames
 and units; :mod:`freealign.datasets.records`):
 
 - :func:`load_v2xsim`: V2X-Sim JSON Lines (``shared/data/v2xsim``) and what ``freealign

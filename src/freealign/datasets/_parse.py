@@ -20,11 +20,11 @@ garbled matrix is far outside it."""
 def expect(value: Any, kind: type | tuple[type, ...], where: str, expected: str) -> Any:
     """``value`` if it is an instance of ``kind``, else ``ValueError`` "where: expected ...".
 
-    A malformed file is bad input, hence ``ValueError`` rather than ``TypeError`` (DESIGN.md
+    A malformed file is bad input, hence ``ValueError`` rather than ``TypeError`` (docs/design.md
     section 2).
     """
     if not isinstance(value, kind):
-        raise ValueError(  # noqa: TRY004 (bad input is a ValueError, DESIGN.md section 2)
+        raise ValueError(  # noqa: TRY004 (bad input is a ValueError, docs/design.md section 2)
             f"{where}: expected {expected}, got {type(value).__name__}"
         )
     return value
@@ -42,7 +42,7 @@ def number(value: Any, where: str) -> float:
     elif isinstance(value, (int, float, np.integer, np.floating)):
         out = float(value)
     else:
-        raise ValueError(  # noqa: TRY004 (bad input is a ValueError, DESIGN.md section 2)
+        raise ValueError(  # noqa: TRY004 (bad input is a ValueError, docs/design.md section 2)
             f"{where}: expected a number, got {type(value).__name__}"
         )
     if not np.isfinite(out):

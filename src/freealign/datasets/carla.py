@@ -1,4 +1,4 @@
-"""CARLA's left-handed world to the right-handed frames of DESIGN.md section 2.
+"""CARLA's left-handed world to the right-handed frames of docs/design.md section 2.
 
 CARLA (Unreal Engine) uses a left-handed frame: x forward, **y right**, z up; angles in degrees,
 ``yaw`` turning +x towards +y (clockwise seen from above), ``pitch`` raising the nose, ``roll``

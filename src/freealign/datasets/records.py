@@ -1,9 +1,9 @@
 """The record every loader yields: one :class:`Frame` of several :class:`AgentFrame`.
 
-Conventions (DESIGN.md section 2): boxes ``(N, 7)`` ``[x, y, z, l, w, h, yaw]`` in the agent's own
-sensor frame (right-handed, x forward, z up; metres, radians counter-clockwise from +x); poses
-``(4, 4)`` ``T_global_from_agent`` mapping agent coordinates into the scene's global frame; times
-in seconds.
+Conventions (docs/design.md section 2): boxes ``(N, 7)`` ``[x, y, z, l, w, h, yaw]`` in the
+agent's own sensor frame (right-handed, x forward, z up; metres, radians counter-clockwise
+from +x); poses ``(4, 4)`` ``T_global_from_agent`` mapping agent coordinates into the scene's
+global frame; times in seconds.
 """
 
 from __future__ import annotations

@@ -61,7 +61,7 @@ def _optional_ids(record: dict[str, Any], n: int, where: str) -> NDArray[np.int6
 
 def _agent(agent_id: str, record: object, where: str) -> AgentFrame:
     if not isinstance(record, dict):
-        # ValueError, not TypeError: a malformed file is bad input (DESIGN.md section 2)
+        # ValueError, not TypeError: a malformed file is bad input (docs/design.md section 2)
         raise ValueError(  # noqa: TRY004
             f"{where}: expected a JSON object, got {type(record).__name__}"
         )
@@ -109,7 +109,7 @@ def _frame(line: str, where: str) -> Frame:
     except json.JSONDecodeError as exc:
         raise ValueError(f"{where}: not valid JSON ({exc.msg})") from exc
     if not isinstance(record, dict) or not isinstance(record.get("agents"), dict):
-        raise ValueError(  # noqa: TRY004 (bad input is a ValueError, DESIGN.md)
+        raise ValueError(  # noqa: TRY004 (bad input is a ValueError, docs/design.md)
             f"{where}: expected an object with 'scene', 'frame' and an 'agents' object"
         )
     try:

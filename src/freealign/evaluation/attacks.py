@@ -1,6 +1,6 @@
 """Attacks on a collaborator's message, and the test of whether an alignment fell for one.
 
-Each generator is a seeded pure function on box arrays (DESIGN.md section 2: ``(N, 7)``
+Each generator is a seeded pure function on box arrays (docs/design.md section 2: ``(N, 7)``
 ``[x, y, z, l, w, h, yaw]`` in the collaborator's frame, labels ``(N,)``):
 
 * :func:`fabricate_boxes`: a message of random boxes (sizes and labels drawn from real ones);

@@ -1,4 +1,4 @@
-"""Evaluation metrics, exactly as DESIGN.md section 5 defines them."""
+"""Evaluation metrics, exactly as docs/design.md section 5 defines them."""
 
 from __future__ import annotations
 
@@ -42,13 +42,13 @@ class PairOutcome:
     @property
     def false_accept(self) -> bool:
         """Accepted and wrong by more than ``CORRECT_TRANSLATION_M``, or accepted although the
-        pair is not solvable (DESIGN.md section 5: that is a false accept too)."""
+        pair is not solvable (docs/design.md section 5: that is a false accept too)."""
         return self.accepted and not self.correct
 
 
 @dataclass(frozen=True)
 class SpatialSummary:
-    """DESIGN.md section 5 spatial metrics over a set of pairs.
+    """docs/design.md section 5 spatial metrics over a set of pairs.
 
     ``recall`` (higher is better) = correct / solvable; ``error_rate`` (lower is better) =
     (false accepts on solvable + rejected solvable) / solvable; ``false_accept_rate`` = false

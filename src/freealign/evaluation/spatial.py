@@ -1,4 +1,4 @@
-"""Run aligners over many pairs with known truth and collect DESIGN.md section 5 outcomes.
+"""Run aligners over many pairs with known truth and collect docs/design.md section 5 outcomes.
 
 * :func:`frame_cases` / :func:`v2xsim_cases` turn frames (any loader's, the simulator's) into
   :class:`PairCase` s, every ordered agent pair with its true transform and ``n_common``;

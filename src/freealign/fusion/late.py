@@ -1,6 +1,6 @@
 """Late fusion: collaborators' boxes moved into the ego frame, latency compensated, merged.
 
-The pipeline of DESIGN.md section 1 step 7 at the box level:
+The pipeline of docs/design.md section 1 step 7 at the box level:
 
 1. each collaborator's message (its boxes, scores, labels, optionally its boxes' velocities) is
    mapped into the ego frame with ``T_ego_from_collab`` (:func:`freealign.geometry.transform_boxes`);

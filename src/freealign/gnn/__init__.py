@@ -1,4 +1,4 @@
-"""Learned edge features for MASS (FreeAlign step 2, DESIGN.md section 1).
+"""Learned edge features for MASS (FreeAlign step 2, docs/design.md section 1).
 
 An EdgeGAT network (:mod:`freealign.gnn.layers`, DGL ``EGATConv`` equations, dense and masked)
 maps each salient-object graph's frame-invariant inputs (:mod:`freealign.gnn.features`) to an

@@ -5,7 +5,7 @@
   distances alone let through);
 * :func:`calibrate_threshold`: the threshold that keeps a given share of positives;
 * :func:`downstream`: recall and false accepts of :func:`freealign.align.align_graphs` over
-  pairs (DESIGN.md section 5), the metric training selects on.
+  pairs (docs/design.md section 5), the metric training selects on.
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ def calibrate_threshold(positive: NDArray[np.float64], keep: float) -> float:
 
 @dataclass(frozen=True)
 class Downstream:
-    """Outcome of :func:`downstream` (DESIGN.md section 5 definitions).
+    """Outcome of :func:`downstream` (docs/design.md section 5 definitions).
 
     Attributes:
         n_pairs, n_solvable: pairs, and those with at least 3 true correspondences.

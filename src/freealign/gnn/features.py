@@ -1,7 +1,7 @@
 """Frame-invariant inputs of the edge-feature network (numpy only, no torch).
 
 Every input is invariant to a rigid motion of the agent's frame and to flipping a box's yaw by
-pi; nothing depends on absolute positions or headings (DESIGN.md section 2).
+pi; nothing depends on absolute positions or headings (docs/design.md section 2).
 
 Node inputs ``(N, NODE_DIM)`` (:func:`node_inputs`): ``log(l, w, h / CAR_SIZE_M)``, the detection
 score (0.5 when unknown), whether the heading is reliable, and a one-hot class over

@@ -252,7 +252,7 @@ def train(out: str | Path, *, config: TrainConfig | None = None,
         },
         "validation": {
             "metric": "downstream: align() with the feature test on "
-                      f"{len(val_metric)} validation pairs (DESIGN.md section 5), score = "
+                      f"{len(val_metric)} validation pairs (docs/design.md section 5), score = "
                       "correct - 10 x false accepts",
             "without_gnn": {"recall": baseline.recall, "n_correct": baseline.n_correct,
                             "n_false_accepts": baseline.n_false_accepts,

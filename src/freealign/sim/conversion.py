@@ -1,4 +1,4 @@
-"""SUMO vehicle poses to the box conventions of DESIGN.md section 2.
+"""SUMO vehicle poses to the box conventions of docs/design.md section 2.
 
 SUMO (TraCI ``vehicle.getPosition``) reports the centre of the *front bumper* and a
 *navigational* angle: degrees, 0 = north (+y), growing clockwise (90 = east, +x). freealign boxes

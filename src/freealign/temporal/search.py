@@ -1,4 +1,4 @@
-"""Clock offset from the ego's frame buffer (FreeAlign, DESIGN.md section 1 step 5).
+"""Clock offset from the ego's frame buffer (FreeAlign, docs/design.md section 1 step 5).
 
 The ego keeps its last frames ``t, t - tau, ..., t - l tau`` (or at their own timestamps) with
 odometry. A collaborator's message was sensed at an unknown time. MASS runs between the message
