@@ -20,7 +20,7 @@ that**.
 
 torch and pygmtools (``pip install 'freealign[baselines]'``) are imported on first use; the
 weights are read with numpy. Nothing here changes torch's thread settings: the command line and
-the benchmarks run torch on one thread (DESIGN.md section 5).
+the benchmarks run torch on one thread (docs/design.md section 5).
 """
 
 from __future__ import annotations

@@ -304,7 +304,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                      "--overwrite-shipped to replace them")
     import torch
 
-    torch.set_num_threads(1)  # the entry point's choice (DESIGN.md section 5: one thread)
+    torch.set_num_threads(1)  # the entry point's choice (docs/design.md section 5: one thread)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     command = "python -m freealign.baselines.pcagm_train " + " ".join(
         shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))

@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         require_extra("train on simulator presets", "sim")
     import torch
 
-    torch.set_num_threads(1)  # the entry point's choice (DESIGN.md section 5: one thread)
+    torch.set_num_threads(1)  # the entry point's choice (docs/design.md section 5: one thread)
     argv = sys.argv[1:] if sys.argv and Path(sys.argv[0]).name == "freealign" else []
     command = "freealign " + " ".join(shlex.quote(a) for a in argv) if argv else "freealign train"
     record = train(out, config=config, data_dir=args.data, checkpoint_dir=args.checkpoints,
