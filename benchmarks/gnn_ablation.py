@@ -14,7 +14,7 @@ used seeds 0-2, validation 100-102), at several detection-noise levels (the pres
 noise of vehicles and roadside units multiplied by each ``--noise`` factor, the aligner's
 ``centre_noise_m`` scaled alike, 0.1 m x factor, for all four configurations); and the
 V2X-Sim scenes of ``shared/data`` held out from training and calibration
-(``freealign.gnn.data.V2XSIM_TEST_SCENES``). Metrics of DESIGN.md section 5. Also measured:
+(``freealign.evaluation.splits.V2XSIM_TEST_SCENES``). Metrics of DESIGN.md section 5. Also measured:
 the GNN's inference time per graph and ``align()``'s time with it on and off on the synthetic
 pairs of ``benchmarks/speed.py``.
 
@@ -55,9 +55,9 @@ from tqdm import tqdm
 from freealign.align import AlignConfig, align
 from freealign.datasets.cases import PairCase, frame_cases
 from freealign.evaluation.metrics import PairOutcome, summarize_spatial
+from freealign.evaluation.splits import V2XSIM_TEST_SCENES
 from freealign.geometry import pose_error
 from freealign.gnn import load_pretrained
-from freealign.gnn.data import V2XSIM_TEST_SCENES
 from freealign.graph import build_graph
 from freealign.mass import MassConfig
 

@@ -35,6 +35,8 @@ LAYERS = (
     "freealign.baselines",
     "freealign.evaluation",
     "freealign.sim",
+    "freealign.evaluation.grid",
+    "freealign.evaluation.splits",
     "freealign.fusion.systems",
     "freealign.gnn.data",
     "freealign.gnn.calibrate",

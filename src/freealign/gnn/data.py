@@ -3,8 +3,10 @@
 A :class:`TrainingPair` is one ordered agent pair with its true correspondences (one-to-one
 within 1 m under the true transform, :func:`freealign.datasets.cases.common_correspondences`). Pairs
 come from ``freealign.sim.generate`` (one seed for training, another for validation, others
-for benchmarks) and from the V2X-Sim scenes of ``shared/data`` split by scene
-(:data:`V2XSIM_VALIDATION_SCENES`, :data:`V2XSIM_TEST_SCENES`; every other scene trains).
+for benchmarks) and from the V2X-Sim scenes of ``shared/data`` split by scene as
+:mod:`freealign.evaluation.splits` fixes it (validation on
+:data:`~freealign.evaluation.splits.V2XSIM_VALIDATION_SCENES`, the
+:data:`~freealign.evaluation.splits.V2XSIM_TEST_SCENES` held out; every other scene trains).
 """
 
 from __future__ import annotations
@@ -19,12 +21,11 @@ from numpy.typing import NDArray
 
 from freealign._rng import as_generator
 from freealign.datasets.cases import PairCase, common_correspondences, frame_cases
+from freealign.evaluation.splits import V2XSIM_TEST_SCENES, V2XSIM_VALIDATION_SCENES
 from freealign.graph import SalientGraph, build_graph
 
 __all__ = [
     "MAX_TRAINING_BOXES",
-    "V2XSIM_TEST_SCENES",
-    "V2XSIM_VALIDATION_SCENES",
     "TrainingPair",
     "augment",
     "pairs_from_cases",
@@ -34,10 +35,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-V2XSIM_VALIDATION_SCENES: tuple[int, ...] = (19,)
-"""V2X-Sim scenes of ``shared/data`` used for validation and threshold calibration."""
-V2XSIM_TEST_SCENES: tuple[int, ...] = (27, 28)
-"""V2X-Sim scenes never seen in training or calibration (the ablation's held-out scenes)."""
 MAX_TRAINING_BOXES = 48
 """Training pairs keep each agent's nearest boxes up to this many (bounds the padding)."""
 

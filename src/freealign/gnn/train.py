@@ -26,10 +26,9 @@ from tqdm import tqdm
 
 from freealign._version import __version__
 from freealign.align import AlignConfig
+from freealign.evaluation.splits import V2XSIM_TEST_SCENES, V2XSIM_VALIDATION_SCENES
 from freealign.gnn.calibrate import calibrate_threshold, downstream, edge_distances
 from freealign.gnn.data import (
-    V2XSIM_TEST_SCENES,
-    V2XSIM_VALIDATION_SCENES,
     TrainingPair,
     augment,
     pairs_from_cases,

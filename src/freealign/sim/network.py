@@ -34,9 +34,14 @@ GAME_NETWORKS: dict[str, str] = {
     "bs3d": "bs3d/bs.net.xml",
     "A10KW": "A10KW/osm.net.xml",
     "fokr_bs_demo": "fokr_bs_demo/fokr_bs.net.xml.gz",
+    "DRT": "DRT/osm.net.xml",
+    "corridor": "corridor/corridor.net.xml",
 }
 """Real networks shipped under ``tools/game/``: an Ingolstadt intersection, Braunschweig's inner
-ring, the A10 motorway near Berlin, the DLR research intersection in Braunschweig."""
+ring, the A10 motorway near Berlin, the DLR research intersection in Braunschweig, the
+OpenStreetMap town of the demand-responsive-transport game (``DRT``) and an arterial with a row
+of signalised junctions (``corridor``). ``DRT`` and ``corridor`` belong to the simulator's test
+split only (:mod:`freealign.evaluation.splits`): no preset draws them."""
 
 GENERATED_NETWORKS = ("grid", "spider")
 """Networks built by ``netgenerate`` with parameters drawn per scene."""

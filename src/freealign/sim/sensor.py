@@ -4,7 +4,8 @@ Pipeline per agent and frame, in the agent's sensor frame:
 
 1. *Field of view*: boxes whose centre lies inside ``bev_limits_m`` (the detector's BEV grid),
    within ``range_m`` and within ``fov_deg`` of the sensor's +x axis.
-2. *Occlusion*: :func:`freealign.sim.occlusion.visible_fraction`.
+2. *Occlusion*: :func:`freealign.sim.occlusion.visible_fraction` (with ``occlusion`` off,
+   every box in the field of view counts as fully visible).
 3. *Misses*: a box is detected with probability ``recall_max * f(visibility) * g(distance)``
    (``f`` ramps from 0 at ``min_visible_fraction`` to 1 at ``full_visible_fraction``; ``g`` is a
    logistic fall-off at ``recall_half_range_m``), and when its score clears
@@ -54,6 +55,8 @@ class SensorModel:
         recall_falloff_m: width (m) of that logistic fall-off.
         min_visible_fraction, full_visible_fraction: visibility ramp of the recall.
         target_height_fraction: aim point for the occlusion test (fraction of the height).
+        occlusion: whether boxes hidden behind others are missed (False: every box in the field
+            of view is fully visible, the misses come from the other terms alone).
         n_rays: occlusion rays per box.
         centre_noise_m: per-axis centre noise (m) at distance 0.
         noise_growth_range_m: the centre noise doubles at this distance (m).
@@ -79,6 +82,7 @@ class SensorModel:
     min_visible_fraction: float = 0.15
     full_visible_fraction: float = 0.5
     target_height_fraction: float = 0.5
+    occlusion: bool = True
     n_rays: int = 12
     centre_noise_m: float = 0.045
     noise_growth_range_m: float = 40.0
@@ -205,7 +209,9 @@ def detect(
     visibility = np.zeros(len(B))
     fov = in_field_of_view(B[:, :2], model)
     idx = np.flatnonzero(fov)
-    if len(idx):
+    if len(idx) and not model.occlusion:
+        visibility[idx] = 1.0
+    elif len(idx):
         # occluders may sit just outside the field of view: use every box within range
         near = np.flatnonzero(np.hypot(B[:, 0], B[:, 1]) <= model.range_m + 10.0)
         vis = visible_fraction(B[near], n_rays=model.n_rays,
