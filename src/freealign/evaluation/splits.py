@@ -8,20 +8,19 @@ by scene, never by pair or frame (the frames of one scene share their objects an
 edge-feature network (:mod:`freealign.gnn.data`) trains on the tuning scenes except
 :data:`V2XSIM_VALIDATION_SCENES` (19) and holds out the same test scenes.
 
-**Simulator** scenes are split by road network *and* seed. The six networks the presets draw
-(:data:`freealign.sim.network.NETWORKS` before this split: ``grid``, ``spider``, ``bs3d``,
-``fkk_in``, ``A10KW``, ``fokr_bs_demo``) have all been looked at while the defaults were
-tuned, so none of them can be a clean test. SUMO ships more real networks under its
-``tools/game/``; two of them need no work beyond what
-:func:`freealign.sim.network.prepare_network` already does (``corridor``'s player-driven
-traffic lights are rebuilt as fixed-time ones, ``DRT`` is used as shipped) and host a roadside
-unit and 2-5 agent vehicles at a signalised junction. They are the test networks
-(:data:`SIM_TEST_NETWORKS`: ``DRT``, an OpenStreetMap town with irregular streets, and
-``corridor``, an arterial with a row of signalised junctions); no preset draws them. The
-tuning networks (:data:`SIM_TUNE_NETWORKS`) are the five of the six that have signalised
-junctions for the roadside unit (``A10KW`` is a motorway). The seeds are disjoint too:
-scene ``k`` of a split runs on network ``k mod len(networks)`` with seed
-``first seed + k`` (:data:`SIM_TUNE_SEEDS`, :data:`SIM_TEST_SEEDS`).
+**Simulator** scenes are split by road network *and* seed. The presets draw six networks
+(``grid``, ``spider``, ``bs3d``, ``fkk_in``, ``A10KW``, ``fokr_bs_demo``), all of them looked at
+while the defaults were tuned, so none of them can be a clean test. SUMO ships more real
+networks under its ``tools/game/``; two of them need no work beyond what
+:func:`freealign.sim.network.prepare_network` already does (``corridor``'s player-driven traffic
+lights are rebuilt as fixed-time ones, ``DRT`` is used as shipped) and host a roadside unit and
+2-5 agent vehicles at a signalised junction. They are the test networks
+(:data:`SIM_TEST_NETWORKS`: ``DRT``, an OpenStreetMap town, and ``corridor``, an arterial with a
+row of signalised junctions); no preset draws them. The tuning networks
+(:data:`SIM_TUNE_NETWORKS`) are five of the six; ``A10KW``, a motorway, is left out, unlike the
+urban junctions that the scenes' roadside unit watches. The seeds are disjoint too: scene ``k``
+of a split runs on network ``k mod len(networks)`` with seed ``first seed + k``
+(:data:`SIM_TUNE_SEEDS`, :data:`SIM_TEST_SEEDS`).
 
 Every simulator scene is simulated once (:func:`simulate_truth`, traffic and agents by
 :data:`SIM_CONFIG`, everything each agent could sense kept as its ground truth); each cell of
