@@ -17,6 +17,20 @@ computed under the estimated transform after re-association:
   ``log_likelihood_ratio``;
 * ``margin``: ``log_likelihood_ratio`` minus that of the best hypothesis whose transform is
   *different* (an ambiguous layout, e.g. a repeated pattern or a mirror image, has a small margin).
+* ``decoy_log_likelihood_ratio`` and ``decoy_scale_nats``: what the same search finds on a
+  *decoy* of the pair, the collaborator's view mirrored (``y -> -y``, ``yaw -> -yaw``).
+  Mirroring keeps every distance between the collaborator's boxes, so the decoy offers the
+  search as much structure as the real view (a parking lot stays a parking lot), but no rigid
+  transform maps a mirrored layout onto the true one: what the search finds there is what this
+  pair's layouts offer by coincidence. ``decoy_log_likelihood_ratio`` is the best evidence it
+  finds, ``decoy_scale_nats`` the spread of the tail it comes from (from the spacings of the
+  best few distinct decoy candidates, ``beta = mean(j * (d_j - d_{j+1}))``, the estimator of an
+  exponential tail's scale; at least ``min_decoy_scale_nats``). When a pair shares no object,
+  the real best and the decoy's best are two draws from one tail, so their difference over the
+  scale is about logistic: the decoy test accepts when
+  ``(log_likelihood_ratio - max(decoy, 0)) / scale >= ln((1 - level) / level)``, which passes a
+  pair that shares nothing with probability at most ``decoy_level``, whatever its layout
+  (repetitive ones included), and independently of the other tests.
 """
 
 from __future__ import annotations
@@ -31,6 +45,7 @@ from freealign._validation import check_positive
 __all__ = [
     "AcceptanceConfig",
     "Evidence",
+    "decoy_lead_threshold",
     "judge",
     "match_log_likelihood_ratio",
     "unexplained_log_likelihood_ratio",
@@ -68,6 +83,10 @@ class AcceptanceConfig:
         different_translation_m: two transforms differ when they move the matched objects'
             centroid apart by more than this (m) ...
         different_rotation_deg: ... or differ in rotation by more than this (deg).
+        decoy_level: the stated rate (per pair that shares no object) at which the decoy test
+            lets such a pair through (see the module docstring); None turns the decoy test off.
+        decoy_pool: how many of the decoy's best distinct candidates estimate its tail.
+        min_decoy_scale_nats: the smallest tail scale the decoy test uses (nats).
     """
 
     min_matches: int = 3
@@ -86,6 +105,9 @@ class AcceptanceConfig:
     miss_rate_chance: float = 0.69
     different_translation_m: float = 2.0
     different_rotation_deg: float = 5.0
+    decoy_level: float | None = 0.25
+    decoy_pool: int = 8
+    min_decoy_scale_nats: float = 1.0
 
     def __post_init__(self) -> None:
         if self.min_matches < 3:
@@ -101,6 +123,12 @@ class AcceptanceConfig:
         for name in ("min_log_likelihood_ratio", "min_margin", "min_match_llr"):
             if not np.isfinite(getattr(self, name)):
                 raise ValueError(f"{name}: expected a finite number, got {getattr(self, name)}")
+        check_positive("min_decoy_scale_nats", self.min_decoy_scale_nats)
+        level = self.decoy_level
+        if level is not None and (isinstance(level, bool) or not 0.0 < level < 0.5):
+            raise ValueError(f"decoy_level: expected None or a number in (0, 0.5), got {level!r}")
+        if isinstance(self.decoy_pool, bool) or self.decoy_pool < 3:
+            raise ValueError(f"decoy_pool: expected an integer >= 3, got {self.decoy_pool!r}")
         if not 0.0 <= self.heading_outlier_rate < 1.0:
             raise ValueError("heading_outlier_rate: expected a number in [0, 1), got "
                              f"{self.heading_outlier_rate}")
@@ -161,6 +189,8 @@ class Evidence:
     log_likelihood_ratio: float
     margin: float
     noise_m: float
+    decoy_log_likelihood_ratio: float = float("nan")
+    decoy_scale_nats: float = float("nan")
 
 
 def judge(evidence: Evidence, cfg: AcceptanceConfig) -> str:
@@ -180,4 +210,19 @@ def judge(evidence: Evidence, cfg: AcceptanceConfig) -> str:
                 f"{cfg.min_log_likelihood_ratio}")
     if e.margin < cfg.min_margin:
         return f"ambiguous: margin {e.margin:.1f} nats < {cfg.min_margin} over a different transform"
+    if cfg.decoy_level is not None and not np.isnan(e.decoy_log_likelihood_ratio):
+        lead = e.log_likelihood_ratio - max(e.decoy_log_likelihood_ratio, 0.0)
+        scale = max(e.decoy_scale_nats, cfg.min_decoy_scale_nats)
+        needed = decoy_lead_threshold(cfg) * scale
+        if lead < needed:
+            return (f"like_decoy: lead {lead:.1f} nats over the mirrored decoy < {needed:.1f} "
+                    f"({scale:.1f}-nat tail, level {cfg.decoy_level:g})")
     return "ok"
+
+
+def decoy_lead_threshold(cfg: AcceptanceConfig) -> float:
+    """The lead over the decoy, in units of its tail scale, that ``decoy_level`` asks for
+    (``ln((1 - level) / level)``; inf when the decoy test is off)."""
+    if cfg.decoy_level is None:
+        return float("inf")
+    return float(np.log((1.0 - cfg.decoy_level) / cfg.decoy_level))

@@ -32,7 +32,9 @@ __all__ = [
     "align",
     "align_graphs",
     "check_config",
+    "decoy_evidence",
     "evidence_under",
+    "mirrored",
     "prior_gate",
     "rank_hypotheses",
 ]
@@ -438,7 +440,60 @@ def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg:
         if plain is not None:
             rivals = _scored_candidates(tables, plain.candidates.unique().largest(
                 cfg.max_candidates))
-    return _decide(tables, ranked, cfg, rivals)
+    result = _decide(tables, ranked, cfg, rivals)
+    if not result.success or cfg.acceptance.decoy_level is None:
+        return result
+    best, scale = decoy_evidence(ga, gb, cfg)
+    evidence = replace(result.evidence, decoy_log_likelihood_ratio=best, decoy_scale_nats=scale)
+    reason = judge(evidence, cfg.acceptance)
+    if reason != "ok":
+        return replace(result, success=False, transform=np.eye(3), reason=reason,
+                       evidence=evidence)
+    return replace(result, evidence=evidence)
+
+
+def mirrored(graph: SalientGraph) -> SalientGraph:
+    """The graph of ``graph``'s boxes mirrored (``y -> -y``, ``yaw -> -yaw``): the same
+    distances, the opposite handedness."""
+    boxes = graph.boxes.copy()
+    boxes[:, 1] *= -1.0
+    boxes[:, 6] *= -1.0
+    return build_graph(boxes, scores=graph.scores, labels=graph.labels)
+
+
+def decoy_evidence(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig) -> tuple[float, float]:
+    """The best evidence (nats, 0 when nothing is found) the search finds between ``ga`` and
+    the mirrored ``gb``, and the scale of the tail it comes from (nats; nan with fewer than
+    three distinct decoy candidates): the decoy of the acceptance test
+    (:mod:`freealign.acceptance`)."""
+    decoy = mirrored(gb)
+    node_ok = node_compatibility(ga, decoy, max_size_ratio=cfg.max_size_ratio)
+    ranked = rank_hypotheses(ga, decoy, node_ok, cfg)
+    if ranked is None:
+        return 0.0, float("nan")
+    T = np.concatenate([ranked.scored.transforms, ranked.candidates.transforms])
+    llr = np.concatenate([ranked.scored.log_likelihood_ratio,
+                          ranked.candidates.log_likelihood_ratio])
+    top = _distinct_best(T, llr, decoy.centres.mean(axis=0), cfg.acceptance)
+    if len(top) < 3:
+        return float(max(top[0], 0.0)), float("nan")
+    j = np.arange(1, len(top))
+    return float(max(top[0], 0.0)), float((j * (top[:-1] - top[1:])).mean())
+
+
+def _distinct_best(T: NDArray, llr: NDArray, centroid: NDArray, cfg: AcceptanceConfig
+                   ) -> NDArray[np.float64]:
+    """The evidence, highest first, of up to ``cfg.decoy_pool`` transforms of ``T``
+    ``(K, 3, 3)`` that differ from each other (:func:`_differs`)."""
+    order = np.argsort(-llr, kind="stable")
+    order = order[np.isfinite(llr[order])]
+    kept: list[int] = []
+    for k in order:
+        if not kept or _differs(T[kept], T[k], centroid, cfg).all():
+            kept.append(int(k))
+            if len(kept) >= cfg.decoy_pool:
+                break
+    return llr[kept] if kept else np.zeros(1)
 
 
 def evidence_under(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: AlignConfig

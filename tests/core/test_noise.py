@@ -1,0 +1,86 @@
+"""Noise self-calibration: the noise estimate from residuals, per pair and per link, and the
+second search at a higher noise level."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from freealign import AlignConfig, align
+from freealign.evaluation.planted import make_pair
+from freealign.geometry import pose_error, transform_points
+from freealign.noise import NoiseEstimate, noise_from_residuals
+from freealign.pose import kabsch_2d
+
+
+def _residuals(sigma: float, k: int, rng: np.random.Generator) -> np.ndarray:
+    """Residuals of a rigid fit of k matched centres whose two boxes both carry per-axis
+    noise sigma."""
+    truth = rng.uniform(-30.0, 30.0, size=(k, 2))
+    a = truth + rng.normal(0.0, sigma, size=(k, 2))
+    b = truth + rng.normal(0.0, sigma, size=(k, 2))
+    T = kabsch_2d(b, a).transform
+    return np.linalg.norm(transform_points(T, b) - a, axis=1)
+
+
+@pytest.mark.parametrize("sigma", [0.05, 0.1, 0.3])
+def test_many_residuals_recover_a_planted_noise_level(sigma):
+    rng = np.random.default_rng(3)
+    est = noise_from_residuals(_residuals(sigma, 4000, rng), prior_m=0.1)
+    assert est == pytest.approx(sigma, rel=0.05)
+
+
+def test_few_residuals_stay_near_the_prior_and_caps_hold():
+    rng = np.random.default_rng(4)
+    assert noise_from_residuals([], prior_m=0.1) == pytest.approx(0.1)
+    few = noise_from_residuals(_residuals(0.4, 3, rng), prior_m=0.1, prior_weight=40.0)
+    assert 0.1 < few < 0.25
+    capped = noise_from_residuals([50.0] * 10, prior_m=0.1, cap_m=1.0)
+    assert capped < 1.0
+    with pytest.raises(ValueError, match="prior_m"):
+        noise_from_residuals([0.1], prior_m=0.0)
+    with pytest.raises(ValueError, match="residuals_m"):
+        noise_from_residuals([np.nan], prior_m=0.1)
+
+
+def test_link_estimate_accumulates_accepted_alignments():
+    rng = np.random.default_rng(5)
+    link = NoiseEstimate(prior_m=0.1)
+    assert link.noise_m == pytest.approx(0.1)
+    for _ in range(200):
+        link.add(_residuals(0.25, 8, rng))
+    assert link.noise_m == pytest.approx(0.25, rel=0.05)
+    with pytest.raises(ValueError, match="prior_weight"):
+        NoiseEstimate(prior_weight=-1.0)
+
+
+def test_a_noisy_detector_is_aligned_at_the_higher_level():
+    """0.35 m of per-axis noise on both sides of 10 common objects: the 0.1 m level alone
+    loses pairs that the second search, at 0.4 m, recovers; its residuals say about 0.35 m."""
+    fixed_ok = calibrated_ok = 0
+    for seed in range(12):
+        pair = make_pair(10, 3, 3, 0.35, np.random.default_rng(100 + seed), ego_noise_m=0.35)
+        fixed = align(pair.ego_boxes, pair.collab_boxes,
+                      config=AlignConfig(max_centre_noise_m=None))
+        res = align(pair.ego_boxes, pair.collab_boxes)
+        assert fixed.noise_m == pytest.approx(0.1)
+        fixed_ok += fixed.success and pose_error(fixed.transform, pair.T_ego_from_collab)[0] < 3
+        calibrated_ok += res.success and pose_error(res.transform, pair.T_ego_from_collab)[0] < 3
+        if res.success and res.noise_m == pytest.approx(0.4):
+            assert res.evidence.noise_m == pytest.approx(0.4)
+            assert 0.25 < res.noise_estimate_m < 0.5
+    assert calibrated_ok >= 9 and calibrated_ok > fixed_ok
+
+
+def test_a_clean_pair_answers_at_the_first_level(planted_pair):
+    res = align(planted_pair.ego_boxes, planted_pair.collab_boxes)
+    assert res.success and res.noise_m == pytest.approx(0.1)
+    assert res.noise_estimate_m < 0.1  # noise-free: the residuals pull below the prior
+
+
+def test_noise_levels_follow_the_config():
+    assert AlignConfig().noise_levels_m == (0.1, 0.4)
+    assert AlignConfig(max_centre_noise_m=None).noise_levels_m == (0.1,)
+    assert AlignConfig(centre_noise_m=0.5).noise_levels_m == (0.5,)
+    with pytest.raises(ValueError, match="max_centre_noise_m"):
+        AlignConfig(max_centre_noise_m=-1.0)
