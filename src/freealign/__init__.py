@@ -6,7 +6,14 @@ from freealign.align import AlignConfig, AlignResult, align
 from freealign.geometry import SE2, boxes_from_corners, se2_from_4x4, se2_to_4x4
 from freealign.mass import MassConfig
 from freealign.prior import PriorCheck, PriorCheckConfig
-from freealign.temporal import TemporalAligner, TemporalResult, align_temporal
+from freealign.temporal import (
+    LinkConfig,
+    LinkResult,
+    LinkTracker,
+    TemporalAligner,
+    TemporalResult,
+    align_temporal,
+)
 
 __all__ = [
     "SE2",
@@ -14,6 +21,9 @@ __all__ = [
     "AlignConfig",
     "AlignResult",
     "Evidence",
+    "LinkConfig",
+    "LinkResult",
+    "LinkTracker",
     "MassConfig",
     "PriorCheck",
     "PriorCheckConfig",

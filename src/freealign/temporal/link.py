@@ -1,0 +1,706 @@
+"""Evidence over a link's stream: :class:`LinkTracker`, one per (ego, collaborator) link.
+
+Agents exchange messages at sensor rate. Between two frames of a link the relative pose of the
+two agents changes only by their own motion, which each knows from its odometry (the
+collaborator sends its own with its message), so a pose hypothesis can be carried:
+``T_egoNow_from_collabNow = inv(ego_motion) @ T_egoPrev_from_collabPrev @ collab_motion`` with
+``*_motion = T_prev_from_now``. A link that shares 3-4 objects per frame becomes certain over a
+few frames; a coincidence does not persist.
+
+The tracker is multi-hypothesis, not lock-and-carry (a carried lock keeps positive evidence in a
+scene of parked cars, whatever is true):
+
+* **Hypotheses.** A small set of distinct poses per link. Each update adds the best ones of the
+  single-frame search on the current frame (:func:`freealign.align.rank_hypotheses`: its
+  finished hypotheses and its best-scored candidates) to the carried ones.
+* **Window.** The last ``window_frames`` frames are kept (their pair tables and both agents'
+  odometry to the present). Every hypothesis, new or carried, is moved into each of them with
+  the odometry, re-associated there, refitted jointly over the window (one rigid transform for
+  all frames: refinement absorbs odometry drift, and no frame gets its own freedom) and scored
+  on the same frames: rivals compete on equal terms and nothing is stale.
+* **Novelty.** A frame adds information only when something changed: a frame in which neither
+  agent moved (odometry below ``static_translation_m`` / ``static_rotation_deg``) and none of
+  the objects a hypothesis matches moved (each within ``static_object_m`` of a box of the
+  previous frame) repeats the previous observation. Such runs of frames count once, by their
+  mean evidence, so a static coincidence cannot cross the threshold by repetition.
+* **Sequential test.** A hypothesis's evidence is the largest sum, over the novel views of a
+  suffix of the window that ends at the newest frame, of its per-view log-likelihood ratios
+  (nats): a pose that became right recently (a collaborator that came into view, a
+  relocalization) is not held back by the frames before, and a pose that stopped being right
+  loses what the newest frames say against it. The best hypothesis is accepted when its
+  evidence reaches ``min_evidence_nats`` and leads by ``min_margin_nats`` every hypothesis of
+  the set, and every candidate of the current frame's search, whose transform differs
+  (:class:`~freealign.acceptance.AcceptanceConfig` ``different_translation_m`` /
+  ``different_rotation_deg``; the evidence of "no alignment", 0, is a rival too). Once
+  accepted it stays so while it remains the best by ``keep_margin_nats``.
+* **Confirmation.** A hypothesis whose evidence on the newest frame is below
+  ``drop_evidence_nats`` is not reported that frame; after ``drop_after_frames`` such frames in
+  a row it is dropped (with a reason, when it was the accepted pose).
+* **Resets.** A non-finite or unknown (None after the first frame) motion, a motion farther than
+  ``max_motion_m``, or a timestamp gap beyond ``max_gap_s`` (or back in time) drops every
+  hypothesis and the window, and says why; the frame then starts the link afresh.
+* **Cost.** Each frame's graphs and pair tables are built once. While a pose is accepted, the
+  search is gated around it (``prior_gate_m``, :func:`freealign.align.prior_gate`), with a
+  full search every ``full_search_every_frames`` frames that lets new rivals in.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from freealign._validation import as_boxes, as_per_box, check_positive, finite_float
+from freealign.acceptance import (
+    AcceptanceConfig,
+    match_log_likelihood_ratio,
+    unexplained_log_likelihood_ratio,
+)
+from freealign.align import (
+    AlignConfig,
+    _differs,
+    check_config,
+    prior_gate,
+    rank_hypotheses,
+)
+from freealign.geometry import se2_from_4x4
+from freealign.graph import build_graph, half_turn_distance, wrap_half_turn
+from freealign.mass import anchor_ranking, node_compatibility
+from freealign.scoring import PairTables
+
+__all__ = ["LinkConfig", "LinkEvidence", "LinkResult", "LinkTracker"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class LinkConfig:
+    """Configuration of :class:`LinkTracker`.
+
+    ``min_margin_nats`` / ``keep_margin_nats`` were chosen on the V2X-Sim tune split only
+    (scenes 1, 3, 4, 5, 8, 19; ``benchmarks/link_tracker.py --split tune``, 0.02 m / 0.05 deg
+    of odometry drift per frame): recall of solvable link-frames / false accepts over 10,588
+    link-frames were 96.6 % / 38 at 12 / 6 nats, 95.8 % / 15 at 15 / 6 (the knee, the default)
+    and 94.9 % / 11 at 20 / 9; the keep margin barely mattered.
+
+    Attributes:
+        align: the single-frame search and its evidence model (:class:`~freealign.AlignConfig`).
+        window_frames: frames the sequential test looks back over (the newest included).
+        max_hypotheses: distinct pose hypotheses kept per link.
+        new_hypotheses_per_frame: at most this many hypotheses enter from each frame's search.
+        min_evidence_nats: smallest windowed evidence of an accepted pose (nats).
+        min_margin_nats: smallest lead (nats) of the windowed evidence over the best rival
+            whose transform differs.
+        keep_margin_nats: an accepted pose stays accepted while it leads by this much (nats).
+        drop_evidence_nats: newest-frame evidence (nats) below which a pose is not confirmed.
+        drop_after_frames: unconfirmed frames in a row after which a pose is dropped.
+        refine_rounds: re-association / joint refit rounds over the window.
+        same_object_m: observations of a hypothesis's matched or unexplained boxes that lie
+            within this distance (m) of each other across the window's frames (moved by the
+            odometry into the present) are one object, counted once.
+        max_gap_s: a timestamp gap longer than this (s) starts the link afresh.
+        max_motion_m: an odometry step longer than this (m) is taken as corrupt (a relocalized
+            or broken odometry) and starts the link afresh.
+        full_search_every_frames: while a pose is accepted, every this-many-th frame runs the
+            full search; the others search only near the accepted pose.
+        prior_gate_m: the gate (m) of that search around the accepted pose.
+    """
+
+    align: AlignConfig = field(default_factory=AlignConfig)
+    window_frames: int = 8
+    max_hypotheses: int = 8
+    new_hypotheses_per_frame: int = 8
+    min_evidence_nats: float = 6.0
+    min_margin_nats: float = 15.0
+    keep_margin_nats: float = 6.0
+    drop_evidence_nats: float = -3.0
+    drop_after_frames: int = 2
+    refine_rounds: int = 1
+    same_object_m: float = 1.0
+    max_gap_s: float = 1.0
+    max_motion_m: float = 100.0
+    full_search_every_frames: int = 4
+    prior_gate_m: float = 3.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.align, AlignConfig):
+            raise ValueError(f"align: expected AlignConfig, got {type(self.align).__name__}")  # noqa: TRY004 (bad input is ValueError)
+        for name in ("window_frames", "max_hypotheses", "new_hypotheses_per_frame",
+                     "drop_after_frames", "full_search_every_frames"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
+        if (isinstance(self.refine_rounds, bool)
+                or not isinstance(self.refine_rounds, (int, np.integer))
+                or self.refine_rounds < 0):
+            raise ValueError(f"refine_rounds: expected an integer >= 0, got "
+                             f"{self.refine_rounds!r}")
+        for name in ("min_evidence_nats", "min_margin_nats", "keep_margin_nats",
+                     "drop_evidence_nats"):
+            finite_float(getattr(self, name), name)
+        for name in ("same_object_m",
+                     "max_gap_s", "max_motion_m", "prior_gate_m"):
+            check_positive(name, getattr(self, name))
+        if self.keep_margin_nats > self.min_margin_nats:
+            raise ValueError(f"keep_margin_nats: expected <= min_margin_nats = "
+                             f"{self.min_margin_nats}, got {self.keep_margin_nats}")
+
+
+@dataclass(frozen=True)
+class LinkEvidence:
+    """What the sequential test looked at for the reported (best) hypothesis.
+
+    Attributes:
+        evidence_nats: its windowed evidence (nats).
+        margin_nats: its lead over the best rival with a different transform (nats).
+        frame_evidence_nats: its evidence on the newest frame alone (nats).
+        n_matches: objects it matches in the newest frame.
+        n_objects: distinct objects it matches in the frames its evidence counts.
+        window_frames: frames in the window now.
+    """
+
+    evidence_nats: float
+    margin_nats: float
+    frame_evidence_nats: float
+    n_matches: int
+    n_objects: int
+    window_frames: int
+
+
+@dataclass(frozen=True)
+class LinkResult:
+    """The outcome of one :meth:`LinkTracker.update`.
+
+    Attributes:
+        success: True when the reported pose passed the sequential test and may be fused.
+        transform: ``(3, 3)`` SE(2) ``T_egoNow_from_collabNow``; the identity when ``success``
+            is False.
+        reason: ``"ok"``, or why nothing is reported (the test that failed, a reset, a drop).
+        evidence: the numbers of the best hypothesis (None when there is none).
+        frames_tracked: frames the best hypothesis has been carried (1 on the frame it
+            entered; 0 when there is none).
+        estimate: ``(3, 3)`` the best hypothesis, also when rejected (identity if none).
+        n_hypotheses: hypotheses kept for the next frame.
+        dropped: why the accepted pose, or every hypothesis, was dropped in this update (None
+            when nothing was).
+    """
+
+    success: bool
+    transform: NDArray[np.float64]
+    reason: str
+    evidence: LinkEvidence | None
+    frames_tracked: int
+    estimate: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
+    n_hypotheses: int = 0
+    dropped: str | None = None
+
+
+@dataclass(eq=False)
+class _View:
+    """One frame of the window."""
+
+    tables: PairTables
+    ego_from: NDArray[np.float64]
+    """``(3, 3)`` ``T_egoNow_from_egoThen``."""
+    collab_from: NDArray[np.float64]
+    """``(3, 3)`` ``T_collabNow_from_collabThen``."""
+
+
+@dataclass(eq=False)
+class _Hypothesis:
+    T: NDArray[np.float64]
+    age: int = 1
+    unconfirmed: int = 0
+
+
+@dataclass(frozen=True)
+class _Scores:
+    """The window's verdict on K hypotheses."""
+
+    T: NDArray[np.float64]
+    """``(K, 3, 3)`` refitted transforms (now)."""
+    evidence: NDArray[np.float64]
+    """``(K,)`` windowed evidence (nats)."""
+    frame_evidence: NDArray[np.float64]
+    """``(K,)`` evidence on the newest frame (nats)."""
+    n_matches: NDArray[np.int64]
+    """``(K,)`` matches in the newest frame."""
+    n_objects: NDArray[np.int64]
+    """``(K,)`` distinct objects it matches in the frames its evidence counts."""
+
+
+def _motion(value: ArrayLike | None, name: str) -> NDArray[np.float64] | None | str:
+    """``value`` as a ``(3, 3)`` SE(2) matrix; None stays None; a non-finite one is the string
+    that says so. ``ValueError`` for a wrong shape or a non-rigid matrix."""
+    if value is None:
+        return None
+    try:
+        M = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: expected a (3, 3) or (4, 4) transform, got "
+                         f"{type(value).__name__}") from exc
+    if M.shape not in ((3, 3), (4, 4)):
+        raise ValueError(f"{name}: expected a (3, 3) SE(2) matrix or a (4, 4) transform, got "
+                         f"shape {M.shape}")
+    if not np.all(np.isfinite(M)):
+        return f"{name} is not finite"
+    if M.shape == (4, 4):
+        M = se2_from_4x4(M)
+    R = M[:2, :2]
+    if (not np.allclose(R @ R.T, np.eye(2), atol=1e-6) or np.linalg.det(R) < 0
+            or not np.allclose(M[2], [0.0, 0.0, 1.0])):
+        raise ValueError(f"{name}: expected a rigid transform (rotation block and last row "
+                         f"[0, 0, 1]), got {M.tolist()}")
+    return M
+
+
+def _inverse(T: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Inverse of one ``(3, 3)`` or a stack ``(K, 3, 3)`` of SE(2) matrices."""
+    R = np.swapaxes(T[..., :2, :2], -1, -2)
+    out = np.zeros_like(T)
+    out[..., :2, :2] = R
+    out[..., :2, 2] = -np.einsum("...ij,...j->...i", R, T[..., :2, 2])
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def _apply(T: NDArray[np.float64], points: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(n, 2)`` points moved by ``T`` ``(3, 3)``."""
+    return points @ T[:2, :2].T + T[:2, 2]
+
+
+@dataclass(frozen=True)
+class _FrameTerms:
+    """The evidence of K hypotheses on one frame, term by term."""
+
+    k: NDArray[np.int64]
+    """``(P,)`` the hypothesis of each matched pair."""
+    u: NDArray[np.int64]
+    """``(P,)`` its ego box."""
+    v: NDArray[np.int64]
+    """``(P,)`` its collaborator box."""
+    pair_llr: NDArray[np.float64]
+    """``(P,)`` its evidence (nats)."""
+    ego_unexplained: NDArray[np.bool_]
+    """``(K, n)`` ego boxes the collaborator should have seen, unmatched."""
+    collab_unexplained: NDArray[np.bool_]
+    """``(K, m)`` the same for the collaborator's boxes."""
+
+    def total(self, K: int, cfg: AcceptanceConfig) -> NDArray[np.float64]:
+        """``(K,)`` the frame's evidence (nats), as
+        :meth:`~freealign.scoring.PairTables.log_likelihood_ratio` weighs it."""
+        n_unexplained = self.ego_unexplained.sum(axis=1) + self.collab_unexplained.sum(axis=1)
+        return (np.bincount(self.k, weights=self.pair_llr, minlength=K)
+                + unexplained_log_likelihood_ratio(n_unexplained, cfg))
+
+
+def _frame_terms(tables: PairTables, T: NDArray[np.float64], partner: NDArray[np.int64]
+                 ) -> _FrameTerms:
+    """The terms of :meth:`~freealign.scoring.PairTables.log_likelihood_ratio` for ``T``
+    ``(K, 3, 3)`` with ``partner`` ``(K, n)``: each matched pair's and each unexplained box."""
+    acc = tables.acceptance
+    k, u = np.nonzero(partner >= 0)
+    v = partner[k, u]
+    moved_b = np.einsum("kij,mj->kmi", T[:, :2, :2], tables.gb.centres) + T[:, None, :2, 2]
+    res = tables.ga.centres[u] - moved_b[k, v]
+    theta = wrap_half_turn(np.arctan2(T[k, 1, 0], T[k, 0, 0]))
+    heading = half_turn_distance(tables.yaw_diff[u, v], theta)
+    heading = np.where(tables.pair_reliable[u, v], heading, np.nan)
+    pair_llr = match_log_likelihood_ratio(np.sqrt((res**2).sum(axis=1)), heading,
+                                          tables.size_diff[u, v], tables.gate_m, acc)
+    radius2 = acc.visibility_radius_m**2
+    near_b = (moved_b**2).sum(axis=2) < radius2
+    near_a = ((tables.ga.centres[None] - T[:, None, :2, 2]) ** 2).sum(axis=2) < radius2
+    matched_b = np.zeros_like(near_b)
+    matched_b[k, v] = True
+    return _FrameTerms(k, u, v, pair_llr, near_a & (partner < 0), near_b & ~matched_b)
+
+
+def _leaders(points: NDArray[np.float64], radius_m: float) -> tuple[NDArray[np.int64], int]:
+    """Cluster ids ``(P,)`` of ``(P, 2)`` points and their number: each point joins the first
+    point (in order) within ``radius_m`` of it."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64), 0
+    d2 = ((points[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)
+    first = np.argmax(d2 <= radius_m**2, axis=1)
+    _, ids = np.unique(first, return_inverse=True)
+    return ids.astype(np.int64), int(ids.max()) + 1
+
+
+def _object_evidence(frames: list[_FrameTerms], views: list[_View], K: int, cfg: LinkConfig
+                     ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Windowed evidence ``(K,)`` (nats) of each hypothesis and the distinct objects it matches
+    ``(K,)``.
+
+    Every observation (a matched pair, an unexplained box) of each frame is moved into the
+    present with the odometry; observations of one place (``same_object_m``) are one object.
+    An object counts once: a matched one by the mean evidence of its pairs, an unexplained one
+    (never matched in the frames counted) by one unexplained box's evidence. The evidence is the
+    largest such sum over the suffixes of the window (``frames`` oldest first) that end now."""
+    F = len(frames)
+    miss = float(unexplained_log_likelihood_ratio(1, cfg.align.acceptance))
+    sides = []
+    for side in ("ego", "collab"):
+        hyp, frame, pts, llr, matched = [], [], [], [], []
+        for f in range(F - 1, -1, -1):  # newest first: an object's leader is its newest view
+            t, view = frames[f], views[f]
+            if side == "ego":
+                centres, move, idx, unexpl = (view.tables.ga.centres, view.ego_from, t.u,
+                                              t.ego_unexplained)
+            else:
+                centres, move, idx, unexpl = (view.tables.gb.centres, view.collab_from, t.v,
+                                              t.collab_unexplained)
+            ku, bu = np.nonzero(unexpl)
+            hyp += [t.k, ku]
+            frame.append(np.full(len(t.k) + len(ku), f))
+            pts.append(_apply(move, centres[np.concatenate([idx, bu])]))
+            llr += [t.pair_llr, np.zeros(len(ku))]
+            matched.append(np.arange(len(t.k) + len(ku)) < len(t.k))
+        sides.append(tuple(np.concatenate(a) for a in (hyp, frame, pts, llr, matched)))
+    totals = np.zeros((K, F))
+    objects = np.zeros((K, F), dtype=np.int64)
+    for side, (hyp, frame, pts, llr, matched) in enumerate(sides):
+        for j in range(K):
+            sel = hyp == j
+            if not sel.any():
+                continue
+            c, n_c = _leaders(pts[sel], cfg.same_object_m)
+            fr, m = frame[sel], matched[sel]
+            n_match = np.zeros((n_c, F))
+            n_any = np.zeros((n_c, F))
+            np.add.at(n_match, (c, fr), m)
+            np.add.at(n_any, (c, fr), 1.0)
+            n_match = np.cumsum(n_match[:, ::-1], axis=1)[:, ::-1]
+            n_any = np.cumsum(n_any[:, ::-1], axis=1)[:, ::-1]
+            totals[j] += miss * ((n_match == 0) & (n_any > 0)).sum(axis=0)
+            if side == 0:
+                s_llr = np.zeros((n_c, F))
+                np.add.at(s_llr, (c, fr), llr[sel] * m)
+                s_llr = np.cumsum(s_llr[:, ::-1], axis=1)[:, ::-1]
+                has = n_match > 0
+                totals[j] += np.where(has, s_llr / np.maximum(n_match, 1.0), 0.0).sum(axis=0)
+                objects[j] = has.sum(axis=0)
+    best = np.argmax(totals, axis=1)
+    rows = np.arange(K)
+    return totals[rows, best], objects[rows, best]
+
+
+def _joint_fit(hyp: NDArray[np.int64], src: NDArray[np.float64], dst: NDArray[np.float64],
+               T: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(K, 3, 3)`` least-squares rigid fits, one per hypothesis, of the pooled pairs
+    ``src`` -> ``dst`` ``(P, 2)`` (collaborator-now and ego-now points) of hypothesis ``hyp``
+    ``(P,)``; ``T[k]`` is kept where hypothesis k has fewer than 3 pairs."""
+    K = len(T)
+    n = np.bincount(hyp, minlength=K).astype(np.float64)
+    safe = np.maximum(n, 1.0)
+    ca = np.stack([np.bincount(hyp, src[:, i], K) for i in (0, 1)], axis=1) / safe[:, None]
+    cb = np.stack([np.bincount(hyp, dst[:, i], K) for i in (0, 1)], axis=1) / safe[:, None]
+    a, b = src - ca[hyp], dst - cb[hyp]
+    theta = np.arctan2(np.bincount(hyp, a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], K),
+                       np.bincount(hyp, a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1], K))
+    c, s = np.cos(theta), np.sin(theta)
+    fit = np.zeros_like(T)
+    fit[:, 0, 0], fit[:, 0, 1], fit[:, 1, 0], fit[:, 1, 1] = c, -s, s, c
+    fit[:, 0, 2] = cb[:, 0] - (c * ca[:, 0] - s * ca[:, 1])
+    fit[:, 1, 2] = cb[:, 1] - (s * ca[:, 0] + c * ca[:, 1])
+    fit[:, 2, 2] = 1.0
+    return np.where((n >= 3)[:, None, None], fit, T)
+
+
+class LinkTracker:
+    """The pose of one (ego, collaborator) link from the stream of its frames (see the module
+    docstring for the method).
+
+    Args:
+        config: :class:`LinkConfig`; None for the defaults.
+
+    Raises:
+        ValueError: ``config`` is not a :class:`LinkConfig` or None.
+    """
+
+    def __init__(self, config: LinkConfig | None = None):
+        cfg = LinkConfig() if config is None else config
+        if not isinstance(cfg, LinkConfig):
+            raise ValueError(f"config: expected LinkConfig or None, got {type(cfg).__name__}")  # noqa: TRY004 (bad input is ValueError)
+        check_config(cfg.align)
+        self.config = cfg
+        self._views: deque[_View] = deque(maxlen=cfg.window_frames)
+        self._hypotheses: list[_Hypothesis] = []
+        self._accepted: _Hypothesis | None = None
+        self._last_time_s: float | None = None
+        self._frames_since_full = 0
+        self._started = False
+
+    @property
+    def n_hypotheses(self) -> int:
+        """Pose hypotheses held now."""
+        return len(self._hypotheses)
+
+    def reset(self) -> None:
+        """Forget every hypothesis and the window (the next update starts the link afresh)."""
+        self._views.clear()
+        self._hypotheses = []
+        self._accepted = None
+        self._frames_since_full = 0
+        self._started = False
+
+    def update(
+        self,
+        ego_boxes: ArrayLike,
+        collab_boxes: ArrayLike,
+        *,
+        ego_motion: ArrayLike | None,
+        collab_motion: ArrayLike | None,
+        ego_labels: ArrayLike | None = None,
+        collab_labels: ArrayLike | None = None,
+        ego_scores: ArrayLike | None = None,
+        collab_scores: ArrayLike | None = None,
+        timestamp_s: float | None = None,
+    ) -> LinkResult:
+        """Take the link's next frame and say whether its pose can be trusted now.
+
+        Args:
+            ego_boxes: ``(N, 7)`` ``[x, y, z, l, w, h, yaw]`` in the ego's frame now (m, rad).
+            collab_boxes: ``(M, 7)`` in the collaborator's frame now.
+            ego_motion: the ego's odometry since its previous frame of the link,
+                ``T_egoPrev_from_egoNow`` (``(3, 3)`` or ``(4, 4)``); None (or the identity) on
+                the first frame. None on a later frame means the motion is unknown: every
+                hypothesis is dropped.
+            collab_motion: the collaborator's, ``T_collabPrev_from_collabNow``, the same way.
+            ego_labels, collab_labels: optional ``(N,)`` / ``(M,)`` integer classes.
+            ego_scores, collab_scores: optional ``(N,)`` / ``(M,)`` confidences.
+            timestamp_s: the frame's time (s), optional; a gap beyond ``max_gap_s`` or a step
+                back in time starts the link afresh.
+
+        Returns:
+            :class:`LinkResult`.
+
+        Raises:
+            ValueError: malformed boxes, labels or scores of the wrong length, a motion that is
+                not a ``(3, 3)`` / ``(4, 4)`` rigid transform, a non-finite timestamp.
+        """
+        cfg = self.config
+        acfg = cfg.align
+        B_ego = as_boxes(ego_boxes, "ego_boxes", max_boxes=acfg.max_boxes)
+        B_col = as_boxes(collab_boxes, "collab_boxes", max_boxes=acfg.max_boxes)
+        ga = build_graph(B_ego, labels=as_per_box(ego_labels, len(B_ego), "ego_labels", int),
+                         scores=as_per_box(ego_scores, len(B_ego), "ego_scores", float))
+        gb = build_graph(B_col, labels=as_per_box(collab_labels, len(B_col), "collab_labels",
+                                                  int),
+                         scores=as_per_box(collab_scores, len(B_col), "collab_scores", float))
+        M_ego = _motion(ego_motion, "ego_motion")
+        M_col = _motion(collab_motion, "collab_motion")
+        time_s = None if timestamp_s is None else finite_float(timestamp_s, "timestamp_s")
+
+        dropped = self._check_continuity(M_ego, M_col, time_s)
+        if dropped is not None:
+            self.reset()
+        self._last_time_s = time_s if time_s is not None else self._last_time_s
+        first = not self._started
+        self._started = True
+        E = np.eye(3) if first or not isinstance(M_ego, np.ndarray) else M_ego
+        C = np.eye(3) if first or not isinstance(M_col, np.ndarray) else M_col
+
+        node_ok = node_compatibility(ga, gb, max_size_ratio=acfg.max_size_ratio)
+        tables = PairTables(ga, gb, node_ok, gate_m=acfg.gate_m,
+                            heading_tolerance_deg=acfg.heading_tolerance_deg,
+                            acceptance=acfg.acceptance)
+        self._advance(tables, E, C)
+
+        new, rival_T, rival_llr = self._search(ga, gb, node_ok, tables)
+        pool = self._hypotheses + [_Hypothesis(T) for T in new]
+        if not pool:
+            return self._nothing("no_hypothesis: the search found no common subgraph", dropped)
+        scores = self._score(np.stack([h.T for h in pool]))
+        for h, T in zip(pool, scores.T, strict=True):
+            h.T = T
+        keep = self._deduplicate(pool, scores)
+        pool = [pool[k] for k in keep]
+        scores = _Scores(*(getattr(scores, f)[keep] for f in
+                           ("T", "evidence", "frame_evidence", "n_matches", "n_objects")))
+
+        for h, e in zip(pool, scores.frame_evidence, strict=True):
+            h.unconfirmed = h.unconfirmed + 1 if e < cfg.drop_evidence_nats else 0
+        alive = [k for k, h in enumerate(pool) if h.unconfirmed < cfg.drop_after_frames]
+        if self._accepted is not None and self._accepted not in [pool[k] for k in alive]:
+            dropped = dropped or (
+                f"dropped: the accepted pose's evidence was below {cfg.drop_evidence_nats} "
+                f"nats on {cfg.drop_after_frames} frames in a row"
+                if self._accepted in pool else "dropped: the accepted pose left the set")
+            self._accepted = None
+        order = sorted(alive, key=lambda k: -scores.evidence[k])[:cfg.max_hypotheses]
+        self._hypotheses = [pool[k] for k in order]
+        for h in self._hypotheses:
+            h.age += 1
+        if not order:
+            return self._nothing("no_hypothesis: every hypothesis was dropped", dropped)
+        return self._decide(pool, scores, order, rival_T, rival_llr, dropped)
+
+    def _check_continuity(self, M_ego: NDArray | None | str, M_col: NDArray | None | str,
+                          time_s: float | None) -> str | None:
+        """Why the link must start afresh now, or None."""
+        if not self._started:
+            return None
+        for name, M in (("ego_motion", M_ego), ("collab_motion", M_col)):
+            if isinstance(M, str):
+                return f"reset: {M}"
+            if M is None:
+                return f"reset: {name} is unknown (None after the first frame)"
+            step = float(np.hypot(M[0, 2], M[1, 2]))
+            if step > self.config.max_motion_m:
+                return (f"reset: {name} moves {step:.0f} m > max_motion_m = "
+                        f"{self.config.max_motion_m:g}")
+        if time_s is not None and self._last_time_s is not None:
+            gap = time_s - self._last_time_s
+            if gap < 0:
+                return f"reset: timestamp_s went back by {-gap:.3f} s"
+            if gap > self.config.max_gap_s:
+                return f"reset: gap of {gap:.2f} s > max_gap_s = {self.config.max_gap_s:g}"
+        return None
+
+    def _advance(self, tables: PairTables, E: NDArray, C: NDArray) -> None:
+        """Carry the window and the hypotheses into the new frame and add it."""
+        E_inv = _inverse(E)
+        for v in self._views:
+            v.ego_from = E_inv @ v.ego_from
+            v.collab_from = _inverse(C) @ v.collab_from
+        for h in self._hypotheses:
+            h.T = E_inv @ h.T @ C
+        self._views.append(_View(tables, np.eye(3), np.eye(3)))
+
+    def _search(self, ga, gb, node_ok: NDArray[np.bool_], tables: PairTables
+                ) -> tuple[list[NDArray], NDArray, NDArray]:
+        """New hypotheses from the current frame's search, and its candidates (transforms
+        ``(R, 3, 3)`` and evidence ``(R,)``) as single-frame rivals."""
+        cfg = self.config
+        acfg = cfg.align
+        empty = (np.zeros((0, 3, 3)), np.zeros(0))
+        if ga.n_nodes < 3 or gb.n_nodes < 3:
+            return [], *empty
+        gated = (self._accepted is not None
+                 and self._frames_since_full + 1 < cfg.full_search_every_frames)
+        if gated:
+            self._frames_since_full += 1
+            allowed = node_ok & prior_gate(ga, gb, self._accepted.T, cfg.prior_gate_m)
+        else:
+            self._frames_since_full = 0
+            allowed = node_ok
+        ranking = anchor_ranking(ga, gb, acfg.mass_config())
+        ranked = rank_hypotheses(ga, gb, allowed, acfg, ranking, tables)
+        if ranked is None:
+            return [], *empty
+        cand = ranked.candidates
+        finite = np.isfinite(cand.log_likelihood_ratio)
+        rival_T, rival_llr = cand.transforms[finite], cand.log_likelihood_ratio[finite]
+        proposals = np.concatenate([ranked.scored.transforms,
+                                    rival_T[np.argsort(-rival_llr, kind="stable")]])
+        centroid = gb.centres.mean(axis=0)
+        chosen: list[NDArray] = []
+        for T in proposals:
+            if len(chosen) >= cfg.new_hypotheses_per_frame:
+                break
+            if not chosen or _differs(np.stack(chosen), T, centroid, acfg.acceptance).all():
+                chosen.append(T)
+        return chosen, rival_T, rival_llr
+
+    def _score(self, T: NDArray[np.float64]) -> _Scores:
+        """Refit ``T`` ``(K, 3, 3)`` jointly over the window and score it on every frame."""
+        cfg = self.config
+        views = list(self._views)
+        K = len(T)
+        for _ in range(cfg.refine_rounds):
+            hyp, src, dst = [], [], []
+            for v in views:
+                T_then = _inverse(v.ego_from) @ T @ v.collab_from
+                partner = v.tables.associate(T_then)
+                k, u = np.nonzero(partner >= 0)
+                hyp.append(k)
+                dst.append(_apply(v.ego_from, v.tables.ga.centres[u]))
+                src.append(_apply(v.collab_from, v.tables.gb.centres[partner[k, u]]))
+            T = _joint_fit(np.concatenate(hyp), np.concatenate(src), np.concatenate(dst), T)
+        frames = []
+        for v in views:
+            T_then = _inverse(v.ego_from) @ T @ v.collab_from
+            frames.append(_frame_terms(v.tables, T_then, v.tables.associate(T_then)))
+        newest = frames[-1]
+        evidence, n_objects = _object_evidence(frames, views, K, cfg)
+        return _Scores(T, evidence, newest.total(K, cfg.align.acceptance),
+                       np.bincount(newest.k, minlength=K), n_objects)
+
+    def _deduplicate(self, pool: list[_Hypothesis], scores: _Scores) -> list[int]:
+        """Indices of ``pool`` to keep: of hypotheses whose transforms do not differ, the one of
+        highest windowed evidence survives and inherits the oldest one's age and state."""
+        acc = self.config.align.acceptance
+        centroid = self._views[-1].tables.gb.centres.mean(axis=0) if (
+            self._views[-1].tables.gb.n_nodes) else np.zeros(2)
+        keep: list[int] = []
+        for k in np.argsort(-scores.evidence, kind="stable"):
+            same = [j for j in keep
+                    if not _differs(scores.T[j][None], scores.T[k], centroid, acc)[0]]
+            if not same:
+                keep.append(int(k))
+                continue
+            winner, loser = pool[same[0]], pool[int(k)]
+            winner.age = max(winner.age, loser.age)
+            if loser is self._accepted:
+                self._accepted = winner
+        return keep
+
+    def _decide(self, pool: list[_Hypothesis], scores: _Scores, order: list[int],
+                rival_T: NDArray, rival_llr: NDArray, dropped: str | None) -> LinkResult:
+        cfg = self.config
+        acc = cfg.align.acceptance
+        b = order[0]
+        best = pool[b]
+        T = scores.T[b]
+        centroid = self._views[-1].tables.gb.centres.mean(axis=0) if (
+            self._views[-1].tables.gb.n_nodes) else np.zeros(2)
+        others = [k for k in range(len(pool)) if k != b]
+        rivals = [0.0]
+        if others:
+            differ = _differs(scores.T[others], T, centroid, acc)
+            rivals += scores.evidence[others][differ].tolist()
+        if len(rival_T):
+            rivals += rival_llr[_differs(rival_T, T, centroid, acc)].tolist()
+        margin = float(scores.evidence[b] - max(rivals))
+        evidence = LinkEvidence(
+            evidence_nats=float(scores.evidence[b]), margin_nats=margin,
+            frame_evidence_nats=float(scores.frame_evidence[b]),
+            n_matches=int(scores.n_matches[b]), n_objects=int(scores.n_objects[b]),
+            window_frames=len(self._views))
+        was_accepted = best is self._accepted
+        need = cfg.keep_margin_nats if was_accepted else cfg.min_margin_nats
+        if evidence.evidence_nats < cfg.min_evidence_nats:
+            reason = (f"weak_evidence: {evidence.evidence_nats:.1f} nats < "
+                      f"{cfg.min_evidence_nats:g} over the window")
+        elif margin < need:
+            reason = (f"ambiguous: margin {margin:.1f} nats < {need:g} over a different "
+                      "transform")
+        elif evidence.frame_evidence_nats < cfg.drop_evidence_nats:
+            reason = (f"unconfirmed: evidence on the newest frame "
+                      f"{evidence.frame_evidence_nats:.1f} nats < {cfg.drop_evidence_nats:g}")
+        else:
+            reason = "ok"
+        success = reason == "ok"
+        if self._accepted is not None and not (success and was_accepted):
+            if was_accepted and reason.startswith("unconfirmed"):
+                pass  # pending: confirmed again on the next frame, or dropped
+            else:
+                dropped = dropped or ("dropped: a different pose overtook the accepted one"
+                                      if success or not was_accepted
+                                      else f"dropped: the accepted pose fails the test ({reason})")
+                self._accepted = None
+        if success:
+            self._accepted = best
+        elif dropped is not None:
+            reason = f"{dropped}; {reason}"
+        return LinkResult(success=success, transform=T.copy() if success else np.eye(3),
+                          reason=reason, evidence=evidence, frames_tracked=best.age - 1,
+                          estimate=T.copy(), n_hypotheses=len(self._hypotheses),
+                          dropped=dropped)
+
+    def _nothing(self, reason: str, dropped: str | None) -> LinkResult:
+        self._accepted = None
+        self._hypotheses = []
+        return LinkResult(success=False, transform=np.eye(3), reason=dropped or reason,
+                          evidence=None, frames_tracked=0, n_hypotheses=0, dropped=dropped)

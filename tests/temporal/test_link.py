@@ -1,0 +1,207 @@
+"""LinkTracker: evidence over a link's stream, on planted streams with known odometry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from freealign import LinkConfig, LinkResult, LinkTracker
+from freealign.evaluation.planted import make_layout
+from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
+
+RANGE_M = 40.0
+
+
+def _view(world: np.ndarray, pose: np.ndarray, rng: np.random.Generator, noise_m: float
+          ) -> np.ndarray:
+    """The boxes of ``world`` within ``RANGE_M`` of an agent at ``pose``, in its frame."""
+    local = transform_boxes(se2_inverse(pose), world)
+    local = local[np.hypot(local[:, 0], local[:, 1]) <= RANGE_M]
+    local[:, :2] += rng.normal(0.0, noise_m, size=(len(local), 2))
+    return local[rng.permutation(len(local))]
+
+
+def _stream(seed: int, frames: int, *, noise_m: float = 0.05):
+    """Ego and collaborator driving through one world of 30 parked cars: per frame the two
+    views, both true poses (world from agent)."""
+    rng = np.random.default_rng(seed)
+    world = make_layout(30, rng, 100.0)
+    out = []
+    for t in range(frames):
+        P_ego = se2_matrix(-30.0 + 1.5 * t, -5.0, 0.3 + 0.004 * t)
+        P_col = se2_matrix(20.0 - 1.2 * t, 8.0 + 0.3 * t, 2.5 - 0.003 * t)
+        out.append((_view(world, P_ego, rng, noise_m), _view(world, P_col, rng, noise_m),
+                    P_ego, P_col))
+    return out
+
+
+def _run(tracker: LinkTracker, stream, *, drift=None, ego_jump=None, motions=None
+         ) -> list[tuple[LinkResult, np.ndarray]]:
+    """Feed ``stream``; ``drift``: per-frame odometry noise (m, deg) as a random walk;
+    ``ego_jump``: {frame: extra (3, 3)} composed into the ego's motion there; ``motions``:
+    {frame: (ego_motion, collab_motion)} replacing them. Returns (result, true T) per frame."""
+    rng = np.random.default_rng(7)
+    results = []
+    prev = None
+    for t, (ego, col, P_ego, P_col) in enumerate(stream):
+        m_ego = m_col = None
+        if prev is not None:
+            m_ego = se2_inverse(prev[0]) @ P_ego
+            m_col = se2_inverse(prev[1]) @ P_col
+            if drift is not None:
+                m_ego = m_ego @ se2_matrix(*rng.normal(0, drift[0], 2),
+                                           np.radians(rng.normal(0, drift[1])))
+                m_col = m_col @ se2_matrix(*rng.normal(0, drift[0], 2),
+                                           np.radians(rng.normal(0, drift[1])))
+            if ego_jump is not None and t in ego_jump:
+                m_ego = m_ego @ ego_jump[t]
+            if motions is not None and t in motions:
+                m_ego, m_col = motions[t]
+        res = tracker.update(ego, col, ego_motion=m_ego, collab_motion=m_col,
+                             timestamp_s=0.2 * t)
+        results.append((res, se2_inverse(P_ego) @ P_col))
+        prev = (P_ego, P_col)
+    return results
+
+
+def _wrong(res: LinkResult, T_true: np.ndarray) -> bool:
+    return res.success and pose_error(res.transform, T_true)[0] > 3.0
+
+
+def test_planted_stream_is_accepted_within_two_frames_and_stays_right():
+    results = _run(LinkTracker(), _stream(0, 15))
+    assert results[0][0].success or results[1][0].success
+    for t, (res, T_true) in enumerate(results[2:], start=2):
+        assert res.success, (t, res.reason)
+        dt, dyaw = pose_error(res.transform, T_true)
+        assert dt < 0.3 and dyaw < 1.0, (t, dt, dyaw)
+        assert res.frames_tracked >= 2
+        assert res.evidence is not None and res.evidence.n_objects >= 3
+
+
+def test_odometry_drift_is_tolerated():
+    """0.02 m per axis and 0.05 deg per frame of random-walk drift on both odometries."""
+    results = _run(LinkTracker(), _stream(1, 25), drift=(0.02, 0.05))
+    for t, (res, T_true) in enumerate(results[2:], start=2):
+        assert res.success, (t, res.reason)
+        assert pose_error(res.transform, T_true)[0] < 0.5
+
+
+def test_a_planted_false_hypothesis_is_dropped():
+    """Frame 0 carries a perfect coincidence: the collaborator's message is a copy of the ego's
+    own boxes under a false pose (the single-frame test cannot tell). From frame 1 on the
+    messages are true; the carried false pose is contradicted, never reported again, dropped
+    with a reason, and the true pose is accepted."""
+    stream = _stream(2, 12)
+    ego0, _, P_ego0, P_col0 = stream[0]
+    T_false = se2_matrix(6.0, -4.0, 0.4) @ se2_inverse(P_ego0) @ P_col0
+    stream[0] = (ego0, transform_boxes(se2_inverse(T_false), ego0), P_ego0, P_col0)
+    results = _run(LinkTracker(), stream)
+    first = results[0][0]
+    assert first.success and pose_error(first.transform, T_false)[0] < 0.1  # the planted lie
+    cfg = LinkConfig()
+    wrong = [t for t, (res, T_true) in enumerate(results) if _wrong(res, T_true)]
+    assert wrong == [0]
+    assert len(wrong) <= cfg.drop_after_frames
+    assert any(res.dropped is not None and "dropped" in res.dropped for res, _ in results)
+    for t, (res, T_true) in enumerate(results[3:], start=3):
+        assert res.success and pose_error(res.transform, T_true)[0] < 0.3, (t, res.reason)
+
+
+def test_static_repetition_does_not_accumulate_evidence():
+    """Neither agent moves and nothing moves: the same weak coincidence seen 30 times is one
+    observation. Its evidence stays that of one frame and never crosses the threshold."""
+    rng = np.random.default_rng(3)
+    ego = np.array([[0.0, 0.0, 0.8, 2.0, 1.8, 1.6, 0.0],
+                    [7.0, 1.0, 0.8, 2.0, 1.8, 1.6, 0.5],
+                    [60.0, 40.0, 0.8, 4.5, 1.9, 1.6, 0.2]])
+    T_false = se2_matrix(-12.0, 5.0, 0.7)
+    collab_true = transform_boxes(se2_inverse(T_false), ego[:2])
+    collab_true[:, 3:6] += [[0.4, 0.1, 0.0], [-0.3, 0.2, 0.0]]
+    far = np.array([[-70.0, -50.0, 0.8, 4.4, 1.9, 1.6, 1.0]])
+    tracker = LinkTracker()
+    frame_evidence, evidence = [], []
+    for t in range(30):
+        collab = np.concatenate([collab_true, far])
+        collab[:2, :2] += rng.normal(0.0, 0.15, size=(2, 2))
+        res = tracker.update(ego, collab, ego_motion=None if t == 0 else np.eye(3),
+                             collab_motion=None if t == 0 else np.eye(3))
+        assert not res.success, (t, res.reason)
+        assert res.evidence is not None
+        frame_evidence.append(res.evidence.frame_evidence_nats)
+        evidence.append(res.evidence.evidence_nats)
+    # the coincidence is real evidence on every frame: summed over frames it would be accepted
+    assert min(frame_evidence) > 0.0
+    assert sum(frame_evidence) > 10 * LinkConfig().min_evidence_nats
+    assert max(evidence) <= max(frame_evidence) + 1e-6
+
+
+def test_relocalization_jump_drops_and_reacquires():
+    stream = _stream(4, 20)
+    jump = {10: se2_matrix(8.0, -3.0, np.radians(20.0))}
+    results = _run(LinkTracker(), stream, ego_jump=jump)
+    assert all(res.success for res, _ in results[2:10])
+    assert not any(_wrong(res, T_true) for res, T_true in results)
+    assert any(res.dropped is not None for res, _ in results[10:13])
+    for t, (res, T_true) in enumerate(results[12:], start=12):
+        assert res.success and pose_error(res.transform, T_true)[0] < 0.3, (t, res.reason)
+
+
+@pytest.mark.parametrize("bad", ["nan", "far"])
+def test_nan_or_implausible_motion_resets_with_a_reason(bad):
+    stream = _stream(5, 14)
+    P_e, P_c = stream[7][2], stream[8][2]
+    motion = (np.full((3, 3), np.nan) if bad == "nan"
+              else se2_matrix(10_000.0, 0.0, 0.0) @ se2_inverse(P_e) @ P_c)
+    results = _run(LinkTracker(), stream, motions={8: (motion, np.eye(3))})
+    res = results[8][0]
+    assert res.dropped is not None and res.dropped.startswith("reset: ego_motion")
+    assert ("not finite" in res.dropped) if bad == "nan" else ("max_motion_m" in res.dropped)
+    assert res.frames_tracked <= 1  # nothing carried over the reset
+    assert not any(_wrong(r, T_true) for r, T_true in results)
+    assert all(r.success for r, _ in results[10:])
+
+
+def test_a_gap_in_timestamps_starts_afresh():
+    stream = _stream(6, 6)
+    tracker = LinkTracker(LinkConfig(max_gap_s=1.0))
+    prev = None
+    for t, (ego, col, P_e, P_c) in enumerate(stream):
+        m = (None, None) if prev is None else (se2_inverse(prev[0]) @ P_e,
+                                               se2_inverse(prev[1]) @ P_c)
+        res = tracker.update(ego, col, ego_motion=m[0], collab_motion=m[1],
+                             timestamp_s=0.2 * t + (5.0 if t >= 4 else 0.0))
+        prev = (P_e, P_c)
+        if t == 4:
+            assert res.dropped is not None and "max_gap_s" in res.dropped
+            assert res.frames_tracked <= 1
+
+
+def test_bad_input_raises_value_error_naming_the_argument():
+    ego, col, _, _ = _stream(0, 1)[0]
+    tracker = LinkTracker()
+    kw = {"ego_motion": None, "collab_motion": None}
+    with pytest.raises(ValueError, match="ego_boxes"):
+        tracker.update(ego[:, :6], col, **kw)
+    bad = col.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="collab_boxes"):
+        tracker.update(ego, bad, **kw)
+    with pytest.raises(ValueError, match="ego_labels"):
+        tracker.update(ego, col, ego_labels=np.zeros(len(ego) + 1, dtype=int), **kw)
+    with pytest.raises(ValueError, match="collab_scores"):
+        tracker.update(ego, col, collab_scores=np.ones(len(col) - 1), **kw)
+    with pytest.raises(ValueError, match="ego_motion"):
+        tracker.update(ego, col, ego_motion=np.eye(2), collab_motion=None)
+    with pytest.raises(ValueError, match="collab_motion"):
+        tracker.update(ego, col, ego_motion=None, collab_motion=np.ones((3, 3)))
+    with pytest.raises(ValueError, match="timestamp_s"):
+        tracker.update(ego, col, timestamp_s=float("nan"), **kw)
+    with pytest.raises(ValueError, match="config"):
+        LinkTracker(config="fast")
+    with pytest.raises(ValueError, match="window_frames"):
+        LinkConfig(window_frames=0)
+    with pytest.raises(ValueError, match="keep_margin_nats"):
+        LinkConfig(min_margin_nats=3.0, keep_margin_nats=5.0)
+    # nothing above was taken in: the tracker starts afresh and accepts a good frame
+    assert tracker.update(ego, col, **kw).n_hypotheses >= 1
