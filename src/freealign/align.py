@@ -37,6 +37,7 @@ __all__ = [
     "mirrored",
     "prior_gate",
     "rank_hypotheses",
+    "transforms_differ",
 ]
 
 
@@ -315,7 +316,7 @@ def _scored_candidates(tables: PairTables, candidates: Candidates) -> Scored:
     return Scored(scored.transforms, scored.partner, llr)
 
 
-def _differs(Ts: NDArray, T: NDArray, centroid: NDArray, cfg: AcceptanceConfig
+def transforms_differ(Ts: NDArray, T: NDArray, centroid: NDArray, cfg: AcceptanceConfig
              ) -> NDArray[np.bool_]:
     """``(K,)``: whether each of ``Ts`` ``(K, 3, 3)`` moves ``centroid`` (m) away from where
     ``T`` puts it, or rotates differently, beyond the limits."""
@@ -484,12 +485,12 @@ def decoy_evidence(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig) -> tupl
 def _distinct_best(T: NDArray, llr: NDArray, centroid: NDArray, cfg: AcceptanceConfig
                    ) -> NDArray[np.float64]:
     """The evidence, highest first, of up to ``cfg.decoy_pool`` transforms of ``T``
-    ``(K, 3, 3)`` that differ from each other (:func:`_differs`)."""
+    ``(K, 3, 3)`` that differ from each other (:func:`transforms_differ`)."""
     order = np.argsort(-llr, kind="stable")
     order = order[np.isfinite(llr[order])]
     kept: list[int] = []
     for k in order:
-        if not kept or _differs(T[kept], T[k], centroid, cfg).all():
+        if not kept or transforms_differ(T[kept], T[k], centroid, cfg).all():
             kept.append(int(k))
             if len(kept) >= cfg.decoy_pool:
                 break
@@ -524,7 +525,7 @@ def _decide(tables: PairTables, ranked: Ranked, cfg: AlignConfig,
     centroid = tables.gb.centres[matches[:, 1]].mean(axis=0)
     others = [s for s in (ranked.candidates, ranked.scored, rivals) if s is not None]
     rival_llr = np.concatenate(
-        [s.log_likelihood_ratio[_differs(s.transforms, T, centroid, cfg.acceptance)]
+        [s.log_likelihood_ratio[transforms_differ(s.transforms, T, centroid, cfg.acceptance)]
          for s in others] + [[0.0]])
     evidence = _evidence(tables, T, matches, fit.rmse_m, llr=best_llr,
                          margin=best_llr - float(rival_llr.max()))

@@ -78,8 +78,8 @@ def test_true_pairs_lead_their_decoy(seed):
     ev = res.evidence
     lead = ev.log_likelihood_ratio - max(ev.decoy_log_likelihood_ratio, 0.0)
     assert lead >= decoy_lead_threshold(AcceptanceConfig()) * max(ev.decoy_scale_nats, 1.0)
-    best, scale = decoy_evidence(build_graph(pair.ego_boxes), build_graph(pair.collab_boxes),
-                                 AlignConfig())
+    best, _ = decoy_evidence(build_graph(pair.ego_boxes), build_graph(pair.collab_boxes),
+                             AlignConfig())
     assert best == pytest.approx(ev.decoy_log_likelihood_ratio)
     assert best < ev.log_likelihood_ratio
 
