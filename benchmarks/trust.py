@@ -63,7 +63,12 @@ from tqdm import tqdm
 from freealign import AlignConfig, align
 from freealign.datasets.cases import PairCase
 from freealign.evaluation.grid import GRID, GridCell, grid_cells
-from freealign.evaluation.metrics import PairOutcome, SpatialSummary, summarize_spatial
+from freealign.evaluation.metrics import (
+    CORRECT_TRANSLATION_M,
+    PairOutcome,
+    SpatialSummary,
+    summarize_spatial,
+)
 from freealign.evaluation.spatial import evaluate
 from freealign.evaluation.splits import (
     SimScene,
@@ -232,12 +237,13 @@ def table_row(split: str, name: str, rec: dict) -> list[str]:
     reasons = ", ".join(f"{k} {v}" for k, v in list(rec["rejection_reasons_solvable"].items())[:3])
     return [split, name, s.n_pairs, s.n_solvable, fmt(rec["n_common_median"], 0),
             fmt_percent(s.recall), f"{s.n_false_accepts} ({fmt_percent(s.false_accept_rate, 2)})",
+            sum(f["translation_error_m"] > CORRECT_TRANSLATION_M for f in rec["false_accepts"]),
             fmt(s.translation_error_m_median, 3), fmt(s.time_ms_median, 1),
             fmt(rec["align_time_s"], 1), reasons or "–"]
 
 
 HEADER = ["split", "cell", "pairs", "solvable", "median n_common", "recall of solvable",
-          "false accepts / all pairs", "median transl. err. m (correct)", "ms median",
+          "false accepts / all pairs", "of which > 3 m wrong", "median transl. err. m (correct)", "ms median",
           "align s", "rejected solvable: top reasons"]
 
 

@@ -56,6 +56,9 @@ class AlignConfig:
             (``AlignResult.noise_m``) and the noise its residuals show
             (``AlignResult.noise_estimate_m``). None, or a value not above
             ``centre_noise_m``: only ``centre_noise_m`` is tried.
+        heading_noise_factor: at that second level, the heading tolerance of the search and
+            the heading spread and largest heading residual of the acceptance test are this
+            many times wider (a detector whose centres are noisier usually has noisier yaws).
         distance_tolerance_m: overrides the derived edge tolerance (m).
         association_gate_m: re-association gate under the estimated transform (m); default
             ``10 * centre_noise_m`` within [1, 2] m (a wider gate reaches the neighbouring
@@ -92,6 +95,7 @@ class AlignConfig:
 
     centre_noise_m: float = 0.1
     max_centre_noise_m: float | None = 0.4
+    heading_noise_factor: float = 2.0
     distance_tolerance_m: float | None = None
     association_gate_m: float | None = None
     heading_tolerance_deg: float | None = 12.0
@@ -109,6 +113,9 @@ class AlignConfig:
     def __post_init__(self) -> None:
         check_positive("centre_noise_m", self.centre_noise_m)
         check_positive("max_centre_noise_m", self.max_centre_noise_m, optional=True)
+        check_positive("heading_noise_factor", self.heading_noise_factor)
+        if self.heading_noise_factor < 1.0:
+            raise ValueError(f"heading_noise_factor: expected >= 1, got {self.heading_noise_factor}")
         check_positive("prior_gate_m", self.prior_gate_m, optional=True)
         check_positive("distance_tolerance_m", self.distance_tolerance_m, optional=True)
         check_positive("association_gate_m", self.association_gate_m, optional=True)
@@ -141,6 +148,23 @@ class AlignConfig:
         if self.association_gate_m is not None:
             return self.association_gate_m
         return min(max(1.0, 10.0 * self.centre_noise_m), 2.0)
+
+    def levels(self) -> tuple[AlignConfig, ...]:
+        """The configurations the self-calibration tries, in order: this one, then (with
+        ``max_centre_noise_m``) the looser detector model: that centre noise, and the heading
+        tolerances and the heading noise of the evidence widened ``heading_noise_factor``
+        times."""
+        if len(self.noise_levels_m) == 1:
+            return (self,)
+        f = self.heading_noise_factor
+        acc = replace(self.acceptance,
+                      heading_sigma_deg=self.acceptance.heading_sigma_deg * f,
+                      max_heading_residual_deg=min(self.acceptance.max_heading_residual_deg * f,
+                                                   45.0))
+        heading = (None if self.heading_tolerance_deg is None
+                   else min(self.heading_tolerance_deg * f, 45.0))
+        return (self, replace(self, centre_noise_m=self.noise_levels_m[1],
+                              heading_tolerance_deg=heading, acceptance=acc))
 
     @property
     def noise_levels_m(self) -> tuple[float, ...]:
@@ -392,8 +416,7 @@ def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
                          "need at least 3 each")
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
     first = None
-    for sigma in cfg.noise_levels_m:
-        level = cfg if sigma == cfg.centre_noise_m else replace(cfg, centre_noise_m=sigma)
+    for level in cfg.levels():
         result = _align_level(ga, gb, node_ok, level, prior)
         if result.success:
             return result

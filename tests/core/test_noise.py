@@ -84,3 +84,16 @@ def test_noise_levels_follow_the_config():
     assert AlignConfig(centre_noise_m=0.5).noise_levels_m == (0.5,)
     with pytest.raises(ValueError, match="max_centre_noise_m"):
         AlignConfig(max_centre_noise_m=-1.0)
+
+
+def test_the_second_level_widens_the_heading_model():
+    first, second = AlignConfig().levels()
+    assert first == AlignConfig()
+    assert second.centre_noise_m == pytest.approx(0.4)
+    assert second.heading_tolerance_deg == pytest.approx(24.0)
+    assert second.acceptance.heading_sigma_deg == pytest.approx(6.0)
+    assert second.acceptance.max_heading_residual_deg == pytest.approx(20.0)
+    assert AlignConfig(max_centre_noise_m=None).levels() == (AlignConfig(max_centre_noise_m=None),)
+    assert AlignConfig(heading_tolerance_deg=None).levels()[1].heading_tolerance_deg is None
+    with pytest.raises(ValueError, match="heading_noise_factor"):
+        AlignConfig(heading_noise_factor=0.5)
