@@ -18,11 +18,11 @@ scene of parked cars, whatever is true):
   the odometry, re-associated there, refitted jointly over the window (one rigid transform for
   all frames: refinement absorbs odometry drift, and no frame gets its own freedom) and scored
   on the same frames: rivals compete on equal terms and nothing is stale.
-* **Novelty.** A frame adds information only when something changed: a frame in which neither
-  agent moved (odometry below ``static_translation_m`` / ``static_rotation_deg``) and none of
-  the objects a hypothesis matches moved (each within ``static_object_m`` of a box of the
-  previous frame) repeats the previous observation. Such runs of frames count once, by their
-  mean evidence, so a static coincidence cannot cross the threshold by repetition.
+* **Novelty.** Repeating an observation adds no information: a static coincidence seen 30
+  times is still one coincidence, and parked cars seen again from a moving agent are the same
+  cars. Every matched pair and every unexplained box of the window is moved into the present
+  with the odometry; observations within ``same_object_m`` of each other are one object and
+  count once (a matched object by the mean of its pairs' evidence).
 * **Sequential test.** A hypothesis's evidence is the largest sum, over the novel views of a
   suffix of the window that ends at the newest frame, of its per-view log-likelihood ratios
   (nats): a pose that became right recently (a collaborator that came into view, a
