@@ -86,7 +86,7 @@ class AlignConfig:
             the boxes (translation plus range times the rotation error in rad). Only for an
             authenticated prior: the gated search measures its margin among the candidates
             inside the gate, so a pose an attacker picks to land on a coincidence of the two
-            views can be accepted (``benchmarks/results/adversarial.md``: 100 of 1000 such
+            views can be accepted (``benchmarks/results/adversarial.md``: 54 of 1000 such
             spoofs on V2X-Sim with a 5 m gate, none without the gate).
         prior_fallback: with ``prior_gate_m``, whether a gated search that accepts nothing is
             followed by the full search (True) or the message is rejected (False: faster, but
