@@ -34,12 +34,12 @@ import dataclasses
 import itertools
 import json
 import logging
-import math
 import os
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 from freealign._extras import require
+from freealign._text import fmt, is_missing, jsonable
 from freealign.cli._checks import check_output_file, require_extra
 from freealign.datasets.cases import PairCase, frame_cases
 from freealign.evaluation.metrics import PairOutcome, SpatialSummary, summarize_spatial
@@ -143,11 +143,11 @@ def load_cases(*, data: str | Path | None = None, preset: str | None = None,
 
 
 def _fmt(x: float | None, digits: int = 2) -> str:
-    return "-" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+    return fmt(x, digits, missing="-")
 
 
 def _pct(x: float | None, digits: int = 1) -> str:
-    return "-" if x is None or not math.isfinite(x) else f"{100.0 * x:.{digits}f}%"
+    return "-" if is_missing(x) else f"{100.0 * x:.{digits}f}%"
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -189,18 +189,6 @@ def histogram_table(bins: dict[str, list[dict]], n_pairs: int) -> str:
     return _table(header, rows)
 
 
-def _jsonable(x: object) -> object:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if hasattr(x, "item") and not isinstance(x, (str, bytes)):
-        return _jsonable(x.item())  # numpy scalars
-    return x
-
-
 def report(cases: Sequence[PairCase], outcomes: dict[str, list[PairOutcome]],
            settings: dict) -> dict:
     """The numbers of one run: ``settings``, ``methods``, ``n_pairs``, ``n_solvable``,
@@ -213,7 +201,7 @@ def report(cases: Sequence[PairCase], outcomes: dict[str, list[PairOutcome]],
     reasons = {m: dict(collections.Counter(o.reason.split(":", 1)[0] for o in outs
                                            if o.solvable and not o.accepted).most_common())
                for m, outs in outcomes.items()}
-    return _jsonable({
+    return jsonable({
         "settings": settings,
         "methods": list(outcomes),
         "n_pairs": len(cases),

@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from freealign._extras import EXTRAS, MODULE_EXTRAS, MissingExtraError, missing_extra
+from freealign._text import fmt
 from freealign._validation import BOX_COLUMNS, as_boxes, as_per_box
 from freealign._version import __version__
 from freealign.align import AlignConfig, AlignResult, align
@@ -161,10 +162,6 @@ def _load_npy(path: Path) -> NDArray[np.float64]:
     return data
 
 
-def _fmt(value: float, digits: int) -> str:
-    return "-" if not math.isfinite(value) else f"{value:.{digits}f}"
-
-
 def _align_case(case: PairCase, config: AlignConfig) -> tuple[AlignResult, PairOutcome]:
     start = time.perf_counter()
     result = align(case.ego_boxes, case.collab_boxes, ego_labels=case.ego_labels,
@@ -210,16 +207,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         dr = outcome.rotation_error_deg if outcome.accepted else math.nan
         print(f"{scene:>5} {frame:>5} {ego:>4} {collab:>6} {case.n_common:>6} "
               f"{'yes' if result.success else 'no':>3} {result.n_matches:>7} "
-              f"{_fmt(dt, 3):>7} {_fmt(dr, 3):>7} {outcome.time_ms:>6.1f}  {result.reason}")
+              f"{fmt(dt, 3):>7} {fmt(dr, 3):>7} {outcome.time_ms:>6.1f}  {result.reason}")
     s = summarize_spatial(outcomes)
     n_accepted = sum(o.accepted for o in outcomes)
     print(f"summary: {s.n_pairs} pairs, {s.n_solvable} solvable (n_common >= 3), "
           f"{n_accepted} accepted, {s.n_correct} correct (error <= 3 m), "
-          f"{s.n_false_accepts} false accepts; recall {_fmt(s.recall, 3)}, "
-          f"error rate {_fmt(s.error_rate, 3)}")
-    print(f"correct pairs: translation error median {_fmt(s.translation_error_m_median, 3)} m, "
-          f"rotation error median {_fmt(s.rotation_error_deg_median, 3)} deg; time per pair "
-          f"median {_fmt(s.time_ms_median, 1)} ms, p95 {_fmt(s.time_ms_p95, 1)} ms")
+          f"{s.n_false_accepts} false accepts; recall {fmt(s.recall, 3)}, "
+          f"error rate {fmt(s.error_rate, 3)}")
+    print(f"correct pairs: translation error median {fmt(s.translation_error_m_median, 3)} m, "
+          f"rotation error median {fmt(s.rotation_error_deg_median, 3)} deg; time per pair "
+          f"median {fmt(s.time_ms_median, 1)} ms, p95 {fmt(s.time_ms_p95, 1)} ms")
 
     accepted = [k for k, r in enumerate(results) if r.success]
     pool = accepted if accepted else list(range(len(results)))
@@ -271,7 +268,7 @@ def _cmd_align(args: argparse.Namespace) -> int:
     print(f"success:   {record['success']}")
     print(f"reason:    {record['reason']}")
     print(f"n_matches: {record['n_matches']}")
-    print(f"score:     {_fmt(result.score, 4)} (MASS discrepancy, lower is better)")
+    print(f"score:     {fmt(result.score, 4)} (MASS discrepancy, lower is better)")
     print("T_ego_from_collab:" + ("" if result.success else " (identity: not trusted)"))
     for row in record["transform"]:
         print("  [" + " ".join(f"{v:12.6f}" for v in row) + " ]")
