@@ -205,3 +205,15 @@ def test_bad_input_raises_value_error_naming_the_argument():
         LinkConfig(min_margin_nats=3.0, keep_margin_nats=5.0)
     # nothing above was taken in: the tracker starts afresh and accepts a good frame
     assert tracker.update(ego, col, **kw).n_hypotheses >= 1
+
+
+def test_the_link_estimates_its_detectors_noise():
+    """0.12 m of per-axis noise on both sides: the residuals of the accepted frames move the
+    link's noise estimate from the 0.1 m prior to the planted level."""
+    results = _run(LinkTracker(), _stream(21, 40, noise_m=0.12))
+    accepted = [r for r, _ in results if r.success]
+    assert len(accepted) >= 30
+    assert results[0][0].noise_m == pytest.approx(0.1, abs=0.05)
+    assert results[-1][0].noise_m == pytest.approx(0.12, rel=0.2)
+    clean = _run(LinkTracker(), _stream(21, 40, noise_m=0.02))
+    assert clean[-1][0].noise_m < 0.06

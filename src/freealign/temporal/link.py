@@ -65,10 +65,11 @@ from freealign.align import (
     rank_hypotheses,
     transforms_differ,
 )
-from freealign.geometry import se2_from_4x4
+from freealign.geometry import se2_from_4x4, transform_points
 from freealign.graph import build_graph, half_turn_distance, wrap_half_turn
 from freealign.mass import anchor_ranking, node_compatibility
-from freealign.scoring import PairTables
+from freealign.noise import NoiseEstimate
+from freealign.scoring import PairTables, matches_from_partner
 
 __all__ = ["LinkConfig", "LinkEvidence", "LinkResult", "LinkTracker"]
 
@@ -183,6 +184,9 @@ class LinkResult:
         n_hypotheses: hypotheses kept for the next frame.
         dropped: why the accepted pose, or every hypothesis, was dropped in this update (None
             when nothing was).
+        noise_m: the link's centre noise (m) estimated from the residuals of every pose it
+            accepted so far, with ``LinkConfig.align.centre_noise_m`` as prior
+            (:class:`freealign.noise.NoiseEstimate`; kept across resets: it is the detectors').
     """
 
     success: bool
@@ -193,6 +197,7 @@ class LinkResult:
     estimate: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
     n_hypotheses: int = 0
     dropped: str | None = None
+    noise_m: float = float("nan")
 
 
 @dataclass(eq=False)
@@ -426,6 +431,7 @@ class LinkTracker:
         check_config(cfg.align)
         self.config = cfg
         self._views: deque[_View] = deque(maxlen=cfg.window_frames)
+        self._noise = NoiseEstimate(prior_m=cfg.align.centre_noise_m)
         self._hypotheses: list[_Hypothesis] = []
         self._accepted: _Hypothesis | None = None
         self._last_time_s: float | None = None
@@ -693,15 +699,26 @@ class LinkTracker:
                 self._accepted = None
         if success:
             self._accepted = best
+            self._add_residuals(T)
         elif dropped is not None:
             reason = f"{dropped}; {reason}"
         return LinkResult(success=success, transform=T.copy() if success else np.eye(3),
                           reason=reason, evidence=evidence, frames_tracked=best.age - 1,
                           estimate=T.copy(), n_hypotheses=len(self._hypotheses),
-                          dropped=dropped)
+                          dropped=dropped, noise_m=self._noise.noise_m)
+
+    def _add_residuals(self, T: NDArray[np.float64]) -> None:
+        """The accepted pose's centre residuals on the newest frame, into the link's noise."""
+        tables = self._views[-1].tables
+        matches = matches_from_partner(tables.associate(T[None])[0])
+        if len(matches):
+            moved = transform_points(T, tables.gb.centres[matches[:, 1]])
+            self._noise.add(np.linalg.norm(moved - tables.ga.centres[matches[:, 0]], axis=1),
+                            cap_m=tables.gate_m)
 
     def _nothing(self, reason: str, dropped: str | None) -> LinkResult:
         self._accepted = None
         self._hypotheses = []
         return LinkResult(success=False, transform=np.eye(3), reason=dropped or reason,
-                          evidence=None, frames_tracked=0, n_hypotheses=0, dropped=dropped)
+                          evidence=None, frames_tracked=0, n_hypotheses=0, dropped=dropped,
+                          noise_m=self._noise.noise_m)
