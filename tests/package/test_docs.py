@@ -21,7 +21,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 MAX_README_LINES = 150
 SETUP_COMMANDS = (
-    "python3 -m pip install -e . && freealign demo --out scene.png",
+    'python3 -m pip install -e ".[plot]" && freealign demo --out scene.png',
     'python3 -m pip install -e ".[test]" && OMP_NUM_THREADS=1 python3 -m pytest',
 )
 DOTTED = re.compile(r"\bfreealign(?:\.[A-Za-z_]\w*)+")
