@@ -265,3 +265,13 @@ def test_python_dash_m_freealign(tmp_path):
     done = subprocess.run([sys.executable, "-m", "freealign", "align", str(tmp_path / "no.json"),
                            str(good)], capture_output=True, text=True, check=False)
     assert done.returncode == 2 and "no.json" in done.stderr
+
+
+def test_the_training_record_names_no_local_path():
+    from freealign.cli.train import recorded_command
+
+    assert recorded_command(["-v", "train", "--data", "../shared/data/v2xsim", "--out",
+                             "/tmp/gnn.npz", "--steps", "3"]) == (
+        "freealign -v train --data DATA --out OUT --steps 3")
+    assert recorded_command(["train", "--checkpoints=/x/y"]) == (
+        "freealign train --checkpoints=CHECKPOINTS")

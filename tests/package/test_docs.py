@@ -139,6 +139,16 @@ def test_no_file_cites_a_design_document_outside_the_repository():
     assert offenders == []
 
 
+def test_the_package_names_no_file_outside_the_repository():
+    """The installed package never has the shared data beside it: it cites the project's docs."""
+    needles = ("shared/" + "data", "../" + "shared")
+    offenders = [f"{path.relative_to(ROOT)}: {n}"
+                 for path in (ROOT / "src" / "freealign").rglob("*")
+                 if path.is_file() and path.suffix in {".py", ".md", ".json", ".txt"}
+                 for n in needles if n in path.read_text(errors="replace")]
+    assert offenders == []
+
+
 def test_cited_design_sections_exist():
     design = (ROOT / "docs" / "design.md").read_text()
     sections = set(re.findall(r"^## (\d+)\. ", design, re.MULTILINE))

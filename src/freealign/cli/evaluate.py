@@ -8,7 +8,7 @@ section 5.
                            [--plot OUT.png] [--no-progress]
 
 ``--data`` reads V2X-Sim JSON Lines (a ``.jsonl`` file or a folder of them, the layout of
-``shared/data/v2xsim`` and of what ``freealign simulate`` writes); ``--preset`` generates frames
+the V2X-Sim export (docs/datasets.md) and of what ``freealign simulate`` writes); ``--preset`` generates frames
 with ``freealign.sim.generate`` (``opv2v``, ``dair``, ``v2xsim``; seeded by ``--seed``). Every
 ordered agent pair of the first ``--frames`` frames, every ``--stride``-th of them, is aligned by
 each ``--method`` (names of :data:`freealign.evaluation.spatial.METHODS`); the table printed has

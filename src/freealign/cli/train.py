@@ -15,6 +15,7 @@ import argparse
 import json
 import shlex
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from freealign.cli._checks import check_output_dir, require_extra
@@ -108,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)  # the entry point's choice (docs/design.md section 5: one thread)
     argv = sys.argv[1:] if sys.argv and Path(sys.argv[0]).name == "freealign" else []
-    command = "freealign " + " ".join(shlex.quote(a) for a in argv) if argv else "freealign train"
+    command = recorded_command(argv)
     record = train(out, config=config, data_dir=args.data, checkpoint_dir=args.checkpoints,
                    command=command, progress=not args.no_progress)
     val = record["validation"]
@@ -117,3 +118,24 @@ def run(args: argparse.Namespace) -> int:
     print(json.dumps({"without_gnn": val["without_gnn"], "with_gnn": val["chosen"],
                       "best_epoch": val["best_epoch"]}, indent=2))
     return 0
+
+
+PATH_OPTIONS = ("--data", "--out", "--checkpoints")
+"""Options whose value is a path on the machine that trained: the record names the option."""
+
+
+def recorded_command(argv: Sequence[str]) -> str:
+    """The command line as the weights' record keeps it: paths (:data:`PATH_OPTIONS`) become
+    the option's name (``--data DATA``), since they mean nothing on another machine."""
+    out = []
+    for k, arg in enumerate(argv):
+        previous = argv[k - 1] if k else ""
+        if previous in PATH_OPTIONS:
+            out.append(previous.lstrip("-").upper())
+        elif arg.startswith(PATH_OPTIONS) and "=" in arg:
+            name = arg.split("=", 1)[0]
+            out.append(f"{name}={name.lstrip('-').upper()}")
+        else:
+            out.append(shlex.quote(arg))
+    return "freealign " + " ".join(out) if out else "freealign train"
+

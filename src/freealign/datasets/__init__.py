@@ -3,7 +3,7 @@
 Every loader yields :class:`Frame` records of :class:`AgentFrame` (docs/design.md section 2 frames
 and units; :mod:`freealign.datasets.records`):
 
-- :func:`load_v2xsim`: V2X-Sim JSON Lines (``shared/data/v2xsim``) and what ``freealign
+- :func:`load_v2xsim`: V2X-Sim JSON Lines (the V2X-Sim export (docs/datasets.md)) and what ``freealign
   simulate`` writes (with timestamps and GNSS poses);
 - :func:`load_opv2v`: OPV2V / V2XSet (OpenCOOD YAML, CARLA's left-handed world converted);
 - :func:`load_dair_v2x`: DAIR-V2X-C (vehicle + infrastructure JSON labels and calibrations).

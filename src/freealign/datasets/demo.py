@@ -1,6 +1,6 @@
 """The small V2X-Sim sample shipped inside the package (``freealign/data/demo.jsonl``).
 
-Three frames copied verbatim from the JSON Lines export in ``shared/data/v2xsim`` (scene 5 frame
+Three frames copied verbatim from the JSON Lines export in the V2X-Sim export (docs/datasets.md) (scene 5 frame
 50, scene 8 frame 70, scene 27 frame 60; 15 agents, 62 ordered agent pairs). They hold pairs that
 share up to 19 detections as well as an agent that shares nothing with the others, so both a
 correct alignment and a necessary rejection can be shown without the full data set. Load them

@@ -1,4 +1,4 @@
-"""V2X-Sim detections in the JSON Lines layout of ``shared/data/v2xsim`` (one frame per line),
+"""V2X-Sim detections in the JSON Lines layout of the V2X-Sim export (docs/datasets.md) (one frame per line),
 and the same layout as ``freealign simulate`` writes it.
 
 Each line: ``{"scene": int, "frame": int, "agents": {id: {"T_global_from_agent": 4x4,

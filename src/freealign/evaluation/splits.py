@@ -2,7 +2,7 @@
 
 Nothing that tunes a threshold may read a test split; a benchmark table names its split.
 
-**V2X-Sim** (the eight scenes of ``shared/data/v2xsim``: 1, 3, 4, 5, 8, 19, 27, 28) is split
+**V2X-Sim** (the eight scenes of the V2X-Sim export (docs/datasets.md): 1, 3, 4, 5, 8, 19, 27, 28) is split
 by scene, never by pair or frame (the frames of one scene share their objects and layout):
 :data:`V2XSIM_TUNE_SCENES` = 1, 3, 4, 5, 8, 19 and :data:`V2XSIM_TEST_SCENES` = 27, 28. The
 edge-feature network (:mod:`freealign.gnn.data`) trains on the tuning scenes except
@@ -67,7 +67,7 @@ __all__ = [
 ]
 
 V2XSIM_SCENES: tuple[int, ...] = (1, 3, 4, 5, 8, 19, 27, 28)
-"""The V2X-Sim scenes of ``shared/data/v2xsim``."""
+"""The V2X-Sim scenes of the V2X-Sim export (docs/datasets.md)."""
 V2XSIM_TUNE_SCENES: tuple[int, ...] = (1, 3, 4, 5, 8, 19)
 """V2X-Sim scenes that tuning and training may use."""
 V2XSIM_VALIDATION_SCENES: tuple[int, ...] = (19,)

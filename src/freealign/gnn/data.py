@@ -3,7 +3,7 @@
 A :class:`TrainingPair` is one ordered agent pair with its true correspondences (one-to-one
 within 1 m under the true transform, :func:`freealign.datasets.cases.common_correspondences`). Pairs
 come from ``freealign.sim.generate`` (one seed for training, another for validation, others
-for benchmarks) and from the V2X-Sim scenes of ``shared/data`` split by scene as
+for benchmarks) and from the V2X-Sim scenes of the V2X-Sim export (docs/datasets.md) split by scene as
 :mod:`freealign.evaluation.splits` fixes it (validation on
 :data:`~freealign.evaluation.splits.V2XSIM_VALIDATION_SCENES`, the
 :data:`~freealign.evaluation.splits.V2XSIM_TEST_SCENES` held out; every other scene trains).

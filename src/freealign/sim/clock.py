@@ -15,7 +15,7 @@ Times are seconds. For agent ``a`` in frame ``f`` of a scene:
 
 DAIR-V2X-C's residual asynchrony (vehicle minus infrastructure lidar timestamp over 6,606
 samples: mean -0.4 ms, std 17.5 ms, range -30..30 ms, percentiles 1/5/25/50/75/95/99 =
--29.6/-27.4/-16/-0.4/14.6/26.9/29.4 ms; ``shared/data/README.md``) is a uniform distribution:
+-29.6/-27.4/-16/-0.4/14.6/26.9/29.4 ms; docs/datasets.md) is a uniform distribution:
 U(-30, 30) ms has std 17.3 ms and percentiles -29.4/-27/-15/0/15/27/29.4 ms. The ``dair``
 preset uses mean -0.4 ms and half width 30 ms.
 """

@@ -1,4 +1,4 @@
-"""Write simulated frames in the V2X-Sim JSON Lines layout of ``shared/data`` (one file per
+"""Write simulated frames in the V2X-Sim JSON Lines layout of the V2X-Sim export (docs/datasets.md) (one file per
 scene, one frame per line), extended with timing and GNSS, readable by
 :func:`freealign.datasets.load_v2xsim`.
 
@@ -67,7 +67,7 @@ def frame_record(sim_frame: SimFrame) -> dict[str, Any]:
 
 
 def scene_file_name(scene: int) -> str:
-    """``scene_007.jsonl``: the file of one scene, as in ``shared/data/v2xsim``."""
+    """``scene_007.jsonl``: the file of one scene, as in the V2X-Sim export (docs/datasets.md)."""
     return f"scene_{int(scene):03d}.jsonl"
 
 

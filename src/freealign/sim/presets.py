@@ -8,7 +8,7 @@
   roadside lidar looks at the intersection over 120 deg; residual asynchrony of DAIR-V2X-C
   (see :mod:`freealign.sim.clock`).
 * ``v2xsim``: a roadside unit plus 2-5 vehicles around an intersection, 5 Hz keyframes, the
-  V2X-Sim detector of ``shared/data`` (64 m x 64 m grid, its noise), parked-car rows.
+  V2X-Sim detector of the V2X-Sim export (docs/datasets.md) (64 m x 64 m grid, its noise), parked-car rows.
 
 Overrides: any field of :class:`SimConfig` by name, and fields of its nested configurations
 with a double underscore (``vehicle_sensor__centre_noise_m=0.2``, ``gnss__pos_std_m=1.0``,

@@ -19,7 +19,7 @@ Pipeline per agent and frame, in the agent's sensor frame:
 6. *Scores*: ``sigmoid(N(score_logit_near - score_logit_slope_per_m * d
    - score_logit_occlusion * (1 - visibility), score_logit_std))``.
 
-The defaults are calibrated to the V2X-Sim detector of ``shared/data`` (README there): centre
+The defaults are calibrated to the V2X-Sim detector of the V2X-Sim export (docs/datasets.md) (README there): centre
 error median 0.08 m and 90th percentile 0.14 m (per-axis Rayleigh-like errors, 1.7x larger at
 35 m than at 5 m as measured there), heading error modulo pi median 1.4 deg and 95th percentile
 5.6 deg (a Laplace), flips 1.5 %, recall 0.97 inside its 64 m x 64 m grid, 1.3 false positives

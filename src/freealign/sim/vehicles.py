@@ -1,6 +1,6 @@
 """The vehicle-type mix: realistic sizes per class, sampled into SUMO vehicle types.
 
-Labels follow the V2X-Sim files of ``shared/data``: ``1`` four-wheeled vehicles (cars, vans,
+Labels follow the V2X-Sim files of the V2X-Sim export (docs/datasets.md): ``1`` four-wheeled vehicles (cars, vans,
 trucks, buses), ``2`` other road users (here motorcycles).
 """
 
