@@ -154,7 +154,7 @@ class AlignConfig:
         ``max_centre_noise_m``) the looser detector model: that centre noise, and the heading
         tolerances and the heading noise of the evidence widened ``heading_noise_factor``
         times."""
-        if len(self.noise_levels_m) == 1:
+        if self.max_centre_noise_m is None or self.max_centre_noise_m <= self.centre_noise_m:
             return (self,)
         f = self.heading_noise_factor
         acc = replace(self.acceptance,
@@ -163,15 +163,8 @@ class AlignConfig:
                                                    45.0))
         heading = (None if self.heading_tolerance_deg is None
                    else min(self.heading_tolerance_deg * f, 45.0))
-        return (self, replace(self, centre_noise_m=self.noise_levels_m[1],
+        return (self, replace(self, centre_noise_m=self.max_centre_noise_m,
                               heading_tolerance_deg=heading, acceptance=acc))
-
-    @property
-    def noise_levels_m(self) -> tuple[float, ...]:
-        """The centre-noise levels (m) the self-calibration tries, in order."""
-        if self.max_centre_noise_m is None or self.max_centre_noise_m <= self.centre_noise_m:
-            return (self.centre_noise_m,)
-        return (self.centre_noise_m, self.max_centre_noise_m)
 
     def mass_config(self) -> MassConfig:
         """The search configuration with this config's tolerances."""
@@ -197,7 +190,7 @@ class AlignResult:
         prior_gated: True when the result came from the prior-gated search
             (``AlignConfig.prior_gate_m``), False when from the full search.
         noise_m: the centre-noise level (m) whose search answered (one of
-            ``AlignConfig.noise_levels_m``).
+            ``AlignConfig.levels()``).
         noise_estimate_m: the per-axis centre noise (m) estimated from the matched pairs'
             residuals, with the level in use as prior (:func:`freealign.noise.noise_from_residuals`);
             nan when there are fewer than two matches.

@@ -324,25 +324,19 @@ def test_bev_iou_rotated_case_against_independent_computation():
     assert bev_iou([a], [b])[0, 0] == pytest.approx(want, rel=1e-9)
 
 
+OVERLAPPING_BOXES = st.lists(
+    st.builds(
+        lambda x, y, l, w, yaw: np.array([x, y, 0.0, l, w, 1.5, yaw]),
+        st.floats(-3, 3), st.floats(-3, 3), st.floats(0.5, 6), st.floats(0.5, 3),
+        st.floats(-np.pi, np.pi),
+    ),
+    min_size=1, max_size=4,
+).map(np.array)
+"""1-4 boxes of varied footprint within a few metres of each other."""
+
+
 @settings(max_examples=40, deadline=None)
-@given(
-    st.lists(
-        st.builds(
-            lambda x, y, l, w, yaw: np.array([x, y, 0.0, l, w, 1.5, yaw]),
-            st.floats(-3, 3), st.floats(-3, 3), st.floats(0.5, 6), st.floats(0.5, 3),
-            st.floats(-np.pi, np.pi),
-        ),
-        min_size=1, max_size=4,
-    ).map(np.array),
-    st.lists(
-        st.builds(
-            lambda x, y, l, w, yaw: np.array([x, y, 0.0, l, w, 1.5, yaw]),
-            st.floats(-3, 3), st.floats(-3, 3), st.floats(0.5, 6), st.floats(0.5, 3),
-            st.floats(-np.pi, np.pi),
-        ),
-        min_size=1, max_size=4,
-    ).map(np.array),
-)
+@given(OVERLAPPING_BOXES, OVERLAPPING_BOXES)
 def test_bev_iou_matrix_against_independent_computation(a, b):
     got = bev_iou(a, b)
     assert got.shape == (len(a), len(b))

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from searching import every_finished, hypotheses_of
 
-from freealign.align import AlignConfig, rank_hypotheses
 from freealign.evaluation.planted import make_layout, make_pair, random_se2
 from freealign.geometry import transform_boxes
 from freealign.graph import build_graph
@@ -19,19 +19,6 @@ TOLERANCE_M = 0.5
 DISTANCE_ONLY = MassConfig(heading_tolerance_deg=None, distance_tolerance_m=TOLERANCE_M)
 
 
-def hypotheses_of(ga, gb, ok, cfg: MassConfig):
-    """The production search (MASS, candidates ranked by evidence, the best finished) under
-    ``cfg``'s tolerances; [] when it finds nothing."""
-    align_cfg = AlignConfig(distance_tolerance_m=cfg.distance_tolerance_m,
-                            heading_tolerance_deg=cfg.heading_tolerance_deg, mass=cfg)
-    ranked = rank_hypotheses(ga, gb, ok, align_cfg)
-    return [] if ranked is None else ranked.hypotheses
-
-
-def every_finished(ga, gb, ok, cfg: MassConfig):
-    """Every candidate MASS grew, through its consistency pass."""
-    grown = search(ga, gb, ok, cfg)
-    return [] if grown is None else [grown.finish(k) for k in range(len(grown.candidates.partner))]
 
 
 def association_graph(ga, gb, node_ok, tolerance_m: float = TOLERANCE_M) -> nx.Graph:

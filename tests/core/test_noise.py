@@ -79,9 +79,9 @@ def test_a_clean_pair_answers_at_the_first_level(planted_pair):
 
 
 def test_noise_levels_follow_the_config():
-    assert AlignConfig().noise_levels_m == (0.1, 0.4)
-    assert AlignConfig(max_centre_noise_m=None).noise_levels_m == (0.1,)
-    assert AlignConfig(centre_noise_m=0.5).noise_levels_m == (0.5,)
+    assert [c.centre_noise_m for c in AlignConfig().levels()] == [0.1, 0.4]
+    assert [c.centre_noise_m for c in AlignConfig(max_centre_noise_m=None).levels()] == [0.1]
+    assert [c.centre_noise_m for c in AlignConfig(centre_noise_m=0.5).levels()] == [0.5]
     with pytest.raises(ValueError, match="max_centre_noise_m"):
         AlignConfig(max_centre_noise_m=-1.0)
 

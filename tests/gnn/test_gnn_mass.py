@@ -10,8 +10,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
+from searching import every_finished, hypotheses_of
 
-from freealign.align import AlignConfig, align, rank_hypotheses
+from freealign.align import AlignConfig, align
 from freealign.evaluation.planted import make_pair, random_se2
 from freealign.geometry import pose_error, se2_inverse, transform_boxes
 from freealign.graph import SalientGraph, build_graph
@@ -44,18 +45,6 @@ class OracleFeatures:
         return W
 
 
-def hypotheses_of(ga, gb, ok, cfg: MassConfig):
-    """The production search under ``cfg`` (MASS, evidence ranking, the best finished)."""
-    align_cfg = AlignConfig(distance_tolerance_m=cfg.distance_tolerance_m,
-                            heading_tolerance_deg=cfg.heading_tolerance_deg, mass=cfg)
-    ranked = rank_hypotheses(ga, gb, ok, align_cfg)
-    return [] if ranked is None else ranked.hypotheses
-
-
-def every_finished(ga, gb, ok, cfg: MassConfig):
-    """Every candidate MASS grew, through its consistency pass."""
-    grown = search(ga, gb, ok, cfg)
-    return [] if grown is None else [grown.finish(k) for k in range(len(grown.candidates.partner))]
 
 
 def _graphs(pair):
