@@ -217,3 +217,78 @@ def test_the_link_estimates_its_detectors_noise():
     assert results[-1][0].noise_m == pytest.approx(0.12, rel=0.2)
     clean = _run(LinkTracker(), _stream(21, 40, noise_m=0.02))
     assert clean[-1][0].noise_m < 0.06
+
+
+def _lagged_stream(seed: int, frames: int, lag: int, buffer: int):
+    """A street of 8 parked and 14 moving cars (10 m/s along x, 0.1 s frames); the
+    collaborator's message at frame t is its view at t - ``lag``. Per frame: the ego's buffer
+    (newest first), its odometry ``T_egoNow_from_egoK``, the message, the true
+    ``T_egoNow_from_collabCapture`` and both agents' true poses (now, capture)."""
+    rng = np.random.default_rng(seed)
+    parked = make_layout(8, rng, 60.0)
+    moving = make_layout(14, rng, 60.0)
+    moving[:, 6] = 0.0
+
+    def world(t: int) -> np.ndarray:
+        cars = moving.copy()
+        cars[:, 0] += 1.0 * t
+        return np.concatenate([parked, cars])
+
+    def P_ego(t: int) -> np.ndarray:
+        return se2_matrix(-10.0 + 0.8 * t, -4.0, 0.05)
+
+    def P_col(t: int) -> np.ndarray:
+        return se2_matrix(15.0 - 0.6 * t, 6.0, 3.0)
+
+    out = []
+    for t in range(lag + buffer, lag + buffer + frames):
+        history = [_view(world(t - k), P_ego(t - k), rng, 0.05) for k in range(buffer)]
+        odometry = [se2_inverse(P_ego(t)) @ P_ego(t - k) for k in range(buffer)]
+        message = _view(world(t - lag), P_col(t - lag), rng, 0.05)
+        out.append((history, odometry, message, se2_inverse(P_ego(t)) @ P_col(t - lag),
+                    (P_ego(t), P_col(t - lag))))
+    return out
+
+
+def test_a_late_message_is_paired_with_the_ego_frame_of_its_capture_time():
+    stream = _lagged_stream(3, 16, lag=2, buffer=5)
+    tracker = LinkTracker()
+    prev = None
+    results = []
+    for history, odometry, message, T_true, (P_e, P_c) in stream:
+        m_ego = m_col = None
+        if prev is not None:
+            m_ego, m_col = se2_inverse(prev[0]) @ P_e, se2_inverse(prev[1]) @ P_c
+        res = tracker.update_buffered(history, message, ego_odometry=odometry, ego_motion=m_ego,
+                                      collab_motion=m_col, period_s=0.1)
+        results.append((res, T_true))
+        prev = (P_e, P_c)
+    assert not any(_wrong(r, T) for r, T in results)
+    assert [r.lag_frames for r, _ in results[-8:]] == [2] * 8
+    assert tracker.lag_frames == 2
+    assert sum(r.success for r, _ in results) >= 13
+    last, T_true = results[-1]
+    assert last.success and pose_error(last.transform, T_true)[0] < 0.2
+    assert pose_error(last.estimate, T_true)[0] < 0.2
+
+
+def test_update_buffered_rejects_bad_buffers_and_resets_on_broken_odometry():
+    (history, odometry, message, _, _), = _lagged_stream(4, 1, lag=1, buffer=3)
+    tracker = LinkTracker()
+    with pytest.raises(ValueError, match="ego_history"):
+        tracker.update_buffered([], message, ego_odometry=[], ego_motion=None,
+                                collab_motion=None)
+    with pytest.raises(ValueError, match="ego_odometry"):
+        tracker.update_buffered(history, message, ego_odometry=odometry[:2], ego_motion=None,
+                                collab_motion=None)
+    with pytest.raises(ValueError, match=r"ego_odometry\[0\]"):
+        tracker.update_buffered(history, message, ego_odometry=odometry[::-1],
+                                ego_motion=None, collab_motion=None)
+    with pytest.raises(ValueError, match="ego_labels_history"):
+        tracker.update_buffered(history, message, ego_odometry=odometry, ego_motion=None,
+                                collab_motion=None, ego_labels_history=[None])
+    broken = [odometry[0], np.full((3, 3), np.nan), odometry[2]]
+    res = tracker.update_buffered(history, message, ego_odometry=broken, ego_motion=None,
+                                  collab_motion=None)
+    assert not res.success and "ego_odometry[1] is not finite" in res.reason
+    assert tracker.n_hypotheses == 0 and tracker.lag_frames == 0

@@ -39,6 +39,15 @@ scene of parked cars, whatever is true):
 * **Resets.** A non-finite or unknown (None after the first frame) motion, a motion farther than
   ``max_motion_m``, or a timestamp gap beyond ``max_gap_s`` (or back in time) drops every
   hypothesis and the window, and says why; the frame then starts the link afresh.
+* **Lag.** A message that arrives late (clocks that disagree, a slow link) is paired with the
+  ego's frame of its capture time by :meth:`LinkTracker.update_buffered`: the temporal search
+  (:func:`freealign.temporal.search.align_temporal`) over the ego's buffer votes for the lag
+  whenever the link is not accepted (and every ``full_search_every_frames`` frames while it
+  is), the median of the last ``window_frames`` votes it could observe (moving common objects)
+  picks the buffered frame, and the tracker runs on that frame; its pose is moved to the ego's
+  present with the ego's odometry. Static common objects cannot tell the lag, and do not need
+  to: the pose of the collaborator at its capture time is the same against any ego frame moved
+  by the ego's odometry.
 * **Cost.** Each frame's graphs and pair tables are built once. While a pose is accepted, the
   search is gated around it (``prior_gate_m``, :func:`freealign.align.prior_gate`), with a
   full search every ``full_search_every_frames`` frames that lets new rivals in.
@@ -47,12 +56,19 @@ scene of parked cars, whatever is true):
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from freealign._validation import as_boxes, as_per_box, check_positive, finite_float
+from freealign._validation import (
+    as_boxes,
+    as_per_box,
+    check_positive,
+    check_sequence,
+    finite_float,
+)
 from freealign.acceptance import (
     AcceptanceConfig,
     match_log_likelihood_ratio,
@@ -70,6 +86,7 @@ from freealign.graph import build_graph, half_turn_distance, wrap_half_turn
 from freealign.mass import anchor_ranking, node_compatibility
 from freealign.noise import NoiseEstimate
 from freealign.scoring import PairTables, matches_from_partner
+from freealign.temporal.search import align_temporal
 
 __all__ = ["LinkConfig", "LinkEvidence", "LinkResult", "LinkTracker"]
 
@@ -187,6 +204,9 @@ class LinkResult:
         noise_m: the link's centre noise (m) estimated from the residuals of every pose it
             accepted so far, with ``LinkConfig.align.centre_noise_m`` as prior
             (:class:`freealign.noise.NoiseEstimate`; kept across resets: it is the detectors').
+        lag_frames: the message's age in ego frames that the tracker worked with: 0 for
+            :meth:`LinkTracker.update`; for :meth:`LinkTracker.update_buffered`, the index of
+            the buffered ego frame the message was paired with.
     """
 
     success: bool
@@ -198,6 +218,7 @@ class LinkResult:
     n_hypotheses: int = 0
     dropped: str | None = None
     noise_m: float = float("nan")
+    lag_frames: int = 0
 
 
 @dataclass(eq=False)
@@ -437,19 +458,128 @@ class LinkTracker:
         self._last_time_s: float | None = None
         self._frames_since_full = 0
         self._started = False
+        self._lag_votes: deque[int] = deque(maxlen=cfg.window_frames)
+        self._used_from_now: NDArray[np.float64] | None = None
+        self._updates_since_vote = 0
 
     @property
     def n_hypotheses(self) -> int:
         """Pose hypotheses held now."""
         return len(self._hypotheses)
 
+    @property
+    def lag_frames(self) -> int:
+        """The lag (ego frames) :meth:`update_buffered` pairs messages with now: the median of
+        the temporal search's recent votes, 0 before the first."""
+        return int(np.median(self._lag_votes)) if self._lag_votes else 0
+
     def reset(self) -> None:
-        """Forget every hypothesis and the window (the next update starts the link afresh)."""
+        """Forget every hypothesis, the window and the lag votes (the next update starts the
+        link afresh)."""
         self._views.clear()
         self._hypotheses = []
         self._accepted = None
         self._frames_since_full = 0
         self._started = False
+        self._lag_votes.clear()
+        self._used_from_now = None
+        self._updates_since_vote = 0
+
+    def update_buffered(
+        self,
+        ego_history: Sequence[ArrayLike],
+        collab_boxes: ArrayLike,
+        *,
+        ego_odometry: Sequence[ArrayLike],
+        ego_motion: ArrayLike | None,
+        collab_motion: ArrayLike | None,
+        period_s: float = 0.1,
+        ego_labels_history: Sequence[ArrayLike | None] | None = None,
+        ego_scores_history: Sequence[ArrayLike | None] | None = None,
+        collab_labels: ArrayLike | None = None,
+        collab_scores: ArrayLike | None = None,
+        timestamp_s: float | None = None,
+    ) -> LinkResult:
+        """:meth:`update` for a message that may be late: pair it with the ego's buffered frame
+        of its capture time (module docstring, *Lag*).
+
+        Args:
+            ego_history: ``L`` arrays ``(N_k, 7)``, the ego's recent frames, newest first (as
+                :func:`~freealign.temporal.search.align_temporal` takes them).
+            collab_boxes: ``(M, 7)`` in the collaborator's frame at its capture time.
+            ego_odometry: ``L`` transforms ``T_egoNow_from_egoK``, index 0 the identity.
+            ego_motion: ``T_egoPrev_from_egoNow``, the ego's motion between the current frames
+                (index 0) of this call and of the previous one; None on the first.
+            collab_motion: ``T_collabPrev_from_collabNow`` between the capture times of the
+                previous message and this one (the collaborator sends it).
+            period_s: time between buffered frames (s).
+            ego_labels_history, ego_scores_history: optional per-frame labels / scores.
+            collab_labels, collab_scores: optional ``(M,)`` labels / scores.
+            timestamp_s: the message's time (s), as in :meth:`update`.
+
+        Returns:
+            :class:`LinkResult` whose ``transform`` (and ``estimate``) is
+            ``T_egoNow_from_collabCapture`` (the ego now, index 0 of ``ego_history``) and whose
+            ``lag_frames`` is the buffered frame the message was paired with.
+
+        Raises:
+            ValueError: as :func:`~freealign.temporal.search.align_temporal` and
+                :meth:`update`.
+        """
+        cfg = self.config
+        check_sequence(ego_history, "ego_history")
+        n = len(ego_history)
+        if n == 0:
+            raise ValueError("ego_history: expected at least the current frame, got none")
+        check_sequence(ego_odometry, "ego_odometry")
+        if len(ego_odometry) != n:
+            raise ValueError(f"ego_odometry: expected {n} transforms (one per buffered frame), "
+                             f"got {len(ego_odometry)}")
+        odometry = [_motion(T, f"ego_odometry[{k}]") for k, T in enumerate(ego_odometry)]
+        bad = next((T for T in odometry if not isinstance(T, np.ndarray)), None)
+        if bad is not None:
+            self.reset()
+            why = f"reset: {bad or 'ego_odometry has a None entry'}"
+            return self._nothing(why, why)
+        if not np.allclose(odometry[0], np.eye(3), atol=1e-6):
+            raise ValueError(f"ego_odometry[0]: expected the identity (the current frame), got "
+                             f"{odometry[0].tolist()}")
+        M_ego = _motion(ego_motion, "ego_motion")
+        labels = (None if ego_labels_history is None else list(ego_labels_history))
+        scores = (None if ego_scores_history is None else list(ego_scores_history))
+        for name, values in (("ego_labels_history", labels), ("ego_scores_history", scores)):
+            if values is not None and len(values) != n:
+                raise ValueError(f"{name}: expected {n} entries (one per buffered frame), got "
+                                 f"{len(values)}")
+        vote = (not self._lag_votes or self._accepted is None
+                or self._updates_since_vote + 1 >= cfg.full_search_every_frames)
+        if vote and n > 1:
+            self._updates_since_vote = 0
+            temporal = align_temporal(ego_history, collab_boxes, odometry, period_s=period_s,
+                                      ego_labels_history=labels, ego_scores_history=scores,
+                                      collab_labels=collab_labels, collab_scores=collab_scores,
+                                      config=cfg.align)
+            if temporal.success and temporal.lag_observable:
+                self._lag_votes.append(int(temporal.lag))
+        else:
+            self._updates_since_vote += 1
+        k = min(self.lag_frames, n - 1)
+        used_from_now = _inverse(odometry[k])  # T_egoK_from_egoNow
+        # the ego's motion between the frames the tracker works on (this call's and the last's);
+        # an unknown or broken ego_motion goes to update() as it came, which resets the link
+        motion = (self._used_from_now @ M_ego @ odometry[k]
+                  if isinstance(M_ego, np.ndarray) and self._used_from_now is not None
+                  else ego_motion)
+        res = self.update(ego_history[k], collab_boxes, ego_motion=motion,
+                          collab_motion=collab_motion,
+                          ego_labels=None if labels is None else labels[k],
+                          collab_labels=collab_labels,
+                          ego_scores=None if scores is None else scores[k],
+                          collab_scores=collab_scores, timestamp_s=timestamp_s)
+        self._used_from_now = used_from_now
+        now = odometry[k]
+        return replace(res, transform=now @ res.transform if res.success else np.eye(3),
+                       estimate=now @ res.estimate, lag_frames=k)
 
     def update(
         self,
