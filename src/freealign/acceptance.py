@@ -25,7 +25,8 @@ computed under the estimated transform after re-association:
   pair's layouts offer by coincidence. ``decoy_log_likelihood_ratio`` is the best evidence it
   finds, ``decoy_scale_nats`` the spread of the tail it comes from (from the spacings of the
   best few distinct decoy candidates, ``beta = mean(j * (d_j - d_{j+1}))``, the estimator of an
-  exponential tail's scale; at least ``min_decoy_scale_nats``). When a pair shares no object,
+  exponential tail's scale; at least ``min_decoy_scale_nats``, which also stands in when the decoy
+  has fewer than three distinct candidates). When a pair shares no object,
   the real best and the decoy's best are two draws from one tail, so their difference over the
   scale is about logistic: the decoy test accepts when
   ``(log_likelihood_ratio - max(decoy, 0)) / scale >= ln((1 - level) / level)``, which passes a
@@ -46,6 +47,7 @@ __all__ = [
     "AcceptanceConfig",
     "Evidence",
     "decoy_lead_threshold",
+    "decoy_p_value",
     "judge",
     "match_log_likelihood_ratio",
     "unexplained_log_likelihood_ratio",
@@ -210,13 +212,12 @@ def judge(evidence: Evidence, cfg: AcceptanceConfig) -> str:
                 f"{cfg.min_log_likelihood_ratio}")
     if e.margin < cfg.min_margin:
         return f"ambiguous: margin {e.margin:.1f} nats < {cfg.min_margin} over a different transform"
-    if cfg.decoy_level is not None and not np.isnan(e.decoy_log_likelihood_ratio):
+    if cfg.decoy_level is not None and decoy_p_value(e, cfg) > cfg.decoy_level:
         lead = e.log_likelihood_ratio - max(e.decoy_log_likelihood_ratio, 0.0)
-        scale = max(e.decoy_scale_nats, cfg.min_decoy_scale_nats)
-        needed = decoy_lead_threshold(cfg) * scale
-        if lead < needed:
-            return (f"like_decoy: lead {lead:.1f} nats over the mirrored decoy < {needed:.1f} "
-                    f"({scale:.1f}-nat tail, level {cfg.decoy_level:g})")
+        scale = _decoy_scale(e, cfg)
+        return (f"like_decoy: lead {lead:.1f} nats over the mirrored decoy < "
+                f"{decoy_lead_threshold(cfg) * scale:.1f} ({scale:.1f}-nat tail, "
+                f"level {cfg.decoy_level:g})")
     return "ok"
 
 
@@ -226,3 +227,22 @@ def decoy_lead_threshold(cfg: AcceptanceConfig) -> float:
     if cfg.decoy_level is None:
         return float("inf")
     return float(np.log((1.0 - cfg.decoy_level) / cfg.decoy_level))
+
+
+def decoy_p_value(evidence: Evidence, cfg: AcceptanceConfig) -> float:
+    """The decoy test's p-value: under the logistic model of the module docstring, the
+    probability that a pair sharing no object leads its decoy by as much as ``evidence`` does,
+    ``1 / (1 + exp(lead / scale))``. The decoy test passes when it is at most
+    ``cfg.decoy_level``; nan when the decoy was not searched."""
+    if np.isnan(evidence.decoy_log_likelihood_ratio):
+        return float("nan")
+    lead = evidence.log_likelihood_ratio - max(evidence.decoy_log_likelihood_ratio, 0.0)
+    return float(1.0 / (1.0 + np.exp(np.clip(lead / _decoy_scale(evidence, cfg), -700.0, 700.0))))
+
+
+def _decoy_scale(evidence: Evidence, cfg: AcceptanceConfig) -> float:
+    """The tail scale the decoy test uses (nats): the decoy's, at least
+    ``min_decoy_scale_nats`` (which also stands in when the decoy had too few candidates to
+    measure one)."""
+    scale = evidence.decoy_scale_nats
+    return cfg.min_decoy_scale_nats if np.isnan(scale) else max(scale, cfg.min_decoy_scale_nats)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from freealign import AcceptanceConfig, AlignConfig, align
-from freealign.acceptance import decoy_lead_threshold
+from freealign.acceptance import Evidence, decoy_lead_threshold, decoy_p_value, judge
 from freealign.align import decoy_evidence, mirrored
 from freealign.evaluation.planted import make_pair, random_se2
 from freealign.geometry import se2_inverse, transform_boxes
@@ -95,3 +95,29 @@ def test_decoy_level_is_validated_and_off_switch():
     pair = make_pair(8, 2, 2, 0.1, 3)
     off = align(pair.ego_boxes, pair.collab_boxes, config=NO_DECOY)
     assert off.success and np.isnan(off.evidence.decoy_log_likelihood_ratio)
+
+
+def _evidence(llr: float, decoy: float, scale: float) -> Evidence:
+    return Evidence(n_matches=5, rmse_m=0.1, heading_residual_deg=1.0, n_unexplained=0,
+                    log_likelihood_ratio=llr, margin=20.0, noise_m=0.1,
+                    decoy_log_likelihood_ratio=decoy, decoy_scale_nats=scale)
+
+
+def test_decoy_p_value_is_the_logistic_tail_and_decides_the_test():
+    cfg = AcceptanceConfig()
+    # lead 30 - 24 = 6 nats over a 2-nat tail: p = 1 / (1 + e^3)
+    assert decoy_p_value(_evidence(30.0, 24.0, 2.0), cfg) == pytest.approx(1 / (1 + np.exp(3)))
+    # a negative decoy counts as 0; a scale below the floor is raised to it (1 nat)
+    assert decoy_p_value(_evidence(2.0, -5.0, 0.2), cfg) == pytest.approx(1 / (1 + np.exp(2)))
+    # too few decoy candidates to measure a scale: the floor stands in (it used to skip the test)
+    assert decoy_p_value(_evidence(20.0, 19.5, np.nan), cfg) == pytest.approx(
+        1 / (1 + np.exp(0.5)))
+    assert judge(_evidence(20.0, 19.5, np.nan), cfg).startswith("like_decoy")
+    assert np.isnan(decoy_p_value(_evidence(20.0, np.nan, np.nan), cfg))
+    assert judge(_evidence(20.0, np.nan, np.nan), cfg) == "ok"
+    for llr in np.linspace(18.0, 30.0, 49):
+        e = _evidence(float(llr), 20.0, 1.5)
+        passes = decoy_p_value(e, cfg) <= cfg.decoy_level
+        assert (judge(e, cfg) == "ok") == passes
+        lead = llr - 20.0
+        assert passes == (lead >= decoy_lead_threshold(cfg) * 1.5 - 1e-12)
