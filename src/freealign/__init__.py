@@ -6,6 +6,7 @@ from freealign.align import AlignConfig, AlignResult, align
 from freealign.geometry import SE2, boxes_from_corners, se2_from_4x4, se2_to_4x4
 from freealign.mass import MassConfig
 from freealign.prior import PriorCheck, PriorCheckConfig
+from freealign.reasons import ReasonCode
 from freealign.temporal import (
     LinkConfig,
     LinkResult,
@@ -27,6 +28,7 @@ __all__ = [
     "MassConfig",
     "PriorCheck",
     "PriorCheckConfig",
+    "ReasonCode",
     "TemporalAligner",
     "TemporalResult",
     "__version__",

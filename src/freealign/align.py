@@ -2,14 +2,22 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import check_positive
 from freealign.acceptance import AcceptanceConfig, Evidence, judge
-from freealign.geometry import transform_points
+from freealign.geometry import (
+    boxes_or_corners,
+    mirror_boxes,
+    mirror_transform,
+    se2_to_4x4,
+    transform_points,
+)
 from freealign.graph import SalientGraph, build_graph, half_turn_distance, wrap_half_turn
 from freealign.mass import (
     Candidates,
@@ -21,8 +29,9 @@ from freealign.mass import (
 )
 from freealign.mass import search as mass_search
 from freealign.noise import noise_from_residuals
-from freealign.pose import FitMethod, RigidFit, fit_rigid
+from freealign.pose import FitMethod, RigidFit, fit_covariance, fit_rigid
 from freealign.prior import PriorCheck, PriorCheckConfig, as_prior, check_prior
+from freealign.reasons import ReasonCode
 from freealign.scoring import PairTables, Scored, matches_from_partner, partner_from_matches
 
 __all__ = [
@@ -194,6 +203,11 @@ class AlignResult:
         noise_estimate_m: the per-axis centre noise (m) estimated from the matched pairs'
             residuals, with the level in use as prior (:func:`freealign.noise.noise_from_residuals`);
             nan when there are fewer than two matches.
+        collab_centres: ``(K, 2)`` the collaborator's box centres (m, its frame) of
+            ``matches``, the points the final fit moved (empty when there was no fit).
+        left_handed: True when the boxes were given in left-handed frames
+            (``align(..., left_handed=True)``): ``transform``, ``estimate``,
+            ``collab_centres`` and :attr:`covariance` are then in those frames.
     """
 
     success: bool
@@ -207,16 +221,103 @@ class AlignResult:
     prior_gated: bool = False
     noise_m: float = float("nan")
     noise_estimate_m: float = float("nan")
+    collab_centres: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
+    left_handed: bool = False
 
     @property
     def n_matches(self) -> int:
         return int(self.matches.shape[0])
 
+    @property
+    def reason_code(self) -> ReasonCode:
+        """The stable code of :attr:`reason` (:meth:`freealign.reasons.ReasonCode.of`)."""
+        return ReasonCode.of(self.reason)
+
+    @property
+    def covariance(self) -> NDArray[np.float64]:
+        """``(3, 3)`` covariance of ``estimate``'s ``(x [m], y [m], yaw [rad])``, from the
+        information matrix of the final fit over the matched pairs
+        (:func:`freealign.pose.fit_covariance`) with the centre noise ``noise_estimate_m``
+        (``noise_m`` where that is nan); all nan without a fit (fewer than two matches)."""
+        noise = self.noise_estimate_m if math.isfinite(self.noise_estimate_m) else self.noise_m
+        if len(self.collab_centres) < 2 or not (math.isfinite(noise) and noise > 0):
+            return np.full((3, 3), np.nan)
+        try:
+            return fit_covariance(self.collab_centres, self.estimate, noise)
+        except ValueError:  # the matched centres coincide: the yaw is unobservable
+            return np.full((3, 3), np.nan)
+
+    def to_dict(self, *, ego_frame_id: str | None = None, collab_frame_id: str | None = None,
+                timestamp: float | None = None) -> dict[str, Any]:
+        """A JSON-ready record (plain numbers and lists; nan / inf become None).
+
+        Keys: ``success``, ``reason_code``, ``reason``, ``transform`` (3x3
+        ``T_ego_from_collab``, the identity when rejected), ``transform_4x4`` (the same lifted
+        to 4x4, rotation about z, no height offset), ``covariance`` (3x3 over ``x [m], y [m],
+        yaw [rad]``; None when rejected), ``x_m``, ``y_m``, ``yaw_deg``, ``handedness``
+        (``"right"`` or ``"left"``, the frames everything is expressed in), ``n_matches``,
+        ``matches``, ``score``, ``noise_m``, ``noise_estimate_m``, ``prior_check`` (None
+        without a prior), and ``ego_frame_id``, ``collab_frame_id``, ``timestamp`` (s) when
+        given (docs/formats.md, "Pose out").
+
+        Raises:
+            ValueError: a frame id that is not a non-empty string, or a timestamp that is not
+                a finite number.
+        """
+        T = np.asarray(self.transform, dtype=np.float64)
+        record: dict[str, Any] = {
+            "success": bool(self.success),
+            "reason_code": self.reason_code.value,
+            "reason": self.reason,
+            "transform": T.tolist(),
+            "transform_4x4": se2_to_4x4(T).tolist(),
+            "covariance": ([[_json_number(v) for v in row] for row in self.covariance]
+                           if self.success else None),
+            "x_m": float(T[0, 2]),
+            "y_m": float(T[1, 2]),
+            "yaw_deg": float(np.degrees(np.arctan2(T[1, 0], T[0, 0]))),
+            "handedness": "left" if self.left_handed else "right",
+            "n_matches": self.n_matches,
+            "matches": np.asarray(self.matches, dtype=np.int64).reshape(-1, 2).tolist(),
+            "score": _json_number(self.score),
+            "noise_m": _json_number(self.noise_m),
+            "noise_estimate_m": _json_number(self.noise_estimate_m),
+            "prior_check": None if self.prior_check is None else {
+                "verdict": self.prior_check.verdict,
+                "translation_error_m": _json_number(self.prior_check.translation_error_m),
+                "rotation_error_deg": _json_number(self.prior_check.rotation_error_deg)},
+        }
+        for key, frame_id in (("ego_frame_id", ego_frame_id),
+                              ("collab_frame_id", collab_frame_id)):
+            if frame_id is not None:
+                if not isinstance(frame_id, str) or not frame_id:
+                    raise ValueError(f"{key}: expected a non-empty string, got {frame_id!r}")
+                record[key] = frame_id
+        if timestamp is not None:
+            if isinstance(timestamp, bool) or not isinstance(timestamp, (int, float)) or (
+                    not math.isfinite(timestamp)):
+                raise ValueError(f"timestamp: expected a finite number (s), got {timestamp!r}")
+            record["timestamp"] = float(timestamp)
+        return record
+
+
+def _json_number(value: float) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _mirror_result(result: AlignResult) -> AlignResult:
+    """``result`` (right-handed) expressed in the mirrored, left-handed frames."""
+    centres = result.collab_centres * np.array([1.0, -1.0])
+    return replace(result, transform=mirror_transform(result.transform),
+                   estimate=mirror_transform(result.estimate), collab_centres=centres,
+                   left_handed=True)
+
 
 def _rejected(reason: str, matches: NDArray | None = None, score: float = float("inf"),
               evidence: Evidence | None = None, estimate: NDArray | None = None,
-              noise_m: float = float("nan"), noise_estimate_m: float = float("nan")
-              ) -> AlignResult:
+              noise_m: float = float("nan"), noise_estimate_m: float = float("nan"),
+              collab_centres: NDArray | None = None) -> AlignResult:
     return AlignResult(
         success=False,
         transform=np.eye(3),
@@ -227,6 +328,7 @@ def _rejected(reason: str, matches: NDArray | None = None, score: float = float(
         estimate=np.eye(3) if estimate is None else estimate,
         noise_m=noise_m,
         noise_estimate_m=noise_estimate_m,
+        collab_centres=np.zeros((0, 2)) if collab_centres is None else collab_centres,
     )
 
 
@@ -353,12 +455,15 @@ def align(
     collab_labels: ArrayLike | None = None,
     config: AlignConfig | None = None,
     prior: ArrayLike | None = None,
+    left_handed: bool = False,
 ) -> AlignResult:
     """Align a collaborator's detections to the ego's: estimate ``T_ego_from_collab``.
 
     Args:
-        ego_boxes: ``(N, 7)`` ``[x, y, z, l, w, h, yaw]`` in the ego's frame (m, rad).
-        collab_boxes: ``(M, 7)`` in the collaborator's frame.
+        ego_boxes: ``(N, 7)`` ``[x, y, z, l, w, h, yaw]`` in the ego's frame (m, rad), or
+            OpenCOOD corners ``(N, 8, 3)`` (m; order of
+            :data:`freealign.geometry.OPENCOOD_CORNER_SIGNS`).
+        collab_boxes: ``(M, 7)`` or ``(M, 8, 3)`` in the collaborator's frame.
         ego_scores, collab_scores: optional ``(N,)`` / ``(M,)`` confidences (kept in the graph).
         ego_labels, collab_labels: optional ``(N,)`` / ``(M,)`` integer classes; when both are
             given, boxes of different classes never match.
@@ -368,26 +473,38 @@ def align(
             estimate, unreliable, or looks attacked. It is never trusted: by default it is
             only checked; with ``config.prior_gate_m`` it narrows a first, fast search, and
             the full search runs whenever that one accepts nothing.
+        left_handed: True when both agents' frames are left-handed (x forward, y right, as
+            CARLA and OpenCOOD): the boxes (and ``prior``) are mirrored ``y -> -y``,
+            ``yaw -> -yaw`` into right-handed frames, aligned, and the result mirrored back,
+            so that ``transform``, ``estimate`` and ``covariance`` are in the left-handed
+            frames given (docs/formats.md, "Frames and handedness").
 
     Returns:
         :class:`AlignResult`. ``success=False`` with a ``reason`` when no alignment can be
         trusted (fewer than 3 boxes on a side, no common subgraph, or a failed acceptance test).
 
     Raises:
-        ValueError: boxes not ``(N, 7)``, NaN/inf, non-positive sizes, more than
-            ``config.max_boxes`` boxes, or scores / labels of the wrong length.
+        ValueError: boxes not ``(N, 7)`` or ``(N, 8, 3)``, NaN/inf, non-positive sizes, more
+            than ``config.max_boxes`` boxes, or scores / labels of the wrong length.
     """
     cfg = check_config(config)
+    if not isinstance(left_handed, (bool, np.bool_)):
+        raise ValueError(f"left_handed: expected a bool, got {left_handed!r}")  # noqa: TRY004 (bad input is ValueError)
     reported = None if prior is None else as_prior(prior)
-    ga = build_graph(ego_boxes, scores=ego_scores, labels=ego_labels, max_boxes=cfg.max_boxes,
+    ego = boxes_or_corners(ego_boxes, "ego_boxes")
+    collab = boxes_or_corners(collab_boxes, "collab_boxes")
+    if left_handed:
+        ego, collab = mirror_boxes(ego, "ego_boxes"), mirror_boxes(collab, "collab_boxes")
+        reported = None if reported is None else mirror_transform(reported, "prior")
+    ga = build_graph(ego, scores=ego_scores, labels=ego_labels, max_boxes=cfg.max_boxes,
                      name="ego_boxes")
-    gb = build_graph(collab_boxes, scores=collab_scores, labels=collab_labels,
+    gb = build_graph(collab, scores=collab_scores, labels=collab_labels,
                      max_boxes=cfg.max_boxes, name="collab_boxes")
     result = align_graphs(ga, gb, cfg, prior=reported)
-    if reported is None:
-        return result
-    return replace(result, prior_check=check_prior(result.success, result.transform, reported,
-                                                   cfg.prior_check))
+    if reported is not None:
+        result = replace(result, prior_check=check_prior(result.success, result.transform,
+                                                         reported, cfg.prior_check))
+    return _mirror_result(result) if left_handed else result
 
 
 def check_config(config: AlignConfig | None) -> AlignConfig:
@@ -472,10 +589,7 @@ def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg:
 def mirrored(graph: SalientGraph) -> SalientGraph:
     """The graph of ``graph``'s boxes mirrored (``y -> -y``, ``yaw -> -yaw``): the same
     distances, the opposite handedness."""
-    boxes = graph.boxes.copy()
-    boxes[:, 1] *= -1.0
-    boxes[:, 6] *= -1.0
-    return build_graph(boxes, scores=graph.scores, labels=graph.labels)
+    return build_graph(mirror_boxes(graph.boxes), scores=graph.scores, labels=graph.labels)
 
 
 def decoy_evidence(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig) -> tuple[float, float]:
@@ -549,9 +663,11 @@ def _decide(tables: PairTables, ranked: Ranked, cfg: AlignConfig,
                                - tables.ga.centres[matches[:, 0]], axis=1)
     noise = noise_from_residuals(residuals, prior_m=cfg.centre_noise_m, cap_m=cfg.gate_m)
     reason = judge(evidence, cfg.acceptance)
+    centres = tables.gb.centres[matches[:, 1]]
     if reason != "ok":
         return _rejected(reason, matches=matches, score=best.score, evidence=evidence,
-                         estimate=T, noise_m=cfg.centre_noise_m, noise_estimate_m=noise)
+                         estimate=T, noise_m=cfg.centre_noise_m, noise_estimate_m=noise,
+                         collab_centres=centres)
     return AlignResult(success=True, transform=T, matches=matches, score=best.score,
                        reason="ok", evidence=evidence, estimate=T, noise_m=cfg.centre_noise_m,
-                       noise_estimate_m=noise)
+                       noise_estimate_m=noise, collab_centres=centres)

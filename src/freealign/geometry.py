@@ -6,7 +6,11 @@ Conventions (docs/design.md section 2):
   yaw in radians counter-clockwise from +x;
 * ``T_a_from_b`` maps coordinates expressed in frame ``b`` into frame ``a``; inside the library an
   SE(2) transform is a ``(3, 3)`` homogeneous matrix, ``(4, 4)`` matrices are accepted and produced
-  at the boundaries.
+  at the boundaries;
+* frames are right-handed (x forward, y left, z up); a left-handed frame (CARLA, OpenCOOD: y
+  right) maps to its right-handed mirror image by ``y -> -y``, ``yaw -> -yaw``
+  (:func:`mirror_boxes`) and a transform between two such frames by ``S T S``
+  (:func:`mirror_transform`).
 """
 
 from __future__ import annotations
@@ -20,12 +24,17 @@ from freealign._validation import as_boxes, as_finite_array, as_footprint_boxes
 
 __all__ = [
     "MIN_FOOTPRINT_M2",
+    "MIRROR_Y_2D",
+    "OPENCOOD_CORNER_SIGNS",
     "SE2",
     "bev_iou",
     "bev_overlaps",
     "box_corners_bev",
     "boxes_from_corners",
+    "boxes_or_corners",
     "convex_intersection_area",
+    "mirror_boxes",
+    "mirror_transform",
     "planar_se2",
     "pose_error",
     "se2_from_4x4",
@@ -146,23 +155,39 @@ def transform_boxes(T: ArrayLike, boxes: ArrayLike) -> NDArray[np.float64]:
     return B
 
 
-def boxes_from_corners(corners: ArrayLike) -> NDArray[np.float64]:
-    """Convert OpenCOOD-style corners ``(N, 8, 3)`` to boxes ``(N, 7)``.
+OPENCOOD_CORNER_SIGNS = np.array([
+    [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, -1],
+    [1, -1, 1], [1, 1, 1], [-1, 1, 1], [-1, -1, 1],
+], dtype=np.float64)
+"""``(8, 3)``: corner ``k`` of a box in OpenCOOD's order (``box_utils.boxes_to_corners_3d``,
+``order="lwh"``) lies at ``(sx * l / 2, sy * w / 2, sz * h / 2)`` in the box's own axes, with
+``(sx, sy, sz)`` row ``k`` of this table, rotated by the box's yaw about z and moved to its
+centre: bottom face 0-3, top face 4-7 above them."""
 
-    The corner order is OpenCOOD's (``boxes_to_corners_3d``): bottom face 0-3 then top face 4-7,
-    with 0 front-left, 1 front-right, 2 rear-right, 3 rear-left (and 4-7 above them). The centre
-    is the mean of the eight corners; length, width and height are the mean extents along the
-    box's own axes; yaw points from the rear face to the front face.
+
+def boxes_from_corners(corners: ArrayLike, name: str = "corners") -> NDArray[np.float64]:
+    """Convert OpenCOOD-style corners ``(N, 8, 3)`` to boxes ``(N, 7)`` in the same frame.
+
+    The corner order is OpenCOOD's (:data:`OPENCOOD_CORNER_SIGNS`): in the box's own axes
+    corner 0 is ``(+l/2, -w/2, -h/2)``, 1 ``(+l/2, +w/2, -h/2)``, 2 ``(-l/2, +w/2, -h/2)``,
+    3 ``(-l/2, -w/2, -h/2)``, and 4-7 the same at ``+h/2``. In a left-handed frame such as
+    OpenCOOD's (y to the right of x) that is 0 front-left, 1 front-right, 2 rear-right,
+    3 rear-left; in a right-handed one (y to the left) 0 front-right, 1 front-left, 2
+    rear-left, 3 rear-right. The centre is the mean of the eight corners; length, width and
+    height are the mean extents along the box's own axes; yaw (rad) is the angle from +x to
+    the direction from the rear face to the front face, measured from +x towards +y of the
+    frame the corners are given in (so the conversion is the same in either handedness).
+    ``name`` names the argument in error messages.
     """
-    C = as_finite_array(corners, "corners")
+    C = as_finite_array(corners, name)
     if C.ndim != 3 or C.shape[1:] != (8, 3):
-        raise ValueError(f"corners: expected shape (N, 8, 3), got {C.shape}")
+        raise ValueError(f"{name}: expected shape (N, 8, 3), got {C.shape}")
     out = np.zeros((C.shape[0], 7))
     if C.shape[0] == 0:
         return out
     bottom, top = C[:, :4], C[:, 4:]
     along = (bottom[:, 0] + bottom[:, 1] - bottom[:, 2] - bottom[:, 3]) / 2.0
-    across = (bottom[:, 0] + bottom[:, 3] - bottom[:, 1] - bottom[:, 2]) / 2.0
+    across = (bottom[:, 1] + bottom[:, 2] - bottom[:, 0] - bottom[:, 3]) / 2.0
     out[:, :3] = C.mean(axis=1)
     out[:, 3] = np.linalg.norm(along[:, :2], axis=1)
     out[:, 4] = np.linalg.norm(across[:, :2], axis=1)
@@ -171,10 +196,56 @@ def boxes_from_corners(corners: ArrayLike) -> NDArray[np.float64]:
     degenerate = np.flatnonzero(np.any(out[:, 3:6] <= 1e-9, axis=1))
     if len(degenerate):
         raise ValueError(
-            "corners: expected OpenCOOD corner order with positive extents; boxes "
+            f"{name}: expected OpenCOOD corner order with positive extents; boxes "
             f"{degenerate.tolist()} have zero or negative length, width or height"
         )
     return out
+
+
+def boxes_or_corners(value: ArrayLike, name: str) -> NDArray[np.float64]:
+    """Boxes given as ``(N, 7)`` rows ``[x, y, z, l, w, h, yaw]`` or as OpenCOOD corners
+    ``(N, 8, 3)`` (:func:`boxes_from_corners`), as ``(N, 7)`` in the same frame; an empty input
+    gives ``(0, 7)``. The rows are validated by the caller (``ValueError`` naming ``name``)."""
+    arr = as_finite_array(value, name)
+    if arr.ndim == 3 and arr.shape[1:] == (8, 3):
+        return boxes_from_corners(arr, name)
+    if arr.size == 0:
+        return np.zeros((0, 7))
+    if arr.ndim != 2 or arr.shape[1] != 7:
+        raise ValueError(f"{name}: expected boxes of shape (N, 7) [x, y, z, l, w, h, yaw] or "
+                         f"OpenCOOD corners of shape (N, 8, 3), got {arr.shape}")
+    return arr
+
+
+MIRROR_Y_2D = np.diag([1.0, -1.0, 1.0])
+"""``(3, 3)`` ``S``: the homogeneous planar mirror ``y -> -y`` between a left-handed frame
+(x forward, y right, as CARLA and OpenCOOD) and the right-handed one (y left)."""
+
+
+def mirror_boxes(boxes: ArrayLike, name: str = "boxes") -> NDArray[np.float64]:
+    """``(N, 7)`` boxes mirrored ``y -> -y``, ``yaw -> -yaw``: the same boxes in the frame of
+    the opposite handedness (its own inverse; x, z and sizes unchanged)."""
+    B = as_finite_array(boxes, name).copy()
+    if B.size == 0:
+        return np.zeros((0, 7))
+    if B.ndim != 2 or B.shape[1] != 7:
+        raise ValueError(f"{name}: expected shape (N, 7) [x, y, z, l, w, h, yaw], got {B.shape}")
+    B[:, 1] *= -1.0
+    B[:, 6] *= -1.0
+    return B
+
+
+def mirror_transform(T: ArrayLike, name: str = "transform") -> NDArray[np.float64]:
+    """``S @ T @ S`` with ``S`` the mirror ``y -> -y``: a ``(3, 3)`` SE(2) or ``(4, 4)`` rigid
+    transform between two frames expressed between their mirror images (a level transform
+    keeps x, negates y and yaw). Its own inverse; still a proper rotation."""
+    M = as_finite_array(T, name)
+    if M.shape == (3, 3):
+        return MIRROR_Y_2D @ M @ MIRROR_Y_2D
+    if M.shape == (4, 4):
+        S = np.diag([1.0, -1.0, 1.0, 1.0])
+        return S @ M @ S
+    raise ValueError(f"{name}: expected a (3, 3) or (4, 4) transform, got shape {M.shape}")
 
 
 def _footprints(boxes: NDArray[np.float64]) -> NDArray[np.float64]:

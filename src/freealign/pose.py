@@ -15,7 +15,8 @@ from numpy.typing import ArrayLike, NDArray
 from freealign._rng import as_generator
 from freealign._validation import as_finite_array
 
-__all__ = ["FitMethod", "RigidFit", "fit_rigid", "kabsch_2d", "lmeds_2d", "ransac_2d"]
+__all__ = ["FitMethod", "RigidFit", "fit_covariance", "fit_rigid", "kabsch_2d", "lmeds_2d",
+           "ransac_2d"]
 
 FitMethod = Literal["kabsch", "ransac", "lmeds"]
 
@@ -157,6 +158,45 @@ def fit_rigid(
     if method == "lmeds":
         return lmeds_2d(src, dst, rng=rng)
     raise ValueError(f"method: expected 'kabsch', 'ransac' or 'lmeds', got {method!r}")
+
+
+def fit_covariance(src: ArrayLike, transform: ArrayLike, noise_m: float) -> NDArray[np.float64]:
+    """Covariance ``(3, 3)`` of the parameters ``(x [m], y [m], yaw [rad])`` of a rigid
+    least-squares fit ``T_dst_from_src`` (:func:`kabsch_2d`, unit weights) over ``(K, 2)``
+    ``src`` points (m, K >= 2), when each src and dst point carries independent Gaussian noise
+    of per-axis standard deviation ``noise_m`` (m).
+
+    The inverse of the Gauss-Newton information matrix at ``transform`` ``(3, 3)``: the
+    residual ``r_i = R src_i + t - dst_i`` has per-axis variance ``2 noise_m^2`` (the dst
+    noise plus the rotated src noise) and Jacobian ``A_i = [I_2 | perp(R src_i)]`` with
+    respect to ``(x, y, yaw)`` (``perp(v) = (-v_y, v_x)``), so the information is
+    ``sum_i A_i^T A_i / (2 noise_m^2)``. ``x, y`` are the translation of ``transform`` and
+    ``yaw`` its rotation about the dst frame's origin: the yaw error moves the translation of
+    distant points, which the off-diagonal terms carry. First order in the noise; exact for
+    the translation when the rotation is known.
+
+    Raises:
+        ValueError: fewer than 2 points, points all at one place (the yaw is unobservable),
+            a bad transform or a noise that is not a finite positive number.
+    """
+    P = as_finite_array(src, "src")
+    if P.ndim != 2 or P.shape[1] != 2 or len(P) < 2:
+        raise ValueError(f"src: expected (K, 2) points with K >= 2, got shape {P.shape}")
+    T = as_finite_array(transform, "transform")
+    if T.shape != (3, 3):
+        raise ValueError(f"transform: expected a (3, 3) SE(2) matrix, got shape {T.shape}")
+    if not (np.isfinite(noise_m) and noise_m > 0):
+        raise ValueError(f"noise_m: expected a finite number > 0 (m), got {noise_m!r}")
+    moved = P @ T[:2, :2].T
+    A = np.zeros((len(P), 2, 3))
+    A[:, 0, 0] = A[:, 1, 1] = 1.0
+    A[:, 0, 2], A[:, 1, 2] = -moved[:, 1], moved[:, 0]
+    information = np.einsum("kij,kil->jl", A, A) / (2.0 * noise_m**2)
+    spread = float(((moved - moved.mean(axis=0)) ** 2).sum())
+    if spread <= 1e-12 * max(1.0, float((moved**2).sum())):
+        raise ValueError("src: the points all lie at one place; the yaw of the fit is "
+                         "unobservable")
+    return np.linalg.inv(information)
 
 
 def _sample_pairs(n: int, max_iterations: int, rng) -> NDArray[np.int64]:

@@ -10,12 +10,16 @@ from tolerances import ATOL
 
 from freealign.evaluation.planted import make_layout
 from freealign.geometry import (
+    OPENCOOD_CORNER_SIGNS,
     SE2,
     bev_iou,
     bev_overlaps,
     box_corners_bev,
     boxes_from_corners,
+    boxes_or_corners,
     convex_intersection_area,
+    mirror_boxes,
+    mirror_transform,
     se2_from_4x4,
     se2_inverse,
     se2_matrix,
@@ -59,17 +63,19 @@ def rot_z(a):
 
 
 def opencood_corners(box) -> np.ndarray:
-    """``(8, 3)`` corners of one box written out by hand in OpenCOOD's order."""
+    """``(8, 3)`` corners of one box written out by hand in OpenCOOD's order
+    (``box_utils.boxes_to_corners_3d``'s template; the names hold in OpenCOOD's left-handed
+    frames, y to the right)."""
     x, y, z, l, w, h, yaw = box
     local = np.array([
-        [l / 2, w / 2, -h / 2],    # 0 front-left, bottom
-        [l / 2, -w / 2, -h / 2],   # 1 front-right
-        [-l / 2, -w / 2, -h / 2],  # 2 rear-right
-        [-l / 2, w / 2, -h / 2],   # 3 rear-left
-        [l / 2, w / 2, h / 2],     # 4-7: the same, top
-        [l / 2, -w / 2, h / 2],
-        [-l / 2, -w / 2, h / 2],
+        [l / 2, -w / 2, -h / 2],   # 0 front-left, bottom
+        [l / 2, w / 2, -h / 2],    # 1 front-right
+        [-l / 2, w / 2, -h / 2],   # 2 rear-right
+        [-l / 2, -w / 2, -h / 2],  # 3 rear-left
+        [l / 2, -w / 2, h / 2],    # 4-7: the same, top
+        [l / 2, w / 2, h / 2],
         [-l / 2, w / 2, h / 2],
+        [-l / 2, -w / 2, h / 2],
     ])
     return local @ rot_z(yaw).T + np.array([x, y, z])
 
@@ -205,19 +211,28 @@ def test_wrap_angle_by_hand():
 
 
 def test_boxes_from_corners_by_hand():
-    # l = 4 along +y (yaw 90 deg), w = 2, h = 1, centre (1, 2, 0.5)
+    # l = 4 along +y (yaw 90 deg), w = 2, h = 1, centre (1, 2, 0.5). OpenCOOD's corner 0 is
+    # (+l/2, -w/2, -h/2) in the box's axes = (2, -1, -0.5); rotated by 90 deg: (1, 2, -0.5);
+    # moved to the centre: (2, 4, 0). Corner 1 (+l/2, +w/2) -> (-1, 2) -> (0, 4), and so on.
     corners = np.array([[
-        [0.0, 4.0, 0.0],  # front-left
-        [2.0, 4.0, 0.0],  # front-right
-        [2.0, 0.0, 0.0],  # rear-right
-        [0.0, 0.0, 0.0],  # rear-left
-        [0.0, 4.0, 1.0],
+        [2.0, 4.0, 0.0],  # 0: front, on the box's -y side
+        [0.0, 4.0, 0.0],  # 1: front, +y side
+        [0.0, 0.0, 0.0],  # 2: rear, +y side
+        [2.0, 0.0, 0.0],  # 3: rear, -y side
         [2.0, 4.0, 1.0],
-        [2.0, 0.0, 1.0],
+        [0.0, 4.0, 1.0],
         [0.0, 0.0, 1.0],
+        [2.0, 0.0, 1.0],
     ]])
     assert np.allclose(boxes_from_corners(corners), [[1, 2, 0.5, 4, 2, 1, np.pi / 2]], atol=ATOL)
     assert np.allclose(opencood_corners([1, 2, 0.5, 4, 2, 1, np.pi / 2]), corners[0], atol=ATOL)
+    template = corners[0] - [1.0, 2.0, 0.5]
+    template = template @ rot_z(np.pi / 2)  # back into the box's own axes
+    assert np.allclose(template / [2.0, 1.0, 0.5], OPENCOOD_CORNER_SIGNS, atol=ATOL)
+    # front and rear swapped (0-3 <-> 3-0): the heading turns by pi, nothing else changes
+    flipped = corners[:, [2, 3, 0, 1, 6, 7, 4, 5]]
+    assert np.allclose(boxes_from_corners(flipped), [[1, 2, 0.5, 4, 2, 1, -np.pi / 2]],
+                       atol=ATOL)
 
 
 @FAST
@@ -236,6 +251,35 @@ def test_boxes_from_corners_rejects_bad_input():
         boxes_from_corners(np.zeros((2, 4, 3)))
     with pytest.raises(ValueError, match="zero or negative"):
         boxes_from_corners(np.zeros((1, 8, 3)))
+    with pytest.raises(ValueError, match="^ego_boxes: "):
+        boxes_from_corners(np.zeros((1, 8, 3)), "ego_boxes")
+
+
+def test_boxes_or_corners_takes_either_layout():
+    box = np.array([[1.0, 2.0, 0.5, 4.0, 2.0, 1.0, 0.3]])
+    corners = opencood_corners(box[0])[None]
+    assert np.allclose(boxes_or_corners(corners, "b"), box, atol=ATOL)
+    assert np.array_equal(boxes_or_corners(box, "b"), box)
+    assert boxes_or_corners([], "b").shape == (0, 7)
+    with pytest.raises(ValueError, match=r"^b: expected boxes of shape \(N, 7\).*\(N, 8, 3\)"
+                                         r", got \(13, 8, 2\)"):
+        boxes_or_corners(np.zeros((13, 8, 2)), "b")
+
+
+def test_mirror_flips_y_and_yaw_and_is_its_own_inverse():
+    boxes = np.array([[3.0, 4.0, -1.0, 4.5, 1.8, 1.5, 0.5]])
+    assert np.allclose(mirror_boxes(boxes), [[3.0, -4.0, -1.0, 4.5, 1.8, 1.5, -0.5]])
+    assert np.allclose(mirror_boxes(mirror_boxes(boxes)), boxes)
+    assert mirror_boxes([]).shape == (0, 7)
+    T = se2_matrix(10.0, 5.0, np.radians(30.0))
+    assert np.allclose(mirror_transform(T), se2_matrix(10.0, -5.0, np.radians(-30.0)))
+    assert np.allclose(mirror_transform(se2_to_4x4(T, z=1.5)),
+                       se2_to_4x4(se2_matrix(10.0, -5.0, np.radians(-30.0)), z=1.5))
+    # the mirrored transform maps the mirrored boxes as T maps the boxes
+    assert np.allclose(transform_boxes(mirror_transform(T), mirror_boxes(boxes)),
+                       mirror_boxes(transform_boxes(T, boxes)))
+    with pytest.raises(ValueError, match="transform"):
+        mirror_transform(np.eye(2))
 
 
 def test_box_corners_bev_by_hand():
@@ -250,7 +294,7 @@ def test_box_corners_bev_by_hand():
 @given(box_sets)
 def test_box_corners_bev_matches_opencood_bottom_face(boxes):
     bev = box_corners_bev(boxes)
-    hand = np.stack([opencood_corners(b)[[0, 3, 2, 1], :2] for b in boxes])
+    hand = np.stack([opencood_corners(b)[[1, 2, 3, 0], :2] for b in boxes])
     assert np.allclose(bev, hand, atol=1e-8)
     # counter-clockwise: positive signed area equal to l * w
     x, y = bev[..., 0], bev[..., 1]
@@ -287,8 +331,8 @@ def _area(poly) -> float:
 
 def reference_iou(box_a, box_b) -> float:
     """Independent rotated IoU of two boxes: convex clipping written here, no shapely."""
-    pa = [tuple(c) for c in opencood_corners(box_a)[[0, 3, 2, 1], :2]]  # counter-clockwise
-    pb = [tuple(c) for c in opencood_corners(box_b)[[0, 3, 2, 1], :2]]
+    pa = [tuple(c) for c in opencood_corners(box_a)[[1, 2, 3, 0], :2]]  # counter-clockwise
+    pb = [tuple(c) for c in opencood_corners(box_b)[[1, 2, 3, 0], :2]]
     inter = pa
     for i in range(4):
         if not inter:

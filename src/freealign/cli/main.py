@@ -7,8 +7,10 @@ Subcommands:
   truth and the docs/design.md section 5 summary, and draws the pair with the most matches (the
   picture needs matplotlib, ``pip install 'freealign[plot]'``; without it the table is printed
   and a line says the picture was not drawn).
-* ``freealign align EGO COLLAB [--json]`` aligns two box files (``.json`` or ``.npy``) and prints
-  ``T_ego_from_collab``.
+* ``freealign align EGO COLLAB [--json] [--left-handed]`` aligns two box files (``.json`` or
+  ``.npy``, ``(N, 7)`` boxes or OpenCOOD ``(N, 8, 3)`` corners) and prints
+  ``T_ego_from_collab`` (``--json``: :meth:`freealign.align.AlignResult.to_dict`). A rejected
+  alignment is a result (``success: false``), exit status 0.
 * ``freealign simulate``, ``freealign eval spatial`` / ``eval detection``, ``freealign train``:
   :mod:`freealign.cli.simulate`, :mod:`freealign.cli.evaluate`, :mod:`freealign.cli.detection`,
   :mod:`freealign.cli.train`.
@@ -50,7 +52,7 @@ from freealign.cli import train as cli_train
 from freealign.cli._checks import check_output_file, require_extra
 from freealign.datasets.cases import PairCase, v2xsim_cases
 from freealign.evaluation.metrics import PairOutcome, summarize_spatial
-from freealign.geometry import pose_error
+from freealign.geometry import boxes_or_corners, pose_error
 
 __all__ = ["load_boxes_file", "main"]
 
@@ -60,11 +62,13 @@ log = logging.getLogger(__name__)
 def load_boxes_file(
     path: str | Path,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64] | None, NDArray[np.float64] | None]:
-    """Read boxes from ``.json`` or ``.npy``.
+    """Read boxes from ``.json`` or ``.npy``, in the file's own frame.
 
-    ``.json`` holds either a list of ``[x, y, z, l, w, h, yaw]`` rows or an object
-    ``{"boxes": [...], "labels": [...], "scores": [...]}`` (labels and scores optional);
-    ``.npy`` holds an ``(N, 7)`` float array.
+    ``.json`` holds either a list of boxes or an object ``{"boxes": [...], "labels": [...],
+    "scores": [...]}`` (labels and scores optional); each box is a row ``[x, y, z, l, w, h,
+    yaw]`` or OpenCOOD's 8 corners ``[[x, y, z], ...]`` (every box of a file the same kind).
+    ``.npy`` holds an ``(N, 7)`` or ``(N, 8, 3)`` float array. Corners are converted by
+    :func:`freealign.geometry.boxes_from_corners` (docs/formats.md, "Boxes and corners").
 
     Returns:
         ``(boxes (N, 7), labels (N,) or None, scores (N,) or None)``.
@@ -93,7 +97,7 @@ def load_boxes_file(
             if not isinstance(data, list):  # malformed file content: ValueError, exit 2
                 raise ValueError(  # noqa: TRY004
                     f"{path}: 'boxes' is {_json_type(data)}; expected a list of rows "
-                    f"{BOX_COLUMNS}")
+                    f"{BOX_COLUMNS} or of 8 corners [x, y, z]")
             labels, scores = content.get("labels"), content.get("scores")
             _check_json_numbers(labels, f"{path}: labels")
             _check_json_numbers(scores, f"{path}: scores")
@@ -105,7 +109,7 @@ def load_boxes_file(
         _check_rows(data, path)
     else:
         raise ValueError(f"{path}: expected a .json or .npy file, got suffix {suffix!r}")
-    boxes = as_boxes(data, str(path))
+    boxes = as_boxes(boxes_or_corners(data, str(path)), str(path))
     n = len(boxes)
     return (boxes, as_per_box(labels, n, f"{path}: labels", int),
             as_per_box(scores, n, f"{path}: scores", float))
@@ -122,16 +126,36 @@ def _is_number(value: object) -> bool:
 
 
 def _check_rows(data: list, path: Path) -> None:
-    """Every row a list of 7 JSON numbers (``true`` / ``false`` are not numbers)."""
+    """Every row a list of 7 JSON numbers (``true`` / ``false`` are not numbers), or every row
+    a list of 8 corners of 3 numbers each (the first row says which)."""
+    corners = bool(data) and isinstance(data[0], list) and bool(data[0]) and isinstance(
+        data[0][0], list)
     for k, row in enumerate(data):
+        if corners:
+            if not isinstance(row, list) or len(row) != 8:
+                got = f"{len(row)} entries" if isinstance(row, list) else _json_type(row)
+                raise ValueError(f"{path}: expected boxes of 8 corners [x, y, z] (row 0 is "
+                                 f"one), row {k} has {got}")
+            for c, corner in enumerate(row):
+                if not isinstance(corner, list) or len(corner) != 3:
+                    got = f"{len(corner)} values" if isinstance(corner, list) else _json_type(
+                        corner)
+                    raise ValueError(f"{path}: row {k}, corner {c}: expected 3 numbers "
+                                     f"[x, y, z], got {got}")
+                _check_numbers(corner, f"{path}: row {k}, corner {c}")
+            continue
         if not isinstance(row, list) or len(row) != 7:
             got = f"{len(row)} values" if isinstance(row, list) else _json_type(row)
             raise ValueError(f"{path}: expected rows of 7 numbers {BOX_COLUMNS}, row {k} has "
                              f"{got}")
-        for column, value in enumerate(row):
-            if not _is_number(value):
-                raise ValueError(f"{path}: row {k}, column {column}: expected a number, got "
-                                 f"{json.dumps(value)}")
+        _check_numbers(row, f"{path}: row {k}")
+
+
+def _check_numbers(values: list, where: str) -> None:
+    for column, value in enumerate(values):
+        if not _is_number(value):
+            raise ValueError(f"{where}, column {column}: expected a number, got "
+                             f"{json.dumps(value)}")
 
 
 def _check_json_numbers(values: object, name: str) -> None:
@@ -152,13 +176,14 @@ def _load_npy(path: Path) -> NDArray[np.float64]:
         data = np.load(path, allow_pickle=False)
     except (ValueError, EOFError) as exc:
         reason = "the file is empty or cut short" if isinstance(exc, EOFError) else str(exc)
-        raise ValueError(f"{path}: not a numeric .npy array of shape (N, 7) ({reason})") from exc
+        raise ValueError(f"{path}: not a numeric .npy array of shape (N, 7) or (N, 8, 3) "
+                         f"({reason})") from exc
     if not isinstance(data, np.ndarray):  # malformed file content: ValueError, exit 2
         raise ValueError(  # noqa: TRY004
-            f"{path}: an .npz archive, expected a .npy array of shape (N, 7)")
+            f"{path}: an .npz archive, expected a .npy array of shape (N, 7) or (N, 8, 3)")
     if data.dtype.kind not in "iuf":
-        raise ValueError(f"{path}: expected a numeric array of shape (N, 7), got dtype "
-                         f"{data.dtype}")
+        raise ValueError(f"{path}: expected a numeric array of shape (N, 7) or (N, 8, 3), got "
+                         f"dtype {data.dtype}")
     return data
 
 
@@ -233,22 +258,6 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _result_json(result: AlignResult) -> dict:
-    T = np.asarray(result.transform, dtype=np.float64)
-    score = float(result.score)
-    return {
-        "success": bool(result.success),
-        "reason": result.reason,
-        "transform": T.tolist(),
-        "x_m": float(T[0, 2]),
-        "y_m": float(T[1, 2]),
-        "yaw_deg": float(np.degrees(np.arctan2(T[1, 0], T[0, 0]))),
-        "n_matches": result.n_matches,
-        "matches": np.asarray(result.matches, dtype=np.int64).reshape(-1, 2).tolist(),
-        "score": score if math.isfinite(score) else None,
-    }
-
-
 def _cmd_align(args: argparse.Namespace) -> int:
     ego, ego_labels, ego_scores = load_boxes_file(args.ego)
     collab, collab_labels, collab_scores = load_boxes_file(args.collab)
@@ -258,22 +267,41 @@ def _cmd_align(args: argparse.Namespace) -> int:
         collab_labels = as_per_box(args.collab_labels, len(collab), "--collab-labels", int)
     if args.ignore_labels:
         ego_labels = collab_labels = None
+    if args.timestamp is not None and not math.isfinite(args.timestamp):
+        raise ValueError(f"--timestamp: expected a finite number (s), got {args.timestamp}")
+    for flag, frame_id in (("--ego-frame-id", args.ego_frame_id),
+                           ("--collab-frame-id", args.collab_frame_id)):
+        if frame_id is not None and not frame_id:
+            raise ValueError(f"{flag}: expected a non-empty frame id")
     result = align(ego, collab, ego_labels=ego_labels, collab_labels=collab_labels,
                    ego_scores=ego_scores, collab_scores=collab_scores,
-                   config=AlignConfig(centre_noise_m=args.centre_noise_m))
-    record = _result_json(result)
+                   config=AlignConfig(centre_noise_m=args.centre_noise_m),
+                   left_handed=args.left_handed)
+    record = result.to_dict(ego_frame_id=args.ego_frame_id,
+                            collab_frame_id=args.collab_frame_id, timestamp=args.timestamp)
     if args.json:
         print(json.dumps(record))
         return 0
     print(f"success:   {record['success']}")
-    print(f"reason:    {record['reason']}")
+    print(f"reason:    {record['reason']} [{record['reason_code']}]")
     print(f"n_matches: {record['n_matches']}")
     print(f"score:     {fmt(result.score, 4)} (MASS discrepancy, lower is better)")
-    print("T_ego_from_collab:" + ("" if result.success else " (identity: not trusted)"))
+    frames = f"{record['handedness']}-handed frames"
+    if "ego_frame_id" in record or "collab_frame_id" in record:
+        frames += (f", {record.get('collab_frame_id', 'collab')} -> "
+                   f"{record.get('ego_frame_id', 'ego')}")
+    if "timestamp" in record:
+        frames += f", t = {record['timestamp']:.6f} s"
+    print(f"T_ego_from_collab ({frames}):"
+          + ("" if result.success else " (identity: not trusted)"))
     for row in record["transform"]:
         print("  [" + " ".join(f"{v:12.6f}" for v in row) + " ]")
     print(f"x = {record['x_m']:.3f} m, y = {record['y_m']:.3f} m, "
           f"yaw = {record['yaw_deg']:.3f} deg")
+    if record["covariance"] is not None:
+        sd = np.sqrt(np.diag(np.array(record["covariance"], dtype=np.float64)))
+        print(f"1-sigma:   x {fmt(sd[0], 3)} m, y {fmt(sd[1], 3)} m, "
+              f"yaw {fmt(np.degrees(sd[2]), 3)} deg (from the fit's information matrix)")
     pairs = " ".join(f"({i}, {j})" for i, j in record["matches"])
     print(f"matches (ego, collab): {pairs if pairs else '-'}")
     return 0
@@ -302,9 +330,20 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(run=_cmd_demo)
 
     al = sub.add_parser("align", help="align two box files, print T_ego_from_collab")
-    al.add_argument("ego", help="ego boxes: .json or .npy, rows [x, y, z, l, w, h, yaw]")
+    al.add_argument("ego", help="ego boxes: .json or .npy, rows [x, y, z, l, w, h, yaw] or "
+                                "OpenCOOD corners (N, 8, 3)")
     al.add_argument("collab", help="collaborator boxes, same formats")
-    al.add_argument("--json", action="store_true", help="print one JSON object")
+    al.add_argument("--json", action="store_true",
+                    help="print one JSON object (AlignResult.to_dict; docs/formats.md)")
+    al.add_argument("--left-handed", action="store_true",
+                    help="both files are in left-handed frames (x forward, y right: CARLA, "
+                         "OpenCOOD); the transform is printed in those frames")
+    al.add_argument("--ego-frame-id", default=None, metavar="ID",
+                    help="name of the ego frame, copied into the output")
+    al.add_argument("--collab-frame-id", default=None, metavar="ID",
+                    help="name of the collaborator frame, copied into the output")
+    al.add_argument("--timestamp", type=float, default=None, metavar="S",
+                    help="time of the boxes (s), copied into the output")
     al.add_argument("--ego-labels", type=int, nargs="+", metavar="LABEL", default=None,
                     help="integer class per ego box (overrides labels in the file)")
     al.add_argument("--collab-labels", type=int, nargs="+", metavar="LABEL", default=None,
