@@ -11,20 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from corners import corners_of
 
 import freealign
 from freealign import align
 from freealign.cli.main import load_boxes_file, main
 from freealign.evaluation.planted import make_layout, make_pair
-from freealign.geometry import OPENCOOD_CORNER_SIGNS, mirror_boxes, mirror_transform
-
-
-def corners_of(boxes: np.ndarray) -> np.ndarray:
-    """``(N, 8, 3)`` OpenCOOD corners of ``(N, 7)`` boxes."""
-    local = OPENCOOD_CORNER_SIGNS[None] * boxes[:, None, 3:6] / 2.0
-    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
-    return np.stack([c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1],
-                     local[..., 2]], axis=-1) + boxes[:, None, :3]
+from freealign.geometry import mirror_boxes, mirror_transform
 
 
 def run(*argv: str) -> subprocess.CompletedProcess:

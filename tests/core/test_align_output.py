@@ -7,11 +7,11 @@ import json
 
 import numpy as np
 import pytest
+from corners import corners_of
 
 from freealign import AcceptanceConfig, AlignConfig, ReasonCode, align
 from freealign.evaluation.planted import make_layout, make_pair, pair_from_layout
 from freealign.geometry import (
-    OPENCOOD_CORNER_SIGNS,
     mirror_boxes,
     mirror_transform,
     se2_matrix,
@@ -21,15 +21,6 @@ from freealign.geometry import (
 
 D = np.diag([1.0, -1.0, -1.0])
 """The mirror ``y -> -y`` on ``(x, y, yaw)``."""
-
-
-def corners_of(boxes: np.ndarray) -> np.ndarray:
-    """``(N, 8, 3)`` OpenCOOD corners of ``(N, 7)`` boxes, from the sign table."""
-    local = OPENCOOD_CORNER_SIGNS[None] * boxes[:, None, 3:6] / 2.0
-    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
-    x = c * local[..., 0] - s * local[..., 1]
-    y = s * local[..., 0] + c * local[..., 1]
-    return np.stack([x, y, local[..., 2]], axis=-1) + boxes[:, None, :3]
 
 
 @pytest.fixture
