@@ -110,8 +110,9 @@ def _grid_layout(n_side: int, spacing_m: float) -> np.ndarray:
 # shared call shape and input guards
 
 
-ALIGN_ONLY = {"prior"}
-"""Keywords of align() that the baselines do not take: the prior check is FreeAlign's."""
+ALIGN_ONLY = {"prior", "left_handed"}
+"""Keywords of align() that the baselines do not take: the prior check is FreeAlign's, and the
+baselines take right-handed boxes only (docs/formats.md, "Frames and handedness")."""
 
 
 @pytest.mark.parametrize("fn", [oracle_align, icp_align, greedy_align])
