@@ -254,25 +254,25 @@ class AlignResult:
         Keys: ``success``, ``reason_code``, ``reason``, ``transform`` (3x3
         ``T_ego_from_collab``, the identity when rejected), ``transform_4x4`` (the same lifted
         to 4x4, rotation about z, no height offset), ``covariance`` (3x3 over ``x [m], y [m],
-        yaw [rad]``; None when rejected), ``x_m``, ``y_m``, ``yaw_deg``, ``handedness``
-        (``"right"`` or ``"left"``, the frames everything is expressed in), ``n_matches``,
-        ``matches``, ``score``, ``noise_m``, ``noise_estimate_m``, ``prior_check`` (None
-        without a prior), and ``ego_frame_id``, ``collab_frame_id``, ``timestamp`` (s) when
-        given (docs/formats.md, "Pose out").
+        yaw [rad]``; None when rejected or without a fit, as from a baseline), ``x_m``,
+        ``y_m``, ``yaw_deg``, ``handedness`` (``"right"`` or ``"left"``, the frames everything
+        is expressed in), ``n_matches``, ``matches``, ``score``, ``noise_m``,
+        ``noise_estimate_m``, ``prior_check`` (None without a prior), and ``ego_frame_id``,
+        ``collab_frame_id``, ``timestamp`` (s) when given (docs/formats.md, "Pose out").
 
         Raises:
             ValueError: a frame id that is not a non-empty string, or a timestamp that is not
                 a finite number.
         """
         T = np.asarray(self.transform, dtype=np.float64)
+        cov = self.covariance
         record: dict[str, Any] = {
             "success": bool(self.success),
             "reason_code": self.reason_code.value,
             "reason": self.reason,
             "transform": T.tolist(),
             "transform_4x4": se2_to_4x4(T).tolist(),
-            "covariance": ([[_json_number(v) for v in row] for row in self.covariance]
-                           if self.success else None),
+            "covariance": cov.tolist() if self.success and np.isfinite(cov).all() else None,
             "x_m": float(T[0, 2]),
             "y_m": float(T[1, 2]),
             "yaw_deg": float(np.degrees(np.arctan2(T[1, 0], T[0, 0]))),

@@ -10,6 +10,7 @@ import pytest
 from corners import corners_of
 
 from freealign import AcceptanceConfig, AlignConfig, ReasonCode, align
+from freealign.baselines.classic import oracle_align
 from freealign.evaluation.planted import make_layout, make_pair, pair_from_layout
 from freealign.geometry import (
     mirror_boxes,
@@ -145,3 +146,9 @@ def test_covariance_agrees_with_the_errors_of_400_planted_alignments():
     L = np.linalg.cholesky(covariances.mean(axis=0))
     W = np.linalg.solve(L, np.linalg.solve(L, np.cov(errors.T)).T)
     assert np.all(np.abs(np.linalg.eigvalsh(W) - 1.0) < 0.25), np.linalg.eigvalsh(W)
+
+
+def test_a_result_without_a_fit_gives_no_covariance(pair):
+    result = oracle_align(pair.ego_boxes, pair.collab_boxes, true_matches=pair.true_matches)
+    assert result.success and np.isnan(result.covariance).all()
+    assert result.to_dict()["covariance"] is None
