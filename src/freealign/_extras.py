@@ -5,7 +5,8 @@
 * ``plot``: matplotlib (pictures: ``freealign demo``, :mod:`freealign.plotting`);
 * ``sim``: the SUMO traffic simulator (:mod:`freealign.sim`, ``freealign simulate``);
 * ``baselines``: pygmtools and torch (graph-matching baselines, PCA-GM);
-* ``train``: torch (``freealign train``, training PCA-GM).
+* ``train``: torch (``freealign train``, training PCA-GM);
+* ``ros``: rosbags (ROS 2 bags: :mod:`freealign.streams.rosbag`, ``freealign align-bag``).
 """
 
 from __future__ import annotations
@@ -19,11 +20,13 @@ EXTRAS: dict[str, tuple[str, tuple[str, ...]]] = {
     "sim": ("the simulator (SUMO)", ("libsumo", "sumolib", "sumo")),
     "baselines": ("the graph-matching baselines (pygmtools, torch)", ("pygmtools", "torch")),
     "train": ("torch", ("torch",)),
+    "ros": ("rosbags", ("rosbags",)),
 }
 """Extra name -> (what it provides, in words; the top-level modules it installs)."""
 
 MODULE_EXTRAS: dict[str, str] = {"matplotlib": "plot", "libsumo": "sim", "sumolib": "sim",
-                                 "sumo": "sim", "pygmtools": "baselines", "torch": "train"}
+                                 "sumo": "sim", "pygmtools": "baselines", "torch": "train",
+                                 "rosbags": "ros"}
 """Top-level module -> the extra that installs it (torch: also in ``baselines``)."""
 
 

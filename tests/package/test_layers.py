@@ -33,6 +33,7 @@ LAYERS = (
     "freealign.prior",
     "freealign.align",
     "freealign.datasets",
+    "freealign.streams",
     "freealign.gnn",
     "freealign.temporal",
     "freealign.fusion",

@@ -9,9 +9,9 @@ Subcommands:
   and a line says the picture was not drawn).
 * ``freealign align EGO COLLAB [--json]`` aligns two box files (``.json`` or ``.npy``) and prints
   ``T_ego_from_collab``.
-* ``freealign simulate``, ``freealign eval spatial`` / ``eval detection``, ``freealign train``:
-  :mod:`freealign.cli.simulate`, :mod:`freealign.cli.evaluate`, :mod:`freealign.cli.detection`,
-  :mod:`freealign.cli.train`.
+* ``freealign simulate``, ``freealign eval spatial`` / ``eval detection``, ``freealign train``,
+  ``freealign align-bag``: :mod:`freealign.cli.simulate`, :mod:`freealign.cli.evaluate`,
+  :mod:`freealign.cli.detection`, :mod:`freealign.cli.train`, :mod:`freealign.cli.bag`.
 
 Inputs, output paths and the extras a command needs are checked before its work starts.
 
@@ -44,6 +44,7 @@ from freealign._text import fmt
 from freealign._validation import BOX_COLUMNS, as_boxes, as_per_box
 from freealign._version import __version__
 from freealign.align import AlignConfig, AlignResult, align
+from freealign.cli import bag as cli_bag
 from freealign.cli import evaluate as cli_eval
 from freealign.cli import simulate as cli_simulate
 from freealign.cli import train as cli_train
@@ -318,6 +319,7 @@ def _build_parser() -> argparse.ArgumentParser:
     cli_simulate.add_parser(sub)
     cli_eval.add_parser(sub)
     cli_train.add_parser(sub)
+    cli_bag.add_parser(sub)
     return parser
 
 
