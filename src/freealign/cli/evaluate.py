@@ -3,12 +3,19 @@ section 5.
 
 ::
 
-    freealign eval spatial (--data PATH | --preset P) [--method M [M ...]] [--frames N]
-                           [--stride S] [--jobs J] [--seed SEED] [--json OUT.json]
+    freealign eval spatial (--data PATH [--dataset D] | --preset P) [--method M [M ...]]
+                           [--frames N] [--stride S] [--jobs J] [--seed SEED] [--json OUT.json]
                            [--plot OUT.png] [--no-progress]
+                           [--detections FILE] [--nuscenes-version V]
 
-``--data`` reads V2X-Sim JSON Lines (a ``.jsonl`` file or a folder of them, the layout of
-the V2X-Sim export (docs/datasets.md) and of what ``freealign simulate`` writes); ``--preset`` generates frames
+``--data`` reads a dataset in the layout ``--dataset`` names (:data:`DATASETS`, docs/datasets.md):
+``v2xsim`` (default) V2X-Sim JSON Lines (a ``.jsonl`` file or a folder of them, the layout of
+the V2X-Sim export and of what ``freealign simulate`` writes); ``v2x-sim-2`` the V2X-Sim 2.0
+release in its nuScenes format (``--nuscenes-version``, default ``v2.0``; the ground truth, or
+the detections saved in ``--detections FILE``); ``dair-v2x-c`` the
+``cooperative-vehicle-infrastructure`` folder of DAIR-V2X-C (its ``cooperative/data_info.json``;
+the labels skipped for a zero size are counted in the output); ``opv2v`` / ``v2xset`` an
+OPV2V / V2XSet folder (OpenCOOD YAML). ``--preset`` generates frames
 with ``freealign.sim.generate`` (``opv2v``, ``dair``, ``v2xsim``; seeded by ``--seed``). Every
 ordered agent pair of the first ``--frames`` frames, every ``--stride``-th of them, is aligned by
 each ``--method`` (names of :data:`freealign.evaluation.spatial.METHODS`); the table printed has
@@ -16,7 +23,10 @@ recall, false accepts over all pairs and over solvable ones, the error rate, rot
 translation errors over correct pairs (mean / median), the time per call (median / 95th
 percentile, measured in the process that ran it) and the ``n_common`` histogram with recall
 and false accepts per bin. ``--jobs`` spreads pairs over processes; ``--json`` writes the
-numbers, ``--plot`` a PNG of recall and false-accept rate per ``n_common`` bin.
+numbers, ``--plot`` a PNG of recall and false-accept rate per ``n_common`` bin. Pairs that
+share no object (``n_common = 0``: agents too far apart, or looking away) are reported as their
+own category with how many each method accepted (false accepts) and rejected (right); like
+every unsolvable pair they do not enter recall or the error rate.
 
 Extras: ``--preset`` needs the simulator (``pip install 'freealign[sim]'``), the graph-matching
 methods and PCA-GM ``freealign[baselines]``, ``--plot`` matplotlib (``freealign[plot]``). The
@@ -52,9 +62,14 @@ from freealign.evaluation.spatial import (
     require_method,
 )
 
-__all__ = ["add_parser", "load_cases", "plot_by_n_common", "report", "run"]
+__all__ = ["DATASETS", "add_parser", "dataset_frames", "load_cases", "plot_by_n_common",
+           "report", "run"]
 
 log = logging.getLogger(__name__)
+
+DATASETS = ("v2xsim", "v2x-sim-2", "dair-v2x-c", "opv2v", "v2xset")
+"""Layouts ``--data`` reads (``--dataset``): V2X-Sim JSON Lines, V2X-Sim 2.0 (nuScenes
+format), DAIR-V2X-C, OPV2V, V2XSet (docs/datasets.md)."""
 
 PRESETS = ("opv2v", "dair", "v2xsim")
 """Presets of ``freealign.sim`` named in the help (the simulator validates the name)."""
@@ -75,9 +90,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     "docs/design.md section 5 table.")
     source = sp.add_mutually_exclusive_group(required=True)
     source.add_argument("--data", type=Path, default=None,
-                        help="V2X-Sim JSON Lines: a .jsonl file or a folder of them")
+                        help="a dataset in the layout of --dataset (default: V2X-Sim JSON "
+                             "Lines, a .jsonl file or a folder of them)")
     source.add_argument("--preset", default=None, metavar="P",
                         help=f"generate frames with freealign.sim ({', '.join(PRESETS)})")
+    sp.add_argument("--dataset", choices=DATASETS, default="v2xsim",
+                    help="the layout of --data (default: v2xsim, JSON Lines)")
+    sp.add_argument("--detections", type=Path, default=None, metavar="FILE",
+                    help="with --dataset v2x-sim-2: saved detections per sample and agent "
+                         "(default: the ground truth)")
+    sp.add_argument("--nuscenes-version", default="v2.0", metavar="V",
+                    help="with --dataset v2x-sim-2: the table folder (default: v2.0)")
     sp.add_argument("--method", dest="methods", nargs="+", action="extend", choices=METHODS,
                     metavar="M", default=None,
                     help=f"methods to compare, any of {', '.join(METHODS)} "
@@ -108,10 +131,41 @@ def _preset_frames(preset: str, n_frames: int, seed: int) -> Iterator:
     return generate(preset, n_frames=n_frames, rng=seed)
 
 
+def dataset_frames(dataset: str, data: str | Path, *, detections: str | Path | None = None,
+                   nuscenes_version: str = "v2.0",
+                   counts: collections.Counter[str] | None = None) -> Iterator:
+    """The frames of ``data`` in the layout ``dataset`` (one of :data:`DATASETS`).
+
+    ``counts``, where given, receives what the loader counted (DAIR-V2X-C: labels and
+    zero-size labels per side, :func:`freealign.datasets.load_dair_v2x`).
+
+    Raises:
+        ValueError: an unknown layout, ``detections`` with another layout than ``v2x-sim-2``,
+            unreadable data.
+    """
+    from freealign import datasets
+
+    if dataset not in DATASETS:
+        raise ValueError(f"--dataset: expected one of {', '.join(DATASETS)}, got {dataset!r}")
+    if detections is not None and dataset != "v2x-sim-2":
+        raise ValueError(f"--detections: only with --dataset v2x-sim-2, got --dataset {dataset}")
+    if dataset == "v2xsim":
+        return datasets.load_v2xsim(data)
+    if dataset == "v2x-sim-2":
+        return datasets.load_v2xsim2(data, version=nuscenes_version, detections=detections)
+    if dataset == "dair-v2x-c":
+        return datasets.load_dair_v2x(data, counts=counts)
+    return datasets.load_opv2v(data)
+
+
 def load_cases(*, data: str | Path | None = None, preset: str | None = None,
-               frames: int | None = None, stride: int = 1, seed: int = 0) -> list[PairCase]:
-    """The pairs of ``data`` (V2X-Sim JSON Lines) or of ``preset`` (``freealign.sim``): every
-    ordered agent pair of the first ``frames`` frames, every ``stride``-th pair.
+               frames: int | None = None, stride: int = 1, seed: int = 0,
+               dataset: str = "v2xsim", detections: str | Path | None = None,
+               nuscenes_version: str = "v2.0",
+               counts: collections.Counter[str] | None = None) -> list[PairCase]:
+    """The pairs of ``data`` (in the layout ``dataset``, :func:`dataset_frames`) or of
+    ``preset`` (``freealign.sim``): every ordered agent pair of the first ``frames`` frames,
+    every ``stride``-th pair.
 
     Raises:
         ValueError: neither or both sources, bad counts, unreadable data.
@@ -124,9 +178,8 @@ def load_cases(*, data: str | Path | None = None, preset: str | None = None,
             raise ValueError(f"{name}: expected an integer >= 1, got {value}")
     source: Iterable
     if data is not None:
-        from freealign.datasets import load_v2xsim
-
-        source = load_v2xsim(data)
+        source = dataset_frames(dataset, data, detections=detections,
+                                nuscenes_version=nuscenes_version, counts=counts)
         if frames is not None:
             source = itertools.islice(source, frames)
     else:
@@ -195,8 +248,11 @@ def report(cases: Sequence[PairCase], outcomes: dict[str, list[PairOutcome]],
     ``summaries`` (method -> :class:`~freealign.evaluation.metrics.SpatialSummary` fields),
     ``n_common_histogram`` (n_common -> pairs), ``by_n_common`` (method -> rows of
     :func:`~freealign.evaluation.spatial.by_n_common`) and ``rejection_reasons_solvable`` (method ->
-    reason up to its first colon -> pairs). NaN / inf are None."""
+    reason up to its first colon -> pairs) and ``share_nothing`` (the pairs with ``n_common =
+    0``: ``pairs``, and per method how many were ``accepted``, false accepts, and
+    ``rejected``). NaN / inf are None."""
     histogram = collections.Counter(c.n_common for c in cases)
+    disjoint = [k for k, c in enumerate(cases) if c.n_common == 0]
     summaries = {m: summarize_spatial(o) for m, o in outcomes.items()}
     reasons = {m: dict(collections.Counter(o.reason.split(":", 1)[0] for o in outs
                                            if o.solvable and not o.accepted).most_common())
@@ -210,6 +266,13 @@ def report(cases: Sequence[PairCase], outcomes: dict[str, list[PairOutcome]],
         "n_common_histogram": {str(k): histogram[k] for k in sorted(histogram)},
         "by_n_common": {m: by_n_common(o) for m, o in outcomes.items()},
         "rejection_reasons_solvable": reasons,
+        "share_nothing": {
+            "pairs": len(disjoint),
+            "accepted": {m: sum(outs[k].accepted for k in disjoint) for m, outs in
+                         outcomes.items()},
+            "rejected": {m: sum(not outs[k].accepted for k in disjoint) for m, outs in
+                         outcomes.items()},
+        },
     })
 
 
@@ -272,8 +335,13 @@ def run(args: argparse.Namespace) -> int:
         require_method(m, f"freealign eval spatial --method {m}")
     if args.preset is not None:
         require_extra(f"eval spatial --preset {args.preset}", "sim")
+    if args.data is not None and not args.data.exists():
+        raise ValueError(f"--data: {args.data} does not exist")
+    counts: collections.Counter[str] = collections.Counter()
     cases = load_cases(data=args.data, preset=args.preset, frames=args.frames,
-                       stride=args.stride, seed=args.seed)
+                       stride=args.stride, seed=args.seed, dataset=args.dataset,
+                       detections=args.detections, nuscenes_version=args.nuscenes_version,
+                       counts=counts)
     if any("torch" in METHOD_MODULES.get(m, ()) for m in methods):
         import torch
 
@@ -282,15 +350,25 @@ def run(args: argparse.Namespace) -> int:
         log.warning("OMP_NUM_THREADS is not 1: numpy's BLAS was loaded with several threads, "
                     "so times are not the single-thread times of docs/design.md section 5; run "
                     "as OMP_NUM_THREADS=1 freealign eval ...")
-    source = f"{args.data}" if args.data is not None else f"preset {args.preset} seed {args.seed}"
+    source = (f"{args.data} ({args.dataset})" if args.data is not None
+              else f"preset {args.preset} seed {args.seed}")
     print(f"{len(cases)} ordered agent pairs from {source} "
-          f"({sum(c.n_common >= 3 for c in cases)} solvable: n_common >= 3); "
+          f"({sum(c.n_common >= 3 for c in cases)} solvable: n_common >= 3; "
+          f"{sum(c.n_common == 0 for c in cases)} share no object); "
           f"methods: {', '.join(methods)}; --jobs {args.jobs}", flush=True)
+    for side in ("vehicle", "infrastructure"):
+        if counts[f"{side} labels"]:
+            print(f"{side}-side labels: {counts[f'{side} labels']}, skipped for a zero size: "
+                  f"{counts[f'{side} zero-size labels']}")
     outcomes = evaluate_methods(cases, methods, jobs=args.jobs, progress=not args.no_progress)
-    settings = {"data": None if args.data is None else str(args.data), "preset": args.preset,
+    settings = {"data": None if args.data is None else str(args.data),
+                "dataset": args.dataset if args.data is not None else None,
+                "detections": None if args.detections is None else str(args.detections),
+                "preset": args.preset,
                 "seed": args.seed if args.preset is not None else None,
                 "frames": args.frames, "stride": args.stride, "jobs": args.jobs}
     record = report(cases, outcomes, settings)
+    record["dataset_counts"] = dict(sorted(counts.items()))
     summaries = {m: summarize_spatial(o) for m, o in outcomes.items()}
     print()
     print(summary_table(summaries))
@@ -299,6 +377,11 @@ def run(args: argparse.Namespace) -> int:
           "solvable; errors over correct pairs; ms per call.\n")
     print("n_common histogram, recall and false accepts (FA) per bin:")
     print(histogram_table(record["by_n_common"], len(cases)))
+    nothing = record["share_nothing"]
+    if nothing["pairs"]:
+        print(f"\npairs that share no object (n_common = 0): {nothing['pairs']}; "
+              + "; ".join(f"{m}: {nothing['rejected'][m]} rejected, {nothing['accepted'][m]} "
+                          f"accepted (false accepts)" for m in methods))
     if args.json is not None:
         args.json.write_text(json.dumps(record, indent=2, allow_nan=False) + "\n")
         print(f"\nwrote {args.json}")

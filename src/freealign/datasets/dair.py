@@ -17,7 +17,8 @@ point-cloud paths (``vehicle-side/velodyne/015344.pcd`` -> ``015344``):
   (``pointcloud_timestamp`` in microseconds, ``batch_id``).
 
 Numbers may be strings (``"1.23"``). Objects with a zero length, width or height are skipped,
-as DAIR-V2X's own ``Label`` does; ``type`` -> label by :func:`freealign.datasets.labels.dair_label`.
+as DAIR-V2X's own ``Label`` does (181 of the 1,601 vehicle-side objects of the example release
+have a zero size; ``counts`` of :func:`load_dair_v2x` says how many were skipped); ``type`` -> label by :func:`freealign.datasets.labels.dair_label`.
 
 Poses. ``T_global_from_agent`` of the vehicle is ``novatel_to_world @ lidar_to_novatel``; that of
 the infrastructure is ``virtuallidar_to_world`` with the pair's ``system_error_offset`` added to
@@ -45,6 +46,7 @@ DAIR-V2X-C has no detections in these files: ``boxes`` = ``gt_boxes`` (scores 1.
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -101,10 +103,11 @@ def _offset(value: Any, where: str) -> tuple[float, float] | None:
             number(dy if dy != "" else 0.0, f"{where}.delta_y"))
 
 
-def _boxes(root: Path, rel: str) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """``(N, 7)`` boxes and ``(N,)`` labels of one label file."""
+def _boxes(root: Path, rel: str) -> tuple[NDArray[np.float64], NDArray[np.int64], int]:
+    """``(N, 7)`` boxes and ``(N,)`` labels of one label file, and how many of its objects
+    were skipped for a zero size."""
     data = expect(read_json(root / rel, rel), list, rel, "a list of objects")
-    rows, labels = [], []
+    rows, labels, skipped = [], [], 0
     for i, obj in enumerate(data):
         where = f"{rel}: object {i}"
         expect(obj, dict, where, "an object")
@@ -119,13 +122,14 @@ def _boxes(root: Path, rel: str) -> tuple[NDArray[np.float64], NDArray[np.int64]
         if any(v < 0.0 for v in lwh):
             raise ValueError(f"{where}: 3d_dimensions: expected sizes >= 0, got l, w, h = {lwh}")
         if any(v == 0.0 for v in lwh):
+            skipped += 1
             continue  # DAIR-V2X's own Label skips degenerate boxes
         expect(kind, str, f"{where}: type", "a string")
         yaw = number(yaw, f"{where}: rotation")
         rows.append([*xyz, *lwh, (yaw + np.pi) % (2.0 * np.pi) - np.pi])
         labels.append(dair_label(kind))
     boxes = as_boxes(np.array(rows) if rows else np.zeros((0, 7)), rel)
-    return boxes, np.array(labels, dtype=np.int64)
+    return boxes, np.array(labels, dtype=np.int64), skipped
 
 
 def _frame_id(entry: dict[str, Any], side: str, where: str) -> str:
@@ -191,8 +195,13 @@ def _poses(root: Path, entry: dict[str, Any], vid: str, iid: str, where: str
 
 
 def _agent(root: Path, agent_id: str, label_rel: str, T: NDArray[np.float64],
-           timestamp_s: float | None) -> AgentFrame:
-    boxes, labels = _boxes(root, label_rel)
+           timestamp_s: float | None, counts: Counter[str] | None,
+           counted: set[str]) -> AgentFrame:
+    boxes, labels, skipped = _boxes(root, label_rel)
+    if counts is not None and label_rel not in counted:
+        counted.add(label_rel)
+        counts[f"{agent_id} labels"] += len(boxes) + skipped
+        counts[f"{agent_id} zero-size labels"] += skipped
     return AgentFrame(
         agent_id=agent_id,
         boxes=boxes,
@@ -212,13 +221,20 @@ def _scene(info: dict[str, Any]) -> int:
         return -1
 
 
-def load_dair_v2x(root: str | Path) -> Iterator[Frame]:
+def load_dair_v2x(root: str | Path, *, counts: Counter[str] | None = None) -> Iterator[Frame]:
     """Yield one :class:`Frame` per entry of ``cooperative/data_info.json``, in file order.
 
     Agents ``"vehicle"`` and ``"infrastructure"`` (module docstring for boxes, poses, times).
     ``frame`` is the vehicle frame id as an integer, ``scene`` the vehicle's ``batch_id`` from
     ``vehicle-side/data_info.json`` (-1 where unknown), ``name``
     ``"cooperative/data_info.json[<i>]: vehicle <vid>, infrastructure <iid>"``.
+
+    Args:
+        root: the ``cooperative-vehicle-infrastructure`` folder.
+        counts: where given, counts the objects of every label file read (each file once,
+            however many pairs use it): ``"<agent> labels"`` all of them, ``"<agent> zero-size
+            labels"`` those skipped for a zero length, width or height (``<agent>`` is
+            ``vehicle`` or ``infrastructure``).
 
     Raises:
         ValueError: a file is missing or malformed, a number is not a number, a rotation is not
@@ -230,6 +246,7 @@ def load_dair_v2x(root: str | Path) -> Iterator[Frame]:
         raise ValueError(f"expected the DAIR-V2X-C folder, got {str(root)!r} (not a folder)")
     entries = expect(read_json(root / info_rel, info_rel), list, info_rel, "a list of pairs")
     vehicle_info, infra_info = _side_info(root, "vehicle"), _side_info(root, "infrastructure")
+    counted: set[str] = set()
     for i, entry in enumerate(entries):
         where = f"{info_rel}[{i}]"
         expect(entry, dict, where, "an object")
@@ -248,10 +265,10 @@ def load_dair_v2x(root: str | Path) -> Iterator[Frame]:
                               f"{where}: infrastructure pointcloud_timestamp")
         agents = {
             "vehicle": _agent(root, "vehicle", f"vehicle-side/label/lidar/{vid}.json",
-                              T_vehicle, v_time),
+                              T_vehicle, v_time, counts, counted),
             "infrastructure": _agent(root, "infrastructure",
                                      f"infrastructure-side/label/virtuallidar/{iid}.json",
-                                     T_infra, i_time),
+                                     T_infra, i_time, counts, counted),
         }
         yield Frame(_scene(v_info), frame, agents,
                     name=f"{where}: vehicle {vid}, infrastructure {iid}")
