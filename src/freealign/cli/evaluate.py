@@ -143,19 +143,19 @@ def dataset_frames(dataset: str, data: str | Path, *, detections: str | Path | N
         ValueError: an unknown layout, ``detections`` with another layout than ``v2x-sim-2``,
             unreadable data.
     """
-    from freealign import datasets
+    from freealign.datasets import load_dair_v2x, load_opv2v, load_v2xsim, load_v2xsim2
 
     if dataset not in DATASETS:
         raise ValueError(f"--dataset: expected one of {', '.join(DATASETS)}, got {dataset!r}")
     if detections is not None and dataset != "v2x-sim-2":
         raise ValueError(f"--detections: only with --dataset v2x-sim-2, got --dataset {dataset}")
     if dataset == "v2xsim":
-        return datasets.load_v2xsim(data)
+        return load_v2xsim(data)
     if dataset == "v2x-sim-2":
-        return datasets.load_v2xsim2(data, version=nuscenes_version, detections=detections)
+        return load_v2xsim2(data, version=nuscenes_version, detections=detections)
     if dataset == "dair-v2x-c":
-        return datasets.load_dair_v2x(data, counts=counts)
-    return datasets.load_opv2v(data)
+        return load_dair_v2x(data, counts=counts)
+    return load_opv2v(data)
 
 
 def load_cases(*, data: str | Path | None = None, preset: str | None = None,
