@@ -53,6 +53,10 @@ class ReasonCode(str, enum.Enum):
     """Link tracker: the newest frame does not confirm the tracked pose yet."""
     DROPPED = "dropped"
     """Link tracker: the pose accepted before was dropped (the text says why)."""
+    RESET = "reset"
+    """Link tracker: the link started afresh, every hypothesis forgotten (a motion that is
+    unknown, not finite or implausibly long, a gap or a step back in time; the text says
+    which)."""
     ERROR = "error"
     """Evaluation: the aligner raised on this pair (its message follows)."""
 

@@ -34,6 +34,7 @@ LAYERS = (
     "freealign.reasons",
     "freealign.align",
     "freealign.datasets",
+    "freealign.streams",
     "freealign.gnn",
     "freealign.temporal",
     "freealign.fusion",

@@ -292,3 +292,15 @@ def test_update_buffered_rejects_bad_buffers_and_resets_on_broken_odometry():
                                   collab_motion=None)
     assert not res.success and "ego_odometry[1] is not finite" in res.reason
     assert tracker.n_hypotheses == 0 and tracker.lag_frames == 0
+
+
+def test_every_reset_reason_has_its_code():
+    from freealign import ReasonCode
+
+    stream = _stream(2, 3)
+    tracker = LinkTracker()
+    last, _ = _run(tracker, stream, motions={2: (None, np.eye(3))})[-1]
+    assert last.dropped is not None and ReasonCode.of(last.dropped) is ReasonCode.RESET
+    res = tracker.update_buffered([stream[0][0]], stream[0][1], ego_odometry=[np.full((3, 3), np.nan)],
+                                  ego_motion=None, collab_motion=None)
+    assert ReasonCode.of(res.reason) is ReasonCode.RESET

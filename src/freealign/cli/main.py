@@ -11,9 +11,9 @@ Subcommands:
   ``.npy``, ``(N, 7)`` boxes or OpenCOOD ``(N, 8, 3)`` corners) and prints
   ``T_ego_from_collab`` (``--json``: :meth:`freealign.align.AlignResult.to_dict`). A rejected
   alignment is a result (``success: false``), exit status 0.
-* ``freealign simulate``, ``freealign eval spatial`` / ``eval detection``, ``freealign train``:
-  :mod:`freealign.cli.simulate`, :mod:`freealign.cli.evaluate`, :mod:`freealign.cli.detection`,
-  :mod:`freealign.cli.train`.
+* ``freealign simulate``, ``freealign eval spatial`` / ``eval detection``, ``freealign train``,
+  ``freealign align-bag``: :mod:`freealign.cli.simulate`, :mod:`freealign.cli.evaluate`,
+  :mod:`freealign.cli.detection`, :mod:`freealign.cli.train`, :mod:`freealign.cli.bag`.
 
 Inputs, output paths and the extras a command needs are checked before its work starts.
 
@@ -46,6 +46,7 @@ from freealign._text import fmt
 from freealign._validation import BOX_COLUMNS, as_boxes, as_per_box
 from freealign._version import __version__
 from freealign.align import AlignConfig, AlignResult, align
+from freealign.cli import bag as cli_bag
 from freealign.cli import evaluate as cli_eval
 from freealign.cli import simulate as cli_simulate
 from freealign.cli import train as cli_train
@@ -357,6 +358,7 @@ def _build_parser() -> argparse.ArgumentParser:
     cli_simulate.add_parser(sub)
     cli_eval.add_parser(sub)
     cli_train.add_parser(sub)
+    cli_bag.add_parser(sub)
     return parser
 
 

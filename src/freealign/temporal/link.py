@@ -539,8 +539,8 @@ class LinkTracker:
         bad = next((T for T in odometry if not isinstance(T, np.ndarray)), None)
         if bad is not None:
             self.reset()
-            why = f"reset: {bad or 'ego_odometry has a None entry'}"
-            return self._nothing(why, why)
+            what = bad or "ego_odometry has a None entry"
+            return self._nothing(f"reset: {what}", f"reset: {what}")
         if not np.allclose(odometry[0], np.eye(3), atol=1e-6):
             raise ValueError(f"ego_odometry[0]: expected the identity (the current frame), got "
                              f"{odometry[0].tolist()}")
