@@ -52,14 +52,15 @@ ATTACK_NOISE = 0.2
 TOLERANCE = 0.02
 CLOCK_SYSTEMS = ("single", "late_true_pose", "late_freealign_timestamp", "late_freealign")
 COLOURS = {"single": "tab:blue", "late_gnss": "tab:orange", "late_freealign": "tab:green",
-           "late_freealign_tracked": "tab:red", "late_true_pose": "tab:purple",
+           "late_freealign_frame": "tab:cyan", "late_freealign_tracked": "tab:red", "late_true_pose": "tab:purple",
            "coalign_like": "tab:brown", "late_freealign_timestamp": "tab:olive"}
 
 
 def _counts(rep: SystemsReport) -> dict:
     return {"cases": rep.n_cases, "messages": rep.n_messages,
             "freealign_accepted": rep.n_freealign_accepted,
-            "freealign_wrong": rep.n_freealign_wrong, "tracked_used": rep.n_tracked_used,
+            "freealign_wrong": rep.n_freealign_wrong, "link_accepted": rep.n_link_accepted,
+            "link_wrong": rep.n_link_wrong, "tracked_used": rep.n_tracked_used,
             "tracked_wrong": rep.n_tracked_wrong,
             "coalign_refined": rep.n_coalign_refined, "spoofed": rep.n_spoofed,
             "freealign_latency_correct": rep.freealign_latency_correct,
@@ -152,6 +153,8 @@ def main(argv: list[str] | None = None) -> None:
     targets = {"noise_sigma_8": _target(noise[8.0]),
                "attack_offset": _target(attack["offset"]),
                "attack_ego_pose": _target(attack["ego_pose"]),
+               "frame_noise_sigma_8": _target(noise[8.0], "late_freealign_frame"),
+               "frame_attack_offset": _target(attack["offset"], "late_freealign_frame"),
                "tracked_noise_sigma_8": _target(noise[8.0], "late_freealign_tracked"),
                "tracked_attack_offset": _target(attack["offset"], "late_freealign_tracked")}
     name = args.name or ("detection" if args.preset == "opv2v" else f"detection_{args.preset}")
@@ -161,7 +164,10 @@ def main(argv: list[str] | None = None) -> None:
 
     info = machine_info()
     header = ["sigma", *SYSTEMS]
-    sys_note = ("cells: AP@0.3 / AP@0.5 / AP@0.7. `late_freealign`: FreeAlign frame by frame, "
+    sys_note = ("cells: AP@0.3 / AP@0.5 / AP@0.7. `late_freealign`: FreeAlign's pose from "
+                "one LinkTracker per (scene, ego, collaborator) link fed the link's frames with "
+                "both agents' odometry, a message dropped unless its link is accepted on that "
+                "frame; `late_freealign_frame`: FreeAlign frame by frame, "
                 "every rejected message dropped; `late_freealign_tracked`: also a pair's last "
                 "accepted pose carried forward up to 2 s with both agents' odometry, where at "
                 "least 3 current boxes confirm it; `coalign_like`: the reported poses refined "
@@ -174,8 +180,10 @@ def main(argv: list[str] | None = None) -> None:
         f"{c0['cases']} (frame, ego) cases, {c0['messages']} messages, {c0['ground_truth']} "
         f"ground-truth boxes in range {list(limits)} m; BEV NMS at IoU 0.15 per class; "
         f"FreeAlign's centre_noise_m {align_cfg.centre_noise_m:g} m. "
-        f"FreeAlign accepted {c0['freealign_accepted']} messages in their own frame, "
-        f"{c0['freealign_wrong']} of them more than 3 m wrong; with the tracker "
+        f"The link trackers (`late_freealign`) accepted {c0['link_accepted']} messages, "
+        f"{c0['link_wrong']} of them more than 3 m wrong; "
+        f"FreeAlign frame by frame accepted {c0['freealign_accepted']} messages, "
+        f"{c0['freealign_wrong']} of them more than 3 m wrong; with the pose tracker "
         f"{c0['tracked_used']} were fused, {c0['tracked_wrong']} more than 3 m wrong. "
         f"Run time per experiment (s): "
         + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items()) + ".\n",
@@ -188,7 +196,8 @@ def main(argv: list[str] | None = None) -> None:
          + "\n"),
         (f"\n## Clock deviation (messages {LATENCY_MS:g} ms old)\n\n"
          "`late_true_pose` and `late_freealign_timestamp` compensate with the timestamps' "
-         "latency (true + deviation); `late_freealign` with its own lag estimate "
+         "latency (true + deviation); `late_freealign` (with latency it is the per-frame "
+         "temporal search, `late_freealign_frame`) with its own lag estimate "
          f"(right for {fmt(100 * clock[0.0].freealign_latency_correct, 1)} % of its accepted "
          "messages). Without compensation (true pose): AP "
          f"{fmt(stale.table()['late_true_pose']['ap30'], 3)} / "

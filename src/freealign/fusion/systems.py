@@ -6,10 +6,19 @@ transform (and the latency) they fuse the message with:
 
 * ``single``: the ego's own detections;
 * ``late_gnss``: the reported (GNSS) poses, noisy or spoofed (:mod:`freealign.sim.gnss`);
-* ``late_freealign``: FreeAlign's estimate from the boxes, frame by frame
+* ``late_freealign``: FreeAlign's pose from the link's stream: one
+  :class:`~freealign.temporal.link.LinkTracker` per link (scene, ego id, collaborator id),
+  created on first sight (:class:`~freealign.fusion.links.LinkStreams`) and fed the link's
+  frames in time order with both agents' odometry motions since its previous frame (from the
+  odometry poses the cases carry) and the frame's time, so that a gap resets the link; a
+  message whose link is not accepted on this frame is dropped. With latency
+  (``latency_frames > 0``) it is ``late_freealign_frame``: the tracker pairs the two agents'
+  frames of the same time, and a late message has no ego frame of its time but the one the
+  temporal search picks (it keeps :func:`freealign.align_temporal`);
+* ``late_freealign_frame``: FreeAlign's estimate from the boxes, frame by frame
   (:func:`freealign.align`; with latency, :func:`freealign.align_temporal` over the ego's
   buffer, whose clock offset also gives the latency); every rejected message is dropped;
-* ``late_freealign_tracked``: the same, and a rejected message is fused with the pair's last
+* ``late_freealign_tracked``: ``late_freealign_frame``, and a rejected message is fused with the pair's last
   accepted pose, at most ``max_track_age_s`` old, carried forward with both agents' odometry
   (:class:`PoseTracker`: the relative pose of two agents changes only by their own motion),
   only where that pose, re-associated with the current boxes, is confirmed by at least 3 of
@@ -17,7 +26,7 @@ transform (and the latency) they fuse the message with:
 * ``late_true_pose``: the true relative pose (the upper bound);
 * ``coalign_like``: the reported poses refined by the CoAlign-style pose graph
   (:func:`freealign.baselines.coalign.coalign_refine`);
-* ``late_freealign_timestamp`` (only when messages are late): FreeAlign's pose, the
+* ``late_freealign_timestamp`` (only when messages are late): FreeAlign's per-frame pose, the
   timestamps' latency.
 
 Latency compensation (:mod:`freealign.fusion.late`) moves each message's boxes by their velocity,
@@ -53,10 +62,12 @@ from freealign.fusion.late import (
     collaborator_velocities,
     late_fuse,
 )
+from freealign.fusion.links import LinkStreams
 from freealign.fusion.pose_tracker import PoseTracker
 from freealign.geometry import pose_error, se2_from_4x4, se2_inverse
 from freealign.sim.gnss import AttackConfig, GnssConfig, noisy_pose, spoofed_pose
 from freealign.sim.records import SimFrame
+from freealign.temporal.link import LinkConfig, LinkResult
 from freealign.temporal.search import align_temporal
 
 __all__ = [
@@ -68,14 +79,16 @@ __all__ = [
     "SystemsReport",
     "build_cases",
     "fuse_frame",
+    "link_key",
+    "link_results",
     "run_case",
     "run_systems",
 ]
 
 log = logging.getLogger(__name__)
 
-SYSTEMS: tuple[str, ...] = ("single", "late_gnss", "late_freealign", "late_freealign_tracked",
-                            "late_true_pose", "coalign_like")
+SYSTEMS: tuple[str, ...] = ("single", "late_gnss", "late_freealign", "late_freealign_frame",
+                            "late_freealign_tracked", "late_true_pose", "coalign_like")
 """The systems of every experiment; ``late_freealign_timestamp`` joins them when messages are
 late."""
 
@@ -104,6 +117,8 @@ class ExperimentConfig:
             FreeAlign pose forward; 0 disables it.
         fusion: how boxes are merged.
         align: FreeAlign's configuration.
+        link: the link trackers' configuration of ``late_freealign``; None: the defaults
+            with ``align`` as their single-frame search (:attr:`link_config`).
         coalign: the CoAlign-style baseline's configuration.
         only: run just these systems (names of :data:`SYSTEMS` or
             ``late_freealign_timestamp``); None runs them all.
@@ -119,6 +134,7 @@ class ExperimentConfig:
     max_track_age_s: float = 2.0
     fusion: FusionConfig = field(default_factory=FusionConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
+    link: LinkConfig | None = None
     coalign: CoAlignConfig = field(default_factory=CoAlignConfig)
     only: tuple[str, ...] | None = None
 
@@ -143,6 +159,15 @@ class ExperimentConfig:
         check_nonnegative("static_speed_mps", self.static_speed_mps)
         if self.track_frames < 1:
             raise ValueError(f"track_frames: expected >= 1, got {self.track_frames}")
+        if self.link is not None and not isinstance(self.link, LinkConfig):
+            raise ValueError(f"link: expected LinkConfig or None, got "  # noqa: TRY004 (bad input is ValueError)
+                             f"{type(self.link).__name__}")
+
+    @property
+    def link_config(self) -> LinkConfig:
+        """The configuration of ``late_freealign``'s link trackers (``link``, or the defaults
+        searching with ``align``)."""
+        return LinkConfig(align=self.align) if self.link is None else self.link
 
     @property
     def systems(self) -> tuple[str, ...]:
@@ -165,8 +190,10 @@ class CollabInput:
         reported_latency_s: the age its timestamp tells (s).
         velocities_mps: ``(N, 2)`` velocities of its boxes from its own tracks (m/s, its
             frame; NaN where untracked), or None without tracks.
-        odometry_pose: ``(3, 3)`` its own odometry pose when sensed (any fixed origin: only
-            differences between frames are used, by :class:`PoseTracker`).
+        odometry_pose: ``(3, 3)`` its own odometry pose when sensed,
+            ``T_origin_from_collabThen`` (any origin fixed for the agent, here the simulator's
+            global frame: only differences between its frames are used, by
+            :class:`PoseTracker` and :class:`~freealign.fusion.links.LinkStreams`).
     """
 
     agent_id: str
@@ -196,8 +223,8 @@ class EgoCase:
         collabs: the messages.
         scene: the scene it belongs to.
         time_s: the frame's time (s).
-        odometry_pose: ``(3, 3)`` the ego's own odometry pose now (see
-            :attr:`CollabInput.odometry_pose`).
+        odometry_pose: ``(3, 3)`` the ego's own odometry pose now, ``T_origin_from_egoNow``
+            (see :attr:`CollabInput.odometry_pose`).
     """
 
     name: str
@@ -220,8 +247,12 @@ class CaseOutcome:
 
     Attributes:
         fused: system -> fused detections in the ego frame.
-        freealign_accepted: per message, whether FreeAlign accepted it in this frame.
+        freealign_accepted: per message, whether FreeAlign accepted it in this frame
+            (``late_freealign_frame``).
         freealign_wrong: per message, accepted by FreeAlign with a translation error > 3 m.
+        link_accepted: per message, whether ``late_freealign`` fused it (its link accepted on
+            this frame; with latency, as ``freealign_accepted``).
+        link_wrong: per message, fused by ``late_freealign`` with a translation error > 3 m.
         tracked_used: per message, whether ``late_freealign_tracked`` fused it (accepted, or
             carried by the tracker and confirmed).
         tracked_wrong: per message, fused by ``late_freealign_tracked`` with a translation
@@ -233,6 +264,8 @@ class CaseOutcome:
     fused: dict[str, FusionResult]
     freealign_accepted: list[bool]
     freealign_wrong: list[bool]
+    link_accepted: list[bool]
+    link_wrong: list[bool]
     tracked_used: list[bool]
     tracked_wrong: list[bool]
     coalign_refined: list[bool]
@@ -247,8 +280,12 @@ class SystemsReport:
         ap: system -> :class:`APResult` (AP@0.3 / 0.5 / 0.7).
         n_cases: (frame, ego) cases evaluated.
         n_messages: messages received.
-        n_freealign_accepted: messages FreeAlign accepted in their own frame.
+        n_freealign_accepted: messages FreeAlign accepted in their own frame
+            (``late_freealign_frame``).
         n_freealign_wrong: accepted by FreeAlign with a translation error > 3 m.
+        n_link_accepted: messages ``late_freealign`` fused (their link accepted on that
+            frame).
+        n_link_wrong: fused by ``late_freealign`` with a translation error > 3 m.
         n_tracked_used: messages ``late_freealign_tracked`` fused (accepted, or tracked and
             confirmed; the others were dropped).
         n_tracked_wrong: fused by ``late_freealign_tracked`` with a translation error > 3 m.
@@ -264,6 +301,8 @@ class SystemsReport:
     n_messages: int
     n_freealign_accepted: int
     n_freealign_wrong: int
+    n_link_accepted: int
+    n_link_wrong: int
     n_tracked_used: int
     n_tracked_wrong: int
     n_coalign_refined: int
@@ -438,23 +477,53 @@ def _freealign(case: EgoCase, config: ExperimentConfig, tracker: PoseTracker | N
     return fa_T, fa_latency, tracked_T, tracked_latency
 
 
+def link_key(case: EgoCase, collab: CollabInput) -> tuple[int, str, str]:
+    """The link of one message: ``(scene, ego id, collaborator id)``."""
+    return (case.scene, case.ego_id, collab.agent_id)
+
+
+def link_results(case: EgoCase, links: LinkStreams) -> list[LinkResult]:
+    """Each message of ``case`` fed to its link's tracker (``links``, updated in place): the
+    ego's boxes now and the collaborator's, both agents' odometry poses (the motions since the
+    link's previous frame are taken from them) and the case's time. The messages must be
+    synchronous (sensed at the ego's time)."""
+    return [links.update(link_key(case, c), case.ego.boxes, c.detections.boxes,
+                         ego_pose=case.odometry_pose, collab_pose=c.odometry_pose,
+                         timestamp_s=case.time_s, ego_labels=case.ego.labels,
+                         collab_labels=c.detections.labels)
+            for c in case.collabs]
+
+
 def run_case(case: EgoCase, config: ExperimentConfig,
-             tracker: PoseTracker | None = None) -> CaseOutcome:
+             tracker: PoseTracker | None = None,
+             links: LinkStreams | None = None) -> CaseOutcome:
     """Run the systems of ``config`` on one case; ``tracker`` (updated in place) carries
-    FreeAlign's accepted poses between the cases of a sequence, given in time order."""
+    FreeAlign's accepted poses between the cases of a sequence, given in time order, and
+    ``links`` (updated in place; None: fresh ones, every link starting on this case) holds
+    ``late_freealign``'s link trackers."""
     wanted = set(config.systems)
     n = len(case.collabs)
+    late = config.latency_frames > 0
     fa_T: list = [None] * n
     fa_latency = [float("nan")] * n
     tracked_T, tracked_latency = list(fa_T), list(fa_latency)
-    if wanted & {"late_freealign", "late_freealign_tracked", "late_freealign_timestamp"}:
+    per_frame = {"late_freealign_frame", "late_freealign_tracked", "late_freealign_timestamp"}
+    if wanted & per_frame or (late and "late_freealign" in wanted):
         fa_T, fa_latency, tracked_T, tracked_latency = _freealign(case, config, tracker)
+    link_T, link_latency = list(fa_T), list(fa_latency)
+    if "late_freealign" in wanted and not late:
+        results = link_results(case, LinkStreams(config.link_config) if links is None
+                               else links)
+        link_T = [r.transform if r.success else None for r in results]
+        link_latency = [0.0 if r.success else float("nan") for r in results]
     refined = np.zeros(n, dtype=bool)
     messages: dict[str, list[CollabMessage]] = {
         "single": [],
         "late_gnss": [_message(c, c.T_reported, c.reported_latency_s) for c in case.collabs],
         "late_freealign": [_message(c, T, lat) for c, T, lat in
-                           zip(case.collabs, fa_T, fa_latency, strict=True)],
+                           zip(case.collabs, link_T, link_latency, strict=True)],
+        "late_freealign_frame": [_message(c, T, lat) for c, T, lat in
+                                 zip(case.collabs, fa_T, fa_latency, strict=True)],
         "late_freealign_tracked": [_message(c, T, lat) for c, T, lat in
                                    zip(case.collabs, tracked_T, tracked_latency, strict=True)],
         "late_true_pose": [_message(c, c.T_true, c.reported_latency_s) for c in case.collabs],
@@ -476,6 +545,7 @@ def run_case(case: EgoCase, config: ExperimentConfig,
 
     return CaseOutcome(fused=fused, freealign_accepted=[T is not None for T in fa_T],
                        freealign_wrong=wrong(fa_T),
+                       link_accepted=[T is not None for T in link_T], link_wrong=wrong(link_T),
                        tracked_used=[T is not None for T in tracked_T],
                        tracked_wrong=wrong(tracked_T), coalign_refined=[bool(r) for r in refined],
                        freealign_latency_s=fa_latency)
@@ -500,17 +570,21 @@ def run_systems(frames: Sequence[SimFrame], config: ExperimentConfig, *, period_
     """
     acc = {name: APAccumulator(iou_thresholds, limits_m) for name in config.systems}
     n_cases = n_msgs = n_acc = n_wrong = n_used = n_used_wrong = n_ref = n_spoof = 0
+    n_link = n_link_wrong = 0
     lat_ok: list[bool] = []
     tracker = PoseTracker(config.max_track_age_s) if config.max_track_age_s > 0 else None
+    links = LinkStreams(config.link_config)
     cases = build_cases(frames, config, period_s=period_s, rng=rng)
     for case in tqdm(cases, desc="cases", unit="case", disable=not progress):
-        out = run_case(case, config, tracker)
+        out = run_case(case, config, tracker, links)
         for name, res in out.fused.items():
             acc[name].add(res.detections.boxes, res.detections.scores, case.gt_boxes)
         n_cases += 1
         n_msgs += len(case.collabs)
         n_acc += sum(out.freealign_accepted)
         n_wrong += sum(out.freealign_wrong)
+        n_link += sum(out.link_accepted)
+        n_link_wrong += sum(out.link_wrong)
         n_used += sum(out.tracked_used)
         n_used_wrong += sum(out.tracked_wrong)
         n_ref += sum(out.coalign_refined)
@@ -521,7 +595,8 @@ def run_systems(frames: Sequence[SimFrame], config: ExperimentConfig, *, period_
                        if np.isfinite(lat)]
     return SystemsReport(
         ap={name: a.result() for name, a in acc.items()}, n_cases=n_cases, n_messages=n_msgs,
-        n_freealign_accepted=n_acc, n_freealign_wrong=n_wrong, n_tracked_used=n_used,
+        n_freealign_accepted=n_acc, n_freealign_wrong=n_wrong, n_link_accepted=n_link,
+        n_link_wrong=n_link_wrong, n_tracked_used=n_used,
         n_tracked_wrong=n_used_wrong, n_coalign_refined=n_ref, n_spoofed=n_spoof,
         freealign_latency_correct=float(np.mean(lat_ok)) if lat_ok else float("nan"),
         config=config)
