@@ -28,6 +28,8 @@ def test_eval_detection_prints_table_and_writes_json(tmp_path, capsys) -> None:
     assert data["config"]["preset"] == "dair"
     assert data["config"]["noise_std"] == 4.0 and data["config"]["attack"] == "offset"
     assert data["counts"]["spoofed"] > 0
+    assert 0 <= data["counts"]["link_wrong"] <= data["counts"]["link_accepted"]
+    assert "link trackers accepted" in text
 
 
 def test_clock_deviation_makes_messages_late(tmp_path, capsys) -> None:

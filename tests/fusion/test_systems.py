@@ -67,6 +67,10 @@ def test_noise_and_attack_hurt_gnss_not_freealign(frames) -> None:
         assert rep.table()["late_gnss"]["ap50"] < t["late_true_pose"]["ap50"]
     assert clean.n_freealign_wrong == 0
     assert clean.n_tracked_used >= clean.n_freealign_accepted > 0
+    # the link trackers fuse more messages than the single frames accept, none of them wrong
+    assert clean.n_link_accepted > clean.n_freealign_accepted
+    assert clean.n_link_wrong == 0
+    assert t["late_freealign"]["ap50"] >= t["late_freealign_frame"]["ap50"]
     # collaboration with the true pose sees more than the ego alone
     assert t["late_true_pose"]["ap50"] > t["single"]["ap50"]
 
@@ -100,6 +104,14 @@ def test_freealign_latency_ignores_timestamps(frames) -> None:
     assert off.table()["late_freealign"] == right.table()["late_freealign"]
     assert off.table()["late_freealign_timestamp"] != right.table()["late_freealign_timestamp"]
     assert 0.0 <= right.freealign_latency_correct <= 1.0
+
+
+def test_late_messages_keep_the_temporal_search(frames) -> None:
+    """With latency ``late_freealign`` is the per-frame temporal search (the link trackers pair
+    frames of the same time)."""
+    rep = _run(frames, latency_frames=2, only=("late_freealign", "late_freealign_frame"))
+    assert rep.table()["late_freealign"] == rep.table()["late_freealign_frame"]
+    assert rep.n_link_accepted == rep.n_freealign_accepted
 
 
 def test_pose_tracker_carries_pose_with_odometry() -> None:

@@ -108,6 +108,8 @@ def report_json(report: SystemsReport, settings: dict) -> dict:
         "counts": {"cases": report.n_cases, "messages": report.n_messages,
                    "freealign_accepted": report.n_freealign_accepted,
                    "freealign_wrong": report.n_freealign_wrong,
+                   "link_accepted": report.n_link_accepted,
+                   "link_wrong": report.n_link_wrong,
                    "tracked_used": report.n_tracked_used,
                    "tracked_wrong": report.n_tracked_wrong,
                    "coalign_refined": report.n_coalign_refined, "spoofed": report.n_spoofed,
@@ -144,7 +146,9 @@ def run(args: argparse.Namespace) -> int:
           f"attack {args.attack}, latency {experiment.latency_frames} frames, clock deviation "
           f"{experiment.clock_deviation_s * 1e3:g} ms")
     print(format_table(report))
-    print(f"FreeAlign accepted {report.n_freealign_accepted} messages in their own frame, "
+    print(f"FreeAlign's link trackers accepted {report.n_link_accepted} messages, "
+          f"{report.n_link_wrong} of them more than 3 m wrong; frame by frame it accepted "
+          f"{report.n_freealign_accepted} messages, "
           f"{report.n_freealign_wrong} of them more than 3 m wrong; with the pose tracker "
           f"{report.n_tracked_used} were fused, {report.n_tracked_wrong} more than 3 m wrong; "
           f"the CoAlign-style refinement moved {report.n_coalign_refined}; "

@@ -14,7 +14,7 @@ differences of one agent's poses are used).
 
 from __future__ import annotations
 
-from collections.abc import Hashable
+from collections.abc import Hashable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -92,6 +92,10 @@ class LinkStreams:
 
     def __contains__(self, key: object) -> bool:
         return key in self._streams
+
+    def __iter__(self) -> Iterator[Hashable]:
+        """The links seen so far, in the order they were first seen."""
+        return iter(list(self._streams))
 
     def keys(self) -> list[Hashable]:
         """The links seen so far, in the order they were first seen."""

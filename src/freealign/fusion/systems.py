@@ -160,8 +160,8 @@ class ExperimentConfig:
         if self.track_frames < 1:
             raise ValueError(f"track_frames: expected >= 1, got {self.track_frames}")
         if self.link is not None and not isinstance(self.link, LinkConfig):
-            raise ValueError(f"link: expected LinkConfig or None, got "  # noqa: TRY004 (bad input is ValueError)
-                             f"{type(self.link).__name__}")
+            raise ValueError(
+                f"link: expected LinkConfig or None, got {type(self.link).__name__}")
 
     @property
     def link_config(self) -> LinkConfig:
