@@ -124,6 +124,31 @@ def test_the_carried_pose_follows_both_agents_odometry() -> None:
     assert err_m < 0.2 and err_deg < 0.5
 
 
+def test_a_late_message_is_paired_with_the_buffered_ego_frame() -> None:
+    """Messages 2 frames old: the buffered tracker reports T_egoNow_from_collabCapture."""
+    streams = LinkStreams()
+    world, gen = _world(), np.random.default_rng(6)
+    lag, buffer = 2, 4
+    accepted = []
+    for t in range(buffer, buffer + 6):
+        history = [_seen(world, _ego_pose(t - k), gen) for k in range(buffer)]
+        odometry = [se2_inverse(_ego_pose(t)) @ _ego_pose(t - k) for k in range(buffer)]
+        res = streams.update_buffered(
+            "link", history, _seen(world, _collab_pose(t - lag), gen), ego_odometry=odometry,
+            ego_pose=_ego_pose(t), collab_pose=_collab_pose(t - lag), period_s=PERIOD_S,
+            timestamp_s=(t - lag) * PERIOD_S)
+        if res.success:
+            err_m, err_deg = pose_error(res.transform,
+                                        se2_inverse(_ego_pose(t)) @ _collab_pose(t - lag))
+            assert err_m < 0.2 and err_deg < 0.5
+        accepted.append(res.success)
+    assert all(accepted[2:])
+    with pytest.raises(ValueError, match="collab_pose"):
+        streams.update_buffered("link", history, world, ego_odometry=odometry,
+                                ego_pose=np.eye(3), collab_pose=np.zeros((3, 3)),
+                                period_s=PERIOD_S, timestamp_s=1.0)
+
+
 def _case(t: int, world: np.ndarray, gen: np.random.Generator, *, scene: int = 0,
           ego_id: str = "ego", stranger: bool = True) -> EgoCase:
     """A planted case: ``ego`` sees the world, ``friend`` sees the same world, ``stranger``

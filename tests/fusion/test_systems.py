@@ -106,12 +106,12 @@ def test_freealign_latency_ignores_timestamps(frames) -> None:
     assert 0.0 <= right.freealign_latency_correct <= 1.0
 
 
-def test_late_messages_keep_the_temporal_search(frames) -> None:
-    """With latency ``late_freealign`` is the per-frame temporal search (the link trackers pair
-    frames of the same time)."""
+def test_late_messages_go_to_the_buffered_link_trackers(frames) -> None:
+    """With latency the link trackers pair each message with a buffered ego frame: they fuse
+    messages, none of them more than 3 m wrong, and more than the per-frame temporal search."""
     rep = _run(frames, latency_frames=2, only=("late_freealign", "late_freealign_frame"))
-    assert rep.table()["late_freealign"] == rep.table()["late_freealign_frame"]
-    assert rep.n_link_accepted == rep.n_freealign_accepted
+    assert rep.n_link_accepted > rep.n_freealign_accepted > 0
+    assert rep.n_link_wrong == 0
 
 
 def test_pose_tracker_carries_pose_with_odometry() -> None:

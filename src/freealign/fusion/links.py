@@ -14,7 +14,7 @@ differences of one agent's poses are used).
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Iterator
+from collections.abc import Hashable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -143,13 +143,7 @@ class LinkStreams:
         E = _pose(ego_pose, "ego_pose")
         C = _pose(collab_pose, "collab_pose")
         time_s = finite_float(timestamp_s, "timestamp_s")
-        stream = self._streams.get(key)
-        if stream is None:
-            stream = _Stream(LinkTracker(self.config), E, C)
-            ego_motion = collab_motion = None
-        else:
-            ego_motion = odometry_motion(stream.ego_pose, E)
-            collab_motion = odometry_motion(stream.collab_pose, C)
+        stream, ego_motion, collab_motion = self._stream(key, E, C)
         result = stream.tracker.update(
             ego_boxes, collab_boxes, ego_motion=ego_motion, collab_motion=collab_motion,
             ego_labels=ego_labels, collab_labels=collab_labels, ego_scores=ego_scores,
@@ -157,3 +151,65 @@ class LinkStreams:
         stream.ego_pose, stream.collab_pose = E, C
         self._streams[key] = stream
         return result
+
+    def update_buffered(
+        self,
+        key: Hashable,
+        ego_history: Sequence[ArrayLike],
+        collab_boxes: ArrayLike,
+        *,
+        ego_odometry: Sequence[ArrayLike],
+        ego_pose: ArrayLike,
+        collab_pose: ArrayLike,
+        period_s: float,
+        timestamp_s: float,
+        ego_labels_history: Sequence[ArrayLike | None] | None = None,
+        collab_labels: ArrayLike | None = None,
+    ) -> LinkResult:
+        """Feed link ``key`` a message that may be late
+        (:meth:`~freealign.temporal.link.LinkTracker.update_buffered`: the tracker pairs it
+        with the ego's buffered frame of its capture time).
+
+        Args:
+            key: the link.
+            ego_history: ``L`` arrays ``(N_k, 7)``, the ego's recent frames, newest first.
+            collab_boxes: ``(M, 7)`` the collaborator's boxes at its capture time, in its frame
+                then.
+            ego_odometry: ``L`` transforms ``(3, 3)`` ``T_egoNow_from_egoK``, index 0 the
+                identity.
+            ego_pose: ``(3, 3)`` the ego's odometry pose now (index 0 of ``ego_history``).
+            collab_pose: ``(3, 3)`` the collaborator's odometry pose at its capture time.
+            period_s: time between buffered frames (s).
+            timestamp_s: the message's time (s).
+            ego_labels_history, collab_labels: optional labels.
+
+        Returns:
+            the tracker's :class:`~freealign.temporal.link.LinkResult`: ``transform`` is
+            ``T_egoNow_from_collabCapture`` when ``success``, ``lag_frames`` the buffered frame
+            the message was paired with.
+
+        Raises:
+            ValueError: as :meth:`update` and
+                :meth:`~freealign.temporal.link.LinkTracker.update_buffered`.
+        """
+        E = _pose(ego_pose, "ego_pose")
+        C = _pose(collab_pose, "collab_pose")
+        time_s = finite_float(timestamp_s, "timestamp_s")
+        stream, ego_motion, collab_motion = self._stream(key, E, C)
+        result = stream.tracker.update_buffered(
+            ego_history, collab_boxes, ego_odometry=ego_odometry, ego_motion=ego_motion,
+            collab_motion=collab_motion, period_s=period_s,
+            ego_labels_history=ego_labels_history, collab_labels=collab_labels,
+            timestamp_s=time_s)
+        stream.ego_pose, stream.collab_pose = E, C
+        self._streams[key] = stream
+        return result
+
+    def _stream(self, key: Hashable, E: NDArray[np.float64], C: NDArray[np.float64]
+                ) -> tuple[_Stream, NDArray[np.float64] | None, NDArray[np.float64] | None]:
+        """The link's stream (a new one on first sight) and both motions since its previous
+        frame (None on the first)."""
+        stream = self._streams.get(key)
+        if stream is None:
+            return _Stream(LinkTracker(self.config), E, C), None, None
+        return stream, odometry_motion(stream.ego_pose, E), odometry_motion(stream.collab_pose, C)

@@ -12,9 +12,10 @@ transform (and the latency) they fuse the message with:
   frames in time order with both agents' odometry motions since its previous frame (from the
   odometry poses the cases carry) and the frame's time, so that a gap resets the link; a
   message whose link is not accepted on this frame is dropped. With latency
-  (``latency_frames > 0``) it is ``late_freealign_frame``: the tracker pairs the two agents'
-  frames of the same time, and a late message has no ego frame of its time but the one the
-  temporal search picks (it keeps :func:`freealign.align_temporal`);
+  (``latency_frames > 0``) each message goes to
+  :meth:`~freealign.temporal.link.LinkTracker.update_buffered` with the ego's buffer: the
+  tracker pairs it with the buffered ego frame the temporal search votes for, and its
+  ``lag_frames`` is the latency the message is compensated with;
 * ``late_freealign_frame``: FreeAlign's estimate from the boxes, frame by frame
   (:func:`freealign.align`; with latency, :func:`freealign.align_temporal` over the ego's
   buffer, whose clock offset also gives the latency); every rejected message is dropped;
@@ -482,11 +483,22 @@ def link_key(case: EgoCase, collab: CollabInput) -> tuple[int, str, str]:
     return (case.scene, case.ego_id, collab.agent_id)
 
 
-def link_results(case: EgoCase, links: LinkStreams) -> list[LinkResult]:
+def link_results(case: EgoCase, links: LinkStreams, *, late: bool = False
+                 ) -> list[LinkResult]:
     """Each message of ``case`` fed to its link's tracker (``links``, updated in place): the
-    ego's boxes now and the collaborator's, both agents' odometry poses (the motions since the
-    link's previous frame are taken from them) and the case's time. The messages must be
-    synchronous (sensed at the ego's time)."""
+    ego's boxes now (with ``late``, its buffer ``ego_history`` and ``ego_odometry``, for
+    :meth:`~freealign.fusion.links.LinkStreams.update_buffered`) and the collaborator's, both
+    agents' odometry poses (the motions since the link's previous frame are taken from them)
+    and the time (with ``late``, the message's timestamp: the case's time less the reported
+    latency)."""
+    if late:
+        return [links.update_buffered(
+            link_key(case, c), case.ego_history, c.detections.boxes,
+            ego_odometry=case.ego_odometry, ego_pose=case.odometry_pose,
+            collab_pose=c.odometry_pose, period_s=case.period_s,
+            timestamp_s=case.time_s - c.reported_latency_s,
+            ego_labels_history=case.ego_labels_history, collab_labels=c.detections.labels)
+            for c in case.collabs]
     return [links.update(link_key(case, c), case.ego.boxes, c.detections.boxes,
                          ego_pose=case.odometry_pose, collab_pose=c.odometry_pose,
                          timestamp_s=case.time_s, ego_labels=case.ego.labels,
@@ -507,15 +519,15 @@ def run_case(case: EgoCase, config: ExperimentConfig,
     fa_T: list = [None] * n
     fa_latency = [float("nan")] * n
     tracked_T, tracked_latency = list(fa_T), list(fa_latency)
-    per_frame = {"late_freealign_frame", "late_freealign_tracked", "late_freealign_timestamp"}
-    if wanted & per_frame or (late and "late_freealign" in wanted):
+    if wanted & {"late_freealign_frame", "late_freealign_tracked", "late_freealign_timestamp"}:
         fa_T, fa_latency, tracked_T, tracked_latency = _freealign(case, config, tracker)
     link_T, link_latency = list(fa_T), list(fa_latency)
-    if "late_freealign" in wanted and not late:
+    if "late_freealign" in wanted:
         results = link_results(case, LinkStreams(config.link_config) if links is None
-                               else links)
+                               else links, late=late)
         link_T = [r.transform if r.success else None for r in results]
-        link_latency = [0.0 if r.success else float("nan") for r in results]
+        link_latency = [r.lag_frames * case.period_s if r.success else float("nan")
+                        for r in results]
     refined = np.zeros(n, dtype=bool)
     messages: dict[str, list[CollabMessage]] = {
         "single": [],
