@@ -50,7 +50,8 @@ DEVIATIONS_MS = (0.0, 100.0, 200.0, 300.0)
 LATENCY_MS = 400.0
 ATTACK_NOISE = 0.2
 TOLERANCE = 0.02
-CLOCK_SYSTEMS = ("single", "late_true_pose", "late_freealign_timestamp", "late_freealign")
+CLOCK_SYSTEMS = ("single", "late_true_pose", "late_freealign_timestamp", "late_freealign",
+                 "late_freealign_frame")
 COLOURS = {"single": "tab:blue", "late_gnss": "tab:orange", "late_freealign": "tab:green",
            "late_freealign_frame": "tab:cyan", "late_freealign_tracked": "tab:red", "late_true_pose": "tab:purple",
            "coalign_like": "tab:brown", "late_freealign_timestamp": "tab:olive"}
@@ -64,6 +65,7 @@ def _counts(rep: SystemsReport) -> dict:
             "tracked_wrong": rep.n_tracked_wrong,
             "coalign_refined": rep.n_coalign_refined, "spoofed": rep.n_spoofed,
             "freealign_latency_correct": rep.freealign_latency_correct,
+            "link_latency_correct": rep.link_latency_correct,
             "ground_truth": next(iter(rep.ap.values())).n_gt}
 
 
@@ -195,10 +197,13 @@ def main(argv: list[str] | None = None) -> None:
         ("\nspoofed messages: " + ", ".join(f"{a} {attack[a].n_spoofed}" for a in ATTACKS)
          + "\n"),
         (f"\n## Clock deviation (messages {LATENCY_MS:g} ms old)\n\n"
-         "`late_true_pose` and `late_freealign_timestamp` compensate with the timestamps' "
-         "latency (true + deviation); `late_freealign` (with latency it is the per-frame "
-         "temporal search, `late_freealign_frame`) with its own lag estimate "
-         f"(right for {fmt(100 * clock[0.0].freealign_latency_correct, 1)} % of its accepted "
+         "`late_true_pose` and `late_freealign_timestamp` (FreeAlign's per-frame pose) "
+         "compensate with the timestamps' latency (true + deviation); `late_freealign` with "
+         "the lag of its link tracker (`LinkTracker.update_buffered`: the buffered ego frame "
+         "the temporal search votes for; right for "
+         f"{fmt(100 * clock[0.0].link_latency_correct, 1)} % of the messages it fused), "
+         "`late_freealign_frame` with the per-frame temporal search's own (right for "
+         f"{fmt(100 * clock[0.0].freealign_latency_correct, 1)} % of its accepted "
          "messages). Without compensation (true pose): AP "
          f"{fmt(stale.table()['late_true_pose']['ap30'], 3)} / "
          f"{fmt(stale.table()['late_true_pose']['ap50'], 3)} / "

@@ -112,6 +112,7 @@ def test_late_messages_go_to_the_buffered_link_trackers(frames) -> None:
     rep = _run(frames, latency_frames=2, only=("late_freealign", "late_freealign_frame"))
     assert rep.n_link_accepted > rep.n_freealign_accepted > 0
     assert rep.n_link_wrong == 0
+    assert 0.0 <= rep.link_latency_correct <= 1.0
 
 
 def test_pose_tracker_carries_pose_with_odometry() -> None:

@@ -260,6 +260,8 @@ class CaseOutcome:
             error > 3 m.
         coalign_refined: per message, whether the pose graph moved its pose.
         freealign_latency_s: per message, FreeAlign's latency estimate (NaN when rejected).
+        link_latency_s: per message, the latency ``late_freealign`` fused it with (its link
+            tracker's lag; NaN when dropped).
     """
 
     fused: dict[str, FusionResult]
@@ -271,6 +273,7 @@ class CaseOutcome:
     tracked_wrong: list[bool]
     coalign_refined: list[bool]
     freealign_latency_s: list[float]
+    link_latency_s: list[float] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -294,6 +297,7 @@ class SystemsReport:
         n_spoofed: messages with a spoofed reported pose.
         freealign_latency_correct: fraction of accepted late messages whose latency FreeAlign
             got right within half a period (NaN when there were none).
+        link_latency_correct: the same for the messages ``late_freealign`` fused.
         config: the experiment.
     """
 
@@ -310,6 +314,7 @@ class SystemsReport:
     n_spoofed: int
     freealign_latency_correct: float
     config: ExperimentConfig
+    link_latency_correct: float = float("nan")
 
     def table(self) -> dict[str, dict[str, float]]:
         """``{system: {"ap30": .., "ap50": .., "ap70": ..}}``."""
@@ -560,7 +565,7 @@ def run_case(case: EgoCase, config: ExperimentConfig,
                        link_accepted=[T is not None for T in link_T], link_wrong=wrong(link_T),
                        tracked_used=[T is not None for T in tracked_T],
                        tracked_wrong=wrong(tracked_T), coalign_refined=[bool(r) for r in refined],
-                       freealign_latency_s=fa_latency)
+                       freealign_latency_s=fa_latency, link_latency_s=link_latency)
 
 
 def run_systems(frames: Sequence[SimFrame], config: ExperimentConfig, *, period_s: float,
@@ -584,6 +589,7 @@ def run_systems(frames: Sequence[SimFrame], config: ExperimentConfig, *, period_
     n_cases = n_msgs = n_acc = n_wrong = n_used = n_used_wrong = n_ref = n_spoof = 0
     n_link = n_link_wrong = 0
     lat_ok: list[bool] = []
+    link_lat_ok: list[bool] = []
     tracker = PoseTracker(config.max_track_age_s) if config.max_track_age_s > 0 else None
     links = LinkStreams(config.link_config)
     cases = build_cases(frames, config, period_s=period_s, rng=rng)
@@ -605,13 +611,17 @@ def run_systems(frames: Sequence[SimFrame], config: ExperimentConfig, *, period_
             lat_ok += [abs(lat - c.latency_s) <= period_s / 2
                        for lat, c in zip(out.freealign_latency_s, case.collabs, strict=True)
                        if np.isfinite(lat)]
+            link_lat_ok += [abs(lat - c.latency_s) <= period_s / 2
+                            for lat, c in zip(out.link_latency_s, case.collabs, strict=True)
+                            if np.isfinite(lat)]
     return SystemsReport(
         ap={name: a.result() for name, a in acc.items()}, n_cases=n_cases, n_messages=n_msgs,
         n_freealign_accepted=n_acc, n_freealign_wrong=n_wrong, n_link_accepted=n_link,
         n_link_wrong=n_link_wrong, n_tracked_used=n_used,
         n_tracked_wrong=n_used_wrong, n_coalign_refined=n_ref, n_spoofed=n_spoof,
         freealign_latency_correct=float(np.mean(lat_ok)) if lat_ok else float("nan"),
-        config=config)
+        config=config,
+        link_latency_correct=float(np.mean(link_lat_ok)) if link_lat_ok else float("nan"))
 
 
 @dataclass(frozen=True)
