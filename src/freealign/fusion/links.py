@@ -5,7 +5,8 @@ drives), keeps one tracker per link: :class:`LinkStreams` creates it the first t
 link's key and remembers both agents' odometry poses at that link's previous frame, so each
 update gets the motions since then (:func:`odometry_motion`), whatever frames the link missed
 in between; the timestamps let the tracker reset the link after a gap
-(:attr:`~freealign.temporal.link.LinkConfig.max_gap_s`).
+(:attr:`~freealign.temporal.link.LinkConfig.max_gap_s`). A late message goes through
+:meth:`LinkStreams.update_buffered`, with the ego's buffer of recent frames.
 
 An odometry pose is ``T_origin_from_agent`` ``(3, 3)`` of one agent: its pose in any origin
 that stays fixed for that agent (the two agents' origins need not be the same, only
