@@ -6,10 +6,20 @@ transform (and the latency) they fuse the message with:
 
 * ``single``: the ego's own detections;
 * ``late_gnss``: the reported (GNSS) poses, noisy or spoofed (:mod:`freealign.sim.gnss`);
-* ``late_freealign``: FreeAlign's estimate from the boxes, frame by frame
+* ``late_freealign``: FreeAlign's pose from the link's stream: one
+  :class:`~freealign.temporal.link.LinkTracker` per link (scene, ego id, collaborator id),
+  created on first sight (:class:`~freealign.fusion.links.LinkStreams`) and fed the link's
+  frames in time order with both agents' odometry motions since its previous frame (from the
+  odometry poses the cases carry) and the frame's time, so that a gap resets the link; a
+  message whose link is not accepted on this frame is dropped. With latency
+  (``latency_frames > 0``) each message goes to
+  :meth:`~freealign.temporal.link.LinkTracker.update_buffered` with the ego's buffer: the
+  tracker pairs it with the buffered ego frame the temporal search votes for, and its
+  ``lag_frames`` is the latency the message is compensated with;
+* ``late_freealign_frame``: FreeAlign's estimate from the boxes, frame by frame
   (:func:`freealign.align`; with latency, :func:`freealign.align_temporal` over the ego's
   buffer, whose clock offset also gives the latency); every rejected message is dropped;
-* ``late_freealign_tracked``: the same, and a rejected message is fused with the pair's last
+* ``late_freealign_tracked``: ``late_freealign_frame``, and a rejected message is fused with the pair's last
   accepted pose, at most ``max_track_age_s`` old, carried forward with both agents' odometry
   (:class:`PoseTracker`: the relative pose of two agents changes only by their own motion),
   only where that pose, re-associated with the current boxes, is confirmed by at least 3 of
@@ -17,7 +27,7 @@ transform (and the latency) they fuse the message with:
 * ``late_true_pose``: the true relative pose (the upper bound);
 * ``coalign_like``: the reported poses refined by the CoAlign-style pose graph
   (:func:`freealign.baselines.coalign.coalign_refine`);
-* ``late_freealign_timestamp`` (only when messages are late): FreeAlign's pose, the
+* ``late_freealign_timestamp`` (only when messages are late): FreeAlign's per-frame pose, the
   timestamps' latency.
 
 Latency compensation (:mod:`freealign.fusion.late`) moves each message's boxes by their velocity,
@@ -53,10 +63,12 @@ from freealign.fusion.late import (
     collaborator_velocities,
     late_fuse,
 )
+from freealign.fusion.links import LinkStreams
 from freealign.fusion.pose_tracker import PoseTracker
 from freealign.geometry import pose_error, se2_from_4x4, se2_inverse
 from freealign.sim.gnss import AttackConfig, GnssConfig, noisy_pose, spoofed_pose
 from freealign.sim.records import SimFrame
+from freealign.temporal.link import LinkConfig, LinkResult
 from freealign.temporal.search import align_temporal
 
 __all__ = [
@@ -68,14 +80,16 @@ __all__ = [
     "SystemsReport",
     "build_cases",
     "fuse_frame",
+    "link_key",
+    "link_results",
     "run_case",
     "run_systems",
 ]
 
 log = logging.getLogger(__name__)
 
-SYSTEMS: tuple[str, ...] = ("single", "late_gnss", "late_freealign", "late_freealign_tracked",
-                            "late_true_pose", "coalign_like")
+SYSTEMS: tuple[str, ...] = ("single", "late_gnss", "late_freealign", "late_freealign_frame",
+                            "late_freealign_tracked", "late_true_pose", "coalign_like")
 """The systems of every experiment; ``late_freealign_timestamp`` joins them when messages are
 late."""
 
@@ -104,6 +118,8 @@ class ExperimentConfig:
             FreeAlign pose forward; 0 disables it.
         fusion: how boxes are merged.
         align: FreeAlign's configuration.
+        link: the link trackers' configuration of ``late_freealign``; None: the defaults
+            with ``align`` as their single-frame search (:attr:`link_config`).
         coalign: the CoAlign-style baseline's configuration.
         only: run just these systems (names of :data:`SYSTEMS` or
             ``late_freealign_timestamp``); None runs them all.
@@ -119,6 +135,7 @@ class ExperimentConfig:
     max_track_age_s: float = 2.0
     fusion: FusionConfig = field(default_factory=FusionConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
+    link: LinkConfig | None = None
     coalign: CoAlignConfig = field(default_factory=CoAlignConfig)
     only: tuple[str, ...] | None = None
 
@@ -143,6 +160,15 @@ class ExperimentConfig:
         check_nonnegative("static_speed_mps", self.static_speed_mps)
         if self.track_frames < 1:
             raise ValueError(f"track_frames: expected >= 1, got {self.track_frames}")
+        if self.link is not None and not isinstance(self.link, LinkConfig):
+            raise ValueError(
+                f"link: expected LinkConfig or None, got {type(self.link).__name__}")
+
+    @property
+    def link_config(self) -> LinkConfig:
+        """The configuration of ``late_freealign``'s link trackers (``link``, or the defaults
+        searching with ``align``)."""
+        return LinkConfig(align=self.align) if self.link is None else self.link
 
     @property
     def systems(self) -> tuple[str, ...]:
@@ -165,8 +191,10 @@ class CollabInput:
         reported_latency_s: the age its timestamp tells (s).
         velocities_mps: ``(N, 2)`` velocities of its boxes from its own tracks (m/s, its
             frame; NaN where untracked), or None without tracks.
-        odometry_pose: ``(3, 3)`` its own odometry pose when sensed (any fixed origin: only
-            differences between frames are used, by :class:`PoseTracker`).
+        odometry_pose: ``(3, 3)`` its own odometry pose when sensed,
+            ``T_origin_from_collabThen`` (any origin fixed for the agent, here the simulator's
+            global frame: only differences between its frames are used, by
+            :class:`PoseTracker` and :class:`~freealign.fusion.links.LinkStreams`).
     """
 
     agent_id: str
@@ -196,8 +224,8 @@ class EgoCase:
         collabs: the messages.
         scene: the scene it belongs to.
         time_s: the frame's time (s).
-        odometry_pose: ``(3, 3)`` the ego's own odometry pose now (see
-            :attr:`CollabInput.odometry_pose`).
+        odometry_pose: ``(3, 3)`` the ego's own odometry pose now, ``T_origin_from_egoNow``
+            (see :attr:`CollabInput.odometry_pose`).
     """
 
     name: str
@@ -220,23 +248,32 @@ class CaseOutcome:
 
     Attributes:
         fused: system -> fused detections in the ego frame.
-        freealign_accepted: per message, whether FreeAlign accepted it in this frame.
+        freealign_accepted: per message, whether FreeAlign accepted it in this frame
+            (``late_freealign_frame``).
         freealign_wrong: per message, accepted by FreeAlign with a translation error > 3 m.
+        link_accepted: per message, whether ``late_freealign`` fused it (its link accepted on
+            this frame; with latency, as ``freealign_accepted``).
+        link_wrong: per message, fused by ``late_freealign`` with a translation error > 3 m.
         tracked_used: per message, whether ``late_freealign_tracked`` fused it (accepted, or
             carried by the tracker and confirmed).
         tracked_wrong: per message, fused by ``late_freealign_tracked`` with a translation
             error > 3 m.
         coalign_refined: per message, whether the pose graph moved its pose.
         freealign_latency_s: per message, FreeAlign's latency estimate (NaN when rejected).
+        link_latency_s: per message, the latency ``late_freealign`` fused it with (its link
+            tracker's lag; NaN when dropped).
     """
 
     fused: dict[str, FusionResult]
     freealign_accepted: list[bool]
     freealign_wrong: list[bool]
+    link_accepted: list[bool]
+    link_wrong: list[bool]
     tracked_used: list[bool]
     tracked_wrong: list[bool]
     coalign_refined: list[bool]
     freealign_latency_s: list[float]
+    link_latency_s: list[float] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -247,8 +284,12 @@ class SystemsReport:
         ap: system -> :class:`APResult` (AP@0.3 / 0.5 / 0.7).
         n_cases: (frame, ego) cases evaluated.
         n_messages: messages received.
-        n_freealign_accepted: messages FreeAlign accepted in their own frame.
+        n_freealign_accepted: messages FreeAlign accepted in their own frame
+            (``late_freealign_frame``).
         n_freealign_wrong: accepted by FreeAlign with a translation error > 3 m.
+        n_link_accepted: messages ``late_freealign`` fused (their link accepted on that
+            frame).
+        n_link_wrong: fused by ``late_freealign`` with a translation error > 3 m.
         n_tracked_used: messages ``late_freealign_tracked`` fused (accepted, or tracked and
             confirmed; the others were dropped).
         n_tracked_wrong: fused by ``late_freealign_tracked`` with a translation error > 3 m.
@@ -256,6 +297,7 @@ class SystemsReport:
         n_spoofed: messages with a spoofed reported pose.
         freealign_latency_correct: fraction of accepted late messages whose latency FreeAlign
             got right within half a period (NaN when there were none).
+        link_latency_correct: the same for the messages ``late_freealign`` fused.
         config: the experiment.
     """
 
@@ -264,12 +306,15 @@ class SystemsReport:
     n_messages: int
     n_freealign_accepted: int
     n_freealign_wrong: int
+    n_link_accepted: int
+    n_link_wrong: int
     n_tracked_used: int
     n_tracked_wrong: int
     n_coalign_refined: int
     n_spoofed: int
     freealign_latency_correct: float
     config: ExperimentConfig
+    link_latency_correct: float = float("nan")
 
     def table(self) -> dict[str, dict[str, float]]:
         """``{system: {"ap30": .., "ap50": .., "ap70": ..}}``."""
@@ -438,23 +483,64 @@ def _freealign(case: EgoCase, config: ExperimentConfig, tracker: PoseTracker | N
     return fa_T, fa_latency, tracked_T, tracked_latency
 
 
+def link_key(case: EgoCase, collab: CollabInput) -> tuple[int, str, str]:
+    """The link of one message: ``(scene, ego id, collaborator id)``."""
+    return (case.scene, case.ego_id, collab.agent_id)
+
+
+def link_results(case: EgoCase, links: LinkStreams, *, late: bool = False
+                 ) -> list[LinkResult]:
+    """Each message of ``case`` fed to its link's tracker (``links``, updated in place): the
+    ego's boxes now (with ``late``, its buffer ``ego_history`` and ``ego_odometry``, for
+    :meth:`~freealign.fusion.links.LinkStreams.update_buffered`) and the collaborator's, both
+    agents' odometry poses (the motions since the link's previous frame are taken from them)
+    and the time (with ``late``, the message's timestamp: the case's time less the reported
+    latency)."""
+    if late:
+        return [links.update_buffered(
+            link_key(case, c), case.ego_history, c.detections.boxes,
+            ego_odometry=case.ego_odometry, ego_pose=case.odometry_pose,
+            collab_pose=c.odometry_pose, period_s=case.period_s,
+            timestamp_s=case.time_s - c.reported_latency_s,
+            ego_labels_history=case.ego_labels_history, collab_labels=c.detections.labels)
+            for c in case.collabs]
+    return [links.update(link_key(case, c), case.ego.boxes, c.detections.boxes,
+                         ego_pose=case.odometry_pose, collab_pose=c.odometry_pose,
+                         timestamp_s=case.time_s, ego_labels=case.ego.labels,
+                         collab_labels=c.detections.labels)
+            for c in case.collabs]
+
+
 def run_case(case: EgoCase, config: ExperimentConfig,
-             tracker: PoseTracker | None = None) -> CaseOutcome:
+             tracker: PoseTracker | None = None,
+             links: LinkStreams | None = None) -> CaseOutcome:
     """Run the systems of ``config`` on one case; ``tracker`` (updated in place) carries
-    FreeAlign's accepted poses between the cases of a sequence, given in time order."""
+    FreeAlign's accepted poses between the cases of a sequence, given in time order, and
+    ``links`` (updated in place; None: fresh ones, every link starting on this case) holds
+    ``late_freealign``'s link trackers."""
     wanted = set(config.systems)
     n = len(case.collabs)
+    late = config.latency_frames > 0
     fa_T: list = [None] * n
     fa_latency = [float("nan")] * n
     tracked_T, tracked_latency = list(fa_T), list(fa_latency)
-    if wanted & {"late_freealign", "late_freealign_tracked", "late_freealign_timestamp"}:
+    if wanted & {"late_freealign_frame", "late_freealign_tracked", "late_freealign_timestamp"}:
         fa_T, fa_latency, tracked_T, tracked_latency = _freealign(case, config, tracker)
+    link_T, link_latency = list(fa_T), list(fa_latency)
+    if "late_freealign" in wanted:
+        results = link_results(case, LinkStreams(config.link_config) if links is None
+                               else links, late=late)
+        link_T = [r.transform if r.success else None for r in results]
+        link_latency = [r.lag_frames * case.period_s if r.success else float("nan")
+                        for r in results]
     refined = np.zeros(n, dtype=bool)
     messages: dict[str, list[CollabMessage]] = {
         "single": [],
         "late_gnss": [_message(c, c.T_reported, c.reported_latency_s) for c in case.collabs],
         "late_freealign": [_message(c, T, lat) for c, T, lat in
-                           zip(case.collabs, fa_T, fa_latency, strict=True)],
+                           zip(case.collabs, link_T, link_latency, strict=True)],
+        "late_freealign_frame": [_message(c, T, lat) for c, T, lat in
+                                 zip(case.collabs, fa_T, fa_latency, strict=True)],
         "late_freealign_tracked": [_message(c, T, lat) for c, T, lat in
                                    zip(case.collabs, tracked_T, tracked_latency, strict=True)],
         "late_true_pose": [_message(c, c.T_true, c.reported_latency_s) for c in case.collabs],
@@ -476,9 +562,10 @@ def run_case(case: EgoCase, config: ExperimentConfig,
 
     return CaseOutcome(fused=fused, freealign_accepted=[T is not None for T in fa_T],
                        freealign_wrong=wrong(fa_T),
+                       link_accepted=[T is not None for T in link_T], link_wrong=wrong(link_T),
                        tracked_used=[T is not None for T in tracked_T],
                        tracked_wrong=wrong(tracked_T), coalign_refined=[bool(r) for r in refined],
-                       freealign_latency_s=fa_latency)
+                       freealign_latency_s=fa_latency, link_latency_s=link_latency)
 
 
 def run_systems(frames: Sequence[SimFrame], config: ExperimentConfig, *, period_s: float,
@@ -500,17 +587,22 @@ def run_systems(frames: Sequence[SimFrame], config: ExperimentConfig, *, period_
     """
     acc = {name: APAccumulator(iou_thresholds, limits_m) for name in config.systems}
     n_cases = n_msgs = n_acc = n_wrong = n_used = n_used_wrong = n_ref = n_spoof = 0
+    n_link = n_link_wrong = 0
     lat_ok: list[bool] = []
+    link_lat_ok: list[bool] = []
     tracker = PoseTracker(config.max_track_age_s) if config.max_track_age_s > 0 else None
+    links = LinkStreams(config.link_config)
     cases = build_cases(frames, config, period_s=period_s, rng=rng)
     for case in tqdm(cases, desc="cases", unit="case", disable=not progress):
-        out = run_case(case, config, tracker)
+        out = run_case(case, config, tracker, links)
         for name, res in out.fused.items():
             acc[name].add(res.detections.boxes, res.detections.scores, case.gt_boxes)
         n_cases += 1
         n_msgs += len(case.collabs)
         n_acc += sum(out.freealign_accepted)
         n_wrong += sum(out.freealign_wrong)
+        n_link += sum(out.link_accepted)
+        n_link_wrong += sum(out.link_wrong)
         n_used += sum(out.tracked_used)
         n_used_wrong += sum(out.tracked_wrong)
         n_ref += sum(out.coalign_refined)
@@ -519,12 +611,17 @@ def run_systems(frames: Sequence[SimFrame], config: ExperimentConfig, *, period_
             lat_ok += [abs(lat - c.latency_s) <= period_s / 2
                        for lat, c in zip(out.freealign_latency_s, case.collabs, strict=True)
                        if np.isfinite(lat)]
+            link_lat_ok += [abs(lat - c.latency_s) <= period_s / 2
+                            for lat, c in zip(out.link_latency_s, case.collabs, strict=True)
+                            if np.isfinite(lat)]
     return SystemsReport(
         ap={name: a.result() for name, a in acc.items()}, n_cases=n_cases, n_messages=n_msgs,
-        n_freealign_accepted=n_acc, n_freealign_wrong=n_wrong, n_tracked_used=n_used,
+        n_freealign_accepted=n_acc, n_freealign_wrong=n_wrong, n_link_accepted=n_link,
+        n_link_wrong=n_link_wrong, n_tracked_used=n_used,
         n_tracked_wrong=n_used_wrong, n_coalign_refined=n_ref, n_spoofed=n_spoof,
         freealign_latency_correct=float(np.mean(lat_ok)) if lat_ok else float("nan"),
-        config=config)
+        config=config,
+        link_latency_correct=float(np.mean(link_lat_ok)) if link_lat_ok else float("nan"))
 
 
 @dataclass(frozen=True)
