@@ -87,6 +87,9 @@ class AcceptanceConfig:
         different_rotation_deg: ... or differ in rotation by more than this (deg).
         decoy_level: the stated rate (per pair that shares no object) at which the decoy test
             lets such a pair through (see the module docstring); None turns the decoy test off.
+            0.15 is the largest level at which the whole acceptance test accepted at most 1e-3
+            of the tuning split's null pairs (``benchmarks/calibration.py --split tune``: 6 of
+            6,600 on the sensor grid, 0 of 1,000 on V2X-Sim; 14 and 1 at 0.25).
         decoy_pool: how many of the decoy's best distinct candidates estimate its tail.
         min_decoy_scale_nats: the smallest tail scale the decoy test uses (nats).
     """
@@ -107,7 +110,7 @@ class AcceptanceConfig:
     miss_rate_chance: float = 0.69
     different_translation_m: float = 2.0
     different_rotation_deg: float = 5.0
-    decoy_level: float | None = 0.25
+    decoy_level: float | None = 0.15
     decoy_pool: int = 8
     min_decoy_scale_nats: float = 1.0
 

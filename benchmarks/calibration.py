@@ -1,0 +1,298 @@
+"""Calibration: the decoy test's stated level against the rate observed on pairs that share nothing.
+
+The decoy test (:mod:`freealign.acceptance`) states a level: a pair whose two views share no
+object passes it with probability at most ``decoy_level``. This script checks the statement
+on the named split. For every simulator grid cell and for V2X-Sim it builds *null pairs*: the
+ego view of one pair against the collaborator view of a pair from another scene (so that no
+object can be common, whatever the street layout), and for each it computes the decoy test's
+p-value (:func:`freealign.acceptance.decoy_p_value`) with the other acceptance tests set
+aside: the search and its evidence as ``align`` computes them, the decoy searched on every
+pair, the smallest p-value over ``align``'s noise levels (it tries each). The observed rate at
+a stated level ``a`` is the share of null pairs with ``p <= a``; a calibrated test has
+observed <= stated. A second table gives the whole acceptance test at each stated level: the
+share of null pairs ``align`` accepts with ``decoy_level = a`` and every other test at its
+default (any accept of a null pair is a false accept).
+
+Usage::
+
+    python benchmarks/calibration.py [--split test|tune] [--pairs-per-cell N] [--cells NAME ...]
+                                     [--v2xsim-pairs N] [--levels A1 A2 ...] [--data PATH]
+                                     [--no-v2xsim]
+
+Writes ``results/calibration_<split>.json``, ``.md`` and ``.png``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (docs/design.md section 5)
+
+import argparse
+import dataclasses
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from _common import (
+    DEFAULT_DATA,
+    RESULTS_DIR,
+    fmt_percent,
+    machine_info,
+    machine_markdown,
+    markdown_table,
+    shown_path,
+    write_results,
+)
+from tqdm import tqdm
+from trust import V2XSIM_ROW, grid_cases
+
+from freealign import AlignConfig, align
+from freealign.acceptance import decoy_p_value
+from freealign.datasets.cases import PairCase
+from freealign.evaluation.grid import GRID, grid_cells
+from freealign.evaluation.splits import v2xsim_cases
+from freealign.graph import build_graph
+
+ALIGN = sys.modules["freealign.align"]  # the module (``freealign.align`` is also the function)
+LEVELS = (0.4, 0.25, 0.1, 0.03, 0.01, 0.003, 0.001)
+"""Stated levels of the table and the curve."""
+
+
+def scene_of(case: PairCase) -> str:
+    """The scene of a case: its name up to `` frame `` (``"scene 3"`` for V2X-Sim,
+    ``"base grid seed 1000 scene 0"`` for a simulator cell)."""
+    return case.name.split(" frame ")[0]
+
+
+def null_pairs(cases: Sequence[PairCase], n: int) -> list[tuple[PairCase, PairCase]]:
+    """Up to ``n`` (ego source, collaborator source) pairs from different scenes: case k's ego
+    view against the collaborator view of the first later case (cyclically) of another scene."""
+    out: list[tuple[PairCase, PairCase]] = []
+    m = len(cases)
+    if m == 0:
+        return out
+    shift = max(m // 2, 1)
+    for k in range(m):
+        for d in range(m):
+            other = cases[(k + shift + d) % m]
+            if scene_of(other) != scene_of(cases[k]):
+                out.append((cases[k], other))
+                break
+        if len(out) >= n:
+            break
+    return out
+
+
+@dataclass(frozen=True)
+class NullRecord:
+    """One null pair's verdicts at every noise level ``align`` tries (in its order)."""
+
+    p_values: tuple[float, ...]
+    """The decoy test's p-value per level (1 where the search finds fewer than
+    ``min_matches`` matches)."""
+    others_pass: tuple[bool, ...]
+    """Whether every other acceptance test passes per level."""
+    default_accepted: bool
+    """Whether the default ``align`` accepts the pair (a cross-check of :meth:`accepted`)."""
+
+    def decoy_passes(self, level: float) -> bool:
+        """The decoy test alone at ``level``, at any noise level."""
+        return min(self.p_values) <= level
+
+    def accepted(self, level: float) -> bool:
+        """The whole test with ``decoy_level=level``: ``align`` accepts at the first noise
+        level whose tests all pass."""
+        return any(ok and p <= level for ok, p in zip(self.others_pass, self.p_values,
+                                                      strict=True))
+
+
+def null_record(ego: PairCase, collab: PairCase, config: AlignConfig) -> NullRecord:
+    """The verdicts of one null pair (:class:`NullRecord`)."""
+    ga = build_graph(ego.ego_boxes, scores=ego.ego_scores, labels=ego.ego_labels)
+    gb = build_graph(collab.collab_boxes, scores=collab.collab_scores,
+                     labels=collab.collab_labels)
+    accepted = align(ego.ego_boxes, collab.collab_boxes, ego_scores=ego.ego_scores,
+                     collab_scores=collab.collab_scores, ego_labels=ego.ego_labels,
+                     collab_labels=collab.collab_labels, config=config).success
+    p_values, others = [], []
+    for level in config.levels():
+        plain = dataclasses.replace(level, max_centre_noise_m=None,
+                                    acceptance=dataclasses.replace(level.acceptance,
+                                                                   decoy_level=None))
+        result = ALIGN.align_graphs(ga, gb, plain)
+        others.append(bool(result.success))
+        if result.evidence is None or result.evidence.n_matches < level.acceptance.min_matches:
+            p_values.append(1.0)
+            continue
+        best, scale = ALIGN.decoy_evidence(ga, gb, level)
+        evidence = dataclasses.replace(result.evidence, decoy_log_likelihood_ratio=best,
+                                       decoy_scale_nats=scale)
+        p_values.append(decoy_p_value(evidence, level.acceptance))
+    return NullRecord(tuple(p_values), tuple(others), accepted)
+
+
+def upper_95(k: int, n: int) -> float:
+    """One-sided 95 % Clopper-Pearson upper bound on a rate seen ``k`` times in ``n``."""
+    from scipy.stats import beta
+
+    return 1.0 if k >= n else float(beta.ppf(0.95, k + 1, n - k))
+
+
+def calibration_plot(levels: Sequence[float], observed: dict[str, tuple[list, list]],
+                     n_pairs: dict[str, int], path: Path, split: str) -> None:
+    """Observed rate against stated level, one line per cell, log-log with the diagonal: the
+    decoy test alone (left) and the whole test (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.5), sharey=True)
+    floor = 0.5 / max(n_pairs.values())
+    xs = np.asarray(levels, dtype=float)
+    titles = ("the decoy test alone", "the whole acceptance test")
+    for panel, (ax, title) in enumerate(zip(axes, titles, strict=True)):
+        for name, rates in observed.items():
+            y = np.maximum(np.asarray(rates[panel], dtype=float), floor)
+            style = ({"color": "black", "lw": 2.2, "zorder": 3} if name == V2XSIM_ROW
+                     else {"lw": 1.0, "alpha": 0.7})
+            ax.plot(xs, y, marker="o", ms=3, label=name, **style)
+        ax.plot([xs.min(), xs.max()], [xs.min(), xs.max()], "k--", lw=1,
+                label="observed = stated")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.axhline(floor, color="grey", lw=0.6, ls=":")
+        ax.set_xlabel("stated level (decoy_level)")
+        ax.set_title(f"{title}, {split} split")
+    axes[0].set_ylabel("observed share of null pairs passing (0 drawn at the dotted floor)")
+    axes[1].legend(fontsize=6, ncol=2, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--split", choices=("test", "tune"), default="test",
+                        help="the simulator and V2X-Sim split (default: test)")
+    parser.add_argument("--cells", nargs="+", default=None, metavar="NAME",
+                        help=f"grid cells (default: all {len(GRID)})")
+    parser.add_argument("--pairs-per-cell", type=int, default=300,
+                        help="null pairs per cell and for V2X-Sim (default: 300)")
+    parser.add_argument("--v2xsim-pairs", type=int, default=1000,
+                        help="null pairs for V2X-Sim (default: 1000)")
+    parser.add_argument("--levels", type=float, nargs="+", default=list(LEVELS),
+                        help="stated levels of the table and the curve")
+    parser.add_argument("--data", type=Path,
+                        default=Path(os.environ.get("FREEALIGN_DATA", DEFAULT_DATA)),
+                        help=f"the V2X-Sim folder (default: $FREEALIGN_DATA, else {DEFAULT_DATA})")
+    parser.add_argument("--no-v2xsim", action="store_true", help="leave out the V2X-Sim row")
+    args = parser.parse_args(argv)
+    if args.pairs_per_cell < 1:
+        parser.error("--pairs-per-cell must be >= 1")
+    if any(not 0.0 < a < 0.5 for a in args.levels):
+        parser.error("--levels: every level must lie in (0, 0.5)")
+    try:
+        cells = grid_cells(args.cells)
+    except ValueError as exc:
+        parser.error(str(exc))
+    levels = sorted(args.levels, reverse=True)
+    default_level = AlignConfig().acceptance.decoy_level
+    sim_split, v2x_split = f"sim-{args.split}", f"v2xsim-{args.split}"
+    info = machine_info()
+    config = AlignConfig()
+
+    # twice the pairs: enough scenes that every ego view has a collaborator view of another
+    sources, scenes, _ = grid_cases(sim_split, cells, 2 * args.pairs_per_cell)
+    if not args.no_v2xsim:
+        try:
+            sources[V2XSIM_ROW] = list(v2xsim_cases(v2x_split, args.data))
+        except ValueError as exc:
+            parser.error(str(exc))
+    split_of = {n: (v2x_split if n == V2XSIM_ROW else sim_split) for n in sources}
+    results: dict[str, dict] = {}
+    for name, cases in sources.items():
+        pairs = null_pairs(cases, args.v2xsim_pairs if name == V2XSIM_ROW
+                           else args.pairs_per_cell)
+        records = [null_record(ego, collab, config)
+                   for ego, collab in tqdm(pairs, desc=name, unit="pair", mininterval=5)]
+        n = len(records)
+        decoy = [sum(r.decoy_passes(a) for r in records) for a in levels]
+        whole = [sum(r.accepted(a) for r in records) for a in levels]
+        results[name] = {
+            "split": split_of[name], "n_null_pairs": n,
+            "n_passing": decoy, "observed": [k / n if n else math.nan for k in decoy],
+            "n_accepted": whole, "accepted": [k / n if n else math.nan for k in whole],
+            "default_align_accepts": sum(r.default_accepted for r in records),
+            "default_mismatches": sum(r.default_accepted != r.accepted(default_level)
+                                      for r in records)}
+
+    grid = [r for n, r in results.items() if n != V2XSIM_ROW]
+    n_grid = sum(r["n_null_pairs"] for r in grid)
+    pooled: dict = {"split": sim_split, "n_null_pairs": n_grid}
+    for key, rate in (("n_passing", "observed"), ("n_accepted", "accepted")):
+        counts = [sum(r[key][k] for r in grid) for k in range(len(levels))]
+        pooled[key] = counts
+        pooled[rate] = [k / n_grid if n_grid else math.nan for k in counts]
+        pooled[f"{rate}_upper_95"] = [upper_95(k, n_grid) for k in counts]
+    pooled["default_align_accepts"] = sum(r["default_align_accepts"] for r in grid)
+    pooled["default_mismatches"] = sum(r["default_mismatches"] for r in grid)
+
+    def over(rec: dict, rate: str) -> float:
+        return max((o / a for o, a in zip(rec[rate], levels, strict=True) if math.isfinite(o)),
+                   default=0.0)
+
+    def table(key: str, rate: str) -> str:
+        header = ["split", "cell", "null pairs"] + [f"stated {a:g}" for a in levels]
+        rows = [[r["split"], n, r["n_null_pairs"]]
+                + [f"{k} ({fmt_percent(o, 2)})" for k, o in zip(r[key], r[rate], strict=True)]
+                for n, r in results.items()]
+        rows.append([sim_split, "**all cells pooled**", n_grid]
+                    + [f"{k} ({fmt_percent(o, 2)}; <= {fmt_percent(u, 2)})"
+                       for k, o, u in zip(pooled[key], pooled[rate], pooled[f"{rate}_upper_95"],
+                                          strict=True)])
+        return markdown_table(header, rows)
+
+    worst = {rate: max(results, key=lambda n, rate=rate: over(results[n], rate))
+             for rate in ("observed", "accepted")}
+    where = ("V2X-Sim not run" if args.no_v2xsim
+             else f"V2X-Sim `{v2x_split}` (`{shown_path(args.data)}`)")
+    mismatches = sum(r["default_mismatches"] for r in results.values())
+    md = [f"# Decoy-test calibration on the {args.split} split\n", machine_markdown(info),
+          (f"\nNull pairs: the ego view of one pair against the collaborator view of a pair of "
+          f"another scene, {args.pairs_per_cell} per cell at most; simulator `{sim_split}` "
+          f"({len(scenes)} scenes), {where}. Labels and scores passed. Each entry: null pairs "
+          "that pass (share in brackets); calibrated means at most the stated level. Pooled "
+          "rows: `<=` is the one-sided 95 % upper bound (Clopper-Pearson) on the rate.\n"),
+          ("\n## The decoy test alone\n\nThe smallest decoy p-value over `align`'s noise "
+          "levels at most the stated level.\n\n"), table("n_passing", "observed"),
+          (f"\nWorst cell: **{worst['observed']}** "
+          f"({over(results[worst['observed']], 'observed'):.2f}x the stated level at its worst "
+          "level).\n"),
+          ("\n## The whole acceptance test\n\n`align` with `decoy_level` = the stated level "
+          "and every other test at its default: accepted at some noise level. (Cross-check: "
+          f"at the default {default_level:g} this differs from the default `align` on "
+          f"{mismatches} null pairs.)\n\n"), table("n_accepted", "accepted"),
+          (f"\nWorst cell: **{worst['accepted']}** "
+          f"({over(results[worst['accepted']], 'accepted'):.2f}x the stated level at its worst "
+          "level).\n")]
+    png = RESULTS_DIR / f"calibration_{args.split}.png"
+    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+    calibration_plot(levels, {n: (r["observed"], r["accepted"]) for n, r in results.items()},
+                     {n: r["n_null_pairs"] for n, r in results.items()}, png, args.split)
+    md.append(f"\n![calibration]({png.name})\n")
+    data = {"machine": info,
+            "settings": {"split": args.split, "pairs_per_cell": args.pairs_per_cell,
+                         "levels": levels,
+                         "data": None if args.no_v2xsim else shown_path(args.data),
+                         "scenes": [dataclasses.asdict(s) for s in scenes]},
+            "results": results, "pooled_grid": pooled, "worst": worst}
+    write_results(f"calibration_{args.split}", data, "".join(md))
+
+
+if __name__ == "__main__":
+    main()
