@@ -143,24 +143,30 @@ def upper_95(k: int, n: int) -> float:
 
 
 def calibration_plot(levels: Sequence[float], observed: dict[str, tuple[list, list]],
-                     n_pairs: dict[str, int], path: Path, split: str) -> None:
-    """Observed rate against stated level, one line per cell, log-log with the diagonal: the
-    decoy test alone (left) and the whole test (right)."""
+                     n_pairs: dict[str, int], path: Path, split: str,
+                     pooled: tuple[list, list, int] | None = None) -> None:
+    """Observed rate against stated level, one line per cell (and ``pooled``: the grid's two
+    rates and its number of null pairs, thick), log-log with the diagonal: the decoy test alone
+    (left) and the whole test (right)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5.5), sharey=True)
-    floor = 0.5 / max(n_pairs.values())
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5), sharey=True)
+    floor = 0.5 / max(*n_pairs.values(), pooled[2] if pooled is not None else 1)
     xs = np.asarray(levels, dtype=float)
     titles = ("the decoy test alone", "the whole acceptance test")
     for panel, (ax, title) in enumerate(zip(axes, titles, strict=True)):
         for name, rates in observed.items():
             y = np.maximum(np.asarray(rates[panel], dtype=float), floor)
             style = ({"color": "black", "lw": 2.2, "zorder": 3} if name == V2XSIM_ROW
-                     else {"lw": 1.0, "alpha": 0.7})
+                     else {"lw": 0.9, "alpha": 0.6})
             ax.plot(xs, y, marker="o", ms=3, label=name, **style)
+        if pooled is not None:
+            y = np.maximum(np.asarray(pooled[panel], dtype=float), floor)
+            ax.plot(xs, y, color="crimson", lw=2.6, marker="s", ms=4, zorder=4,
+                    label="grid, all cells pooled")
         ax.plot([xs.min(), xs.max()], [xs.min(), xs.max()], "k--", lw=1,
                 label="observed = stated")
         ax.set_xscale("log")
@@ -169,8 +175,9 @@ def calibration_plot(levels: Sequence[float], observed: dict[str, tuple[list, li
         ax.set_xlabel("stated level (decoy_level)")
         ax.set_title(f"{title}, {split} split")
     axes[0].set_ylabel("observed share of null pairs passing (0 drawn at the dotted floor)")
-    axes[1].legend(fontsize=6, ncol=2, loc="lower right")
-    fig.tight_layout()
+    handles, labels = axes[1].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=7, loc="center left", bbox_to_anchor=(0.80, 0.5))
+    fig.tight_layout(rect=(0.0, 0.0, 0.80, 1.0))
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
@@ -283,7 +290,8 @@ def main(argv: list[str] | None = None) -> None:
     png = RESULTS_DIR / f"calibration_{args.split}.png"
     RESULTS_DIR.mkdir(parents=True, exist_ok=True)
     calibration_plot(levels, {n: (r["observed"], r["accepted"]) for n, r in results.items()},
-                     {n: r["n_null_pairs"] for n, r in results.items()}, png, args.split)
+                     {n: r["n_null_pairs"] for n, r in results.items()}, png, args.split,
+                     pooled=(pooled["observed"], pooled["accepted"], n_grid))
     md.append(f"\n![calibration]({png.name})\n")
     data = {"machine": info,
             "settings": {"split": args.split, "pairs_per_cell": args.pairs_per_cell,
