@@ -304,3 +304,31 @@ def test_every_reset_reason_has_its_code():
     res = tracker.update_buffered([stream[0][0]], stream[0][1], ego_odometry=[np.full((3, 3), np.nan)],
                                   ego_motion=None, collab_motion=None)
     assert ReasonCode.of(res.reason) is ReasonCode.RESET
+
+
+def test_no_pose_is_reported_before_the_temporal_search_has_aligned_the_link(monkeypatch):
+    """The paired frame would be a guess: moving objects seen at another time would pull the
+    pose off by their motion. With a temporal search that never aligns, nothing is accepted."""
+    from dataclasses import replace
+
+    import freealign.temporal.link as link_module
+    from freealign import ReasonCode
+
+    real = link_module.align_temporal
+
+    def never_aligns(*args, **kwargs):
+        return replace(real(*args, **kwargs), success=False)
+
+    monkeypatch.setattr(link_module, "align_temporal", never_aligns)
+    stream = _lagged_stream(3, 8, lag=2, buffer=5)
+    tracker = LinkTracker()
+    prev = None
+    for history, odometry, message, _, (P_e, P_c) in stream:
+        motions = (None, None) if prev is None else (se2_inverse(prev[0]) @ P_e,
+                                                      se2_inverse(prev[1]) @ P_c)
+        res = tracker.update_buffered(history, message, ego_odometry=odometry,
+                                      ego_motion=motions[0], collab_motion=motions[1])
+        assert not res.success
+        prev = (P_e, P_c)
+    assert ReasonCode.of(res.reason) is ReasonCode.UNCONFIRMED
+    assert "lag is not known" in res.reason

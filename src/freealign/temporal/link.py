@@ -45,7 +45,9 @@ scene of parked cars, whatever is true):
   whenever the link is not accepted (and every ``full_search_every_frames`` frames while it
   is), the median of the last ``window_frames`` votes it could observe (moving common objects)
   picks the buffered frame, and the tracker runs on that frame; its pose is moved to the ego's
-  present with the ego's odometry. Static common objects cannot tell the lag, and do not need
+  present with the ego's odometry. Until the temporal search has aligned the link once, no
+  pose is reported (the paired frame would be a guess, and moving objects seen at another time
+  pull the pose off by their motion). Static common objects cannot tell the lag, and do not need
   to: the pose of the collaborator at its capture time is the same against any ego frame moved
   by the ego's odometry.
 * **Cost.** Each frame's graphs and pair tables are built once. While a pose is accepted, the
@@ -459,6 +461,8 @@ class LinkTracker:
         self._frames_since_full = 0
         self._started = False
         self._lag_votes: deque[int] = deque(maxlen=cfg.window_frames)
+        self._lag_known = False
+        self._lag_guess = 0
         self._used_from_now: NDArray[np.float64] | None = None
         self._updates_since_vote = 0
 
@@ -470,8 +474,9 @@ class LinkTracker:
     @property
     def lag_frames(self) -> int:
         """The lag (ego frames) :meth:`update_buffered` pairs messages with now: the median of
-        the temporal search's recent votes, 0 before the first."""
-        return int(np.median(self._lag_votes)) if self._lag_votes else 0
+        the temporal search's recent observable votes; before the first, the buffered frame its
+        last successful search chose (0 before any)."""
+        return int(np.median(self._lag_votes)) if self._lag_votes else self._lag_guess
 
     def reset(self) -> None:
         """Forget every hypothesis, the window and the lag votes (the next update starts the
@@ -482,6 +487,8 @@ class LinkTracker:
         self._frames_since_full = 0
         self._started = False
         self._lag_votes.clear()
+        self._lag_known = False
+        self._lag_guess = 0
         self._used_from_now = None
         self._updates_since_vote = 0
 
@@ -559,8 +566,13 @@ class LinkTracker:
                                       ego_labels_history=labels, ego_scores_history=scores,
                                       collab_labels=collab_labels, collab_scores=collab_scores,
                                       config=cfg.align)
-            if temporal.success and temporal.lag_observable:
-                self._lag_votes.append(int(temporal.lag))
+            if temporal.success:
+                # the lag is known (observable: a vote) or barely matters (static objects:
+                # the search's best frame is kept as a guess until a vote comes)
+                self._lag_known = True
+                self._lag_guess = int(temporal.lag)
+                if temporal.lag_observable:
+                    self._lag_votes.append(int(temporal.lag))
         else:
             self._updates_since_vote += 1
         k = min(self.lag_frames, n - 1)
@@ -578,6 +590,12 @@ class LinkTracker:
                           collab_scores=collab_scores, timestamp_s=timestamp_s)
         self._used_from_now = used_from_now
         now = odometry[k]
+        if res.success and not self._lag_known and n > 1:
+            # no buffered frame has aligned yet: the frame paired with the message is a guess,
+            # and moving objects seen at another time pull the pose off by their motion
+            return replace(res, success=False, transform=np.eye(3), estimate=now @ res.estimate,
+                           lag_frames=k, reason="unconfirmed: the message's lag is not known "
+                           "yet (no buffered ego frame has aligned with the link)")
         return replace(res, transform=now @ res.transform if res.success else np.eye(3),
                        estimate=now @ res.estimate, lag_frames=k)
 
