@@ -1,5 +1,6 @@
 """Helpers shared by the benchmark scripts: the machine record, number formatting, Markdown
-tables and writing ``results/<name>.json`` + ``results/<name>.md``.
+tables, writing ``results/<name>.json`` + ``results/<name>.md``, and the rate-per-cell curves of
+the calibration plots.
 
 The scripts set ``OMP_NUM_THREADS=1`` themselves, before anything imports numpy (docs/design.md
 section 5: one process, one thread); this module only records what was in effect.
@@ -26,6 +27,7 @@ __all__ = [
     "DEFAULT_DATA",
     "REPO_ROOT",
     "RESULTS_DIR",
+    "draw_rates",
     "fmt",
     "fmt_percent",
     "machine_info",
@@ -134,3 +136,21 @@ def write_results(name: str, data: dict, markdown: str) -> tuple[Path, Path]:
     print(markdown)
     print(f"wrote {json_path.relative_to(REPO_ROOT)} and {md_path.relative_to(REPO_ROOT)}")
     return json_path, md_path
+
+
+def draw_rates(ax, xs: Sequence[float], rates: dict[str, Sequence[float]], floor: float, *,
+               highlight: str | None = None, stated: bool = False) -> None:
+    """One line per cell of observed rates against ``xs`` on a matplotlib axis, log rate axis,
+    a rate of 0 drawn at ``floor`` (dotted); ``highlight`` thick and black; with ``stated``
+    (the x values are stated rates) a log x axis and the diagonal observed = stated."""
+    x = np.asarray(xs, dtype=float)
+    for name, ys in rates.items():
+        style = ({"color": "black", "lw": 2.2, "zorder": 3} if name == highlight
+                 else {"lw": 1.0, "alpha": 0.7})
+        ax.plot(x, np.maximum(np.asarray(ys, dtype=float), floor), marker="o", ms=3, label=name,
+                **style)
+    if stated:
+        ax.plot([x.min(), x.max()], [x.min(), x.max()], "k--", lw=1, label="observed = stated")
+        ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.axhline(floor, color="grey", lw=0.6, ls=":")

@@ -40,6 +40,7 @@ import numpy as np
 from _common import (
     DEFAULT_DATA,
     RESULTS_DIR,
+    draw_rates,
     fmt_percent,
     machine_info,
     machine_markdown,
@@ -50,7 +51,7 @@ from _common import (
 from tqdm import tqdm
 from trust import V2XSIM_ROW, grid_cases
 
-from freealign import AlignConfig, align
+from freealign import AlignConfig
 from freealign.acceptance import decoy_p_value
 from freealign.datasets.cases import PairCase
 from freealign.evaluation.grid import GRID, grid_cells
@@ -115,9 +116,7 @@ def null_record(ego: PairCase, collab: PairCase, config: AlignConfig) -> NullRec
     ga = build_graph(ego.ego_boxes, scores=ego.ego_scores, labels=ego.ego_labels)
     gb = build_graph(collab.collab_boxes, scores=collab.collab_scores,
                      labels=collab.collab_labels)
-    accepted = align(ego.ego_boxes, collab.collab_boxes, ego_scores=ego.ego_scores,
-                     collab_scores=collab.collab_scores, ego_labels=ego.ego_labels,
-                     collab_labels=collab.collab_labels, config=config).success
+    accepted = ALIGN.align_graphs(ga, gb, config).success  # align() on the graphs built above
     p_values, others = [], []
     for level in config.levels():
         plain = dataclasses.replace(level, max_centre_noise_m=None,
@@ -158,20 +157,12 @@ def calibration_plot(levels: Sequence[float], observed: dict[str, tuple[list, li
     xs = np.asarray(levels, dtype=float)
     titles = ("the decoy test alone", "the whole acceptance test")
     for panel, (ax, title) in enumerate(zip(axes, titles, strict=True)):
-        for name, rates in observed.items():
-            y = np.maximum(np.asarray(rates[panel], dtype=float), floor)
-            style = ({"color": "black", "lw": 2.2, "zorder": 3} if name == V2XSIM_ROW
-                     else {"lw": 0.9, "alpha": 0.6})
-            ax.plot(xs, y, marker="o", ms=3, label=name, **style)
+        rates = {name: r[panel] for name, r in observed.items()}
+        draw_rates(ax, levels, rates, floor, highlight=V2XSIM_ROW, stated=True)
         if pooled is not None:
-            y = np.maximum(np.asarray(pooled[panel], dtype=float), floor)
-            ax.plot(xs, y, color="crimson", lw=2.6, marker="s", ms=4, zorder=4,
+            ax.plot(xs, np.maximum(np.asarray(pooled[panel], dtype=float), floor),
+                    color="crimson", lw=2.6, marker="s", ms=4, zorder=4,
                     label="grid, all cells pooled")
-        ax.plot([xs.min(), xs.max()], [xs.min(), xs.max()], "k--", lw=1,
-                label="observed = stated")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.axhline(floor, color="grey", lw=0.6, ls=":")
         ax.set_xlabel("stated level (decoy_level)")
         ax.set_title(f"{title}, {split} split")
     axes[0].set_ylabel("observed share of null pairs passing (0 drawn at the dotted floor)")

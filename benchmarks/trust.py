@@ -50,6 +50,7 @@ import numpy as np
 from _common import (
     DEFAULT_DATA,
     RESULTS_DIR,
+    draw_rates,
     fmt,
     fmt_percent,
     machine_info,
@@ -273,21 +274,11 @@ def calibration_plot(key: str, values: list[Any], rates: dict[str, list[float]],
     numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
     xs = np.array(values, dtype=float) if numeric else np.arange(len(values), dtype=float)
     fig, ax = plt.subplots(figsize=(7.5, 5.5))
-    floor = 0.5 / max(n_pairs.values())
-    for name, ys in rates.items():
-        y = np.maximum(np.asarray(ys, dtype=float), floor)
-        style = ({"color": "black", "lw": 2.2, "zorder": 3} if name == V2XSIM_ROW
-                 else {"lw": 1.0, "alpha": 0.7})
-        ax.plot(xs, y, marker="o", ms=3, label=name, **style)
     stated_levels = numeric and all(0.0 < v <= 1.0 for v in values)
-    if stated_levels:
-        lo, hi = float(xs.min()), float(xs.max())
-        ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="observed = stated")
-        ax.set_xscale("log")
-    ax.set_yscale("log")
+    draw_rates(ax, xs, rates, 0.5 / max(n_pairs.values()), highlight=V2XSIM_ROW,
+               stated=stated_levels)
     if not numeric:
         ax.set_xticks(xs, [str(v) for v in values])
-    ax.axhline(floor, color="grey", lw=0.6, ls=":")
     ax.set_xlabel(f"{key} (stated)" if stated_levels else key)
     ax.set_ylabel("observed false accepts / all pairs (0 drawn at the dotted floor)")
     ax.set_title(f"Calibration: {key}")

@@ -216,8 +216,7 @@ def judge(evidence: Evidence, cfg: AcceptanceConfig) -> str:
     if e.margin < cfg.min_margin:
         return f"ambiguous: margin {e.margin:.1f} nats < {cfg.min_margin} over a different transform"
     if cfg.decoy_level is not None and decoy_p_value(e, cfg) > cfg.decoy_level:
-        lead = e.log_likelihood_ratio - max(e.decoy_log_likelihood_ratio, 0.0)
-        scale = _decoy_scale(e, cfg)
+        lead, scale = _decoy_lead(e, cfg)
         return (f"like_decoy: lead {lead:.1f} nats over the mirrored decoy < "
                 f"{decoy_lead_threshold(cfg) * scale:.1f} ({scale:.1f}-nat tail, "
                 f"level {cfg.decoy_level:g})")
@@ -239,13 +238,15 @@ def decoy_p_value(evidence: Evidence, cfg: AcceptanceConfig) -> float:
     ``cfg.decoy_level``; nan when the decoy was not searched."""
     if np.isnan(evidence.decoy_log_likelihood_ratio):
         return float("nan")
+    lead, scale = _decoy_lead(evidence, cfg)
+    return float(1.0 / (1.0 + np.exp(np.clip(lead / scale, -700.0, 700.0))))
+
+
+def _decoy_lead(evidence: Evidence, cfg: AcceptanceConfig) -> tuple[float, float]:
+    """The lead (nats) of the evidence over the decoy's best (0 at least), and the tail scale
+    the decoy test uses (nats): the decoy's, at least ``min_decoy_scale_nats`` (which also
+    stands in when the decoy had too few candidates to measure one)."""
     lead = evidence.log_likelihood_ratio - max(evidence.decoy_log_likelihood_ratio, 0.0)
-    return float(1.0 / (1.0 + np.exp(np.clip(lead / _decoy_scale(evidence, cfg), -700.0, 700.0))))
-
-
-def _decoy_scale(evidence: Evidence, cfg: AcceptanceConfig) -> float:
-    """The tail scale the decoy test uses (nats): the decoy's, at least
-    ``min_decoy_scale_nats`` (which also stands in when the decoy had too few candidates to
-    measure one)."""
     scale = evidence.decoy_scale_nats
-    return cfg.min_decoy_scale_nats if np.isnan(scale) else max(scale, cfg.min_decoy_scale_nats)
+    floor = cfg.min_decoy_scale_nats
+    return lead, floor if np.isnan(scale) else max(scale, floor)

@@ -37,6 +37,7 @@ __all__ = [
     "mirror_transform",
     "planar_se2",
     "pose_error",
+    "rigid_se2",
     "se2_from_4x4",
     "se2_inverse",
     "se2_matrix",
@@ -374,6 +375,12 @@ def planar_se2(T: ArrayLike, name: str) -> NDArray[np.float64]:
             f"{name}: expected a (3, 3) SE(2) matrix or a (4, 4) transform, got shape {M.shape}"
         )
     return M
+
+
+def rigid_se2(T: ArrayLike, name: str) -> NDArray[np.float64]:
+    """:func:`planar_se2`, and ``ValueError`` naming ``name`` unless the result is rigid (a
+    rotation block and the last row ``[0, 0, 1]``)."""
+    return _check_se2(planar_se2(T, name), name)
 
 
 def pose_error(T_est: ArrayLike, T_true: ArrayLike) -> tuple[float, float]:

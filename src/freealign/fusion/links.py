@@ -22,22 +22,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import finite_float
-from freealign.geometry import planar_se2, se2_inverse
+from freealign.geometry import rigid_se2, se2_inverse
 from freealign.temporal.link import LinkConfig, LinkResult, LinkTracker
 
 __all__ = ["LinkStreams", "odometry_motion"]
-
-
-def _pose(value: ArrayLike, name: str) -> NDArray[np.float64]:
-    """``value`` as a rigid ``(3, 3)`` SE(2) matrix (a ``(4, 4)`` one projected onto the
-    ground); ``ValueError`` naming ``name`` otherwise."""
-    M = planar_se2(value, name)
-    R = M[:2, :2]
-    if (not np.allclose(R @ R.T, np.eye(2), atol=1e-6) or np.linalg.det(R) < 0
-            or not np.allclose(M[2], [0.0, 0.0, 1.0])):
-        raise ValueError(f"{name}: expected a rigid transform (rotation block and last row "
-                         f"[0, 0, 1]), got {M.tolist()}")
-    return M
 
 
 def odometry_motion(pose_prev: ArrayLike, pose_now: ArrayLike) -> NDArray[np.float64]:
@@ -56,7 +44,7 @@ def odometry_motion(pose_prev: ArrayLike, pose_now: ArrayLike) -> NDArray[np.flo
     Raises:
         ValueError: a pose that is not a rigid transform.
     """
-    return se2_inverse(_pose(pose_prev, "pose_prev")) @ _pose(pose_now, "pose_now")
+    return se2_inverse(rigid_se2(pose_prev, "pose_prev")) @ rigid_se2(pose_now, "pose_now")
 
 
 @dataclass
@@ -141,8 +129,8 @@ class LinkStreams:
             ValueError: a pose that is not a rigid transform, a non-finite ``timestamp_s``, or
                 what :meth:`~freealign.temporal.link.LinkTracker.update` raises.
         """
-        E = _pose(ego_pose, "ego_pose")
-        C = _pose(collab_pose, "collab_pose")
+        E = rigid_se2(ego_pose, "ego_pose")
+        C = rigid_se2(collab_pose, "collab_pose")
         time_s = finite_float(timestamp_s, "timestamp_s")
         stream, ego_motion, collab_motion = self._stream(key, E, C)
         result = stream.tracker.update(
@@ -193,8 +181,8 @@ class LinkStreams:
             ValueError: as :meth:`update` and
                 :meth:`~freealign.temporal.link.LinkTracker.update_buffered`.
         """
-        E = _pose(ego_pose, "ego_pose")
-        C = _pose(collab_pose, "collab_pose")
+        E = rigid_se2(ego_pose, "ego_pose")
+        C = rigid_se2(collab_pose, "collab_pose")
         time_s = finite_float(timestamp_s, "timestamp_s")
         stream, ego_motion, collab_motion = self._stream(key, E, C)
         result = stream.tracker.update_buffered(

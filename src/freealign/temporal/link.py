@@ -83,12 +83,12 @@ from freealign.align import (
     rank_hypotheses,
     transforms_differ,
 )
-from freealign.geometry import se2_from_4x4, transform_points
+from freealign.geometry import rigid_se2, transform_points
 from freealign.graph import build_graph, half_turn_distance, wrap_half_turn
 from freealign.mass import anchor_ranking, node_compatibility
 from freealign.noise import NoiseEstimate
 from freealign.scoring import PairTables, matches_from_partner
-from freealign.temporal.search import align_temporal
+from freealign.temporal.search import align_temporal, per_frame
 
 __all__ = ["LinkConfig", "LinkEvidence", "LinkResult", "LinkTracker"]
 
@@ -272,14 +272,7 @@ def _motion(value: ArrayLike | None, name: str) -> NDArray[np.float64] | None | 
                          f"shape {M.shape}")
     if not np.all(np.isfinite(M)):
         return f"{name} is not finite"
-    if M.shape == (4, 4):
-        M = se2_from_4x4(M)
-    R = M[:2, :2]
-    if (not np.allclose(R @ R.T, np.eye(2), atol=1e-6) or np.linalg.det(R) < 0
-            or not np.allclose(M[2], [0.0, 0.0, 1.0])):
-        raise ValueError(f"{name}: expected a rigid transform (rotation block and last row "
-                         f"[0, 0, 1]), got {M.tolist()}")
-    return M
+    return rigid_se2(M, name)
 
 
 def _inverse(T: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -461,8 +454,8 @@ class LinkTracker:
         self._frames_since_full = 0
         self._started = False
         self._lag_votes: deque[int] = deque(maxlen=cfg.window_frames)
-        self._lag_known = False
-        self._lag_guess = 0
+        self._lag_guess: int | None = None
+        """The buffered frame of the last successful temporal search; None before one."""
         self._used_from_now: NDArray[np.float64] | None = None
         self._updates_since_vote = 0
 
@@ -476,7 +469,9 @@ class LinkTracker:
         """The lag (ego frames) :meth:`update_buffered` pairs messages with now: the median of
         the temporal search's recent observable votes; before the first, the buffered frame its
         last successful search chose (0 before any)."""
-        return int(np.median(self._lag_votes)) if self._lag_votes else self._lag_guess
+        if self._lag_votes:
+            return int(np.median(self._lag_votes))
+        return 0 if self._lag_guess is None else self._lag_guess
 
     def reset(self) -> None:
         """Forget every hypothesis, the window and the lag votes (the next update starts the
@@ -487,8 +482,7 @@ class LinkTracker:
         self._frames_since_full = 0
         self._started = False
         self._lag_votes.clear()
-        self._lag_known = False
-        self._lag_guess = 0
+        self._lag_guess = None
         self._used_from_now = None
         self._updates_since_vote = 0
 
@@ -552,12 +546,8 @@ class LinkTracker:
             raise ValueError(f"ego_odometry[0]: expected the identity (the current frame), got "
                              f"{odometry[0].tolist()}")
         M_ego = _motion(ego_motion, "ego_motion")
-        labels = (None if ego_labels_history is None else list(ego_labels_history))
-        scores = (None if ego_scores_history is None else list(ego_scores_history))
-        for name, values in (("ego_labels_history", labels), ("ego_scores_history", scores)):
-            if values is not None and len(values) != n:
-                raise ValueError(f"{name}: expected {n} entries (one per buffered frame), got "
-                                 f"{len(values)}")
+        labels = per_frame(ego_labels_history, n, "ego_labels_history")
+        scores = per_frame(ego_scores_history, n, "ego_scores_history")
         vote = (not self._lag_votes or self._accepted is None
                 or self._updates_since_vote + 1 >= cfg.full_search_every_frames)
         if vote and n > 1:
@@ -569,7 +559,6 @@ class LinkTracker:
             if temporal.success:
                 # the lag is known (observable: a vote) or barely matters (static objects:
                 # the search's best frame is kept as a guess until a vote comes)
-                self._lag_known = True
                 self._lag_guess = int(temporal.lag)
                 if temporal.lag_observable:
                     self._lag_votes.append(int(temporal.lag))
@@ -584,13 +573,12 @@ class LinkTracker:
                   else ego_motion)
         res = self.update(ego_history[k], collab_boxes, ego_motion=motion,
                           collab_motion=collab_motion,
-                          ego_labels=None if labels is None else labels[k],
-                          collab_labels=collab_labels,
-                          ego_scores=None if scores is None else scores[k],
+                          ego_labels=labels[k], collab_labels=collab_labels,
+                          ego_scores=scores[k],
                           collab_scores=collab_scores, timestamp_s=timestamp_s)
         self._used_from_now = used_from_now
         now = odometry[k]
-        if res.success and not self._lag_known and n > 1:
+        if res.success and self._lag_guess is None and n > 1:
             # no buffered frame has aligned yet: the frame paired with the message is a guess,
             # and moving objects seen at another time pull the pose off by their motion
             return replace(res, success=False, transform=np.eye(3), estimate=now @ res.estimate,

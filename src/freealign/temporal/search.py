@@ -139,7 +139,9 @@ def _check_odometry(ego_odometry: Sequence[ArrayLike], n: int) -> list[NDArray[n
     return out
 
 
-def _per_box(values: Sequence[ArrayLike | None] | None, n: int, name: str) -> list:
+def per_frame(values: Sequence[ArrayLike | None] | None, n: int, name: str) -> list:
+    """``values`` as a list of ``n`` per-frame entries (``n`` Nones when None); ``ValueError``
+    naming ``name`` for another length."""
     if values is None:
         return [None] * n
     check_sequence(values, name)
@@ -338,8 +340,8 @@ def align_temporal(
         times = frame_times(n, None, ego_times_s)
         times = times - times[0]
     reported = None if prior is None else as_prior(prior)
-    labels = _per_box(ego_labels_history, n, "ego_labels_history")
-    scores = _per_box(ego_scores_history, n, "ego_scores_history")
+    labels = per_frame(ego_labels_history, n, "ego_labels_history")
+    scores = per_frame(ego_scores_history, n, "ego_scores_history")
     ego_graphs = [build_graph(b, labels=lab, scores=sc, max_boxes=cfg.max_boxes,
                               name=f"ego_history[{k}]")
                   for k, (b, lab, sc) in enumerate(zip(ego_history, labels, scores))]
