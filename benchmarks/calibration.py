@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--cells", nargs="+", default=None, metavar="NAME",
                         help=f"grid cells (default: all {len(GRID)})")
     parser.add_argument("--pairs-per-cell", type=int, default=300,
-                        help="null pairs per cell and for V2X-Sim (default: 300)")
+                        help="null pairs per grid cell (default: 300)")
     parser.add_argument("--v2xsim-pairs", type=int, default=1000,
                         help="null pairs for V2X-Sim (default: 1000)")
     parser.add_argument("--levels", type=float, nargs="+", default=list(LEVELS),
