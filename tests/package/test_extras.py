@@ -3,7 +3,7 @@
 
 CI sets ``FREEALIGN_EXPECT_EXTRAS``: ``all`` in the full stage (every extra installed, so the
 tests that skip without one cannot skip there) and ``none`` in the core-only stage (``pip install
-.`` pulled in none of them: no SUMO, no torch, no matplotlib).
+.`` pulled in none of them: no SUMO, no torch, no matplotlib, no zenoh).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from freealign._extras import EXTRAS, MODULE_EXTRAS, MissingExtraError, missing_
 PYPROJECT = Path(__file__).resolve().parents[2] / "pyproject.toml"
 DISTRIBUTIONS = {"matplotlib": "matplotlib", "libsumo": "libsumo", "sumolib": "sumolib",
                  "sumo": "eclipse-sumo", "pygmtools": "pygmtools", "torch": "torch",
-                 "rosbags": "rosbags"}
+                 "rosbags": "rosbags", "zenoh": "eclipse-zenoh"}
 """Module -> the distribution that installs it."""
 
 
@@ -49,7 +49,8 @@ def test_extras_match_pyproject():
             assert DISTRIBUTIONS[module] in listed, (extra, module)
             assert DISTRIBUTIONS[module] not in core, module
     assert set(MODULE_EXTRAS) == set(DISTRIBUTIONS)
-    (everything,) = optional["test"]
+    everything, *tools = optional["test"]
+    assert [tool.split(">=")[0] for tool in tools] == ["playwright"]  # the browser test
     assert everything.startswith("freealign[") and everything.endswith("]")
     assert set(everything[len("freealign["):-1].split(",")) == {*EXTRAS, "test-tools"}
     assert all(tool.split(">=")[0] not in core for tool in optional["test-tools"])

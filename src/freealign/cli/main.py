@@ -12,8 +12,9 @@ Subcommands:
   ``T_ego_from_collab`` (``--json``: :meth:`freealign.align.AlignResult.to_dict`). A rejected
   alignment is a result (``success: false``), exit status 0.
 * ``freealign simulate``, ``freealign eval spatial`` / ``eval detection``, ``freealign train``,
-  ``freealign align-bag``: :mod:`freealign.cli.simulate`, :mod:`freealign.cli.evaluate`,
-  :mod:`freealign.cli.detection`, :mod:`freealign.cli.train`, :mod:`freealign.cli.bag`.
+  ``freealign align-bag``, ``freealign view``: :mod:`freealign.cli.simulate`,
+  :mod:`freealign.cli.evaluate`, :mod:`freealign.cli.detection`, :mod:`freealign.cli.train`,
+  :mod:`freealign.cli.bag`, :mod:`freealign.cli.view`.
 
 Inputs, output paths and the extras a command needs are checked before its work starts.
 
@@ -50,6 +51,7 @@ from freealign.cli import bag as cli_bag
 from freealign.cli import evaluate as cli_eval
 from freealign.cli import simulate as cli_simulate
 from freealign.cli import train as cli_train
+from freealign.cli import view as cli_view
 from freealign.cli._checks import check_output_file, require_extra
 from freealign.datasets.cases import PairCase, v2xsim_cases
 from freealign.evaluation.metrics import PairOutcome, summarize_spatial
@@ -359,6 +361,7 @@ def _build_parser() -> argparse.ArgumentParser:
     cli_eval.add_parser(sub)
     cli_train.add_parser(sub)
     cli_bag.add_parser(sub)
+    cli_view.add_parser(sub)
     return parser
 
 
