@@ -14,6 +14,7 @@ const view = {
   version: -1,         // the server state's version of the last one
   drawnBoxes: 0,       // boxes drawn by the last render
   drawn: { own: 0, fused: 0, collaborators: {} },
+  colours: {},         // collaborator -> its colour (#rrggbb)
   snapshot: null,
 };
 window.freealignView = view;
@@ -54,6 +55,15 @@ function cell(row, text, field, cls) {
 function renderTable(snapshot, colour) {
   const body = document.querySelector("#links tbody");
   body.replaceChildren();
+  if (snapshot.links.length === 0) {
+    const row = document.createElement("tr");
+    row.className = "empty";
+    const td = document.createElement("td");
+    td.colSpan = 12;
+    td.textContent = `no pose update yet on freealign/${snapshot.agent}/poses`;
+    row.appendChild(td);
+    body.appendChild(row);
+  }
   for (const link of snapshot.links) {
     const row = document.createElement("tr");
     row.dataset.collaborator = link.collaborator;
@@ -170,7 +180,7 @@ function drawBev(snapshot, colour) {
     const [u] = toPx(0, m), [, v] = toPx(m, 0);
     ctx.beginPath(); ctx.moveTo(u, 0); ctx.lineTo(u, size); ctx.stroke();
     ctx.beginPath(); ctx.moveTo(0, v); ctx.lineTo(size, v); ctx.stroke();
-    if (m !== 0) { ctx.fillText(`${m}`, 3, v - 2); ctx.fillText(`${-m}`, u + 2, size - 4); }
+    if (m !== 0) { ctx.fillText(`${m}`, 3, v - 2); ctx.fillText(`${m}`, u + 2, size - 4); }
   }
   ctx.fillText("x m ↑   y m ←", size - 84, 12);
 
@@ -180,16 +190,16 @@ function drawBev(snapshot, colour) {
     drawBox(ctx, box, toPx, { fill: "rgba(44, 160, 44, 0.28)", stroke: FUSED_COLOUR, width: 1 });
     drawn.fused += 1;
   }
-  for (const id of Object.keys(b.collaborators).sort()) {
-    drawn.collaborators[id] = 0;
-    for (const box of b.collaborators[id]) {
-      drawBox(ctx, box, toPx, { stroke: colour[id], dash: [4, 3], width: 1.5 });
-      drawn.collaborators[id] += 1;
-    }
-  }
   for (const box of b.own) {
     drawBox(ctx, box, toPx, { stroke: OWN_COLOUR, width: 2 });
     drawn.own += 1;
+  }
+  for (const id of Object.keys(b.collaborators).sort()) {
+    drawn.collaborators[id] = 0;
+    for (const box of b.collaborators[id]) {
+      drawBox(ctx, box, toPx, { stroke: colour[id], dash: [4, 3], width: 2 });
+      drawn.collaborators[id] += 1;
+    }
   }
   // the agents: the ego at the origin, each accepted collaborator at its pose
   const marker = (x, y, yaw, fill, label) => {
@@ -230,7 +240,8 @@ function renderLegend(snapshot, colour) {
   };
   const items = [item(OWN_COLOUR, null, `own (${snapshot.agent})`),
                  item(FUSED_COLOUR, "rgba(44, 160, 44, 0.28)", "fused")];
-  for (const id of Object.keys(colour)) items.push(item(colour[id], null, `${id} aligned`));
+  const aligned = snapshot.frame ? Object.keys(snapshot.frame.collaborators).sort() : [];
+  for (const id of aligned) items.push(item(colour[id], null, `${id} aligned`));
   legend.replaceChildren(...items);
 }
 
@@ -251,6 +262,7 @@ function render(snapshot) {
   document.getElementById("agent").textContent = snapshot.agent;
   document.title = `freealign view: ${snapshot.agent}`;
   const colour = colours(snapshot);
+  view.colours = colour;
   renderStatus(snapshot);
   renderTable(snapshot, colour);
   drawBev(snapshot, colour);
