@@ -95,6 +95,7 @@ MALFORMED = [
     ("poses", b"\xff\xfe"),
     ("poses", b"[1, 2]"),
     ("poses", b'{"version": 2}'),
+    ("poses", b"[" * 100_000),
     ("poses", _bad_pose("success", "yes")),
     ("poses", _bad_pose("transform_4x4", [[1, 0], [0, 1]])),
     ("poses", _bad_pose("transform_4x4", [["a"] * 4] * 4)),

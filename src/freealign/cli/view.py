@@ -43,11 +43,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def _stop_on_sigterm(stop: threading.Event) -> None:
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, lambda *_: stop.set())
-
-
 def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
     """Serve the view of ``args.agent`` until Ctrl-C, SIGTERM or ``stop`` is set.
 
@@ -69,18 +64,28 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
         raise ValueError(f"--port: expected 0 to 65535, got {args.port}")
     require_extra("view", "live")
     stop = threading.Event() if stop is None else stop
-    _stop_on_sigterm(stop)
     state = ViewState(agent)
-    with ViewServer(state, host=args.host, port=args.port) as server, ZenohFeed(
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set()) if main_thread else None
+    try:
+        _serve(state, args.host, args.port, listen, connect, stop)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+    print(f"freealign view: stopped ({state.snapshot()['counts']['poses']} pose updates, "
+          f"{state.malformed} malformed payloads)", flush=True)
+    return 0
+
+
+def _serve(state: ViewState, host: str, port: int, listen: list[str], connect: list[str],
+           stop: threading.Event) -> None:
+    with ViewServer(state, host=host, port=port) as server, ZenohFeed(
             state, listen=listen, connect=connect):
         endpoints = ", ".join([f"listen {e}" for e in listen] + [f"connect {e}" for e in connect])
-        print(f"freealign view: agent {agent} at {server.url} (zenoh: {endpoints}); "
+        print(f"freealign view: agent {state.agent} at {server.url} (zenoh: {endpoints}); "
               f"Ctrl-C stops", flush=True)
         try:
             while not stop.wait(0.5):
                 pass
         except KeyboardInterrupt:
             pass
-    print(f"freealign view: stopped ({state.snapshot()['counts']['poses']} pose updates, "
-          f"{state.malformed} malformed payloads)", flush=True)
-    return 0

@@ -190,7 +190,7 @@ class ViewState:
             if record["agent"] != self.agent:
                 raise _Malformed(f"agent {record['agent']!r} on {key!r}")
             entry = self._link(record) if kind == "poses" else self._fused(record)
-        except (ValueError, TypeError, OverflowError) as error:  # never raised to the feeder
+        except (ValueError, TypeError, OverflowError, RecursionError) as error:  # never raised
             with self._changed:
                 self._counts["malformed"] += 1
                 self._last_error = f"{key}: {error}"
@@ -334,10 +334,10 @@ class _Handler(http.server.BaseHTTPRequestHandler):
         try:
             self.wfile.write(b"retry: 1000\n\n")
             while not server.stopping.is_set():
-                message = b"data: " + encode_json(server.state.snapshot()) + b"\n\n"
-                self.wfile.write(message)
+                snapshot = server.state.snapshot()
+                version = snapshot["version"]
+                self.wfile.write(b"data: " + encode_json(snapshot) + b"\n\n")
                 self.wfile.flush()
-                version = server.state.version
                 server.stopping.wait(server.min_interval_s)
                 version = server.state.wait(version, server.heartbeat_s)
         except (BrokenPipeError, ConnectionResetError):
