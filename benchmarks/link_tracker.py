@@ -261,9 +261,11 @@ def main() -> None:
     parser.add_argument("--drift-m", type=float, default=0.02)
     parser.add_argument("--drift-deg", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--stale-nats", type=float, default=LinkConfig.stale_nats,
+                        help="LinkConfig.stale_nats, the motion test's threshold (-inf: off)")
     args = parser.parse_args()
     scenes = SPLITS[args.split]
-    cfg = LinkConfig()
+    cfg = LinkConfig(stale_nats=args.stale_nats)
     rows = run_split(args.data, scenes, cfg, drift_m=args.drift_m, drift_deg=args.drift_deg,
                      seed=args.seed, with_align=True)
     s = summarize(rows)

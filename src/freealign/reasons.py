@@ -53,6 +53,9 @@ class ReasonCode(str, enum.Enum):
     """Link tracker: the newest frame does not confirm the tracked pose yet."""
     DROPPED = "dropped"
     """Link tracker: the pose accepted before was dropped (the text says why)."""
+    STALE = "stale"
+    """Link tracker: the objects that move in the common view do not agree under the pose
+    (the static ones do): a replayed or long-delayed message (``LinkConfig.stale_nats``)."""
     RESET = "reset"
     """Link tracker: the link started afresh, every hypothesis forgotten (a motion that is
     unknown, not finite or implausibly long, a gap or a step back in time; the text says

@@ -332,3 +332,84 @@ def test_no_pose_is_reported_before_the_temporal_search_has_aligned_the_link(mon
         prev = (P_e, P_c)
     assert ReasonCode.of(res.reason) is ReasonCode.UNCONFIRMED
     assert "lag is not known" in res.reason
+
+
+def _traffic_stream(seed: int, frames: int, *, replay_frames: int = 0):
+    """30 parked cars and 10 moving ones (8 m/s, 1.6 m per 0.2 s frame) around two driving
+    agents. With ``replay_frames`` > 0 the collaborator's message at frame t is its own view of
+    frame ``t - replay_frames`` (a recorded, self-consistent stream); its motions are those of
+    that time. Per frame: ego view, message, true ego pose, the pose the message was taken at,
+    and the collaborator's true pose now."""
+    rng = np.random.default_rng(seed)
+    parked = make_layout(30, rng, 100.0)
+    start = make_layout(10, rng, 60.0)
+    heading = rng.uniform(-np.pi, np.pi, 10)
+    start[:, 6] = heading
+
+    def world(t: int) -> np.ndarray:
+        moving = start.copy()
+        moving[:, 0] += 1.6 * t * np.cos(heading)
+        moving[:, 1] += 1.6 * t * np.sin(heading)
+        return np.concatenate([parked, moving])
+
+    def P_ego(t: int) -> np.ndarray:
+        return se2_matrix(-30.0 + 1.5 * t, -5.0, 0.3 + 0.004 * t)
+
+    def P_col(t: int) -> np.ndarray:
+        return se2_matrix(20.0 - 1.2 * t, 8.0 + 0.3 * t, 2.5 - 0.003 * t)
+
+    out = []
+    for t in range(replay_frames, replay_frames + frames):
+        then = t - replay_frames
+        out.append((_view(world(t), P_ego(t), rng, 0.05),
+                    _view(world(then), P_col(then), rng, 0.05), P_ego(t), P_col(then),
+                    P_col(t)))
+    return out
+
+
+def _run_messages(tracker: LinkTracker, stream) -> list[tuple[LinkResult, np.ndarray]]:
+    """Feed a traffic stream: the message's motions are those of the poses it was taken at;
+    (result, true T now) per frame."""
+    results, prev = [], None
+    for t, (ego, msg, P_ego, P_msg, P_col_now) in enumerate(stream):
+        m_ego = None if prev is None else se2_inverse(prev[0]) @ P_ego
+        m_msg = None if prev is None else se2_inverse(prev[1]) @ P_msg
+        res = tracker.update(ego, msg, ego_motion=m_ego, collab_motion=m_msg,
+                             timestamp_s=0.2 * t)
+        results.append((res, se2_inverse(P_ego) @ P_col_now))
+        prev = (P_ego, P_msg)
+    return results
+
+
+def test_moving_objects_that_agree_keep_a_present_link_accepted():
+    results = _run_messages(LinkTracker(), _traffic_stream(11, 15))
+    for t, (res, T_true) in enumerate(results[2:], start=2):
+        assert res.success, (t, res.reason)
+        assert pose_error(res.transform, T_true)[0] < 0.3
+    moving = results[-1][0].evidence
+    assert moving.n_moving >= 5 and moving.n_moving_matched >= 0.7 * moving.n_moving
+    assert moving.motion_nats > 0
+
+
+def test_a_replayed_stream_is_rejected_as_stale():
+    """The collaborator's own messages from 4 s earlier, replayed with their odometry: the
+    parked cars agree under the old pose (24 m from the present one), the moving cars do not.
+    Without the motion test the tracker accepts the replay on every frame; with it, only on
+    the link's first frame, where nothing can be seen to move yet: the next frame drops it."""
+    stream = _traffic_stream(12, 15, replay_frames=20)
+    off = _run_messages(LinkTracker(LinkConfig(stale_nats=-np.inf)), stream)
+    assert all(_wrong(res, T_true) for res, T_true in off[1:])
+    results = _run_messages(LinkTracker(), stream)
+    assert [t for t, (res, T_true) in enumerate(results) if _wrong(res, T_true)] == [0]
+    assert results[1][0].dropped is not None and "stale" in results[1][0].dropped
+    assert all(res.reason_code == "stale" for res, _ in results[2:]), [
+        res.reason for res, _ in results]
+    assert results[-1][0].evidence.n_moving_matched <= 0.1 * results[-1][0].evidence.n_moving
+
+
+@pytest.mark.parametrize("field, value", [
+    ("moving_step_m", (2.0, 1.0)), ("moving_step_m", (0.5,)), ("moving_match_rates", (0.2, 0.5)),
+    ("moving_match_rates", (0.9, 0.0)), ("stale_nats", np.inf), ("stale_nats", "x")])
+def test_motion_test_settings_are_checked(field, value):
+    with pytest.raises(ValueError, match=field):
+        LinkConfig(**{field: value})

@@ -87,6 +87,7 @@ from freealign.geometry import rigid_se2, transform_points
 from freealign.graph import build_graph, half_turn_distance, wrap_half_turn
 from freealign.mass import anchor_ranking, node_compatibility
 from freealign.noise import NoiseEstimate
+from freealign.reasons import ReasonCode
 from freealign.scoring import PairTables, matches_from_partner
 from freealign.temporal.search import align_temporal, per_frame
 
@@ -124,6 +125,18 @@ class LinkConfig:
         full_search_every_frames: while a pose is accepted, every this-many-th frame runs the
             full search; the others search only near the accepted pose.
         prior_gate_m: the gate (m) of that search around the accepted pose.
+        moving_step_m: ``(lo, hi)``: an object whose nearest object of the same agent's
+            previous frame (moved by its odometry) lies ``lo`` to ``hi`` metres away moves
+            (nearer: it stands still; farther: it is new).
+        moving_match_rates: ``(present, stale)``: the share of moving objects in the common
+            view (within both agents' detection ranges) that have a partner within
+            ``2 * same_object_m`` under a present pose, and under a replayed message's pose,
+            which only the still objects explain. Measured on the V2X-Sim tune split (0.83
+            and 0.16 over 6,616 true and 677 replayed link-frames, 6 s old,
+            ``benchmarks/stream_attacks.py``).
+        stale_nats: a pose whose motion evidence over the window (the log likelihood ratio,
+            present against stale, of the moving objects matched and unmatched) is below this
+            is rejected as ``stale``; ``-inf`` turns the test off.
     """
 
     align: AlignConfig = field(default_factory=AlignConfig)
@@ -141,6 +154,9 @@ class LinkConfig:
     max_motion_m: float = 100.0
     full_search_every_frames: int = 4
     prior_gate_m: float = 3.0
+    moving_step_m: tuple[float, float] = (0.6, 4.0)
+    moving_match_rates: tuple[float, float] = (0.83, 0.16)
+    stale_nats: float = -6.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.align, AlignConfig):
@@ -161,9 +177,28 @@ class LinkConfig:
         for name in ("same_object_m",
                      "max_gap_s", "max_motion_m", "prior_gate_m"):
             check_positive(name, getattr(self, name))
+        lo, hi = _pair(self.moving_step_m, "moving_step_m")
+        if not 0 < lo < hi:
+            raise ValueError(f"moving_step_m: expected 0 < lo < hi, got {self.moving_step_m!r}")
+        present, stale = _pair(self.moving_match_rates, "moving_match_rates")
+        if not 0 < stale < present < 1:
+            raise ValueError("moving_match_rates: expected 0 < stale < present < 1, got "
+                             f"{self.moving_match_rates!r}")
+        if not (isinstance(self.stale_nats, (int, float)) and not isinstance(
+                self.stale_nats, bool) and self.stale_nats < np.inf):
+            raise ValueError(f"stale_nats: expected a number < inf (-inf: off), got "
+                             f"{self.stale_nats!r}")
         if self.keep_margin_nats > self.min_margin_nats:
             raise ValueError(f"keep_margin_nats: expected <= min_margin_nats = "
                              f"{self.min_margin_nats}, got {self.keep_margin_nats}")
+
+
+def _pair(value: object, name: str) -> tuple[float, float]:
+    if (not isinstance(value, (tuple, list)) or len(value) != 2
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                       and np.isfinite(v) for v in value)):
+        raise ValueError(f"{name}: expected two finite numbers, got {value!r}")
+    return float(value[0]), float(value[1])
 
 
 @dataclass(frozen=True)
@@ -177,6 +212,9 @@ class LinkEvidence:
         n_matches: objects it matches in the newest frame.
         n_objects: distinct objects it matches in the frames its evidence counts.
         window_frames: frames in the window now.
+        motion_nats: the motion evidence over the window (nats; ``LinkConfig.stale_nats``).
+        n_moving: moving objects in the common view, summed over the window's frames.
+        n_moving_matched: those of them with a partner under the pose.
     """
 
     evidence_nats: float
@@ -185,6 +223,9 @@ class LinkEvidence:
     n_matches: int
     n_objects: int
     window_frames: int
+    motion_nats: float = 0.0
+    n_moving: int = 0
+    n_moving_matched: int = 0
 
 
 @dataclass(frozen=True)
@@ -222,6 +263,11 @@ class LinkResult:
     noise_m: float = float("nan")
     lag_frames: int = 0
 
+    @property
+    def reason_code(self) -> ReasonCode:
+        """The stable code of :attr:`reason` (:meth:`freealign.reasons.ReasonCode.of`)."""
+        return ReasonCode.of(self.reason)
+
 
 @dataclass(eq=False)
 class _View:
@@ -232,6 +278,11 @@ class _View:
     """``(3, 3)`` ``T_egoNow_from_egoThen``."""
     collab_from: NDArray[np.float64]
     """``(3, 3)`` ``T_collabNow_from_collabThen``."""
+    ego_moving: NDArray[np.bool_] | None = None
+    """``(N,)`` the ego's boxes that moved since its previous frame (None on the window's
+    first frame)."""
+    collab_moving: NDArray[np.bool_] | None = None
+    """``(M,)`` the collaborator's, the same way."""
 
 
 @dataclass(eq=False)
@@ -283,6 +334,17 @@ def _inverse(T: NDArray[np.float64]) -> NDArray[np.float64]:
     out[..., :2, 2] = -np.einsum("...ij,...j->...i", R, T[..., :2, 2])
     out[..., 2, 2] = 1.0
     return out
+
+
+def _moving(now: NDArray[np.float64], prev: NDArray[np.float64], step_m: tuple[float, float]
+            ) -> NDArray[np.bool_]:
+    """``(N,)`` True for the points ``now`` ``(N, 2)`` whose nearest point of ``prev``
+    ``(P, 2)`` (the same agent's previous frame, in the same frame) lies within ``step_m``
+    ``(lo, hi)`` metres."""
+    if not len(now) or not len(prev):
+        return np.zeros(len(now), dtype=bool)
+    nearest = np.linalg.norm(now[:, None] - prev[None], axis=2).min(axis=1)
+    return (nearest >= step_m[0]) & (nearest < step_m[1])
 
 
 def _apply(T: NDArray[np.float64], points: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -709,7 +771,40 @@ class LinkTracker:
             v.collab_from = _inverse(C) @ v.collab_from
         for h in self._hypotheses:
             h.T = E_inv @ h.T @ C
-        self._views.append(_View(tables, np.eye(3), np.eye(3)))
+        view = _View(tables, np.eye(3), np.eye(3))
+        if self._views:
+            prev, step = self._views[-1], self.config.moving_step_m
+            view.ego_moving = _moving(tables.ga.centres,
+                                      _apply(prev.ego_from, prev.tables.ga.centres), step)
+            view.collab_moving = _moving(tables.gb.centres,
+                                         _apply(prev.collab_from, prev.tables.gb.centres), step)
+        self._views.append(view)
+
+    def _motion_evidence(self, T: NDArray[np.float64]) -> tuple[float, int, int]:
+        """The motion evidence (nats) of the pose ``T`` (now) over the window, with the moving
+        objects in the common view and those matched (:attr:`LinkConfig.stale_nats`)."""
+        cfg = self.config
+        present, stale = cfg.moving_match_rates
+        n_moving = n_matched = 0
+        for v in self._views:
+            if v.ego_moving is None or v.collab_moving is None:
+                continue
+            ego, col = v.tables.ga.centres, v.tables.gb.centres
+            if not len(ego) or not len(col):
+                continue
+            T_then = _inverse(v.ego_from) @ T @ v.collab_from
+            moved = _apply(T_then, col)
+            ego_range = float(np.linalg.norm(ego, axis=1).max())
+            col_range = float(np.linalg.norm(col, axis=1).max())
+            dist = np.linalg.norm(ego[:, None] - moved[None], axis=2)
+            near = dist < 2.0 * cfg.same_object_m
+            ego_in = v.ego_moving & (np.linalg.norm(ego - T_then[:2, 2], axis=1) < col_range)
+            col_in = v.collab_moving & (np.linalg.norm(moved, axis=1) < ego_range)
+            n_moving += int(ego_in.sum() + col_in.sum())
+            n_matched += int(near[ego_in].any(axis=1).sum() + near[:, col_in].any(axis=0).sum())
+        nats = (n_matched * np.log(present / stale)
+                + (n_moving - n_matched) * np.log((1 - present) / (1 - stale)))
+        return float(nats), n_moving, n_matched
 
     def _search(self, ga, gb, node_ok: NDArray[np.bool_], tables: PairTables
                 ) -> tuple[list[NDArray], NDArray, NDArray]:
@@ -806,11 +901,13 @@ class LinkTracker:
         if len(rival_T):
             rivals += rival_llr[transforms_differ(rival_T, T, centroid, acc)].tolist()
         margin = float(scores.evidence[b] - max(rivals))
+        motion_nats, n_moving, n_moving_matched = self._motion_evidence(T)
         evidence = LinkEvidence(
             evidence_nats=float(scores.evidence[b]), margin_nats=margin,
             frame_evidence_nats=float(scores.frame_evidence[b]),
             n_matches=int(scores.n_matches[b]), n_objects=int(scores.n_objects[b]),
-            window_frames=len(self._views))
+            window_frames=len(self._views), motion_nats=motion_nats, n_moving=n_moving,
+            n_moving_matched=n_moving_matched)
         was_accepted = best is self._accepted
         need = cfg.keep_margin_nats if was_accepted else cfg.min_margin_nats
         if evidence.evidence_nats < cfg.min_evidence_nats:
@@ -822,6 +919,10 @@ class LinkTracker:
         elif evidence.frame_evidence_nats < cfg.drop_evidence_nats:
             reason = (f"unconfirmed: evidence on the newest frame "
                       f"{evidence.frame_evidence_nats:.1f} nats < {cfg.drop_evidence_nats:g}")
+        elif motion_nats < cfg.stale_nats:
+            reason = (f"stale: {n_moving_matched} of {n_moving} moving objects in the common "
+                      f"view agree over the window (motion evidence {motion_nats:.1f} nats < "
+                      f"{cfg.stale_nats:g}); a replayed or long-delayed message?")
         else:
             reason = "ok"
         success = reason == "ok"
