@@ -48,6 +48,7 @@ from freealign._version import __version__
 from freealign.align import AlignConfig, AlignResult, align
 from freealign.cli import bag as cli_bag
 from freealign.cli import evaluate as cli_eval
+from freealign.cli import live as cli_live
 from freealign.cli import simulate as cli_simulate
 from freealign.cli import train as cli_train
 from freealign.cli._checks import check_output_file, require_extra
@@ -359,6 +360,7 @@ def _build_parser() -> argparse.ArgumentParser:
     cli_eval.add_parser(sub)
     cli_train.add_parser(sub)
     cli_bag.add_parser(sub)
+    cli_live.add_parsers(sub)
     return parser
 
 
