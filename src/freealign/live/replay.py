@@ -149,8 +149,10 @@ def _drive(config: ReplayConfig, scenes: str | Path | None) -> tuple[list[Frame]
         if n_vehicles < 1:
             raise ValueError(f"agents: preset {config.preset!r} needs >= 2 (a vehicle and "
                              f"its roadside unit), got {config.agents}")
+        # every agent stays in the drive (no communication range): a node per agent throughout
         overrides: dict[str, Any] = {"frames_per_scene": config.frames,
-                                     "n_vehicle_agents": (n_vehicles, n_vehicles)}
+                                     "n_vehicle_agents": (n_vehicles, n_vehicles),
+                                     "comm_range_m": None}
         make_config(config.preset, **overrides)
         frames = [s.frame for s in simulate(config.preset, n_frames=n_scenes * config.frames,
                                             rng=config.seed, **overrides)]
