@@ -49,6 +49,7 @@ LAYERS = (
     "freealign.gnn.calibrate",
     "freealign.gnn.train",
     "freealign.baselines.pcagm_train",
+    "freealign.live",
     "freealign.plotting",
     "freealign.cli",
     "freealign.__main__",
