@@ -19,7 +19,9 @@ import pytest
 
 from freealign.evaluation.planted import place_centres
 from freealign.geometry import pose_error, se2_from_4x4, se2_inverse, se2_matrix, transform_boxes
+from freealign._extras import missing_extra
 from freealign.live import message as m
+from freealign.live._zenoh import free_port, open_session
 from freealign.live.node import COUNTERS, LiveNode, NodeConfig, NodeCore, input_key
 from freealign.live.topics import decode_json, detections_key, fused_key, poses_key
 
@@ -154,10 +156,6 @@ def test_node_config_names_bad_values(field, value):
         NodeConfig(**({"agent": "a"} | {field: value}))
 
 
-zenoh = pytest.importorskip("zenoh", reason="needs Eclipse Zenoh: pip install 'freealign[live]'")
-
-from freealign.live._zenoh import free_port, open_session  # noqa: E402
-
 
 def _start(agent: str, listen: str, connect: list[str], stats: Path) -> subprocess.Popen:
     env = dict(os.environ, OMP_NUM_THREADS="1",
@@ -181,6 +179,8 @@ def _wait(condition, timeout_s: float = 15.0) -> bool:
     return False
 
 
+@pytest.mark.skipif(missing_extra("live") is not None,
+                    reason="needs Eclipse Zenoh: pip install 'freealign[live]'")
 def test_two_node_processes_track_each_other_survive_garbage_and_stop_cleanly(tmp_path):
     ports = [free_port() for _ in range(3)]
     ep = [f"tcp/127.0.0.1:{p}" for p in ports]

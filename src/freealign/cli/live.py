@@ -70,6 +70,8 @@ def add_parsers(subparsers: argparse._SubParsersAction) -> None:
     rep.add_argument("--attack", choices=ATTACKS, default=None,
                      help="one agent sends a foreign street layout or replays its own old "
                           "messages")
+    rep.add_argument("--slowdown", type=float, default=1.0, metavar="S",
+                     help="replay S times slower than real time (default 1: real time)")
     rep.add_argument("--json", required=True, metavar="OUT", help="the JSON report")
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep.set_defaults(run=run_replay)
@@ -126,7 +128,7 @@ def run_replay(args: argparse.Namespace) -> int:
     config = ReplayConfig(preset=args.preset, agents=args.agents, frames=args.frames,
                           seed=args.seed, clock_offset_ms=args.clock_offset_ms,
                           latency_ms=latency, loss=args.loss, malformed=args.malformed,
-                          attack=args.attack)
+                          attack=args.attack, slowdown=args.slowdown)
     report = replay(config, scenes=args.scenes, progress=not args.no_progress)
     Path(out).write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
     keys = ("nodes", "node_crashes", "messages_sent", "messages_received", "malformed_dropped",

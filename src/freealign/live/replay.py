@@ -76,6 +76,10 @@ class ReplayConfig:
         loss: share of relayed messages lost.
         malformed: share of relayed messages corrupted.
         attack: None or one of :data:`ATTACKS`.
+        slowdown: replay ``slowdown`` times slower than real time (>= 1): frames are fed every
+            ``slowdown`` periods and relay latencies stretched as much, while capture times
+            keep the drive's own timeline; the pose latency stays wall-clock processing time.
+            1 is real time; more shows what the nodes compute when the CPU cannot keep up.
         start_timeout_s: how long the nodes may take to start and connect (s).
         drain_s: how long the driver keeps collecting after the last frame (s).
 
@@ -92,6 +96,7 @@ class ReplayConfig:
     loss: float = 0.0
     malformed: float = 0.0
     attack: str | None = None
+    slowdown: float = 1.0
     start_timeout_s: float = 60.0
     drain_s: float = 1.0
 
@@ -117,6 +122,8 @@ class ReplayConfig:
         if self.attack is not None and self.attack not in ATTACKS:
             raise ValueError(f"attack: expected None or one of {list(ATTACKS)}, got "
                              f"{self.attack!r}")
+        if not (math.isfinite(self.slowdown) and self.slowdown >= 1):
+            raise ValueError(f"slowdown: expected a number >= 1, got {self.slowdown!r}")
         check_nonnegative("start_timeout_s", self.start_timeout_s)
         check_nonnegative("drain_s", self.drain_s)
 
@@ -253,7 +260,7 @@ class _Relay:
             else:
                 self.sent[(agent, seq)] = "ok"
             lo, hi = cfg.latency_ms
-            due = time.monotonic() + float(self.gen.uniform(lo, hi)) / 1e3
+            due = time.monotonic() + float(self.gen.uniform(lo, hi)) / 1e3 * cfg.slowdown
             self._n += 1
             heapq.heappush(self.heap, (due, self._n, agent, data))
             self.cond.notify()
@@ -401,12 +408,12 @@ def replay(config: ReplayConfig, *, scenes: str | Path | None = None,
             late_ms = []
             for k in tqdm(range(config.frames), desc=f"replay {config.agents} agents",
                           unit="frame", disable=not progress, file=sys.stderr):
-                due = t0 + k * period_s
+                due = t0 + k * period_s * config.slowdown
                 time.sleep(max(0.0, due - time.time()))
                 late_ms.append((time.time() - due) * 1e3)
                 for a in agents:
                     pubs[a].put(encode_message(streams[a][k]))
-            time.sleep(config.drain_s + config.latency_ms[1] / 1e3)
+            time.sleep(config.drain_s + config.latency_ms[1] / 1e3 * config.slowdown)
             crashed_early = [a for a, p in procs.items() if p.poll() is not None]
         finally:
             codes, counters = _stop_nodes(procs, workdir)
@@ -422,6 +429,7 @@ def replay(config: ReplayConfig, *, scenes: str | Path | None = None,
         "clock_offsets_ms": {a: offsets_s[a] * 1e3 for a in agents},
         "latency_ms": list(config.latency_ms), "loss": config.loss,
         "malformed": config.malformed, "attack": config.attack, "attacker": attacker,
+        "slowdown": config.slowdown,
         "nodes": len(agents),
         "node_crashes": sum(1 for a in agents if codes[a] != 0 or a in crashed_early),
         "node_exit_codes": codes, **relay.counts,
