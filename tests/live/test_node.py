@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from freealign._extras import missing_extra
 from freealign.evaluation.planted import place_centres
 from freealign.geometry import pose_error, se2_from_4x4, se2_inverse, se2_matrix, transform_boxes
-from freealign._extras import missing_extra
 from freealign.live import message as m
 from freealign.live._zenoh import free_port, open_session
 from freealign.live.node import COUNTERS, LiveNode, NodeConfig, NodeCore, input_key
