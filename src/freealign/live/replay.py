@@ -436,7 +436,8 @@ def replay(config: ReplayConfig, *, scenes: str | Path | None = None,
         "feed_late_ms_max": float(max(late_ms)) if late_ms else float("nan"),
     }
     valid = [c for c in counters.values() if c]
-    for key in ("messages_received", "malformed_dropped", "queue_dropped", "stale_dropped",
+    for key in ("messages_received", "malformed_dropped", "queue_dropped",
+                "superseded_dropped", "stale_dropped",
                 "no_own_frame_dropped", "worker_errors", "links_created", "poses_published",
                 "fused_published"):
         report[key] = int(sum(c[key] for c in valid))
