@@ -66,7 +66,7 @@ def test_replay_attacker_is_never_accepted(tmp_path, scenes):
 @pytest.mark.parametrize(("field", "value"), [
     ("preset", "carla"), ("agents", 1), ("frames", 1), ("clock_offset_ms", -1.0),
     ("latency_ms", (20.0, 10.0)), ("loss", 1.5), ("malformed", float("nan")),
-    ("attack", "spoof")])
+    ("attack", "spoof"), ("slowdown", 0.5)])
 def test_replay_config_names_bad_values(field, value):
     with pytest.raises(ValueError, match=field):
         ReplayConfig(**({"preset": "opv2v"} | {field: value}))

@@ -287,10 +287,13 @@ class _Relay:
 
 def _start_nodes(agents: list[str], offsets_s: dict[str, float], endpoint: str,
                  period_s: float, workdir: Path) -> dict[str, subprocess.Popen]:
+    import freealign
+
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", "1")
-    env["PYTHONPATH"] = os.pathsep.join([p for p in sys.path if p] if "PYTHONPATH" not in env
-                                        else [env["PYTHONPATH"]])
+    # the nodes import the same freealign sources as this driver
+    source = str(Path(freealign.__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = os.pathsep.join([source, *filter(None, [env.get("PYTHONPATH")])])
     procs = {}
     for a in agents:
         cmd = [sys.executable, "-m", "freealign", "node", "--agent", a, "--connect", endpoint,
