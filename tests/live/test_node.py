@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -89,6 +90,11 @@ def test_core_tracks_a_late_link_and_reports_its_clock_offset():
     fused = core.fused(world["a"][0][13])
     assert set(fused["collaborators"]) == {"b"}
     assert len(fused["fused"]["boxes"]) >= len(world["a"][0][13].boxes)
+    # a 5 s gap resets the link: its old pose is no longer fused
+    late = replace(world["b"][0][12], seq=40, capture_time_s=world["b"][0][12].capture_time_s + 5)
+    reset = core.collab(late, 0.0, lambda: 2.0)
+    assert not reset["success"]
+    assert core.fused(world["a"][0][13])["collaborators"] == {}
 
 
 def test_core_drops_stale_messages_and_restarts_a_link_whose_sender_restarted():

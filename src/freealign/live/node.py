@@ -20,8 +20,9 @@ A node is one process per agent. It
   number of the own frame the pose is relative to);
 * on each own frame, publishes one :func:`~freealign.live.topics.fused_record` on
   ``freealign/<agent>/fused``: its boxes merged (:func:`freealign.fusion.late.late_fuse`) with
-  the latest accepted message of each link (at most ``max_pose_age_s`` old), moved into the
-  current frame by the accepted pose and the own odometry, and by the boxes' velocities (short
+  the latest accepted message of each link (at most ``max_pose_age_s`` old, and none once the
+  tracker dropped or reset the link's pose), moved into the current frame by the accepted pose
+  and the own odometry, and by the boxes' velocities (short
   tracks over the link's consecutive messages) times the message's age.
 
 **Clock offset** of a link (collaborator clock minus own clock): when the tracker accepts, it
@@ -319,6 +320,8 @@ class NodeCore:
         if res.success:
             link.accepted = (msg, res.transform, P0, offset_s, None)
             self.counts["poses_accepted"] += 1
+        elif res.dropped is not None:  # the tracker withdrew its pose: fuse nothing of it
+            link.accepted = None
         published_s = clock()
         try:
             code = ReasonCode.of(res.reason).value
