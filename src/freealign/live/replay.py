@@ -287,12 +287,10 @@ class _Relay:
 
 def _start_nodes(agents: list[str], offsets_s: dict[str, float], endpoint: str,
                  period_s: float, workdir: Path) -> dict[str, subprocess.Popen]:
-    import freealign
-
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", "1")
-    # the nodes import the same freealign sources as this driver
-    source = str(Path(freealign.__file__).resolve().parent.parent)
+    # the nodes import the same freealign sources as this driver (src/freealign/live/here)
+    source = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = os.pathsep.join([source, *filter(None, [env.get("PYTHONPATH")])])
     procs = {}
     for a in agents:
