@@ -247,3 +247,16 @@ def test_two_node_processes_track_each_other_survive_garbage_and_stop_cleanly(tm
                 assert pose_error(se2_from_4x4(np.array(r["transform_4x4"])), T_true)[0] < 0.5
         assert {r["agent"] for r in fused} == {"a", "b"}
         assert any(r["agent"] == "b" and r["seq"] > 15 and r["collaborators"] for r in fused)
+
+
+@pytest.mark.parametrize("command", [["node", "--agent", "a"],
+                                     ["replay", "--preset", "opv2v", "--json", "r.json"]])
+def test_commands_name_the_live_extra_when_zenoh_is_missing(command, hide_modules, capsys,
+                                                            tmp_path, monkeypatch):
+    from freealign.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    hide_modules("zenoh")
+    assert main(command) == 2
+    assert "pip install 'freealign[live]'" in capsys.readouterr().err
+    assert not (tmp_path / "r.json").exists()
