@@ -7,7 +7,8 @@
 * ``baselines``: pygmtools and torch (graph-matching baselines, PCA-GM);
 * ``train``: torch (``freealign train``, training PCA-GM);
 * ``ros``: rosbags (ROS 2 bags: :mod:`freealign.streams.rosbag`, ``freealign align-bag``);
-* ``live``: eclipse-zenoh (the live runtime :mod:`freealign.live`, ``freealign view``).
+* ``live``: Eclipse Zenoh (the live runtime: :mod:`freealign.live`, ``freealign node``,
+  ``freealign replay``, ``freealign view``).
 """
 
 from __future__ import annotations

@@ -23,7 +23,8 @@ import pytest
 from freealign._extras import missing_extra
 from freealign.cli.main import main
 from freealign.live import topics
-from freealign.live.view import ViewServer, ViewState, ZenohFeed, check_endpoint
+from freealign.live._zenoh import check_endpoint
+from freealign.live.view import ViewServer, ViewState, ZenohFeed
 
 
 class Clock:
@@ -244,7 +245,7 @@ def _free_port() -> int:
 @pytest.mark.skipif(missing_extra("live") is not None and os.environ.get(
     "FREEALIGN_EXPECT_EXTRAS") != "all", reason="the live view needs freealign[live] (zenoh)")
 def test_view_command_serves_what_a_publisher_sends_and_stops_on_sigterm():
-    from freealign.live.view import _open_session
+    from freealign.live._zenoh import open_session
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     process = subprocess.Popen(
@@ -256,7 +257,7 @@ def test_view_command_serves_what_a_publisher_sends_and_stops_on_sigterm():
         assert line.startswith("freealign view: agent ego at http://127.0.0.1:"), (
             line, process.stderr.read() if process.poll() is not None else "")
         url = line.split(" at ", 1)[1].split(" ", 1)[0]
-        session = _open_session([], [endpoint])
+        session = open_session([], [endpoint])
         try:
             publisher = session.declare_publisher(topics.poses_key("ego"))
             deadline = time.monotonic() + 10

@@ -97,10 +97,10 @@ def synthetic_source(endpoint: str) -> Source:
     """Publishes, 20 times a second until closed: a pose update of an accepted link
     (``rsu_1``, its pose moving) and of a rejected one (``car_2``, ``ambiguous``), a fused
     frame; and every second a malformed payload."""
-    from freealign.live.view import _open_session
+    from freealign.live._zenoh import open_session
 
     own, aligned, fused = _scene()
-    session = _open_session([], [endpoint])
+    session = open_session([], [endpoint])
     poses = session.declare_publisher(topics.poses_key(AGENT))
     frames = session.declare_publisher(topics.fused_key(AGENT))
     stop = threading.Event()

@@ -49,6 +49,7 @@ from freealign._version import __version__
 from freealign.align import AlignConfig, AlignResult, align
 from freealign.cli import bag as cli_bag
 from freealign.cli import evaluate as cli_eval
+from freealign.cli import live as cli_live
 from freealign.cli import simulate as cli_simulate
 from freealign.cli import train as cli_train
 from freealign.cli import view as cli_view
@@ -361,6 +362,7 @@ def _build_parser() -> argparse.ArgumentParser:
     cli_eval.add_parser(sub)
     cli_train.add_parser(sub)
     cli_bag.add_parser(sub)
+    cli_live.add_parsers(sub)
     cli_view.add_parser(sub)
     return parser
 

@@ -19,8 +19,9 @@ import signal
 import threading
 
 from freealign.cli._checks import require_extra
+from freealign.live._zenoh import check_endpoint
 from freealign.live.topics import check_agent_id
-from freealign.live.view import ViewServer, ViewState, ZenohFeed, check_endpoint
+from freealign.live.view import ViewServer, ViewState, ZenohFeed
 
 __all__ = ["add_parser", "run"]
 

@@ -19,16 +19,14 @@ from __future__ import annotations
 
 import http.server
 import importlib.resources
-import json
 import logging
 import math
-import re
 import threading
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from typing import Any, Self
 
-from freealign._extras import require
+from freealign.live._zenoh import check_endpoint, open_session
 from freealign.live.topics import (
     check_agent_id,
     decode_json,
@@ -38,7 +36,7 @@ from freealign.live.topics import (
     poses_key,
 )
 
-__all__ = ["STATIC_FILES", "ViewServer", "ViewState", "ZenohFeed", "check_endpoint"]
+__all__ = ["STATIC_FILES", "ViewServer", "ViewState", "ZenohFeed"]
 
 log = logging.getLogger(__name__)
 
@@ -49,21 +47,7 @@ STATIC_FILES: dict[str, tuple[str, str]] = {
 }
 """URL path -> (file of ``freealign/live/static``, content type) the server answers with."""
 
-_ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
 _MAX_BOXES = 10_000
-
-
-def check_endpoint(endpoint: object, name: str) -> str:
-    """``endpoint`` if it reads as a Zenoh endpoint ``<protocol>/<address>``
-    (``tcp/127.0.0.1:7447``).
-
-    Raises:
-        ValueError: anything else; the message starts with ``name``.
-    """
-    if not isinstance(endpoint, str) or not _ENDPOINT.match(endpoint):
-        raise ValueError(f"{name}: expected a Zenoh endpoint such as tcp/127.0.0.1:7447, "
-                         f"got {endpoint!r}")
-    return endpoint
 
 
 class _Malformed(ValueError):
@@ -436,18 +420,6 @@ class ViewServer:
         self.close()
 
 
-def _open_session(listen: Sequence[str], connect: Sequence[str]) -> Any:
-    """A Zenoh session in peer mode on explicit endpoints, multicast scouting off."""
-    import zenoh
-
-    config = zenoh.Config()
-    config.insert_json5("mode", '"peer"')
-    config.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    config.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(config)
-
-
 class ZenohFeed:
     """Subscribes to ``freealign/<agent>/poses`` and ``/fused`` and feeds ``state``.
 
@@ -472,9 +444,8 @@ class ZenohFeed:
         if not listen and not connect:
             raise ValueError("listen / connect: expected at least one endpoint (multicast "
                              "scouting is off)")
-        require("the live view", "live")
         self.state = state
-        self._session = _open_session(listen, connect)
+        self._session = open_session(listen, connect, feature="the live view")
         self._subscribers = []
         try:
             for key in (poses_key(state.agent), fused_key(state.agent)):
