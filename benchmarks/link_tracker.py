@@ -262,7 +262,7 @@ def main() -> None:
     parser.add_argument("--drift-deg", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--stale-nats", type=float, default=LinkConfig.stale_nats,
-                        help="LinkConfig.stale_nats, the motion test's threshold (-inf: off)")
+                        help="LinkConfig.stale_nats, the motion test's threshold (default -inf: off)")
     args = parser.parse_args()
     scenes = SPLITS[args.split]
     cfg = LinkConfig(stale_nats=args.stale_nats)

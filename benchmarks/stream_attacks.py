@@ -187,7 +187,7 @@ def main() -> None:
     parser.add_argument("--drift-deg", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--stale-nats", type=float, default=LinkConfig.stale_nats,
-                        help="LinkConfig.stale_nats, the motion test's threshold (-inf: off)")
+                        help="LinkConfig.stale_nats, the motion test's threshold (default -inf: off)")
     args = parser.parse_args()
     if not args.data.is_dir():
         parser.error(f"--data: {args.data} is not a folder (the V2X-Sim detections)")

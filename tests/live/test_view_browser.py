@@ -2,9 +2,9 @@
 
 A view (state, Zenoh feed listening on a free port, HTTP server on another) shows agent
 ``ego``; a *source* connected to the view's endpoint publishes on ``freealign/ego/poses`` and
-``/fused`` until the test ends. The ``source`` fixture is parametrised so that another
-publisher (a running ``freealign replay``) can be added beside the synthetic one: a source
-factory takes the view's Zenoh endpoint and returns a :class:`Source`.
+``/fused`` until the test ends. The ``source`` fixture is parametrised: a synthetic publisher,
+and two real ``freealign node`` processes fed a drive (the page shows the node's own link); a
+source factory takes the view's Zenoh endpoint and returns a :class:`Source`.
 
 Chromium is ``$FREEALIGN_CHROMIUM`` or the first of ``chromium`` / ``chromium-browser`` on
 PATH (CI's full stage installs Debian's with apt; playwright's own download is never used).
@@ -18,7 +18,10 @@ from __future__ import annotations
 import math
 import os
 import shutil
+import signal
 import socket
+import subprocess
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -147,8 +150,60 @@ def synthetic_source(endpoint: str) -> Source:
                   malformed=True)
 
 
-SOURCES: dict[str, Callable[[str], Source]] = {"synthetic": synthetic_source}
-"""Source name -> factory taking the view's Zenoh endpoint (add ``"replay"`` here)."""
+def _start_node(agent: str, listen: str, connect: list[str]) -> subprocess.Popen:
+    env = dict(os.environ, OMP_NUM_THREADS="1",
+               PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+    proc = subprocess.Popen([sys.executable, "-m", "freealign", "node", "--agent", agent,
+                             "--listen", listen, "--connect", *connect], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if "ready" not in proc.stdout.readline():
+        proc.kill()
+        pytest.fail(f"freealign node {agent} did not start: {proc.stderr.read()}")
+    return proc
+
+
+def node_source(endpoint: str) -> Source:
+    """Two real ``freealign node`` processes, ``ego`` (connected to the view) and ``car_1``
+    (connected to ``ego``), fed a synthetic drive at 10 Hz on their input keys until closed:
+    the page shows ``ego``'s link to ``car_1`` as the node publishes it."""
+    from live_drive import PERIOD_S, drive
+
+    from freealign.live._zenoh import free_port, open_session
+    from freealign.live.message import encode_message
+    from freealign.live.node import input_key
+
+    ep_ego, ep_car, ep_feed = (f"tcp/127.0.0.1:{free_port()}" for _ in range(3))
+    nodes = [_start_node(AGENT, ep_ego, [endpoint])]
+    nodes.append(_start_node("car_1", ep_car, [ep_ego]))
+    feed = open_session([ep_feed], [ep_ego, ep_car])
+    world = drive(120, agents=(AGENT, "car_1"))
+    stop = threading.Event()
+
+    def publish() -> None:
+        for k in range(120):
+            if stop.is_set():
+                return
+            for agent in (AGENT, "car_1"):
+                feed.put(input_key(agent), encode_message(world[agent][0][k]))
+            stop.wait(PERIOD_S)
+
+    thread = threading.Thread(target=publish, daemon=True)
+    thread.start()
+
+    def close() -> None:
+        stop.set()
+        thread.join()
+        feed.close()
+        for proc in nodes:
+            proc.send_signal(signal.SIGTERM)
+        assert [proc.wait(10) for proc in nodes] == [0, 0]
+
+    return Source(expected={"car_1": ("accepted", "ok")}, close=close)
+
+
+SOURCES: dict[str, Callable[[str], Source]] = {"synthetic": synthetic_source,
+                                               "nodes": node_source}
+"""Source name -> factory taking the view's Zenoh endpoint."""
 
 
 @pytest.fixture(scope="module")

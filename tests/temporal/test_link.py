@@ -382,7 +382,7 @@ def _run_messages(tracker: LinkTracker, stream) -> list[tuple[LinkResult, np.nda
 
 
 def test_moving_objects_that_agree_keep_a_present_link_accepted():
-    results = _run_messages(LinkTracker(), _traffic_stream(11, 15))
+    results = _run_messages(LinkTracker(LinkConfig(stale_nats=-6.0)), _traffic_stream(11, 15))
     for t, (res, T_true) in enumerate(results[2:], start=2):
         assert res.success, (t, res.reason)
         assert pose_error(res.transform, T_true)[0] < 0.3
@@ -394,17 +394,18 @@ def test_moving_objects_that_agree_keep_a_present_link_accepted():
 def test_a_replayed_stream_is_rejected_as_stale():
     """The collaborator's own messages from 4 s earlier, replayed with their odometry: the
     parked cars agree under the old pose (24 m from the present one), the moving cars do not.
-    Without the motion test the tracker accepts the replay on every frame; with it, only on
-    the link's first frame, where nothing can be seen to move yet: the next frame drops it."""
+    Without the motion test (the default) the tracker accepts the replay on every frame; with
+    it, only on the link's first frame, where nothing can be seen to move yet: the next frame
+    drops it."""
     stream = _traffic_stream(12, 15, replay_frames=20)
-    off = _run_messages(LinkTracker(LinkConfig(stale_nats=-np.inf)), stream)
+    off = _run_messages(LinkTracker(), stream)
     assert all(_wrong(res, T_true) for res, T_true in off[1:])
-    results = _run_messages(LinkTracker(), stream)
+    results = _run_messages(LinkTracker(LinkConfig(stale_nats=-6.0)), stream)
     assert [t for t, (res, T_true) in enumerate(results) if _wrong(res, T_true)] == [0]
     assert results[1][0].dropped is not None and "stale" in results[1][0].dropped
     assert all(res.reason_code == "stale" for res, _ in results[2:]), [
         res.reason for res, _ in results]
-    assert results[-1][0].evidence.n_moving_matched <= 0.1 * results[-1][0].evidence.n_moving
+    assert results[-1][0].evidence.n_moving_matched <= 0.2 * results[-1][0].evidence.n_moving
 
 
 @pytest.mark.parametrize("field, value", [

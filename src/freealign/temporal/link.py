@@ -129,14 +129,17 @@ class LinkConfig:
             previous frame (moved by its odometry) lies ``lo`` to ``hi`` metres away moves
             (nearer: it stands still; farther: it is new).
         moving_match_rates: ``(present, stale)``: the share of moving objects in the common
-            view (within both agents' detection ranges) that have a partner within
-            ``2 * same_object_m`` under a present pose, and under a replayed message's pose,
-            which only the still objects explain. Measured on the V2X-Sim tune split (0.83
-            and 0.16 over 6,616 true and 677 replayed link-frames, 6 s old,
-            ``benchmarks/stream_attacks.py``).
+            view (within both agents' detection ranges, the other agent's own body left out)
+            that have a partner within ``2 * same_object_m`` under a present pose, and under a
+            replayed message's pose, which only the still objects explain. Measured on the
+            V2X-Sim tune split: 0.84 and 0.20 over 6,616 true and 677 replayed link-frames, 6 s
+            old.
         stale_nats: a pose whose motion evidence over the window (the log likelihood ratio,
             present against stale, of the moving objects matched and unmatched) is below this
-            is rejected as ``stale``; ``-inf`` turns the test off.
+            is rejected as ``stale``. Off (``-inf``) by default: it costs recall where moving
+            objects go unmatched on a true link (occlusion, range) and where a message is
+            paired with an ego frame off in time (docs/temporal.md, *Stale messages*); opt in
+            with e.g. ``-6``.
     """
 
     align: AlignConfig = field(default_factory=AlignConfig)
@@ -155,8 +158,8 @@ class LinkConfig:
     full_search_every_frames: int = 4
     prior_gate_m: float = 3.0
     moving_step_m: tuple[float, float] = (0.6, 4.0)
-    moving_match_rates: tuple[float, float] = (0.83, 0.16)
-    stale_nats: float = -6.0
+    moving_match_rates: tuple[float, float] = (0.84, 0.20)
+    stale_nats: float = -np.inf
 
     def __post_init__(self) -> None:
         if not isinstance(self.align, AlignConfig):
@@ -279,8 +282,8 @@ class _View:
     collab_from: NDArray[np.float64]
     """``(3, 3)`` ``T_collabNow_from_collabThen``."""
     ego_moving: NDArray[np.bool_] | None = None
-    """``(N,)`` the ego's boxes that moved since its previous frame (None on the window's
-    first frame)."""
+    """``(N,)`` the ego's boxes that moved since its previous frame
+    (``LinkConfig.moving_step_m``); None on the window's first frame."""
     collab_moving: NDArray[np.bool_] | None = None
     """``(M,)`` the collaborator's, the same way."""
 
@@ -336,11 +339,16 @@ def _inverse(T: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
+_OWN_BODY_M = 3.0
+"""Boxes within this distance (m) of where the pose puts the other agent are its own body,
+which its own message never holds: the motion test leaves them out."""
+
+
 def _moving(now: NDArray[np.float64], prev: NDArray[np.float64], step_m: tuple[float, float]
             ) -> NDArray[np.bool_]:
     """``(N,)`` True for the points ``now`` ``(N, 2)`` whose nearest point of ``prev``
-    ``(P, 2)`` (the same agent's previous frame, in the same frame) lies within ``step_m``
-    ``(lo, hi)`` metres."""
+    ``(P, 2)`` (the same agent's previous frame, in the same frame) lies ``step_m``
+    ``(lo, hi)`` metres away (nearer: still; farther: new)."""
     if not len(now) or not len(prev):
         return np.zeros(len(now), dtype=bool)
     nearest = np.linalg.norm(now[:, None] - prev[None], axis=2).min(axis=1)
@@ -796,10 +804,11 @@ class LinkTracker:
             moved = _apply(T_then, col)
             ego_range = float(np.linalg.norm(ego, axis=1).max())
             col_range = float(np.linalg.norm(col, axis=1).max())
-            dist = np.linalg.norm(ego[:, None] - moved[None], axis=2)
-            near = dist < 2.0 * cfg.same_object_m
-            ego_in = v.ego_moving & (np.linalg.norm(ego - T_then[:2, 2], axis=1) < col_range)
-            col_in = v.collab_moving & (np.linalg.norm(moved, axis=1) < ego_range)
+            to_col = np.linalg.norm(ego - T_then[:2, 2], axis=1)
+            to_ego = np.linalg.norm(moved, axis=1)
+            ego_in = v.ego_moving & (to_col < col_range) & (to_col > _OWN_BODY_M)
+            col_in = v.collab_moving & (to_ego < ego_range) & (to_ego > _OWN_BODY_M)
+            near = np.linalg.norm(ego[:, None] - moved[None], axis=2) < 2.0 * cfg.same_object_m
             n_moving += int(ego_in.sum() + col_in.sum())
             n_matched += int(near[ego_in].any(axis=1).sum() + near[:, col_in].any(axis=0).sum())
         nats = (n_matched * np.log(present / stale)
