@@ -6,7 +6,8 @@
 * ``sim``: the SUMO traffic simulator (:mod:`freealign.sim`, ``freealign simulate``);
 * ``baselines``: pygmtools and torch (graph-matching baselines, PCA-GM);
 * ``train``: torch (``freealign train``, training PCA-GM);
-* ``ros``: rosbags (ROS 2 bags: :mod:`freealign.streams.rosbag`, ``freealign align-bag``).
+* ``ros``: rosbags (ROS 2 bags: :mod:`freealign.streams.rosbag`, ``freealign align-bag``);
+* ``fast``: numba (the compiled kernels of the search, :mod:`freealign.kernel`).
 """
 
 from __future__ import annotations
@@ -21,12 +22,13 @@ EXTRAS: dict[str, tuple[str, tuple[str, ...]]] = {
     "baselines": ("the graph-matching baselines (pygmtools, torch)", ("pygmtools", "torch")),
     "train": ("torch", ("torch",)),
     "ros": ("rosbags", ("rosbags",)),
+    "fast": ("numba", ("numba",)),
 }
 """Extra name -> (what it provides, in words; the top-level modules it installs)."""
 
 MODULE_EXTRAS: dict[str, str] = {"matplotlib": "plot", "libsumo": "sim", "sumolib": "sim",
                                  "sumo": "sim", "pygmtools": "baselines", "torch": "train",
-                                 "rosbags": "ros"}
+                                 "rosbags": "ros", "numba": "fast"}
 """Top-level module -> the extra that installs it (torch: also in ``baselines``)."""
 
 

@@ -37,6 +37,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
+from freealign import kernel
 from freealign._segments import first_per_group
 from freealign._validation import check_positive
 from freealign.graph import SalientGraph, half_turn_distance
@@ -211,6 +212,13 @@ def anchor_ranking(ga: SalientGraph, gb: SalientGraph, cfg: MassConfig) -> NDArr
     n_dir_bins = int(np.ceil(np.pi / bin_rad)) if use_heading else 1
     if use_heading:
         bin_rad = np.pi / n_dir_bins
+    if kernel.active() == "numba":
+        both = (ga.heading_reliable[:, None] & gb.heading_reliable[None, :] if use_heading
+                else np.zeros((ga.n_nodes, gb.n_nodes), dtype=bool))
+        return kernel.compiled().anchor_scores(
+            ga.distance, ga.direction, gb.distance, gb.direction, both, float(tol),
+            float(max_d), n_dist_bins, np.float32(bin_rad if use_heading else 1.0), n_dir_bins,
+            use_heading)
     ha_d, ha_da = _descriptors(ga, tol, bin_rad, max_d, n_dist_bins, n_dir_bins, dilate=False)
     hb_d, hb_da = _descriptors(gb, tol, bin_rad, max_d, n_dist_bins, n_dir_bins, dilate=True)
     score = ha_d @ hb_d.T
@@ -247,19 +255,19 @@ class EdgeTests:
                              _checked_features(cfg.feature_test, gb, "collaborator"))
             self.feature_tol2 = np.float32(cfg.feature_test.threshold) ** 2
 
-        n, m = ga.n_nodes, gb.n_nodes
         self.table: tuple[NDArray[np.bool_], NDArray[np.float32]] | None = None
-        if (n * m) ** 2 <= cfg.expansion_budget:
-            every = np.arange(n * m)
-            self.table = self._compute(every // m, every % m)
 
     def compat(self, ia: NDArray[np.int64], ib: NDArray[np.int64]
                ) -> tuple[NDArray[np.bool_], NDArray[np.float32]]:
         """For anchors ``(ia[k], ib[k])``: which (u, v) are compatible ``(K, n, m)`` and the
         edge length discrepancy ``(K, n, m)`` (m). Small graphs read a table of every anchor
-        computed once; large ones compute the batch (the same values)."""
+        computed on the first call; large ones compute the batch (the same values)."""
+        n, m = self.ga.n_nodes, self.gb.n_nodes
+        if self.table is None and (n * m) ** 2 <= self.cfg.expansion_budget:
+            every = np.arange(n * m)
+            self.table = self._compute(every // m, every % m)
         if self.table is not None:
-            flat = ia * self.gb.n_nodes + ib
+            flat = ia * m + ib
             return self.table[0][flat], self.table[1][flat]
         return self._compute(ia, ib)
 
@@ -482,6 +490,8 @@ def search(
     ia, ib = np.unravel_index(flat, (n, m))
     ia, ib = ia.astype(np.int64), ib.astype(np.int64)
     edges = EdgeTests(ga, gb, node_ok, cfg)
+    if cfg.feature_test is None and kernel.active() == "numba":
+        return MassResult(_grow_compiled(edges, ranking, ia, ib), edges)
 
     cand, disc = edges.compat(ia, ib)
     per_anchor = cand.reshape(len(ia), -1).sum(axis=1)
@@ -538,3 +548,21 @@ def search(
     partner[rows[valid], A[valid]] = B[valid]
     discrepancy[rows[valid], A[valid]] = 0.0
     return MassResult(Candidates(partner, A, B, n_anchor, discrepancy), edges)
+
+
+def _grow_compiled(edges: EdgeTests, ranking: NDArray[np.float32], ia: NDArray[np.int64],
+                   ib: NDArray[np.int64]) -> Candidates:
+    """Steps 2-3 of :func:`search` (from the first anchors on) on the compiled kernel
+    (:func:`freealign._numba.grow`): the same candidates as the numpy code above."""
+    ga, gb, cfg = edges.ga, edges.gb, edges.cfg
+    n = ga.n_nodes
+    if edges.use_heading:
+        angle_tol, reliable = edges.angle_tol_a, edges.pair_reliable
+    else:
+        angle_tol = np.zeros((n, n), dtype=np.float32)
+        reliable = np.zeros((n, gb.n_nodes), dtype=bool)
+    partner, discrepancy, A, B, n_anchor = kernel.compiled().grow(
+        ga.distance, gb.distance, ga.direction, gb.direction, angle_tol, reliable,
+        edges.node_ok, ranking, ia, ib, edges.tol, np.float32(cfg.min_anchor_separation_m),
+        edges.use_heading, cfg.max_anchors, cfg.max_entries)
+    return Candidates(partner, A, B, n_anchor, discrepancy)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from freealign import kernel
 from freealign._segments import first_per_group
 from freealign.acceptance import (
     AcceptanceConfig,
@@ -128,6 +129,13 @@ class PairTables:
         partner = np.full((len(T), n), -1, dtype=np.int64)
         if n == 0 or m == 0:
             return partner
+        if kernel.active() == "numba":
+            use_heading = self.heading_tol is not None
+            theta = wrap_half_turn(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
+            return kernel.compiled().associate(
+                self.ga.centres, self.gb.centres, np.ascontiguousarray(T, dtype=np.float64),
+                theta, self.node_ok, self.pair_reliable, self.yaw_diff, float(self.gate_m**2),
+                float(2 * self.heading_tol) if use_heading else 0.0, use_heading)
         mx, my = self._moved(T)
         dx = self.ga.centres[None, :, None, 0] - mx[:, None, :]
         dy = self.ga.centres[None, :, None, 1] - my[:, None, :]

@@ -19,7 +19,7 @@ from freealign._extras import EXTRAS, MODULE_EXTRAS, MissingExtraError, missing_
 PYPROJECT = Path(__file__).resolve().parents[2] / "pyproject.toml"
 DISTRIBUTIONS = {"matplotlib": "matplotlib", "libsumo": "libsumo", "sumolib": "sumolib",
                  "sumo": "eclipse-sumo", "pygmtools": "pygmtools", "torch": "torch",
-                 "rosbags": "rosbags"}
+                 "rosbags": "rosbags", "numba": "numba"}
 """Module -> the distribution that installs it."""
 
 

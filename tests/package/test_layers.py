@@ -23,6 +23,8 @@ LAYERS = (
     "freealign._segments",
     "freealign._extras",
     "freealign._weights",
+    "freealign._numba",
+    "freealign.kernel",
     "freealign.geometry",
     "freealign.graph",
     "freealign.mass",

@@ -1,0 +1,257 @@
+"""The compiled kernels of :mod:`freealign.kernel`'s ``"numba"`` path (imports numba).
+
+Each function computes exactly what its numpy reference computes, in the same floating-point
+types and order of operations (float32 where the reference is float32, no fast-math), so that
+both paths give the same candidates, matches and transforms:
+
+* :func:`anchor_scores`: :func:`freealign.mass.anchor_ranking` (the edge histograms and their
+  products; integer counts, so exact);
+* :func:`grow`: the expansion of :func:`freealign.mass.search` (edge tests against the first
+  anchor, the next anchors, the mutual best pairs), one first anchor at a time in O(n m)
+  memory instead of the reference's ``(K, n, m)`` batch;
+* :func:`associate`: :meth:`freealign.scoring.PairTables.associate` (mutual nearest neighbours
+  within the gate under each of K transforms).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["anchor_scores", "associate", "grow"]
+
+_PI32 = np.float32(np.pi)
+_HALF_PI32 = np.float32(np.pi / 2)
+_PI32_AS_64 = float(np.float32(np.pi))
+
+
+@numba.njit(cache=True, nogil=True)
+def _edge_bins(D, direction, bin_m, max_d, n_dist_bins, bin_rad32, n_dir_bins, use_heading):
+    """The distance bin and the direction bin of every edge i -> u (u != i, length <= max_d);
+    -1 where the edge is left out of the descriptor."""
+    n = D.shape[0]
+    dbin = np.full((n, n), -1, np.int64)
+    abin = np.zeros((n, n), np.int64)
+    for i in range(n):
+        for u in range(n):
+            d = np.float64(D[i, u])
+            if u == i or not d <= max_d:
+                continue
+            b = np.int64(d / bin_m)
+            dbin[i, u] = min(b, n_dist_bins - 1)
+            if use_heading:
+                a = np.int64((direction[i, u] + _HALF_PI32) / bin_rad32)
+                abin[i, u] = a % n_dir_bins
+    return dbin, abin
+
+
+@numba.njit(cache=True, nogil=True)
+def anchor_scores(Da, dirA, Db, dirB, both_reliable, bin_m, max_d, n_dist_bins, bin_rad32,
+                  n_dir_bins, use_heading):
+    """``(n, m)`` float32 first-anchor scores of :func:`freealign.mass.anchor_ranking`: per
+    node pair, the product of the ego node's edge histogram with the collaborator node's
+    dilated one, over (distance, direction) where both headings are reliable, over distance
+    elsewhere."""
+    n, m = Da.shape[0], Db.shape[0]
+    da, aa = _edge_bins(Da, dirA, bin_m, max_d, n_dist_bins, bin_rad32, n_dir_bins,
+                        use_heading)
+    db, ab = _edge_bins(Db, dirB, bin_m, max_d, n_dist_bins, bin_rad32, n_dir_bins,
+                        use_heading)
+    width = n_dist_bins * n_dir_bins
+    hist_d = np.zeros((n_dist_bins, m), np.int32)
+    hist_da = np.zeros((width if use_heading else 1, m), np.int32)
+    for j in range(m):
+        for v in range(m):
+            b0 = db[j, v]
+            if b0 < 0:
+                continue
+            for s in range(-1, 2):
+                b = b0 + s
+                if b < 0 or b >= n_dist_bins:
+                    continue
+                hist_d[b, j] += 1
+                if use_heading:
+                    for t in range(-1, 2):
+                        a = (ab[j, v] + t + n_dir_bins) % n_dir_bins
+                        hist_da[b * n_dir_bins + a, j] += 1
+    out = np.zeros((n, m), np.float32)
+    acc_d = np.zeros(m, np.int64)
+    acc_da = np.zeros(m, np.int64)
+    for i in range(n):
+        acc_d[:] = 0
+        acc_da[:] = 0
+        for u in range(n):
+            b = da[i, u]
+            if b < 0:
+                continue
+            for j in range(m):
+                acc_d[j] += hist_d[b, j]
+            if use_heading:
+                key = b * n_dir_bins + aa[i, u]
+                for j in range(m):
+                    acc_da[j] += hist_da[key, j]
+        for j in range(m):
+            out[i, j] = np.float32(acc_da[j] if both_reliable[i, j] else acc_d[j])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _half_turn32(a, b):
+    d = abs(a - b)
+    return min(d, _PI32 - d)
+
+
+@numba.njit(cache=True, nogil=True)
+def _directions_agree(anchor_reliable, pair_reliable, out_a, out_b, back_a, back_b, tol):
+    """The heading tests of edge (a, u) against (b, v) given their directions (rad, float32):
+    out of the anchor where the anchor pair's headings are reliable, back to it where the
+    pair (u, v)'s are (:meth:`freealign.mass.EdgeTests.compat_entries`)."""
+    if anchor_reliable and not _half_turn32(out_a, out_b) <= tol:
+        return False
+    return not pair_reliable or _half_turn32(back_a, back_b) <= tol
+
+
+@numba.njit(cache=True, nogil=True)
+def grow(Da, Db, dirA, dirB, angle_tol, pair_reliable, node_ok, ranking, ia, ib, tol, sep,
+         use_heading, max_anchors, max_entries):
+    """The expansion of :func:`freealign.mass.search` for first anchors ``(ia[k], ib[k])``,
+    best ranked first: returns ``partner (K', n)``, ``discrepancy (K', n)`` float32, the
+    anchors ``A, B (K', W)`` (-1 past each one's count) and ``n_anchor (K',)``, with ``K'``
+    the first anchors kept under ``max_entries`` and ``W`` the most anchors any one got."""
+    n, m = Da.shape[0], Db.shape[0]
+    K = ia.shape[0]
+    partner = np.full((K, n), -1, np.int64)
+    discrepancy = np.full((K, n), np.inf, np.float32)
+    A = np.full((K, max_anchors), -1, np.int64)
+    B = np.full((K, max_anchors), -1, np.int64)
+    n_anchor = np.ones(K, np.int64)
+    eu = np.empty(n * m, np.int64)
+    ev = np.empty(n * m, np.int64)
+    edd = np.empty(n * m, np.float32)
+    emd = np.empty(n * m, np.float32)
+    best_u = np.empty(n, np.int64)
+    best_v = np.empty(m, np.int64)
+    mean = np.empty(n * m, np.float64)
+    total = 0
+    kept = 0
+    width = 1
+    for k in range(K):
+        a, b = ia[k], ib[k]
+        anchor_reliable = use_heading and pair_reliable[a, b]
+        count = 0
+        for u in range(n):
+            if u == a:
+                continue
+            for v in range(m):
+                if v == b or not node_ok[u, v]:
+                    continue
+                diff = abs(Da[a, u] - Db[b, v])
+                if not diff <= tol or (use_heading and not _directions_agree(
+                        anchor_reliable, pair_reliable[u, v], dirA[a, u], dirB[b, v],
+                        dirA[u, a], dirB[v, b], angle_tol[a, u])):
+                    continue
+                eu[count] = u
+                ev[count] = v
+                edd[count] = diff
+                emd[count] = Da[a, u]
+                count += 1
+        total += count
+        if k > 0 and total > max_entries:
+            break
+        kept = k + 1
+        A[k, 0], B[k, 0] = a, b
+        na = 1
+        for _ in range(max_anchors - 1):
+            pick = -1
+            best = np.float32(0.0)
+            for e in range(count):
+                if emd[e] >= sep:
+                    score = ranking[eu[e], ev[e]]
+                    if pick < 0 or score > best:
+                        pick, best = e, score
+            if pick < 0:
+                break
+            a2, b2 = eu[pick], ev[pick]
+            anchor_reliable = use_heading and pair_reliable[a2, b2]
+            w = 0
+            for e in range(count):
+                u, v = eu[e], ev[e]
+                if u == a2 or v == b2:
+                    continue
+                diff = abs(Da[a2, u] - Db[b2, v])
+                if not diff <= tol or (use_heading and not _directions_agree(
+                        anchor_reliable, pair_reliable[u, v], dirA[a2, u], dirB[b2, v],
+                        dirA[u, a2], dirB[v, b2], angle_tol[a2, u])):
+                    continue
+                eu[w], ev[w] = u, v
+                edd[w] = edd[e] + diff
+                emd[w] = min(emd[e], Da[a2, u])
+                w += 1
+            count = w
+            A[k, na], B[k, na] = a2, b2
+            na += 1
+        n_anchor[k] = na
+        width = max(width, na)
+        best_u[:] = -1
+        best_v[:] = -1
+        for e in range(count):
+            mean[e] = edd[e] / na
+            u, v = eu[e], ev[e]
+            if best_u[u] < 0 or mean[e] < mean[best_u[u]]:
+                best_u[u] = e
+            if best_v[v] < 0 or mean[e] < mean[best_v[v]]:
+                best_v[v] = e
+        for e in range(count):
+            u, v = eu[e], ev[e]
+            if best_u[u] == e and best_v[v] == e:
+                partner[k, u] = v
+                discrepancy[k, u] = np.float32(mean[e])
+        for j in range(na):
+            partner[k, A[k, j]] = B[k, j]
+            discrepancy[k, A[k, j]] = 0.0
+    return (partner[:kept], discrepancy[:kept], A[:kept, :width].copy(),
+            B[:kept, :width].copy(), n_anchor[:kept])
+
+
+@numba.njit(cache=True, nogil=True)
+def associate(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2, heading_limit,
+              use_heading):
+    """``(K, n)`` partners of :meth:`freealign.scoring.PairTables.associate`: under each
+    ``T[k]`` ``(3, 3)`` (rotation angle ``theta[k]``, modulo pi), mutual nearest neighbours
+    (squared distance, ties to the lower index) among the pairs within the gate whose nodes
+    are compatible and whose headings agree (where both are reliable)."""
+    n, m, K = ca.shape[0], cb.shape[0], T.shape[0]
+    partner = np.full((K, n), -1, np.int64)
+    mx = np.empty(m, np.float64)
+    my = np.empty(m, np.float64)
+    best_for_u = np.empty(n, np.int64)
+    dist_u = np.empty(n, np.float64)
+    best_for_v = np.empty(m, np.int64)
+    dist_v = np.empty(m, np.float64)
+    for k in range(K):
+        c, s = T[k, 0, 0], T[k, 1, 0]
+        for v in range(m):
+            mx[v] = c * cb[v, 0] - s * cb[v, 1] + T[k, 0, 2]
+            my[v] = s * cb[v, 0] + c * cb[v, 1] + T[k, 1, 2]
+        best_for_u[:] = -1
+        best_for_v[:] = -1
+        for u in range(n):
+            for v in range(m):
+                dx = ca[u, 0] - mx[v]
+                dy = ca[u, 1] - my[v]
+                d2 = dx * dx + dy * dy
+                if not d2 <= gate2 or not node_ok[u, v]:
+                    continue
+                if use_heading and pair_reliable[u, v]:
+                    d = abs(yaw_diff[u, v] - theta[k])
+                    if not min(d, _PI32_AS_64 - d) <= heading_limit:
+                        continue
+                if best_for_u[u] < 0 or d2 < dist_u[u]:
+                    best_for_u[u], dist_u[u] = v, d2
+                if best_for_v[v] < 0 or d2 < dist_v[v]:
+                    best_for_v[v], dist_v[v] = u, d2
+        for u in range(n):
+            v = best_for_u[u]
+            if v >= 0 and best_for_v[v] == u:
+                partner[k, u] = v
+    return partner

@@ -1,0 +1,95 @@
+"""Which implementation of the search's hot loops runs: the numpy reference or compiled kernels.
+
+Two paths compute the same thing:
+
+* ``"numpy"``: the reference, vectorized numpy (always available);
+* ``"numba"``: loops compiled by numba (the ``fast`` extra, ``pip install 'freealign[fast]'``)
+  for the anchor ranking (:func:`freealign.mass.anchor_ranking`), the expansion of the first
+  anchors (:func:`freealign.mass.search`) and the re-association under a batch of transforms
+  (:meth:`freealign.scoring.PairTables.associate`). They give the same matches and transforms
+  as the reference (``tests/core/test_kernel.py``). numba is imported on the first call that
+  needs it, never by ``import freealign``; its compiled code is cached on disk, so only the
+  first process on a machine pays the compilation (a few seconds).
+
+The choice, in order: :func:`use` (in-process), else the environment variable
+``FREEALIGN_KERNEL`` (``numpy``, ``numba`` or ``auto``), else ``auto``: numba when it is
+installed, numpy otherwise. :func:`active` says which path runs.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from types import ModuleType
+
+from freealign._extras import missing_extra, require
+
+__all__ = ["ENV_VAR", "KERNELS", "active", "compiled", "use"]
+
+ENV_VAR = "FREEALIGN_KERNEL"
+"""The environment variable that picks the path: ``numpy``, ``numba`` or ``auto``."""
+
+KERNELS = ("numpy", "numba")
+"""The paths, the reference first."""
+
+_CHOICES = (*KERNELS, "auto")
+_selected: str | None = None
+_numba_installed: bool | None = None
+
+
+def _check(name: object, what: str) -> str:
+    if not isinstance(name, str) or name.lower() not in _CHOICES:
+        raise ValueError(f"{what}: expected one of {', '.join(_CHOICES)}, got {name!r}")
+    return name.lower()
+
+
+def _have_numba() -> bool:
+    global _numba_installed
+    if _numba_installed is None:
+        _numba_installed = missing_extra("fast") is None
+    return _numba_installed
+
+
+def active() -> str:
+    """The path the search runs now: ``"numpy"`` or ``"numba"``.
+
+    Raises:
+        ValueError: ``FREEALIGN_KERNEL`` holds something other than numpy, numba or auto.
+        freealign._extras.MissingExtraError: numba was asked for and is not installed.
+    """
+    choice = _selected if _selected is not None else _check(
+        os.environ.get(ENV_VAR, "auto") or "auto", ENV_VAR)
+    if choice == "auto":
+        return "numba" if _have_numba() else "numpy"
+    if choice == "numba":
+        require("the compiled kernel (FREEALIGN_KERNEL=numba)", "fast")
+    return choice
+
+
+@contextmanager
+def use(name: str) -> Iterator[str]:
+    """Run the enclosed code on path ``name`` (``"numpy"``, ``"numba"`` or ``"auto"``),
+    whatever ``FREEALIGN_KERNEL`` says; yields the path that runs (:func:`active`). Not
+    thread-safe: it sets a process-wide choice.
+
+    Raises:
+        ValueError: ``name`` is not one of those.
+        freealign._extras.MissingExtraError: ``"numba"`` and numba is not installed.
+    """
+    global _selected
+    choice = _check(name, "name")
+    previous = _selected
+    _selected = choice
+    try:
+        yield active()
+    finally:
+        _selected = previous
+
+
+def compiled() -> ModuleType:
+    """The compiled kernels (:mod:`freealign._numba`), imported (and numba with them) on the
+    first call."""
+    from freealign import _numba
+
+    return _numba
