@@ -1,0 +1,156 @@
+"""The two paths of the search (freealign.kernel): the switch, and the compiled kernels giving
+what the numpy reference gives, stage by stage and end to end, on planted and real pairs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from freealign import AlignConfig, align, kernel
+from freealign._extras import MissingExtraError
+from freealign.align import mirrored
+from freealign.datasets import demo_path
+from freealign.datasets.cases import v2xsim_cases
+from freealign.evaluation.planted import make_pair
+from freealign.graph import build_graph
+from freealign.mass import anchor_ranking, node_compatibility, search
+from freealign.scoring import PairTables
+
+needs_numba = pytest.mark.skipif(not kernel._have_numba(),
+                                 reason="needs numba: pip install 'freealign[fast]'")
+
+
+@pytest.fixture
+def fresh_kernel(monkeypatch: pytest.MonkeyPatch):
+    """The switch as in a fresh process: no in-process choice, numba looked up again."""
+    monkeypatch.setattr(kernel, "_selected", None)
+    monkeypatch.setattr(kernel, "_numba_installed", None)
+    monkeypatch.delenv(kernel.ENV_VAR, raising=False)
+
+
+def test_the_environment_picks_the_path(fresh_kernel, monkeypatch):
+    monkeypatch.setenv(kernel.ENV_VAR, "numpy")
+    assert kernel.active() == "numpy"
+    with kernel.use("auto") as name:
+        assert name == kernel.active() == ("numba" if kernel._have_numba() else "numpy")
+    assert kernel.active() == "numpy"
+    monkeypatch.setenv(kernel.ENV_VAR, "cuda")
+    with pytest.raises(ValueError, match="FREEALIGN_KERNEL: expected one of numpy, numba"):
+        kernel.active()
+    with pytest.raises(ValueError, match="name: expected one of"), kernel.use("fortran"):
+        pass
+
+
+def test_without_numba_auto_runs_numpy_and_numba_names_the_extra(fresh_kernel, hide_modules,
+                                                                  monkeypatch, planted_pair):
+    hide_modules("numba")
+    assert kernel.active() == "numpy"
+    res = align(planted_pair.ego_boxes, planted_pair.collab_boxes)
+    assert res.success  # the reference path runs without numba
+    monkeypatch.setenv(kernel.ENV_VAR, "numba")
+    with pytest.raises(MissingExtraError, match=r"pip install 'freealign\[fast\]'"):
+        kernel.active()
+
+
+def _pairs():
+    """Planted pairs of several sizes and noise levels (the second noise level runs on the
+    noisier ones), then every ordered agent pair of the embedded V2X-Sim frames."""
+    gen = np.random.default_rng(20241217)
+    for n_common, n_extra, noise in ((4, 2, 0.0), (10, 4, 0.1), (24, 16, 0.1), (48, 32, 0.1),
+                                     (12, 6, 0.3), (0, 20, 0.1)):
+        pair = make_pair(n_common, n_extra, n_extra, noise, gen, ego_noise_m=noise)
+        yield f"planted {n_common}+{n_extra} at {noise} m", pair.ego_boxes, pair.collab_boxes, \
+            None, None
+    for case in v2xsim_cases(demo_path()):
+        yield case.name, case.ego_boxes, case.collab_boxes, case.ego_labels, case.collab_labels
+
+
+def _on(name: str, fn, *args, **kwargs):
+    with kernel.use(name):
+        return fn(*args, **kwargs)
+
+
+def _same_result(a, b) -> None:
+    assert (a.success, a.reason, a.noise_m) == (b.success, b.reason, b.noise_m)
+    np.testing.assert_array_equal(a.matches, b.matches)
+    np.testing.assert_allclose(a.estimate, b.estimate, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
+    if a.evidence is not None:
+        ea, eb = dataclasses.astuple(a.evidence), dataclasses.astuple(b.evidence)
+        np.testing.assert_allclose(ea, eb, rtol=1e-9, atol=1e-9)
+
+
+@needs_numba
+@pytest.mark.parametrize("config", [AlignConfig(), AlignConfig(heading_tolerance_deg=None),
+                                    AlignConfig(mass=dataclasses.replace(
+                                        AlignConfig().mass, max_entries=300))],
+                         ids=["default", "no headings", "max_entries"])
+def test_align_gives_the_same_result_on_both_paths(config):
+    n_pairs = n_accepted = 0
+    for name, ego, collab, ego_labels, collab_labels in _pairs():
+        results = [_on(path, align, ego, collab, ego_labels=ego_labels,
+                       collab_labels=collab_labels, config=config) for path in kernel.KERNELS]
+        try:
+            _same_result(*results)
+        except AssertionError as exc:
+            raise AssertionError(f"{name}: the paths differ") from exc
+        n_pairs += 1
+        n_accepted += results[0].success
+    assert n_pairs >= 20 and n_accepted >= 10  # the comparison covers accepted pairs
+
+
+@needs_numba
+def test_each_stage_gives_the_same_arrays_on_both_paths():
+    cfg = AlignConfig()
+    n_checked = 0
+    for _, ego, collab, ego_labels, collab_labels in _pairs():
+        ga = build_graph(ego, labels=ego_labels)
+        for gb in (build_graph(collab, labels=collab_labels),
+                   mirrored(build_graph(collab, labels=collab_labels))):
+            for level in cfg.levels():
+                mass_cfg = level.mass_config()
+                node_ok = node_compatibility(ga, gb, max_size_ratio=level.max_size_ratio)
+                ranks = [_on(p, anchor_ranking, ga, gb, mass_cfg) for p in kernel.KERNELS]
+                assert ranks[0].dtype == ranks[1].dtype == np.float32
+                np.testing.assert_array_equal(*ranks)
+                grown = [_on(p, search, ga, gb, node_ok, mass_cfg, ranks[0])
+                         for p in kernel.KERNELS]
+                if grown[0] is None:
+                    assert grown[1] is None
+                    continue
+                for field in ("partner", "anchors_a", "anchors_b", "n_anchor", "discrepancy"):
+                    x, y = (getattr(g.candidates, field) for g in grown)
+                    assert x.dtype == y.dtype, field
+                    np.testing.assert_array_equal(x, y, err_msg=field)
+                tables = PairTables(ga, gb, node_ok, gate_m=level.gate_m,
+                                    noise_m=level.centre_noise_m,
+                                    heading_tolerance_deg=level.heading_tolerance_deg,
+                                    acceptance=level.acceptance)
+                T = tables.transforms(grown[0].candidates.partner)
+                np.testing.assert_array_equal(*(_on(p, tables.associate, T)
+                                                for p in kernel.KERNELS))
+                n_checked += 1
+    assert n_checked >= 40
+
+
+@needs_numba
+def test_ties_break_alike_on_both_paths(planted_pair):
+    """Boxes seen twice (the same centre, two detections) tie exactly: both paths keep the
+    lower index."""
+    collab = np.concatenate([planted_pair.collab_boxes, planted_pair.collab_boxes[:4]])
+    ego = np.concatenate([planted_pair.ego_boxes, planted_pair.ego_boxes[-3:]])
+    ga, gb = build_graph(ego), build_graph(collab)
+    cfg = AlignConfig()
+    node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
+    tables = PairTables(ga, gb, node_ok, gate_m=cfg.gate_m, noise_m=cfg.centre_noise_m,
+                        heading_tolerance_deg=cfg.heading_tolerance_deg,
+                        acceptance=cfg.acceptance)
+    T = planted_pair.T_ego_from_collab[None]
+    partners = [_on(p, tables.associate, T) for p in kernel.KERNELS]
+    np.testing.assert_array_equal(*partners)
+    assert (partners[0] >= 0).sum() >= 6
+    grown = [_on(p, search, ga, gb, node_ok, cfg.mass_config()) for p in kernel.KERNELS]
+    np.testing.assert_array_equal(grown[0].candidates.partner, grown[1].candidates.partner)
+    _same_result(*(_on(p, align, ego, collab) for p in kernel.KERNELS))
