@@ -255,3 +255,185 @@ def associate(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2, heading
             if v >= 0 and best_for_v[v] == u:
                 partner[k, u] = v
     return partner
+
+
+@numba.njit(cache=True, nogil=True)
+def _block_sum(a, lo, n):
+    """numpy's pairwise-sum leaf: ``a[lo:lo + n]``, n <= 128, in eight interleaved partial
+    sums (sequentially below 8 elements)."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - (n % 8):
+        j = lo + i
+        r0 += a[j]
+        r1 += a[j + 1]
+        r2 += a[j + 2]
+        r3 += a[j + 3]
+        r4 += a[j + 4]
+        r5 += a[j + 5]
+        r6 += a[j + 6]
+        r7 += a[j + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@numba.njit(cache=True, nogil=True)
+def _pairwise_sum(a, n):
+    """numpy's float64 ``add.reduce`` of ``a[:n]``: 0 plus the pairwise sum (halves split at a
+    multiple of 8, leaves of at most 128 elements), so that sums agree with the reference to
+    the last bit. The halving runs on an explicit stack (numba cannot cache recursion)."""
+    if n <= 128:
+        return 0.0 + _block_sum(a, 0, n)
+    depth = 2
+    size = n
+    while size > 128:
+        size //= 2
+        depth += 1
+    los = np.empty(depth, np.int64)
+    ns = np.empty(depth, np.int64)
+    stage = np.zeros(depth, np.int64)
+    left = np.empty(depth, np.float64)
+    value = 0.0
+    top = 0
+    los[0], ns[0] = 0, n
+    while top >= 0:
+        count = ns[top]
+        half = count // 2
+        half -= half % 8
+        if count <= 128:
+            value = _block_sum(a, los[top], count)
+            top -= 1
+        elif stage[top] == 0:
+            stage[top] = 1
+            los[top + 1], ns[top + 1], stage[top + 1] = los[top], half, 0
+            top += 1
+            continue
+        elif stage[top] == 1:
+            stage[top] = 2
+            left[top] = value
+            los[top + 1], ns[top + 1], stage[top + 1] = los[top] + half, count - half, 0
+            top += 1
+            continue
+        else:
+            value = left[top] + value
+            top -= 1
+    return 0.0 + value
+
+
+@numba.njit(cache=True, nogil=True)
+def kabsch_sums(ca, cb, partner):
+    """The sums of :meth:`freealign.scoring.PairTables.transforms` for each correspondence set
+    ``partner[k]`` ``(K, n)``: ``(K, 7)`` columns pair count, the collaborator's and the ego's
+    centroids (x, y; m), and the cross and dot sums of the centred pairs (m^2)."""
+    K, n = partner.shape
+    out = np.empty((K, 7), np.float64)
+    w = np.empty(n, np.float64)
+    ax = np.empty(n, np.float64)
+    ay = np.empty(n, np.float64)
+    t1 = np.empty(n, np.float64)
+    t2 = np.empty(n, np.float64)
+    for k in range(K):
+        for u in range(n):
+            p = partner[k, u]
+            w[u] = 1.0 if p >= 0 else 0.0
+            ax[u] = cb[max(p, 0), 0]
+            ay[u] = cb[max(p, 0), 1]
+        total = _pairwise_sum(w, n)
+        safe = max(total, 1.0)
+        for u in range(n):
+            t1[u] = w[u] * ax[u]
+            t2[u] = w[u] * ay[u]
+        ca_x = _pairwise_sum(t1, n) / safe
+        ca_y = _pairwise_sum(t2, n) / safe
+        for u in range(n):
+            t1[u] = w[u] * ca[u, 0]
+            t2[u] = w[u] * ca[u, 1]
+        cb_x = _pairwise_sum(t1, n) / safe
+        cb_y = _pairwise_sum(t2, n) / safe
+        for u in range(n):
+            px, py = (ax[u] - ca_x) * w[u], (ay[u] - ca_y) * w[u]
+            qx, qy = ca[u, 0] - cb_x, ca[u, 1] - cb_y
+            t1[u] = px * qy - py * qx
+            t2[u] = px * qx + py * qy
+        out[k, 0], out[k, 1], out[k, 2], out[k, 3], out[k, 4] = total, ca_x, ca_y, cb_x, cb_y
+        out[k, 5] = _pairwise_sum(t1, n)
+        out[k, 6] = _pairwise_sum(t2, n)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def unexplained_counts(ca, cb, T, partner, radius2):
+    """``(K,)`` :meth:`freealign.scoring.PairTables.n_unexplained`: the boxes of either agent
+    within ``sqrt(radius2)`` (m) of the other agent's origin that ``partner[k]`` leaves
+    unmatched, under ``T[k]``."""
+    K, n = partner.shape
+    m = cb.shape[0]
+    out = np.zeros(K, np.int64)
+    matched = np.empty(m, np.bool_)
+    for k in range(K):
+        c, s, tx, ty = T[k, 0, 0], T[k, 1, 0], T[k, 0, 2], T[k, 1, 2]
+        matched[:] = False
+        count = 0
+        for u in range(n):
+            p = partner[k, u]
+            if p >= 0:
+                matched[p] = True
+            else:
+                dx, dy = ca[u, 0] - tx, ca[u, 1] - ty
+                if dx * dx + dy * dy < radius2:
+                    count += 1
+        for v in range(m):
+            if not matched[v]:
+                mx = c * cb[v, 0] - s * cb[v, 1] + tx
+                my = s * cb[v, 0] + c * cb[v, 1] + ty
+                if mx * mx + my * my < radius2:
+                    count += 1
+        out[k] = count
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def match_terms(ca, cb, T, theta, partner, yaw_diff, size_diff, pair_reliable):
+    """The per-pair inputs of :meth:`freealign.scoring.PairTables.log_likelihood_ratio` for
+    every matched ``(k, u, partner[k, u])`` (k, then u ascending): the set index, the centre
+    residual under ``T[k]`` (m), the heading residual against ``theta[k]`` (rad, nan where
+    the headings are not both reliable) and the size difference (m)."""
+    K, n = partner.shape
+    count = 0
+    for k in range(K):
+        for u in range(n):
+            if partner[k, u] >= 0:
+                count += 1
+    ks = np.empty(count, np.int64)
+    residual = np.empty(count, np.float64)
+    heading = np.empty(count, np.float64)
+    size = np.empty(count, np.float64)
+    e = 0
+    for k in range(K):
+        c, s, tx, ty = T[k, 0, 0], T[k, 1, 0], T[k, 0, 2], T[k, 1, 2]
+        for u in range(n):
+            v = partner[k, u]
+            if v < 0:
+                continue
+            rx = ca[u, 0] - (c * cb[v, 0] - s * cb[v, 1] + tx)
+            ry = ca[u, 1] - (s * cb[v, 0] + c * cb[v, 1] + ty)
+            ks[e] = k
+            residual[e] = np.sqrt(rx * rx + ry * ry)
+            if pair_reliable[u, v]:
+                d = abs(yaw_diff[u, v] - theta[k])
+                heading[e] = min(d, _PI32_AS_64 - d)
+            else:
+                heading[e] = np.nan
+            size[e] = size_diff[u, v]
+            e += 1
+    return ks, residual, heading, size

@@ -94,18 +94,25 @@ class PairTables:
     def transforms(self, partner: NDArray[np.int64]) -> NDArray[np.float64]:
         """``(K, 3, 3)`` least-squares rigid ``T_ego_from_collab`` of each correspondence set
         (identity where a set has fewer than 2 pairs)."""
-        w = (partner >= 0).astype(np.float64)
-        total = w.sum(axis=1)
-        safe = np.maximum(total, 1.0)
-        src = self.gb.centres[np.maximum(partner, 0)]
-        ax, ay = src[:, :, 0], src[:, :, 1]
-        bx, by = self.ga.centres[None, :, 0], self.ga.centres[None, :, 1]
-        ca_x, ca_y = (w * ax).sum(axis=1) / safe, (w * ay).sum(axis=1) / safe
-        cb_x, cb_y = (w * bx).sum(axis=1) / safe, (w * by).sum(axis=1) / safe
-        ax, ay = (ax - ca_x[:, None]) * w, (ay - ca_y[:, None]) * w
-        bx, by = bx - cb_x[:, None], by - cb_y[:, None]
+        if kernel.active() == "numba":
+            sums = kernel.compiled().kabsch_sums(self.ga.centres, self.gb.centres,
+                                                 np.ascontiguousarray(partner, dtype=np.int64))
+            total, ca_x, ca_y, cb_x, cb_y, cross, dot = sums.T
+        else:
+            w = (partner >= 0).astype(np.float64)
+            total = w.sum(axis=1)
+            safe = np.maximum(total, 1.0)
+            src = self.gb.centres[np.maximum(partner, 0)]
+            ax, ay = src[:, :, 0], src[:, :, 1]
+            bx, by = self.ga.centres[None, :, 0], self.ga.centres[None, :, 1]
+            ca_x, ca_y = (w * ax).sum(axis=1) / safe, (w * ay).sum(axis=1) / safe
+            cb_x, cb_y = (w * bx).sum(axis=1) / safe, (w * by).sum(axis=1) / safe
+            ax, ay = (ax - ca_x[:, None]) * w, (ay - ca_y[:, None]) * w
+            bx, by = bx - cb_x[:, None], by - cb_y[:, None]
+            cross = (ax * by - ay * bx).sum(axis=1)
+            dot = (ax * bx + ay * by).sum(axis=1)
         # closed-form 2D Kabsch: the angle maximising sum of b . R a
-        theta = np.arctan2((ax * by - ay * bx).sum(axis=1), (ax * bx + ay * by).sum(axis=1))
+        theta = np.arctan2(cross, dot)
         theta = np.where(total >= 2, theta, 0.0)
         c, s = np.cos(theta), np.sin(theta)
         T = np.zeros((len(partner), 3, 3))
@@ -157,6 +164,10 @@ class PairTables:
     def n_unexplained(self, T: NDArray, partner: NDArray[np.int64]) -> NDArray[np.int64]:
         """``(K,)`` unmatched boxes within the visibility radius of the other agent's origin."""
         radius2 = self.acceptance.visibility_radius_m**2
+        if kernel.active() == "numba":
+            return kernel.compiled().unexplained_counts(
+                self.ga.centres, self.gb.centres, np.ascontiguousarray(T, dtype=np.float64),
+                np.ascontiguousarray(partner, dtype=np.int64), float(radius2))
         mx, my = self._moved(T)
         near_b = mx * mx + my * my < radius2
         near_a = ((self.ga.centres[None] - T[:, None, :2, 2]) ** 2).sum(axis=2) < radius2
@@ -170,18 +181,26 @@ class PairTables:
                              ) -> NDArray[np.float64]:
         """``(K,)`` evidence (nats) that each alignment is right rather than a coincidence:
         the matched pairs (position, heading, size) and the unexplained boxes."""
-        k, u = np.nonzero(partner >= 0)
-        v = partner[k, u]
-        c, s = T[k, 0, 0], T[k, 1, 0]
-        bx, by = self.gb.centres[v, 0], self.gb.centres[v, 1]
-        rx = self.ga.centres[u, 0] - (c * bx - s * by + T[k, 0, 2])
-        ry = self.ga.centres[u, 1] - (s * bx + c * by + T[k, 1, 2])
-        residual = np.sqrt(rx * rx + ry * ry)
-        theta = wrap_half_turn(np.arctan2(T[k, 1, 0], T[k, 0, 0]))
-        heading = half_turn_distance(self.yaw_diff[u, v], theta)
-        heading = np.where(self.pair_reliable[u, v], heading, np.nan)
-        per_pair = match_log_likelihood_ratio(residual, heading, self.size_diff[u, v],
-                                              self.gate_m, self.noise_m, self.acceptance)
+        if kernel.active() == "numba":
+            theta = wrap_half_turn(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
+            k, residual, heading, size = kernel.compiled().match_terms(
+                self.ga.centres, self.gb.centres, np.ascontiguousarray(T, dtype=np.float64),
+                theta, np.ascontiguousarray(partner, dtype=np.int64), self.yaw_diff,
+                self.size_diff, self.pair_reliable)
+        else:
+            k, u = np.nonzero(partner >= 0)
+            v = partner[k, u]
+            c, s = T[k, 0, 0], T[k, 1, 0]
+            bx, by = self.gb.centres[v, 0], self.gb.centres[v, 1]
+            rx = self.ga.centres[u, 0] - (c * bx - s * by + T[k, 0, 2])
+            ry = self.ga.centres[u, 1] - (s * bx + c * by + T[k, 1, 2])
+            residual = np.sqrt(rx * rx + ry * ry)
+            theta = wrap_half_turn(np.arctan2(T[k, 1, 0], T[k, 0, 0]))
+            heading = half_turn_distance(self.yaw_diff[u, v], theta)
+            heading = np.where(self.pair_reliable[u, v], heading, np.nan)
+            size = self.size_diff[u, v]
+        per_pair = match_log_likelihood_ratio(residual, heading, size, self.gate_m,
+                                              self.noise_m, self.acceptance)
         total = np.bincount(k, weights=per_pair, minlength=len(T))
         unexplained = self.n_unexplained(T, partner)
         return total + unexplained_log_likelihood_ratio(unexplained, self.acceptance)
