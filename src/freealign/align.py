@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -16,7 +17,6 @@ from freealign.geometry import (
     mirror_boxes,
     mirror_transform,
     se2_to_4x4,
-    transform_points,
 )
 from freealign.graph import SalientGraph, build_graph, half_turn_distance, wrap_half_turn
 from freealign.mass import (
@@ -163,6 +163,11 @@ class AlignConfig:
         ``max_centre_noise_m``) the looser detector model: that centre noise, and the heading
         tolerances and the heading noise of the evidence widened ``heading_noise_factor``
         times."""
+        return self._levels
+
+    @cached_property
+    def _levels(self) -> tuple[AlignConfig, ...]:
+        # computed once per (frozen) configuration: every align() call asks for it
         if self.max_centre_noise_m is None or self.max_centre_noise_m <= self.centre_noise_m:
             return (self,)
         f = self.heading_noise_factor
@@ -177,6 +182,10 @@ class AlignConfig:
 
     def mass_config(self) -> MassConfig:
         """The search configuration with this config's tolerances."""
+        return self._mass_config
+
+    @cached_property
+    def _mass_config(self) -> MassConfig:
         return replace(self.mass, distance_tolerance_m=self.edge_tolerance_m,
                        heading_tolerance_deg=self.heading_tolerance_deg)
 
@@ -659,8 +668,8 @@ def _decide(tables: PairTables, ranked: Ranked, cfg: AlignConfig,
          for s in others] + [[0.0]])
     evidence = _evidence(tables, T, matches, fit.rmse_m, llr=best_llr,
                          margin=best_llr - float(rival_llr.max()))
-    residuals = np.linalg.norm(transform_points(T, tables.gb.centres[matches[:, 1]])
-                               - tables.ga.centres[matches[:, 0]], axis=1)
+    moved = tables.gb.centres[matches[:, 1]] @ T[:2, :2].T + T[:2, 2]  # T is a fitted SE(2)
+    residuals = np.linalg.norm(moved - tables.ga.centres[matches[:, 0]], axis=1)
     noise = noise_from_residuals(residuals, prior_m=cfg.centre_noise_m, cap_m=cfg.gate_m)
     reason = judge(evidence, cfg.acceptance)
     centres = tables.gb.centres[matches[:, 1]]

@@ -102,11 +102,11 @@ def test_compat_table_equals_on_the_fly_batches(seed):
     ok = node_compatibility(ga, gb)
     with_table = EdgeTests(ga, gb, ok, MassConfig())
     without = EdgeTests(ga, gb, ok, MassConfig(expansion_budget=1))
-    assert with_table.table is not None and without.table is None
     ia = np.array([0, 3, 5, 8])
     ib = np.array([1, 0, 4, 2])
     a_ok, a_diff = with_table.compat(ia, ib)
     b_ok, b_diff = without.compat(ia, ib)
+    assert with_table.table is not None and without.table is None  # built on the first call
     np.testing.assert_array_equal(a_ok, b_ok)
     np.testing.assert_array_equal(a_diff, b_diff)
 
