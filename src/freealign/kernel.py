@@ -25,7 +25,7 @@ from types import ModuleType
 
 from freealign._extras import missing_extra, require
 
-__all__ = ["ENV_VAR", "KERNELS", "active", "compiled", "use"]
+__all__ = ["ENV_VAR", "KERNELS", "active", "compiled", "describe", "use"]
 
 ENV_VAR = "FREEALIGN_KERNEL"
 """The environment variable that picks the path: ``numpy``, ``numba`` or ``auto``."""
@@ -67,6 +67,20 @@ def active() -> str:
     return choice
 
 
+def describe() -> str:
+    """The path that runs, in words, for version strings and benchmark records; never raises
+    (a bad ``FREEALIGN_KERNEL`` or a missing numba is described, not raised)."""
+    try:
+        name = active()
+    except (ValueError, ImportError) as exc:
+        return f"unusable: {exc}"
+    if name == "numba":
+        from importlib.metadata import version
+
+        return f"numba {version('numba')}"
+    return "numpy" + ("" if _have_numba() else " (numba not installed)")
+
+
 @contextmanager
 def use(name: str) -> Iterator[str]:
     """Run the enclosed code on path ``name`` (``"numpy"``, ``"numba"`` or ``"auto"``),
@@ -90,6 +104,6 @@ def use(name: str) -> Iterator[str]:
 def compiled() -> ModuleType:
     """The compiled kernels (:mod:`freealign._numba`), imported (and numba with them) on the
     first call."""
-    from freealign import _numba
+    import freealign._numba
 
-    return _numba
+    return freealign._numba

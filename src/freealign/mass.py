@@ -37,10 +37,11 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-from freealign import kernel
 from freealign._segments import first_per_group
 from freealign._validation import check_positive
 from freealign.graph import SalientGraph, half_turn_distance
+from freealign.kernel import active as active_kernel
+from freealign.kernel import compiled as compiled_kernels
 
 __all__ = [
     "Candidates",
@@ -212,10 +213,10 @@ def anchor_ranking(ga: SalientGraph, gb: SalientGraph, cfg: MassConfig) -> NDArr
     n_dir_bins = int(np.ceil(np.pi / bin_rad)) if use_heading else 1
     if use_heading:
         bin_rad = np.pi / n_dir_bins
-    if kernel.active() == "numba":
+    if active_kernel() == "numba":
         both = (ga.heading_reliable[:, None] & gb.heading_reliable[None, :] if use_heading
                 else np.zeros((ga.n_nodes, gb.n_nodes), dtype=bool))
-        return kernel.compiled().anchor_scores(
+        return compiled_kernels().anchor_scores(
             ga.distance, ga.direction, gb.distance, gb.direction, both, float(tol),
             float(max_d), n_dist_bins, np.float32(bin_rad if use_heading else 1.0), n_dir_bins,
             use_heading)
@@ -490,7 +491,7 @@ def search(
     ia, ib = np.unravel_index(flat, (n, m))
     ia, ib = ia.astype(np.int64), ib.astype(np.int64)
     edges = EdgeTests(ga, gb, node_ok, cfg)
-    if cfg.feature_test is None and kernel.active() == "numba":
+    if cfg.feature_test is None and active_kernel() == "numba":
         return MassResult(_grow_compiled(edges, ranking, ia, ib), edges)
 
     cand, disc = edges.compat(ia, ib)
@@ -561,7 +562,7 @@ def _grow_compiled(edges: EdgeTests, ranking: NDArray[np.float32], ia: NDArray[n
     else:
         angle_tol = np.zeros((n, n), dtype=np.float32)
         reliable = np.zeros((n, gb.n_nodes), dtype=bool)
-    partner, discrepancy, A, B, n_anchor = kernel.compiled().grow(
+    partner, discrepancy, A, B, n_anchor = compiled_kernels().grow(
         ga.distance, gb.distance, ga.direction, gb.direction, angle_tol, reliable,
         edges.node_ok, ranking, ia, ib, edges.tol, np.float32(cfg.min_anchor_separation_m),
         edges.use_heading, cfg.max_anchors, cfg.max_entries)

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from freealign import kernel
 from freealign._segments import first_per_group
 from freealign.acceptance import (
     AcceptanceConfig,
@@ -22,6 +21,8 @@ from freealign.acceptance import (
     unexplained_log_likelihood_ratio,
 )
 from freealign.graph import SalientGraph, half_turn_distance, wrap_half_turn
+from freealign.kernel import active as active_kernel
+from freealign.kernel import compiled as compiled_kernels
 
 __all__ = ["PairTables", "Scored", "matches_from_partner", "partner_from_matches"]
 
@@ -94,8 +95,8 @@ class PairTables:
     def transforms(self, partner: NDArray[np.int64]) -> NDArray[np.float64]:
         """``(K, 3, 3)`` least-squares rigid ``T_ego_from_collab`` of each correspondence set
         (identity where a set has fewer than 2 pairs)."""
-        if kernel.active() == "numba":
-            sums = kernel.compiled().kabsch_sums(self.ga.centres, self.gb.centres,
+        if active_kernel() == "numba":
+            sums = compiled_kernels().kabsch_sums(self.ga.centres, self.gb.centres,
                                                  np.ascontiguousarray(partner, dtype=np.int64))
             total, ca_x, ca_y, cb_x, cb_y, cross, dot = sums.T
         else:
@@ -136,10 +137,10 @@ class PairTables:
         partner = np.full((len(T), n), -1, dtype=np.int64)
         if n == 0 or m == 0:
             return partner
-        if kernel.active() == "numba":
+        if active_kernel() == "numba":
             use_heading = self.heading_tol is not None
             theta = wrap_half_turn(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
-            return kernel.compiled().associate(
+            return compiled_kernels().associate(
                 self.ga.centres, self.gb.centres, np.ascontiguousarray(T, dtype=np.float64),
                 theta, self.node_ok, self.pair_reliable, self.yaw_diff, float(self.gate_m**2),
                 float(2 * self.heading_tol) if use_heading else 0.0, use_heading)
@@ -164,8 +165,8 @@ class PairTables:
     def n_unexplained(self, T: NDArray, partner: NDArray[np.int64]) -> NDArray[np.int64]:
         """``(K,)`` unmatched boxes within the visibility radius of the other agent's origin."""
         radius2 = self.acceptance.visibility_radius_m**2
-        if kernel.active() == "numba":
-            return kernel.compiled().unexplained_counts(
+        if active_kernel() == "numba":
+            return compiled_kernels().unexplained_counts(
                 self.ga.centres, self.gb.centres, np.ascontiguousarray(T, dtype=np.float64),
                 np.ascontiguousarray(partner, dtype=np.int64), float(radius2))
         mx, my = self._moved(T)
@@ -181,9 +182,9 @@ class PairTables:
                              ) -> NDArray[np.float64]:
         """``(K,)`` evidence (nats) that each alignment is right rather than a coincidence:
         the matched pairs (position, heading, size) and the unexplained boxes."""
-        if kernel.active() == "numba":
+        if active_kernel() == "numba":
             theta = wrap_half_turn(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
-            k, residual, heading, size = kernel.compiled().match_terms(
+            k, residual, heading, size = compiled_kernels().match_terms(
                 self.ga.centres, self.gb.centres, np.ascontiguousarray(T, dtype=np.float64),
                 theta, np.ascontiguousarray(partner, dtype=np.int64), self.yaw_diff,
                 self.size_diff, self.pair_reliable)

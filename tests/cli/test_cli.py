@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from freealign import __version__
+from freealign import __version__, kernel
 from freealign.cli.main import main
 from freealign.datasets import demo_path, load_v2xsim
 from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
@@ -189,7 +189,8 @@ def test_demo_with_bad_data_exits_2(tmp_path, capsys):
 
 def test_version_and_usage(capsys):
     assert main(["--version"]) == 0
-    assert capsys.readouterr().out.strip() == f"freealign {__version__}"
+    assert capsys.readouterr().out.strip() == (f"freealign {__version__} "
+                                               f"(search kernel: {kernel.describe()})")
     assert main([]) == 2
     assert "COMMAND" in capsys.readouterr().err
 

@@ -4,6 +4,8 @@ what the numpy reference gives, stage by stage and end to end, on planted and re
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -154,3 +156,14 @@ def test_ties_break_alike_on_both_paths(planted_pair):
     grown = [_on(p, search, ga, gb, node_ok, cfg.mass_config()) for p in kernel.KERNELS]
     np.testing.assert_array_equal(grown[0].candidates.partner, grown[1].candidates.partner)
     _same_result(*(_on(p, align, ego, collab) for p in kernel.KERNELS))
+
+
+def test_import_freealign_leaves_numba_unimported_and_describe_names_the_path(fresh_kernel,
+                                                                            monkeypatch):
+    code = ("import sys, freealign\n"
+            "assert 'numba' not in sys.modules and 'freealign._numba' not in sys.modules\n")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+    monkeypatch.setenv(kernel.ENV_VAR, "numpy")
+    assert kernel.describe().startswith("numpy")
+    monkeypatch.setenv(kernel.ENV_VAR, "bogus")
+    assert kernel.describe().startswith("unusable: FREEALIGN_KERNEL: expected one of")

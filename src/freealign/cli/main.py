@@ -54,6 +54,7 @@ from freealign.cli._checks import check_output_file, require_extra
 from freealign.datasets.cases import PairCase, v2xsim_cases
 from freealign.evaluation.metrics import PairOutcome, summarize_spatial
 from freealign.geometry import boxes_or_corners, pose_error
+from freealign.kernel import describe as describe_kernel
 
 __all__ = ["load_boxes_file", "main"]
 
@@ -312,7 +313,8 @@ def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="freealign",
         description="Relative pose between two agents from the objects both detect.")
-    parser.add_argument("--version", action="version", version=f"freealign {__version__}")
+    parser.add_argument("--version", action="version",
+                        version=f"freealign {__version__} (search kernel: {describe_kernel()})")
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
