@@ -437,3 +437,63 @@ def match_terms(ca, cb, T, theta, partner, yaw_diff, size_diff, pair_reliable):
             size[e] = size_diff[u, v]
             e += 1
     return ks, residual, heading, size
+
+
+@numba.njit(cache=True, nogil=True)
+def track_lines(index, centres, offsets, times, at):
+    """The least-squares lines of :func:`freealign.temporal.tracks._lines` for tracks ``index``
+    ``(T, L)`` (-1 where a track has no box), the frames' centres stacked in ``centres``
+    (frame k's rows from ``offsets[k]``): velocities ``(T, 2)`` (m/s, NaN for one box),
+    positions ``(T, 2)`` at time ``at`` (s) and the RMS distance from the line ``(T,)`` (m,
+    NaN below 3 boxes)."""
+    T, L = index.shape
+    velocity = np.full((T, 2), np.nan)
+    position = np.zeros((T, 2))
+    rmse = np.full(T, np.nan)
+    t = np.empty(L, np.float64)
+    px = np.empty(L, np.float64)
+    py = np.empty(L, np.float64)
+    tmp = np.empty(L, np.float64)
+    for row in range(T):
+        K = 0
+        for k in range(L):
+            j = index[row, k]
+            if j >= 0:
+                t[K] = times[k]
+                px[K] = centres[offsets[k] + j, 0]
+                py[K] = centres[offsets[k] + j, 1]
+                K += 1
+        if K < 2:
+            for k in range(L):
+                j = index[row, k]
+                if j >= 0:
+                    position[row, 0] = centres[offsets[k] + j, 0]
+                    position[row, 1] = centres[offsets[k] + j, 1]
+                    break
+            continue
+        t_mean = _pairwise_sum(t, K) / K
+        mx, my = 0.0, 0.0
+        for i in range(K):
+            mx += px[i]
+            my += py[i]
+        mx /= K
+        my /= K
+        sx, sy = 0.0, 0.0
+        for i in range(K):
+            tc = t[i] - t_mean
+            sx += tc * (px[i] - mx)
+            sy += tc * (py[i] - my)
+            tmp[i] = tc * tc
+        denominator = _pairwise_sum(tmp, K)
+        vx, vy = sx / denominator, sy / denominator
+        velocity[row, 0], velocity[row, 1] = vx, vy
+        position[row, 0] = mx + vx * (at - t_mean)
+        position[row, 1] = my + vy * (at - t_mean)
+        if K >= 3:
+            for i in range(K):
+                tc = t[i] - t_mean
+                dx = px[i] - (mx + tc * vx)
+                dy = py[i] - (my + tc * vy)
+                tmp[i] = dx * dx + dy * dy
+            rmse[row] = np.sqrt(_pairwise_sum(tmp, K) / K)
+    return velocity, position, rmse

@@ -10,15 +10,17 @@ import sys
 import numpy as np
 import pytest
 
-from freealign import AlignConfig, align, kernel
+from freealign import AlignConfig, align, align_temporal, kernel
 from freealign._extras import MissingExtraError
 from freealign.align import mirrored
 from freealign.datasets import demo_path
 from freealign.datasets.cases import v2xsim_cases
 from freealign.evaluation.planted import make_pair
+from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
 from freealign.graph import build_graph
 from freealign.mass import anchor_ranking, node_compatibility, search
 from freealign.scoring import PairTables
+from freealign.temporal.tracks import estimate_motion
 
 needs_numba = pytest.mark.skipif(not kernel._have_numba(),
                                  reason="needs numba: pip install 'freealign[fast]'")
@@ -167,3 +169,45 @@ def test_import_freealign_leaves_numba_unimported_and_describe_names_the_path(fr
     assert kernel.describe().startswith("numpy")
     monkeypatch.setenv(kernel.ENV_VAR, "bogus")
     assert kernel.describe().startswith("unusable: FREEALIGN_KERNEL: expected one of")
+
+
+def _moving_stream(seed: int, lag: int, frames: int = 5):
+    """An ego buffer of ``frames`` frames 0.1 s apart (newest first) of 12 parked and 8 driving
+    cars, with 0.1 m of detection noise, the ego driving; and a collaborator's message
+    ``lag`` frames old. Returns (history, odometry, message)."""
+    gen = np.random.default_rng(seed)
+    pair = make_pair(20, 0, 0, 0.0, gen)
+    world = pair.ego_boxes
+    speed = np.where(np.arange(len(world)) < 12, 0.0, gen.uniform(6.0, 12.0, len(world)))
+
+    def at(t):
+        out = world.copy()
+        out[:, 0] += speed * np.cos(world[:, 6]) * t
+        out[:, 1] += speed * np.sin(world[:, 6]) * t
+        out[:, :2] += gen.normal(0.0, 0.1, size=(len(out), 2))
+        return out
+
+    ego_pose = [se2_matrix(-1.0 * k, 0.0, 0.02 * k) for k in range(frames)]
+    history = [transform_boxes(se2_inverse(P), at(-0.1 * k)) for k, P in enumerate(ego_pose)]
+    odometry = [se2_inverse(ego_pose[0]) @ P for P in ego_pose]
+    message = transform_boxes(se2_inverse(se2_matrix(12.0, -6.0, 0.9)), at(-0.1 * lag))
+    return history, odometry, message[gen.permutation(len(message))]
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(3))
+def test_tracks_and_the_temporal_search_agree_on_both_paths(seed):
+    history, odometry, message = _moving_stream(seed, lag=seed + 1)
+    motions = [_on(p, estimate_motion, history, odometry, period_s=0.1, frame=2)
+               for p in kernel.KERNELS]
+    for field in ("positions", "velocities", "track_index", "track_rmse_m"):
+        x, y = (getattr(m, field) for m in motions)
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-12, err_msg=field)
+    assert np.isfinite(motions[0].velocities).any() and np.isfinite(motions[0].track_rmse_m).any()
+    results = [_on(p, align_temporal, history, message, odometry, period_s=0.1)
+               for p in kernel.KERNELS]
+    a, b = results
+    assert (a.success, a.lag, a.reason) == (b.success, b.lag, b.reason)
+    assert a.success
+    np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.clock_offset_s, b.clock_offset_s, rtol=0, atol=1e-9)

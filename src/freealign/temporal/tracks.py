@@ -25,6 +25,8 @@ from freealign._validation import (
     check_sequence,
 )
 from freealign.geometry import SE2
+from freealign.kernel import active as active_kernel
+from freealign.kernel import compiled as compiled_kernels
 
 __all__ = ["Motion", "associate_frames", "estimate_motion", "estimate_velocities", "frame_times"]
 
@@ -162,6 +164,8 @@ def _line(track: NDArray[np.int64], centres: list[NDArray], times: NDArray
 def _slopes(index: NDArray[np.int64], centres: list[NDArray], times: NDArray
             ) -> NDArray[np.float64]:
     """Least-squares velocities ``(T, 2)`` (m/s) of tracks ``(T, L)``, NaN for one box."""
+    if active_kernel() == "numba":
+        return _compiled_lines(index, centres, times, 0.0)[0]
     out = np.full((len(index), 2), np.nan)
     for row, track in enumerate(index):
         line = _line(track, centres, times)
@@ -227,6 +231,8 @@ def _lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at:
     """Least-squares lines of tracks ``(T, L)``: velocities ``(T, 2)`` (m/s, NaN for a track of
     one box), positions ``(T, 2)`` at time ``at`` (the box itself for a track of one) and the
     RMS distance of the track's centres from the line ``(T,)`` (NaN below 3 boxes)."""
+    if active_kernel() == "numba":
+        return _compiled_lines(index, centres, times, at)
     velocity = np.full((len(index), 2), np.nan)
     position = np.zeros((len(index), 2))
     rmse = np.full(len(index), np.nan)
@@ -243,6 +249,16 @@ def _lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at:
         if len(t) >= 3:
             rmse[row] = float(np.sqrt(((p - on_line) ** 2).sum(axis=1).mean()))
     return velocity, position, rmse
+
+
+def _compiled_lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at: float
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`_lines` on the compiled kernel (:func:`freealign._numba.track_lines`)."""
+    offsets = np.cumsum([0] + [len(c) for c in centres[:-1]]).astype(np.int64)
+    stacked = np.concatenate([np.asarray(c, dtype=np.float64).reshape(-1, 2) for c in centres])
+    return compiled_kernels().track_lines(np.ascontiguousarray(index, dtype=np.int64), stacked,
+                                          offsets, np.asarray(times, dtype=np.float64),
+                                          float(at))
 
 
 def estimate_velocities(
