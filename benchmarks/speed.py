@@ -165,8 +165,8 @@ def timed(method: Callable[..., AlignResult], pair: ScenePair) -> tuple[float, A
 
 
 def same_result(a: AlignResult, b: AlignResult) -> bool:
-    """The two paths agree: verdict, reason, matches, and transforms within 1e-9."""
-    return (a.success == b.success and a.reason == b.reason
+    """The two paths agree: verdict, reason, score, matches, and transforms within 1e-9."""
+    return (a.success == b.success and a.reason == b.reason and a.score == b.score
             and np.array_equal(a.matches, b.matches)
             and bool(np.abs(a.estimate - b.estimate).max() <= 1e-9))
 

@@ -77,7 +77,7 @@ def _on(name: str, fn, *args, **kwargs):
 
 
 def _same_result(a, b) -> None:
-    assert (a.success, a.reason, a.noise_m) == (b.success, b.reason, b.noise_m)
+    assert (a.success, a.reason, a.noise_m, a.score) == (b.success, b.reason, b.noise_m, b.score)
     np.testing.assert_array_equal(a.matches, b.matches)
     np.testing.assert_allclose(a.estimate, b.estimate, rtol=0, atol=1e-9)
     np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
