@@ -497,3 +497,131 @@ def track_lines(index, centres, offsets, times, at):
                 tmp[i] = dx * dx + dy * dy
             rmse[row] = np.sqrt(_pairwise_sum(tmp, K) / K)
     return velocity, position, rmse
+
+
+@numba.njit(cache=True, nogil=True)
+def _block_sum32(a, lo, n):
+    """:func:`_block_sum` in float32 (numpy's float32 pairwise-sum leaf)."""
+    if n < 8:
+        res = np.float32(0.0)
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - (n % 8):
+        j = lo + i
+        r0 += a[j]
+        r1 += a[j + 1]
+        r2 += a[j + 2]
+        r3 += a[j + 3]
+        r4 += a[j + 4]
+        r5 += a[j + 5]
+        r6 += a[j + 6]
+        r7 += a[j + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@numba.njit(cache=True, nogil=True)
+def _pairwise_sum32(a, n):
+    """numpy's float32 ``add.reduce`` of ``a[:n]`` (:func:`_pairwise_sum` in float32)."""
+    zero = np.float32(0.0)
+    if n <= 128:
+        return zero + _block_sum32(a, 0, n)
+    depth = 2
+    size = n
+    while size > 128:
+        size //= 2
+        depth += 1
+    los = np.empty(depth, np.int64)
+    ns = np.empty(depth, np.int64)
+    stage = np.zeros(depth, np.int64)
+    left = np.empty(depth, np.float32)
+    value = zero
+    top = 0
+    los[0], ns[0] = 0, n
+    while top >= 0:
+        count = ns[top]
+        half = count // 2
+        half -= half % 8
+        if count <= 128:
+            value = _block_sum32(a, los[top], count)
+            top -= 1
+        elif stage[top] == 0:
+            stage[top] = 1
+            los[top + 1], ns[top + 1], stage[top + 1] = los[top], half, 0
+            top += 1
+            continue
+        elif stage[top] == 1:
+            stage[top] = 2
+            left[top] = value
+            los[top + 1], ns[top + 1], stage[top + 1] = los[top] + half, count - half, 0
+            top += 1
+            continue
+        else:
+            value = left[top] + value
+            top -= 1
+    return zero + value
+
+
+@numba.njit(cache=True, nogil=True)
+def finish_pass(Da, Db, dirA, dirB, angle_tol, pair_reliable, u, v, n_anchor, tol,
+                use_heading):
+    """The consistency pass of :func:`freealign.mass._finish` over the pairs ``(u[i], v[i])``
+    (anchors first): which pairs are kept ``(r,)`` (the grown pair with the most
+    inconsistent edges dropped first, until none is left) and the float32 sum of the kept
+    pairs' edge discrepancies over both directions (m)."""
+    r = u.shape[0]
+    diff = np.empty((r, r), np.float32)
+    bad = np.zeros((r, r), np.bool_)
+    for i in range(r):
+        for j in range(r):
+            d = abs(Da[u[i], u[j]] - Db[v[i], v[j]])
+            diff[i, j] = d
+            bad[i, j] = d > tol
+    if use_heading:
+        for i in range(r):
+            if pair_reliable[u[i], v[i]]:
+                for j in range(r):
+                    if _half_turn32(dirA[u[i], u[j]], dirB[v[i], v[j]]) > angle_tol[u[i], u[j]]:
+                        bad[i, j] = True
+        for i in range(r):
+            for j in range(i + 1, r):
+                either = bad[i, j] or bad[j, i]
+                bad[i, j] = either
+                bad[j, i] = either
+    counts = np.zeros(r, np.int64)
+    for i in range(r):
+        bad[i, i] = False
+    for i in range(r):
+        for j in range(r):
+            counts[i] += bad[i, j]
+    keep = np.ones(r, np.bool_)
+    while True:
+        worst = -1
+        for i in range(n_anchor, r):
+            if counts[i] > 0 and (worst < 0 or counts[i] > counts[worst]):
+                worst = i
+        if worst < 0:
+            break
+        keep[worst] = False
+        for i in range(r):
+            counts[i] -= bad[i, worst]
+        counts[worst] = 0
+        for i in range(r):
+            bad[worst, i] = False
+            bad[i, worst] = False
+    kept = np.flatnonzero(keep)
+    flat = np.empty(kept.shape[0] * kept.shape[0], np.float32)
+    e = 0
+    for i in kept:
+        for j in kept:
+            flat[e] = diff[i, j]
+            e += 1
+    return keep, _pairwise_sum32(flat, e)

@@ -340,6 +340,19 @@ def _finish(
     pairs = np.concatenate([np.asarray(anchors, dtype=np.int64).reshape(-1, 2), grown])
     n_anchor = len(anchors)
     u, v = pairs[:, 0], pairs[:, 1]
+    if edges.features is None and active_kernel() == "numba":
+        n = ga.n_nodes
+        angle_tol, reliable = ((edges.angle_tol_a, edges.pair_reliable) if edges.use_heading
+                               else (np.zeros((n, n), np.float32),
+                                     np.zeros((n, gb.n_nodes), bool)))
+        keep, total32 = compiled_kernels().finish_pass(
+            ga.distance, gb.distance, ga.direction, gb.direction, angle_tol, reliable,
+            np.ascontiguousarray(u), np.ascontiguousarray(v), n_anchor, edges.tol,
+            edges.use_heading)
+        pairs = pairs[keep]
+        r = len(pairs)
+        score = float(total32) / 2.0 / r**cfg.size_exponent if r else float("inf")
+        return Hypothesis(matches=pairs, n_anchors=n_anchor, score=score)
     diff = np.abs(ga.distance[u][:, u] - gb.distance[v][:, v])
     bad = diff > edges.tol
     if edges.use_heading:
