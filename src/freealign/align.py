@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import Any
 
 import numpy as np
@@ -516,9 +516,16 @@ def align(
     return _mirror_result(result) if left_handed else result
 
 
+@lru_cache(maxsize=1)
+def _default_config() -> AlignConfig:
+    """One default configuration for every call without one (it is frozen; its derived
+    levels and search configuration are then computed once)."""
+    return AlignConfig()
+
+
 def check_config(config: AlignConfig | None) -> AlignConfig:
     """``config``, or the default configuration when None; ``ValueError`` for anything else."""
-    cfg = config if config is not None else AlignConfig()
+    cfg = config if config is not None else _default_config()
     if not isinstance(cfg, AlignConfig):
         raise ValueError(f"config: expected AlignConfig or None, got {type(cfg).__name__}")  # noqa: TRY004 (docs/design.md: bad input is ValueError)
     return cfg

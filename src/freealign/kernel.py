@@ -36,6 +36,7 @@ KERNELS = ("numpy", "numba")
 _CHOICES = (*KERNELS, "auto")
 _selected: str | None = None
 _numba_installed: bool | None = None
+_resolved: tuple[tuple[str | None, str | None, bool | None], str] | None = None
 
 
 def _check(name: object, what: str) -> str:
@@ -58,12 +59,16 @@ def active() -> str:
         ValueError: ``FREEALIGN_KERNEL`` holds something other than numpy, numba or auto.
         freealign._extras.MissingExtraError: numba was asked for and is not installed.
     """
-    choice = _selected if _selected is not None else _check(
-        os.environ.get(ENV_VAR, "auto") or "auto", ENV_VAR)
+    global _resolved
+    key = (_selected, os.environ.get(ENV_VAR), _numba_installed)
+    if _resolved is not None and _resolved[0] == key:
+        return _resolved[1]  # the search asks on every stage: answer from the last lookup
+    choice = _selected if _selected is not None else _check(key[1] or "auto", ENV_VAR)
     if choice == "auto":
-        return "numba" if _have_numba() else "numpy"
-    if choice == "numba":
+        choice = "numba" if _have_numba() else "numpy"
+    elif choice == "numba":
         require("the compiled kernel (FREEALIGN_KERNEL=numba)", "fast")
+    _resolved = ((_selected, key[1], _numba_installed), choice)
     return choice
 
 
