@@ -458,14 +458,11 @@ def run_throughput(frames: list[Frame], n_collaborators: int, stream_s: float,
                for k in range(n_ticks)]
     events.sort()
     aligner = TemporalAligner(buffer_size=BUFFER_FRAMES)
-    free_at = 0.0
-    latency, service_msg, service_ego = [], [], []
-    n_accepted = 0
+    service, service_cpu, n_accepted = [], [], 0
     with kernel.use(path):
-        for arrival, who, k in events:
+        for _, who, k in events:
             frame = frames[k % len(frames)]
-            start = max(arrival, free_at)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             if who < 0:
                 a = frame.agents[ego]
                 step = None if not len(aligner) else motion(frames[(k - 1) % len(frames)],
@@ -477,26 +474,30 @@ def run_throughput(frames: list[Frame], n_collaborators: int, stream_s: float,
             else:
                 a = frame.agents[others[who % len(others)]]
                 n_accepted += aligner.align(a.boxes, labels=a.labels, scores=a.scores).success
-            service = time.perf_counter() - t0
-            free_at = start + service
-            if who < 0:
-                service_ego.append(service)
-            else:
-                service_msg.append(service)
-                latency.append(free_at - arrival)
-    n_msgs = len(service_msg)
-    busy = sum(service_msg) + sum(service_ego)
-    capacity = n_msgs / busy
+            service_cpu.append(time.process_time() - c0)
+            service.append(time.perf_counter() - t0)
+    is_msg = np.array([who >= 0 for _, who, _ in events])
+    n_msgs = int(is_msg.sum())
     offered = n_collaborators * RATE_HZ
-    lat = stats_ms(latency)
-    return {"n_collaborators": n_collaborators, "path": path, "n_messages": n_msgs,
-            "offered_msgs_per_s": offered, "capacity_msgs_per_s": capacity,
-            "utilisation": offered / capacity, "sustained": offered < capacity,
-            "sustained_msgs_per_s": min(offered, capacity),
-            "latency_p50_ms": lat["median_ms"], "latency_p99_ms": lat["p99_ms"],
-            "latency_max_ms": float(max(latency) * 1e3),
-            "service_msg": stats_ms(service_msg), "service_ego_frame": stats_ms(service_ego),
-            "accepted_fraction": n_accepted / n_msgs}
+    out = {"n_collaborators": n_collaborators, "path": path, "n_messages": n_msgs,
+           "offered_msgs_per_s": offered,
+           "service_msg": stats_ms(np.asarray(service)[is_msg].tolist()),
+           "service_ego_frame": stats_ms(np.asarray(service)[~is_msg].tolist()),
+           "accepted_fraction": n_accepted / n_msgs}
+    for clock, times in (("", service), ("cpu_", service_cpu)):
+        free_at, latency = 0.0, []
+        for (arrival, who, _), took in zip(events, times, strict=True):
+            free_at = max(arrival, free_at) + took
+            if who >= 0:
+                latency.append(free_at - arrival)
+        capacity = n_msgs / sum(times)
+        lat = stats_ms(latency)
+        out |= {f"{clock}capacity_msgs_per_s": capacity, f"{clock}utilisation": offered / capacity,
+                f"{clock}sustained_msgs_per_s": min(offered, capacity),
+                f"{clock}latency_p50_ms": lat["median_ms"],
+                f"{clock}latency_p99_ms": lat["p99_ms"],
+                f"{clock}latency_max_ms": float(max(latency) * 1e3)}
+    return out
 
 
 def run_v2xsim(args: argparse.Namespace) -> dict | None:
@@ -597,15 +598,20 @@ def report_v2xsim(v: dict, targets: list[dict]) -> list[str]:
             "one core serves every arrival in order. Latency = finish - arrival (wait behind "
             "earlier arrivals + graph building + temporal search), on the simulated arrival "
             "schedule with measured service times; capacity = messages completed per second "
-            "of busy time (ego frames' work included); sustained = min(offered, capacity)."
-            "\n\n"),
+            "of busy time (ego frames' work included); sustained = min(offered, capacity). "
+            "The queue is simulated twice: with the measured wall-clock service times (what "
+            "the target is judged on) and with their CPU time (what a core of its own would "
+            "take; the difference is the load of other processes).\n\n"),
            markdown_table(
                ["N", "path", "offered msg/s", "capacity msg/s", "sustained msg/s",
-                "utilisation", "latency p50 ms", "latency p99 ms", "service median ms"],
+                "utilisation", "latency p50 ms", "latency p99 ms", "service median ms",
+                "CPU: capacity msg/s", "CPU: latency p50 / p99 ms"],
                [[r["n_collaborators"], r["path"], fmt(r["offered_msgs_per_s"], 0),
                  fmt(r["capacity_msgs_per_s"], 0), fmt(r["sustained_msgs_per_s"], 0),
                  fmt(r["utilisation"]), fmt(r["latency_p50_ms"], 1), fmt(r["latency_p99_ms"], 1),
-                 fmt(r["service_msg"]["median_ms"])] for r in v["throughput"]])]
+                 fmt(r["service_msg"]["median_ms"]), fmt(r["cpu_capacity_msgs_per_s"], 0),
+                 f"{fmt(r['cpu_latency_p50_ms'], 1)} / {fmt(r['cpu_latency_p99_ms'], 1)}"]
+                for r in v["throughput"]])]
     n_target, p99_target = THROUGHPUT_TARGET
     row = next((r for r in v["throughput"] if r["n_collaborators"] == n_target
                 and r["path"] == PATHS[0]), None)

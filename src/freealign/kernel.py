@@ -3,13 +3,20 @@
 Two paths compute the same thing:
 
 * ``"numpy"``: the reference, vectorized numpy (always available);
-* ``"numba"``: loops compiled by numba (the ``fast`` extra, ``pip install 'freealign[fast]'``)
-  for the anchor ranking (:func:`freealign.mass.anchor_ranking`), the expansion of the first
-  anchors (:func:`freealign.mass.search`) and the re-association under a batch of transforms
-  (:meth:`freealign.scoring.PairTables.associate`). They give the same matches and transforms
-  as the reference (``tests/core/test_kernel.py``). numba is imported on the first call that
-  needs it, never by ``import freealign``; its compiled code is cached on disk, so only the
-  first process on a machine pays the compilation (a few seconds).
+* ``"numba"``: loops compiled by numba (the ``fast`` extra, ``pip install 'freealign[fast]'``,
+  :mod:`freealign._numba`) for the anchor ranking (:func:`freealign.mass.anchor_ranking`), the
+  expansion of the first anchors (:func:`freealign.mass.search`), the consistency pass of a
+  finished subgraph, the batched scoring (:class:`freealign.scoring.PairTables`: the Kabsch
+  sums of ``transforms``, ``associate``, the per-pair terms of ``log_likelihood_ratio`` and
+  ``n_unexplained``) and the track lines of the temporal search
+  (:func:`freealign.temporal.tracks.estimate_motion`). The learned-feature test
+  (``MassConfig.feature_test``) always runs on numpy.
+
+The kernels repeat the reference's arithmetic (same floating-point types and order, numpy's
+pairwise summation, the same tie-breaking), so both paths give the same matches and transforms
+(``tests/core/test_kernel.py``). numba is imported on the first call that needs it, never by
+``import freealign``; its compiled code is cached on disk, so only the first process on a
+machine pays the compilation (a few seconds).
 
 The choice, in order: :func:`use` (in-process), else the environment variable
 ``FREEALIGN_KERNEL`` (``numpy``, ``numba`` or ``auto``), else ``auto``: numba when it is
