@@ -75,21 +75,32 @@ def anchor_scores(Da, dirA, Db, dirB, both_reliable, bin_m, max_d, n_dist_bins, 
                         a = (ab[j, v] + t + n_dir_bins) % n_dir_bins
                         hist_da[b * n_dir_bins + a, j] += 1
     out = np.zeros((n, m), np.float32)
-    acc_d = np.zeros(m, np.int64)
-    acc_da = np.zeros(m, np.int64)
+    acc_d = np.zeros(m, np.int32)
+    acc_da = np.zeros(m, np.int32)
     for i in range(n):
+        # only the histogram each column reads: (distance, direction) where both headings
+        # are reliable, distance elsewhere (counts are integers: the sums are exact)
+        need_da = False
+        need_d = False
+        for j in range(m):
+            if both_reliable[i, j]:
+                need_da = True
+            else:
+                need_d = True
         acc_d[:] = 0
         acc_da[:] = 0
         for u in range(n):
             b = da[i, u]
             if b < 0:
                 continue
-            for j in range(m):
-                acc_d[j] += hist_d[b, j]
-            if use_heading:
-                key = b * n_dir_bins + aa[i, u]
+            if need_d:
+                row = hist_d[b]
                 for j in range(m):
-                    acc_da[j] += hist_da[key, j]
+                    acc_d[j] += row[j]
+            if need_da:
+                row = hist_da[b * n_dir_bins + aa[i, u]]
+                for j in range(m):
+                    acc_da[j] += row[j]
         for j in range(m):
             out[i, j] = np.float32(acc_da[j] if both_reliable[i, j] else acc_d[j])
     return out

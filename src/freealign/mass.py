@@ -500,7 +500,10 @@ def search(
         ranking = anchor_ranking(ga, gb, cfg)
     ranking = np.where(node_ok, ranking, -1.0).astype(np.float32)
     n_first = int(min(node_ok.sum(), max(cfg.min_first_anchors, cfg.expansion_budget // (n * m))))
-    flat = np.argsort(-ranking, axis=None, kind="stable")[:n_first]
+    if active_kernel() == "numba":
+        flat = _best_ranked(ranking, n_first)
+    else:
+        flat = np.argsort(-ranking, axis=None, kind="stable")[:n_first]
     ia, ib = np.unravel_index(flat, (n, m))
     ia, ib = ia.astype(np.int64), ib.astype(np.int64)
     edges = EdgeTests(ga, gb, node_ok, cfg)
@@ -562,6 +565,19 @@ def search(
     partner[rows[valid], A[valid]] = B[valid]
     discrepancy[rows[valid], A[valid]] = 0.0
     return MassResult(Candidates(partner, A, B, n_anchor, discrepancy), edges)
+
+
+def _best_ranked(ranking: NDArray[np.float32], k: int) -> NDArray[np.int64]:
+    """The flat indices of the ``k`` highest of ``ranking``, highest first, ties in index
+    order: the first ``k`` of its stable descending argsort, by a partition instead of a full
+    sort (the compiled path's first anchors)."""
+    flat = -ranking.ravel()
+    if k < flat.size:
+        threshold = np.partition(flat, k - 1)[k - 1]
+        within = np.flatnonzero(flat <= threshold)
+    else:
+        within = np.arange(flat.size)
+    return within[np.argsort(flat[within], kind="stable")[:k]]
 
 
 def _grow_compiled(edges: EdgeTests, ranking: NDArray[np.float32], ia: NDArray[np.int64],

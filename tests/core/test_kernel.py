@@ -18,7 +18,7 @@ from freealign.datasets.cases import v2xsim_cases
 from freealign.evaluation.planted import make_pair
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
 from freealign.graph import build_graph
-from freealign.mass import anchor_ranking, node_compatibility, search
+from freealign.mass import _best_ranked, anchor_ranking, node_compatibility, search
 from freealign.scoring import PairTables
 from freealign.temporal.tracks import estimate_motion
 
@@ -211,3 +211,12 @@ def test_tracks_and_the_temporal_search_agree_on_both_paths(seed):
     assert a.success
     np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
     np.testing.assert_allclose(a.clock_offset_s, b.clock_offset_s, rtol=0, atol=1e-9)
+
+
+def test_best_ranked_is_the_head_of_the_stable_descending_argsort():
+    gen = np.random.default_rng(7)
+    for _ in range(200):
+        ranking = gen.integers(-1, 6, size=gen.integers(1, 30, size=2)).astype(np.float32)
+        k = int(gen.integers(1, ranking.size + 3))
+        np.testing.assert_array_equal(_best_ranked(ranking, k),
+                                      np.argsort(-ranking, axis=None, kind="stable")[:k])
