@@ -636,3 +636,51 @@ def finish_pass(Da, Db, dirA, dirB, angle_tol, pair_reliable, u, v, n_anchor, to
             flat[e] = diff[i, j]
             e += 1
     return keep, _pairwise_sum32(flat, e)
+
+
+@numba.njit(cache=True, nogil=True)
+def _wrap_half_turn(angle):
+    """numpy's ``(angle + pi / 2) % pi - pi / 2`` (:func:`freealign.graph.wrap_half_turn`),
+    bit for bit: within two turns of zero the remainder is an exact subtraction (Sterbenz),
+    so ``fmod`` is only called beyond."""
+    x = angle + np.pi / 2
+    if x == 0.0:
+        mod = 0.0
+    elif 0.0 < x < np.pi:
+        mod = x
+    elif np.pi <= x < 2.0 * np.pi:
+        mod = x - np.pi
+    elif -np.pi <= x < 0.0:
+        mod = x + np.pi
+    elif -2.0 * np.pi <= x < -np.pi:
+        mod = x + np.pi
+        mod = 0.0 if mod == 0.0 else mod + np.pi
+    else:
+        mod = x % np.pi
+    return mod - np.pi / 2
+
+
+@numba.njit(cache=True, nogil=True)
+def graph_angles(edge_angle, yaw):
+    """The angle tables of :func:`freealign.graph.build_graph` from the ``(N, N)`` edge angles
+    (rad) and the ``(N,)`` yaws: ``direction`` (the edge in the source box's heading frame,
+    modulo pi, 0 on the diagonal) and ``relative_yaw``, both float32."""
+    n = yaw.shape[0]
+    direction = np.empty((n, n), np.float32)
+    relative = np.empty((n, n), np.float32)
+    for i in range(n):
+        for j in range(n):
+            direction[i, j] = np.float32(_wrap_half_turn(edge_angle[i, j] - yaw[i]))
+            relative[i, j] = np.float32(_wrap_half_turn(yaw[j] - yaw[i]))
+        direction[i, i] = 0.0
+    return direction, relative
+
+
+@numba.njit(cache=True, nogil=True)
+def yaw_differences(yaw_a, yaw_b):
+    """``(n, m)`` ego yaw minus collaborator yaw, modulo pi (rad, float64)."""
+    out = np.empty((yaw_a.shape[0], yaw_b.shape[0]), np.float64)
+    for i in range(yaw_a.shape[0]):
+        for j in range(yaw_b.shape[0]):
+            out[i, j] = _wrap_half_turn(yaw_a[i] - yaw_b[j])
+    return out

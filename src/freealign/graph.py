@@ -18,6 +18,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import as_boxes, as_per_box
+from freealign.kernel import active as active_kernel
+from freealign.kernel import compiled as compiled_kernels
 
 __all__ = ["SalientGraph", "build_graph", "half_turn_distance", "wrap_half_turn"]
 
@@ -88,9 +90,12 @@ def build_graph(
     distance = np.sqrt((delta**2).sum(-1)).astype(np.float32)
     yaw = B[:, 6]
     edge_angle = np.arctan2(delta[..., 1], delta[..., 0])
-    direction = wrap_half_turn(edge_angle - yaw[:, None]).astype(np.float32)
-    np.fill_diagonal(direction, 0.0)
-    relative_yaw = wrap_half_turn(yaw[None, :] - yaw[:, None]).astype(np.float32)
+    if active_kernel() == "numba":
+        direction, relative_yaw = compiled_kernels().graph_angles(edge_angle, yaw)
+    else:
+        direction = wrap_half_turn(edge_angle - yaw[:, None]).astype(np.float32)
+        np.fill_diagonal(direction, 0.0)
+        relative_yaw = wrap_half_turn(yaw[None, :] - yaw[:, None]).astype(np.float32)
     reliable = B[:, 3] >= min_aspect_ratio * B[:, 4]
     return SalientGraph(
         boxes=B,

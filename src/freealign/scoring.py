@@ -79,7 +79,11 @@ class PairTables:
                             else np.radians(heading_tolerance_deg))
         self.acceptance = acceptance
         self.pair_reliable = ga.heading_reliable[:, None] & gb.heading_reliable[None, :]
-        self.yaw_diff = wrap_half_turn(ga.boxes[:, 6][:, None] - gb.boxes[:, 6][None, :])
+        if active_kernel() == "numba":
+            self.yaw_diff = compiled_kernels().yaw_differences(
+                np.ascontiguousarray(ga.boxes[:, 6]), np.ascontiguousarray(gb.boxes[:, 6]))
+        else:
+            self.yaw_diff = wrap_half_turn(ga.boxes[:, 6][:, None] - gb.boxes[:, 6][None, :])
         self.size_diff = np.abs(ga.boxes[:, None, 3:6] - gb.boxes[None, :, 3:6]).sum(axis=2)
 
     def score(self, partner: NDArray[np.int64]) -> Scored:

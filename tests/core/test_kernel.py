@@ -110,7 +110,12 @@ def test_each_stage_gives_the_same_arrays_on_both_paths():
     cfg = AlignConfig()
     n_checked = 0
     for _, ego, collab, ego_labels, collab_labels in _pairs():
-        ga = build_graph(ego, labels=ego_labels)
+        graphs = [_on(p, build_graph, ego, labels=ego_labels) for p in kernel.KERNELS]
+        for field in ("distance", "direction", "relative_yaw"):
+            x, y = (getattr(g, field) for g in graphs)
+            assert x.dtype == y.dtype == np.float32, field
+            np.testing.assert_array_equal(x, y, err_msg=field)
+        ga = graphs[0]
         for gb in (build_graph(collab, labels=collab_labels),
                    mirrored(build_graph(collab, labels=collab_labels))):
             for level in cfg.levels():
@@ -128,10 +133,12 @@ def test_each_stage_gives_the_same_arrays_on_both_paths():
                     x, y = (getattr(g.candidates, field) for g in grown)
                     assert x.dtype == y.dtype, field
                     np.testing.assert_array_equal(x, y, err_msg=field)
-                tables = PairTables(ga, gb, node_ok, gate_m=level.gate_m,
-                                    noise_m=level.centre_noise_m,
-                                    heading_tolerance_deg=level.heading_tolerance_deg,
-                                    acceptance=level.acceptance)
+                both_tables = [_on(p, PairTables, ga, gb, node_ok, gate_m=level.gate_m,
+                                   noise_m=level.centre_noise_m,
+                                   heading_tolerance_deg=level.heading_tolerance_deg,
+                                   acceptance=level.acceptance) for p in kernel.KERNELS]
+                np.testing.assert_array_equal(*(t.yaw_diff for t in both_tables))
+                tables = both_tables[0]
                 T = tables.transforms(grown[0].candidates.partner)
                 np.testing.assert_array_equal(*(_on(p, tables.associate, T)
                                                 for p in kernel.KERNELS))
