@@ -19,8 +19,9 @@ pairwise summation, the same tie-breaking), so both paths give the same matches 
 machine pays the compilation (a few seconds).
 
 The choice, in order: :func:`use` (in-process), else the environment variable
-``FREEALIGN_KERNEL`` (``numpy``, ``numba`` or ``auto``), else ``auto``: numba when it is
-installed, numpy otherwise. :func:`active` says which path runs.
+``FREEALIGN_KERNEL`` (``numpy``, ``numba`` or ``auto``; read once, at the first search of the
+process), else ``auto``: numba when it is installed, numpy otherwise. :func:`active` says
+which path runs.
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ KERNELS = ("numpy", "numba")
 _CHOICES = (*KERNELS, "auto")
 _selected: str | None = None
 _numba_installed: bool | None = None
-_resolved: tuple[tuple[str | None, str | None, bool | None], str] | None = None
+_environment: str | None = None
+_resolved: tuple[tuple[str | None, str, bool | None], str] | None = None
 
 
 def _check(name: object, what: str) -> str:
@@ -66,16 +68,18 @@ def active() -> str:
         ValueError: ``FREEALIGN_KERNEL`` holds something other than numpy, numba or auto.
         freealign._extras.MissingExtraError: numba was asked for and is not installed.
     """
-    global _resolved
-    key = (_selected, os.environ.get(ENV_VAR), _numba_installed)
+    global _resolved, _environment
+    if _environment is None:
+        _environment = os.environ.get(ENV_VAR) or "auto"
+    key = (_selected, _environment, _numba_installed)
     if _resolved is not None and _resolved[0] == key:
         return _resolved[1]  # the search asks on every stage: answer from the last lookup
-    choice = _selected if _selected is not None else _check(key[1] or "auto", ENV_VAR)
+    choice = _selected if _selected is not None else _check(_environment, ENV_VAR)
     if choice == "auto":
         choice = "numba" if _have_numba() else "numpy"
     elif choice == "numba":
         require("the compiled kernel (FREEALIGN_KERNEL=numba)", "fast")
-    _resolved = ((_selected, key[1], _numba_installed), choice)
+    _resolved = ((_selected, _environment, _numba_installed), choice)
     return choice
 
 

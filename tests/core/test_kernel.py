@@ -28,19 +28,30 @@ needs_numba = pytest.mark.skipif(not kernel._have_numba(),
 
 @pytest.fixture
 def fresh_kernel(monkeypatch: pytest.MonkeyPatch):
-    """The switch as in a fresh process: no in-process choice, numba looked up again."""
+    """The switch as in a fresh process: no in-process choice, numba looked up again, the
+    environment read again (``reread()`` after changing it)."""
     monkeypatch.setattr(kernel, "_selected", None)
     monkeypatch.setattr(kernel, "_numba_installed", None)
+    monkeypatch.setattr(kernel, "_environment", None)
     monkeypatch.delenv(kernel.ENV_VAR, raising=False)
+
+    def reread() -> None:
+        monkeypatch.setattr(kernel, "_environment", None)
+
+    return reread
 
 
 def test_the_environment_picks_the_path(fresh_kernel, monkeypatch):
     monkeypatch.setenv(kernel.ENV_VAR, "numpy")
     assert kernel.active() == "numpy"
+    monkeypatch.setenv(kernel.ENV_VAR, "auto")
+    assert kernel.active() == "numpy"  # read once per process
+    monkeypatch.setenv(kernel.ENV_VAR, "numpy")
     with kernel.use("auto") as name:
         assert name == kernel.active() == ("numba" if kernel._have_numba() else "numpy")
     assert kernel.active() == "numpy"
     monkeypatch.setenv(kernel.ENV_VAR, "cuda")
+    fresh_kernel()
     with pytest.raises(ValueError, match="FREEALIGN_KERNEL: expected one of numpy, numba"):
         kernel.active()
     with pytest.raises(ValueError, match="name: expected one of"), kernel.use("fortran"):
@@ -54,6 +65,7 @@ def test_without_numba_auto_runs_numpy_and_numba_names_the_extra(fresh_kernel, h
     res = align(planted_pair.ego_boxes, planted_pair.collab_boxes)
     assert res.success  # the reference path runs without numba
     monkeypatch.setenv(kernel.ENV_VAR, "numba")
+    fresh_kernel()
     with pytest.raises(MissingExtraError, match=r"pip install 'freealign\[fast\]'"):
         kernel.active()
 
@@ -175,6 +187,7 @@ def test_import_freealign_leaves_numba_unimported_and_describe_names_the_path(fr
     monkeypatch.setenv(kernel.ENV_VAR, "numpy")
     assert kernel.describe().startswith("numpy")
     monkeypatch.setenv(kernel.ENV_VAR, "bogus")
+    fresh_kernel()
     assert kernel.describe().startswith("unusable: FREEALIGN_KERNEL: expected one of")
 
 
