@@ -684,3 +684,32 @@ def yaw_differences(yaw_a, yaw_b):
         for j in range(yaw_b.shape[0]):
             out[i, j] = _wrap_half_turn(yaw_a[i] - yaw_b[j])
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def leaders(points, radius2):
+    """Cluster ids ``(P,)`` of ``(P, 2)`` points (m) and their number, as
+    :func:`freealign.temporal.link._leaders`: each point joins the first point (in order)
+    within ``sqrt(radius2)`` of it; ids number those first points in index order."""
+    P = points.shape[0]
+    first = np.empty(P, np.int64)
+    for i in range(P):
+        for j in range(P):
+            dx = points[i, 0] - points[j, 0]
+            dy = points[i, 1] - points[j, 1]
+            if dx * dx + dy * dy <= radius2:
+                first[i] = j
+                break
+    used = np.zeros(P, np.bool_)
+    for i in range(P):
+        used[first[i]] = True
+    rank = np.full(P, -1, np.int64)
+    n = 0
+    for j in range(P):
+        if used[j]:
+            rank[j] = n
+            n += 1
+    ids = np.empty(P, np.int64)
+    for i in range(P):
+        ids[i] = rank[first[i]]
+    return ids, n

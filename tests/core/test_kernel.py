@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from freealign import AlignConfig, align, align_temporal, kernel
+from freealign import AlignConfig, LinkTracker, align, align_temporal, kernel
 from freealign._extras import MissingExtraError
 from freealign.align import mirrored
 from freealign.datasets import demo_path
@@ -20,6 +20,7 @@ from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
 from freealign.graph import build_graph
 from freealign.mass import _best_ranked, anchor_ranking, node_compatibility, search
 from freealign.scoring import PairTables
+from freealign.temporal.link import _leaders
 from freealign.temporal.tracks import estimate_motion
 
 needs_numba = pytest.mark.skipif(not kernel._have_numba(),
@@ -240,3 +241,30 @@ def test_best_ranked_is_the_head_of_the_stable_descending_argsort():
         k = int(gen.integers(1, ranking.size + 3))
         np.testing.assert_array_equal(_best_ranked(ranking, k),
                                       np.argsort(-ranking, axis=None, kind="stable")[:k])
+
+
+@needs_numba
+def test_the_link_tracker_agrees_on_both_paths():
+    """A link over the moving stream's frames (oldest first, true odometry): the same verdicts,
+    poses and evidence on both paths; the object clustering agrees on crowded points too."""
+    history, odometry, _ = _moving_stream(3, lag=0, frames=6)
+    frames = history[::-1]
+    poses = [se2_inverse(T) for T in odometry[::-1]]  # T_frame_from_now, oldest first
+    collab_from_ego = se2_matrix(12.0, -6.0, 0.9)
+    trackers = {p: LinkTracker() for p in kernel.KERNELS}
+    n_accepted = 0
+    for t, boxes in enumerate(frames):
+        motion = None if t == 0 else poses[t - 1] @ se2_inverse(poses[t])
+        seen = transform_boxes(se2_inverse(collab_from_ego), boxes)
+        results = [_on(p, trackers[p].update, boxes, seen, ego_motion=motion,
+                       collab_motion=motion) for p in kernel.KERNELS]
+        a, b = results
+        assert (a.success, a.reason, a.n_hypotheses) == (b.success, b.reason, b.n_hypotheses)
+        np.testing.assert_allclose(a.estimate, b.estimate, rtol=0, atol=1e-9)
+        n_accepted += a.success
+    assert n_accepted >= 1
+    gen = np.random.default_rng(5)
+    points = np.concatenate([gen.normal(0.0, 0.6, size=(40, 2)), gen.uniform(-9, 9, (40, 2))])
+    ids = [_on(p, _leaders, points, 1.0) for p in kernel.KERNELS]
+    np.testing.assert_array_equal(ids[0][0], ids[1][0])
+    assert ids[0][1] == ids[1][1] < len(points)

@@ -85,6 +85,8 @@ from freealign.align import (
 )
 from freealign.geometry import rigid_se2, transform_points
 from freealign.graph import build_graph, half_turn_distance, wrap_half_turn
+from freealign.kernel import active as active_kernel
+from freealign.kernel import compiled as compiled_kernels
 from freealign.mass import anchor_ranking, node_compatibility
 from freealign.noise import NoiseEstimate
 from freealign.scoring import PairTables, matches_from_partner
@@ -343,6 +345,9 @@ def _leaders(points: NDArray[np.float64], radius_m: float) -> tuple[NDArray[np.i
     point (in order) within ``radius_m`` of it."""
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64), 0
+    if active_kernel() == "numba":
+        return compiled_kernels().leaders(np.ascontiguousarray(points, dtype=np.float64),
+                                          float(radius_m**2))
     d2 = ((points[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)
     first = np.argmax(d2 <= radius_m**2, axis=1)
     _, ids = np.unique(first, return_inverse=True)
