@@ -16,7 +16,7 @@ The kernels repeat the reference's arithmetic (same floating-point types and ord
 pairwise summation, the same tie-breaking), so both paths give the same matches and transforms
 (``tests/core/test_kernel.py``). numba is imported on the first call that needs it, never by
 ``import freealign``; its compiled code is cached on disk, so only the first process on a
-machine pays the compilation (a few seconds).
+machine pays the compilation (about 10 s here; a later process loads it in about 0.3 s).
 
 The choice, in order: :func:`use` (in-process), else the environment variable
 ``FREEALIGN_KERNEL`` (``numpy``, ``numba`` or ``auto``; read once, at the first search of the
