@@ -8,7 +8,8 @@
 * ``train``: torch (``freealign train``, training PCA-GM);
 * ``ros``: rosbags (ROS 2 bags: :mod:`freealign.streams.rosbag`, ``freealign align-bag``);
 * ``live``: Eclipse Zenoh (the live runtime: :mod:`freealign.live`, ``freealign node``,
-  ``freealign replay``, ``freealign view``).
+  ``freealign replay``, ``freealign view``);
+* ``fast``: numba (the compiled kernels of the search, :mod:`freealign.kernel`).
 """
 
 from __future__ import annotations
@@ -24,12 +25,14 @@ EXTRAS: dict[str, tuple[str, tuple[str, ...]]] = {
     "train": ("torch", ("torch",)),
     "ros": ("rosbags", ("rosbags",)),
     "live": ("eclipse-zenoh", ("zenoh",)),
+    "fast": ("numba", ("numba",)),
 }
 """Extra name -> (what it provides, in words; the top-level modules it installs)."""
 
 MODULE_EXTRAS: dict[str, str] = {"matplotlib": "plot", "libsumo": "sim", "sumolib": "sim",
                                  "sumo": "sim", "pygmtools": "baselines", "torch": "train",
-                                 "rosbags": "ros", "zenoh": "live"}
+                                 "rosbags": "ros", "zenoh": "live",
+                                 "numba": "fast"}
 """Top-level module -> the extra that installs it (torch: also in ``baselines``)."""
 
 

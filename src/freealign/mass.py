@@ -40,6 +40,8 @@ from numpy.typing import NDArray
 from freealign._segments import first_per_group
 from freealign._validation import check_positive
 from freealign.graph import SalientGraph, half_turn_distance
+from freealign.kernel import active as active_kernel
+from freealign.kernel import compiled as compiled_kernels
 
 __all__ = [
     "Candidates",
@@ -211,6 +213,13 @@ def anchor_ranking(ga: SalientGraph, gb: SalientGraph, cfg: MassConfig) -> NDArr
     n_dir_bins = int(np.ceil(np.pi / bin_rad)) if use_heading else 1
     if use_heading:
         bin_rad = np.pi / n_dir_bins
+    if active_kernel() == "numba":
+        both = (ga.heading_reliable[:, None] & gb.heading_reliable[None, :] if use_heading
+                else np.zeros((ga.n_nodes, gb.n_nodes), dtype=bool))
+        return compiled_kernels().anchor_scores(
+            ga.distance, ga.direction, gb.distance, gb.direction, both, float(tol),
+            float(max_d), n_dist_bins, np.float32(bin_rad if use_heading else 1.0), n_dir_bins,
+            use_heading)
     ha_d, ha_da = _descriptors(ga, tol, bin_rad, max_d, n_dist_bins, n_dir_bins, dilate=False)
     hb_d, hb_da = _descriptors(gb, tol, bin_rad, max_d, n_dist_bins, n_dir_bins, dilate=True)
     score = ha_d @ hb_d.T
@@ -247,19 +256,19 @@ class EdgeTests:
                              _checked_features(cfg.feature_test, gb, "collaborator"))
             self.feature_tol2 = np.float32(cfg.feature_test.threshold) ** 2
 
-        n, m = ga.n_nodes, gb.n_nodes
         self.table: tuple[NDArray[np.bool_], NDArray[np.float32]] | None = None
-        if (n * m) ** 2 <= cfg.expansion_budget:
-            every = np.arange(n * m)
-            self.table = self._compute(every // m, every % m)
 
     def compat(self, ia: NDArray[np.int64], ib: NDArray[np.int64]
                ) -> tuple[NDArray[np.bool_], NDArray[np.float32]]:
         """For anchors ``(ia[k], ib[k])``: which (u, v) are compatible ``(K, n, m)`` and the
         edge length discrepancy ``(K, n, m)`` (m). Small graphs read a table of every anchor
-        computed once; large ones compute the batch (the same values)."""
+        computed on the first call; large ones compute the batch (the same values)."""
+        n, m = self.ga.n_nodes, self.gb.n_nodes
+        if self.table is None and (n * m) ** 2 <= self.cfg.expansion_budget:
+            every = np.arange(n * m)
+            self.table = self._compute(every // m, every % m)
         if self.table is not None:
-            flat = ia * self.gb.n_nodes + ib
+            flat = ia * m + ib
             return self.table[0][flat], self.table[1][flat]
         return self._compute(ia, ib)
 
@@ -331,6 +340,19 @@ def _finish(
     pairs = np.concatenate([np.asarray(anchors, dtype=np.int64).reshape(-1, 2), grown])
     n_anchor = len(anchors)
     u, v = pairs[:, 0], pairs[:, 1]
+    if edges.features is None and active_kernel() == "numba":
+        n = ga.n_nodes
+        angle_tol, reliable = ((edges.angle_tol_a, edges.pair_reliable) if edges.use_heading
+                               else (np.zeros((n, n), np.float32),
+                                     np.zeros((n, gb.n_nodes), bool)))
+        keep, total32 = compiled_kernels().finish_pass(
+            ga.distance, gb.distance, ga.direction, gb.direction, angle_tol, reliable,
+            np.ascontiguousarray(u), np.ascontiguousarray(v), n_anchor, edges.tol,
+            edges.use_heading)
+        pairs = pairs[keep]
+        r = len(pairs)
+        score = float(total32) / 2.0 / r**cfg.size_exponent if r else float("inf")
+        return Hypothesis(matches=pairs, n_anchors=n_anchor, score=score)
     diff = np.abs(ga.distance[u][:, u] - gb.distance[v][:, v])
     bad = diff > edges.tol
     if edges.use_heading:
@@ -478,10 +500,15 @@ def search(
         ranking = anchor_ranking(ga, gb, cfg)
     ranking = np.where(node_ok, ranking, -1.0).astype(np.float32)
     n_first = int(min(node_ok.sum(), max(cfg.min_first_anchors, cfg.expansion_budget // (n * m))))
-    flat = np.argsort(-ranking, axis=None, kind="stable")[:n_first]
+    if active_kernel() == "numba":
+        flat = _best_ranked(ranking, n_first)
+    else:
+        flat = np.argsort(-ranking, axis=None, kind="stable")[:n_first]
     ia, ib = np.unravel_index(flat, (n, m))
     ia, ib = ia.astype(np.int64), ib.astype(np.int64)
     edges = EdgeTests(ga, gb, node_ok, cfg)
+    if cfg.feature_test is None and active_kernel() == "numba":
+        return MassResult(_grow_compiled(edges, ranking, ia, ib), edges)
 
     cand, disc = edges.compat(ia, ib)
     per_anchor = cand.reshape(len(ia), -1).sum(axis=1)
@@ -538,3 +565,34 @@ def search(
     partner[rows[valid], A[valid]] = B[valid]
     discrepancy[rows[valid], A[valid]] = 0.0
     return MassResult(Candidates(partner, A, B, n_anchor, discrepancy), edges)
+
+
+def _best_ranked(ranking: NDArray[np.float32], k: int) -> NDArray[np.int64]:
+    """The flat indices of the ``k`` highest of ``ranking``, highest first, ties in index
+    order: the first ``k`` of its stable descending argsort, by a partition instead of a full
+    sort (the compiled path's first anchors)."""
+    flat = -ranking.ravel()
+    if k < flat.size:
+        threshold = np.partition(flat, k - 1)[k - 1]
+        within = np.flatnonzero(flat <= threshold)
+    else:
+        within = np.arange(flat.size)
+    return within[np.argsort(flat[within], kind="stable")[:k]]
+
+
+def _grow_compiled(edges: EdgeTests, ranking: NDArray[np.float32], ia: NDArray[np.int64],
+                   ib: NDArray[np.int64]) -> Candidates:
+    """Steps 2-3 of :func:`search` (from the first anchors on) on the compiled kernel
+    (:func:`freealign._numba.grow`): the same candidates as the numpy code above."""
+    ga, gb, cfg = edges.ga, edges.gb, edges.cfg
+    n = ga.n_nodes
+    if edges.use_heading:
+        angle_tol, reliable = edges.angle_tol_a, edges.pair_reliable
+    else:
+        angle_tol = np.zeros((n, n), dtype=np.float32)
+        reliable = np.zeros((n, gb.n_nodes), dtype=bool)
+    partner, discrepancy, A, B, n_anchor = compiled_kernels().grow(
+        ga.distance, gb.distance, ga.direction, gb.direction, angle_tol, reliable,
+        edges.node_ok, ranking, ia, ib, edges.tol, np.float32(cfg.min_anchor_separation_m),
+        edges.use_heading, cfg.max_anchors, cfg.max_entries)
+    return Candidates(partner, A, B, n_anchor, discrepancy)

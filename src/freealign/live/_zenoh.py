@@ -17,7 +17,7 @@ from typing import Any
 
 from freealign._extras import require
 
-__all__ = ["check_endpoint", "free_port", "open_session", "zenoh_module"]
+__all__ = ["check_endpoint", "free_port", "open_session", "publisher", "zenoh_module"]
 
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/\S+$")
 
@@ -77,3 +77,11 @@ def open_session(listen: Sequence[str] = (), connect: Sequence[str] = (), *,
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     return zenoh.open(conf)
+
+
+def publisher(session: Any, key: str) -> Any:
+    """A publisher on ``key`` that waits for buffer space instead of dropping a message
+    (Zenoh's default for publications is to drop when the outgoing queue is full): the live
+    runtime's loss is the replay's own, counted, never the transport's silently."""
+    zenoh = zenoh_module("the live runtime")
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)

@@ -403,14 +403,14 @@ class LiveNode:
         Raises:
             MissingExtraError: ``zenoh`` is not installed.
         """
-        from freealign.live._zenoh import open_session
+        from freealign.live._zenoh import open_session, publisher
 
         cfg = self.config
         self._session = open_session(cfg.listen, cfg.connect, feature="freealign node")
         s = self._session
-        self._pubs = {"detections": s.declare_publisher(detections_key(cfg.agent)),
-                      "poses": s.declare_publisher(poses_key(cfg.agent)),
-                      "fused": s.declare_publisher(fused_key(cfg.agent))}
+        self._pubs = {"detections": publisher(s, detections_key(cfg.agent)),
+                      "poses": publisher(s, poses_key(cfg.agent)),
+                      "fused": publisher(s, fused_key(cfg.agent))}
         self._declared = [
             s.declare_subscriber(detections_key("*"), self._on_detections),
             s.declare_subscriber(input_key(cfg.agent), self._on_input)]

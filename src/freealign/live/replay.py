@@ -51,6 +51,7 @@ import numpy as np
 from freealign._validation import check_nonnegative
 from freealign.datasets import Frame
 from freealign.geometry import pose_error, se2_from_4x4, se2_inverse
+from freealign.live._zenoh import publisher
 from freealign.live.message import MAX_MESSAGE_BYTES, DetectionMessage, encode_message
 from freealign.live.topics import decode_json, detections_key, fused_key, key_agent, poses_key
 
@@ -233,6 +234,7 @@ class _Relay:
         self.counts = {"messages_seen": 0, "messages_sent": 0, "messages_lost": 0,
                        "malformed_sent": 0}
         self.sent: dict[tuple[str, int], str] = {}
+        self.publishers: dict[str, Any] = {}
         self._n = 0
         self.thread = threading.Thread(target=self._run, name="freealign-relay", daemon=True)
         self.thread.start()
@@ -276,7 +278,9 @@ class _Relay:
                     return
                 _, _, agent, data = heapq.heappop(self.heap)
                 self.counts["messages_sent"] += 1
-            self.session.put(detections_key(agent), data)
+            if agent not in self.publishers:
+                self.publishers[agent] = publisher(self.session, detections_key(agent))
+            self.publishers[agent].put(data)
 
     def stop(self) -> None:
         with self.cond:
@@ -405,7 +409,7 @@ def replay(config: ReplayConfig, *, scenes: str | Path | None = None,
                     donor, src = a, drive
                 streams[a] = _agent_stream(src, donor, a, config.frames, period_s,
                                            offsets_s[a], t0)
-            pubs = {a: session.declare_publisher(input_key(a)) for a in agents}
+            pubs = {a: publisher(session, input_key(a)) for a in agents}
             late_ms = []
             for k in tqdm(range(config.frames), desc=f"replay {config.agents} agents",
                           unit="frame", disable=not progress, file=sys.stderr):

@@ -1,0 +1,715 @@
+"""The compiled kernels of :mod:`freealign.kernel`'s ``"numba"`` path (imports numba).
+
+Each function computes exactly what its numpy reference computes, in the same floating-point
+types and order of operations (float32 where the reference is float32, no fast-math), so that
+both paths give the same candidates, matches and transforms:
+
+* :func:`anchor_scores`: :func:`freealign.mass.anchor_ranking` (the edge histograms and their
+  products; integer counts, so exact);
+* :func:`grow`: the expansion of :func:`freealign.mass.search` (edge tests against the first
+  anchor, the next anchors, the mutual best pairs), one first anchor at a time in O(n m)
+  memory instead of the reference's ``(K, n, m)`` batch;
+* :func:`associate`: :meth:`freealign.scoring.PairTables.associate` (mutual nearest neighbours
+  within the gate under each of K transforms).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["anchor_scores", "associate", "grow"]
+
+_PI32 = np.float32(np.pi)
+_HALF_PI32 = np.float32(np.pi / 2)
+_PI32_AS_64 = float(np.float32(np.pi))
+
+
+@numba.njit(cache=True, nogil=True)
+def _edge_bins(D, direction, bin_m, max_d, n_dist_bins, bin_rad32, n_dir_bins, use_heading):
+    """The distance bin and the direction bin of every edge i -> u (u != i, length <= max_d);
+    -1 where the edge is left out of the descriptor."""
+    n = D.shape[0]
+    dbin = np.full((n, n), -1, np.int64)
+    abin = np.zeros((n, n), np.int64)
+    for i in range(n):
+        for u in range(n):
+            d = np.float64(D[i, u])
+            if u == i or not d <= max_d:
+                continue
+            b = np.int64(d / bin_m)
+            dbin[i, u] = min(b, n_dist_bins - 1)
+            if use_heading:
+                a = np.int64((direction[i, u] + _HALF_PI32) / bin_rad32)
+                abin[i, u] = a % n_dir_bins
+    return dbin, abin
+
+
+@numba.njit(cache=True, nogil=True)
+def anchor_scores(Da, dirA, Db, dirB, both_reliable, bin_m, max_d, n_dist_bins, bin_rad32,
+                  n_dir_bins, use_heading):
+    """``(n, m)`` float32 first-anchor scores of :func:`freealign.mass.anchor_ranking`: per
+    node pair, the product of the ego node's edge histogram with the collaborator node's
+    dilated one, over (distance, direction) where both headings are reliable, over distance
+    elsewhere."""
+    n, m = Da.shape[0], Db.shape[0]
+    da, aa = _edge_bins(Da, dirA, bin_m, max_d, n_dist_bins, bin_rad32, n_dir_bins,
+                        use_heading)
+    db, ab = _edge_bins(Db, dirB, bin_m, max_d, n_dist_bins, bin_rad32, n_dir_bins,
+                        use_heading)
+    width = n_dist_bins * n_dir_bins
+    hist_d = np.zeros((n_dist_bins, m), np.int32)
+    hist_da = np.zeros((width if use_heading else 1, m), np.int32)
+    for j in range(m):
+        for v in range(m):
+            b0 = db[j, v]
+            if b0 < 0:
+                continue
+            for s in range(-1, 2):
+                b = b0 + s
+                if b < 0 or b >= n_dist_bins:
+                    continue
+                hist_d[b, j] += 1
+                if use_heading:
+                    for t in range(-1, 2):
+                        a = (ab[j, v] + t + n_dir_bins) % n_dir_bins
+                        hist_da[b * n_dir_bins + a, j] += 1
+    out = np.zeros((n, m), np.float32)
+    acc_d = np.zeros(m, np.int32)
+    acc_da = np.zeros(m, np.int32)
+    for i in range(n):
+        # only the histogram each column reads: (distance, direction) where both headings
+        # are reliable, distance elsewhere (counts are integers: the sums are exact)
+        need_da = False
+        need_d = False
+        for j in range(m):
+            if both_reliable[i, j]:
+                need_da = True
+            else:
+                need_d = True
+        acc_d[:] = 0
+        acc_da[:] = 0
+        for u in range(n):
+            b = da[i, u]
+            if b < 0:
+                continue
+            if need_d:
+                row = hist_d[b]
+                for j in range(m):
+                    acc_d[j] += row[j]
+            if need_da:
+                row = hist_da[b * n_dir_bins + aa[i, u]]
+                for j in range(m):
+                    acc_da[j] += row[j]
+        for j in range(m):
+            out[i, j] = np.float32(acc_da[j] if both_reliable[i, j] else acc_d[j])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _half_turn32(a, b):
+    d = abs(a - b)
+    return min(d, _PI32 - d)
+
+
+@numba.njit(cache=True, nogil=True)
+def _directions_agree(anchor_reliable, pair_reliable, out_a, out_b, back_a, back_b, tol):
+    """The heading tests of edge (a, u) against (b, v) given their directions (rad, float32):
+    out of the anchor where the anchor pair's headings are reliable, back to it where the
+    pair (u, v)'s are (:meth:`freealign.mass.EdgeTests.compat_entries`)."""
+    if anchor_reliable and not _half_turn32(out_a, out_b) <= tol:
+        return False
+    return not pair_reliable or _half_turn32(back_a, back_b) <= tol
+
+
+@numba.njit(cache=True, nogil=True)
+def grow(Da, Db, dirA, dirB, angle_tol, pair_reliable, node_ok, ranking, ia, ib, tol, sep,
+         use_heading, max_anchors, max_entries):
+    """The expansion of :func:`freealign.mass.search` for first anchors ``(ia[k], ib[k])``,
+    best ranked first: returns ``partner (K', n)``, ``discrepancy (K', n)`` float32, the
+    anchors ``A, B (K', W)`` (-1 past each one's count) and ``n_anchor (K',)``, with ``K'``
+    the first anchors kept under ``max_entries`` and ``W`` the most anchors any one got."""
+    n, m = Da.shape[0], Db.shape[0]
+    K = ia.shape[0]
+    partner = np.full((K, n), -1, np.int64)
+    discrepancy = np.full((K, n), np.inf, np.float32)
+    A = np.full((K, max_anchors), -1, np.int64)
+    B = np.full((K, max_anchors), -1, np.int64)
+    n_anchor = np.ones(K, np.int64)
+    eu = np.empty(n * m, np.int64)
+    ev = np.empty(n * m, np.int64)
+    edd = np.empty(n * m, np.float32)
+    emd = np.empty(n * m, np.float32)
+    best_u = np.empty(n, np.int64)
+    best_v = np.empty(m, np.int64)
+    mean = np.empty(n * m, np.float64)
+    total = 0
+    kept = 0
+    width = 1
+    for k in range(K):
+        a, b = ia[k], ib[k]
+        anchor_reliable = use_heading and pair_reliable[a, b]
+        count = 0
+        for u in range(n):
+            if u == a:
+                continue
+            for v in range(m):
+                if v == b or not node_ok[u, v]:
+                    continue
+                diff = abs(Da[a, u] - Db[b, v])
+                if not diff <= tol or (use_heading and not _directions_agree(
+                        anchor_reliable, pair_reliable[u, v], dirA[a, u], dirB[b, v],
+                        dirA[u, a], dirB[v, b], angle_tol[a, u])):
+                    continue
+                eu[count] = u
+                ev[count] = v
+                edd[count] = diff
+                emd[count] = Da[a, u]
+                count += 1
+        total += count
+        if k > 0 and total > max_entries:
+            break
+        kept = k + 1
+        A[k, 0], B[k, 0] = a, b
+        na = 1
+        for _ in range(max_anchors - 1):
+            pick = -1
+            best = np.float32(0.0)
+            for e in range(count):
+                if emd[e] >= sep:
+                    score = ranking[eu[e], ev[e]]
+                    if pick < 0 or score > best:
+                        pick, best = e, score
+            if pick < 0:
+                break
+            a2, b2 = eu[pick], ev[pick]
+            anchor_reliable = use_heading and pair_reliable[a2, b2]
+            w = 0
+            for e in range(count):
+                u, v = eu[e], ev[e]
+                if u == a2 or v == b2:
+                    continue
+                diff = abs(Da[a2, u] - Db[b2, v])
+                if not diff <= tol or (use_heading and not _directions_agree(
+                        anchor_reliable, pair_reliable[u, v], dirA[a2, u], dirB[b2, v],
+                        dirA[u, a2], dirB[v, b2], angle_tol[a2, u])):
+                    continue
+                eu[w], ev[w] = u, v
+                edd[w] = edd[e] + diff
+                emd[w] = min(emd[e], Da[a2, u])
+                w += 1
+            count = w
+            A[k, na], B[k, na] = a2, b2
+            na += 1
+        n_anchor[k] = na
+        width = max(width, na)
+        best_u[:] = -1
+        best_v[:] = -1
+        for e in range(count):
+            mean[e] = edd[e] / na
+            u, v = eu[e], ev[e]
+            if best_u[u] < 0 or mean[e] < mean[best_u[u]]:
+                best_u[u] = e
+            if best_v[v] < 0 or mean[e] < mean[best_v[v]]:
+                best_v[v] = e
+        for e in range(count):
+            u, v = eu[e], ev[e]
+            if best_u[u] == e and best_v[v] == e:
+                partner[k, u] = v
+                discrepancy[k, u] = np.float32(mean[e])
+        for j in range(na):
+            partner[k, A[k, j]] = B[k, j]
+            discrepancy[k, A[k, j]] = 0.0
+    return (partner[:kept], discrepancy[:kept], A[:kept, :width].copy(),
+            B[:kept, :width].copy(), n_anchor[:kept])
+
+
+@numba.njit(cache=True, nogil=True)
+def associate(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2, heading_limit,
+              use_heading):
+    """``(K, n)`` partners of :meth:`freealign.scoring.PairTables.associate`: under each
+    ``T[k]`` ``(3, 3)`` (rotation angle ``theta[k]``, modulo pi), mutual nearest neighbours
+    (squared distance, ties to the lower index) among the pairs within the gate whose nodes
+    are compatible and whose headings agree (where both are reliable)."""
+    n, m, K = ca.shape[0], cb.shape[0], T.shape[0]
+    partner = np.full((K, n), -1, np.int64)
+    mx = np.empty(m, np.float64)
+    my = np.empty(m, np.float64)
+    best_for_u = np.empty(n, np.int64)
+    dist_u = np.empty(n, np.float64)
+    best_for_v = np.empty(m, np.int64)
+    dist_v = np.empty(m, np.float64)
+    for k in range(K):
+        c, s = T[k, 0, 0], T[k, 1, 0]
+        for v in range(m):
+            mx[v] = c * cb[v, 0] - s * cb[v, 1] + T[k, 0, 2]
+            my[v] = s * cb[v, 0] + c * cb[v, 1] + T[k, 1, 2]
+        best_for_u[:] = -1
+        best_for_v[:] = -1
+        for u in range(n):
+            for v in range(m):
+                dx = ca[u, 0] - mx[v]
+                dy = ca[u, 1] - my[v]
+                d2 = dx * dx + dy * dy
+                if not d2 <= gate2 or not node_ok[u, v]:
+                    continue
+                if use_heading and pair_reliable[u, v]:
+                    d = abs(yaw_diff[u, v] - theta[k])
+                    if not min(d, _PI32_AS_64 - d) <= heading_limit:
+                        continue
+                if best_for_u[u] < 0 or d2 < dist_u[u]:
+                    best_for_u[u], dist_u[u] = v, d2
+                if best_for_v[v] < 0 or d2 < dist_v[v]:
+                    best_for_v[v], dist_v[v] = u, d2
+        for u in range(n):
+            v = best_for_u[u]
+            if v >= 0 and best_for_v[v] == u:
+                partner[k, u] = v
+    return partner
+
+
+@numba.njit(cache=True, nogil=True)
+def _block_sum(a, lo, n):
+    """numpy's pairwise-sum leaf: ``a[lo:lo + n]``, n <= 128, in eight interleaved partial
+    sums (sequentially below 8 elements)."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - (n % 8):
+        j = lo + i
+        r0 += a[j]
+        r1 += a[j + 1]
+        r2 += a[j + 2]
+        r3 += a[j + 3]
+        r4 += a[j + 4]
+        r5 += a[j + 5]
+        r6 += a[j + 6]
+        r7 += a[j + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@numba.njit(cache=True, nogil=True)
+def _pairwise_sum(a, n):
+    """numpy's float64 ``add.reduce`` of ``a[:n]``: 0 plus the pairwise sum (halves split at a
+    multiple of 8, leaves of at most 128 elements), so that sums agree with the reference to
+    the last bit. The halving runs on an explicit stack (numba cannot cache recursion)."""
+    if n <= 128:
+        return 0.0 + _block_sum(a, 0, n)
+    depth = 2
+    size = n
+    while size > 128:
+        size //= 2
+        depth += 1
+    los = np.empty(depth, np.int64)
+    ns = np.empty(depth, np.int64)
+    stage = np.zeros(depth, np.int64)
+    left = np.empty(depth, np.float64)
+    value = 0.0
+    top = 0
+    los[0], ns[0] = 0, n
+    while top >= 0:
+        count = ns[top]
+        half = count // 2
+        half -= half % 8
+        if count <= 128:
+            value = _block_sum(a, los[top], count)
+            top -= 1
+        elif stage[top] == 0:
+            stage[top] = 1
+            los[top + 1], ns[top + 1], stage[top + 1] = los[top], half, 0
+            top += 1
+            continue
+        elif stage[top] == 1:
+            stage[top] = 2
+            left[top] = value
+            los[top + 1], ns[top + 1], stage[top + 1] = los[top] + half, count - half, 0
+            top += 1
+            continue
+        else:
+            value = left[top] + value
+            top -= 1
+    return 0.0 + value
+
+
+@numba.njit(cache=True, nogil=True)
+def kabsch_sums(ca, cb, partner):
+    """The sums of :meth:`freealign.scoring.PairTables.transforms` for each correspondence set
+    ``partner[k]`` ``(K, n)``: ``(K, 7)`` columns pair count, the collaborator's and the ego's
+    centroids (x, y; m), and the cross and dot sums of the centred pairs (m^2)."""
+    K, n = partner.shape
+    out = np.empty((K, 7), np.float64)
+    w = np.empty(n, np.float64)
+    ax = np.empty(n, np.float64)
+    ay = np.empty(n, np.float64)
+    t1 = np.empty(n, np.float64)
+    t2 = np.empty(n, np.float64)
+    for k in range(K):
+        for u in range(n):
+            p = partner[k, u]
+            w[u] = 1.0 if p >= 0 else 0.0
+            ax[u] = cb[max(p, 0), 0]
+            ay[u] = cb[max(p, 0), 1]
+        total = _pairwise_sum(w, n)
+        safe = max(total, 1.0)
+        for u in range(n):
+            t1[u] = w[u] * ax[u]
+            t2[u] = w[u] * ay[u]
+        ca_x = _pairwise_sum(t1, n) / safe
+        ca_y = _pairwise_sum(t2, n) / safe
+        for u in range(n):
+            t1[u] = w[u] * ca[u, 0]
+            t2[u] = w[u] * ca[u, 1]
+        cb_x = _pairwise_sum(t1, n) / safe
+        cb_y = _pairwise_sum(t2, n) / safe
+        for u in range(n):
+            px, py = (ax[u] - ca_x) * w[u], (ay[u] - ca_y) * w[u]
+            qx, qy = ca[u, 0] - cb_x, ca[u, 1] - cb_y
+            t1[u] = px * qy - py * qx
+            t2[u] = px * qx + py * qy
+        out[k, 0], out[k, 1], out[k, 2], out[k, 3], out[k, 4] = total, ca_x, ca_y, cb_x, cb_y
+        out[k, 5] = _pairwise_sum(t1, n)
+        out[k, 6] = _pairwise_sum(t2, n)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def unexplained_counts(ca, cb, T, partner, radius2):
+    """``(K,)`` :meth:`freealign.scoring.PairTables.n_unexplained`: the boxes of either agent
+    within ``sqrt(radius2)`` (m) of the other agent's origin that ``partner[k]`` leaves
+    unmatched, under ``T[k]``."""
+    K, n = partner.shape
+    m = cb.shape[0]
+    out = np.zeros(K, np.int64)
+    matched = np.empty(m, np.bool_)
+    for k in range(K):
+        c, s, tx, ty = T[k, 0, 0], T[k, 1, 0], T[k, 0, 2], T[k, 1, 2]
+        matched[:] = False
+        count = 0
+        for u in range(n):
+            p = partner[k, u]
+            if p >= 0:
+                matched[p] = True
+            else:
+                dx, dy = ca[u, 0] - tx, ca[u, 1] - ty
+                if dx * dx + dy * dy < radius2:
+                    count += 1
+        for v in range(m):
+            if not matched[v]:
+                mx = c * cb[v, 0] - s * cb[v, 1] + tx
+                my = s * cb[v, 0] + c * cb[v, 1] + ty
+                if mx * mx + my * my < radius2:
+                    count += 1
+        out[k] = count
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def match_terms(ca, cb, T, theta, partner, yaw_diff, size_diff, pair_reliable):
+    """The per-pair inputs of :meth:`freealign.scoring.PairTables.log_likelihood_ratio` for
+    every matched ``(k, u, partner[k, u])`` (k, then u ascending): the set index, the centre
+    residual under ``T[k]`` (m), the heading residual against ``theta[k]`` (rad, nan where
+    the headings are not both reliable) and the size difference (m)."""
+    K, n = partner.shape
+    count = 0
+    for k in range(K):
+        for u in range(n):
+            if partner[k, u] >= 0:
+                count += 1
+    ks = np.empty(count, np.int64)
+    residual = np.empty(count, np.float64)
+    heading = np.empty(count, np.float64)
+    size = np.empty(count, np.float64)
+    e = 0
+    for k in range(K):
+        c, s, tx, ty = T[k, 0, 0], T[k, 1, 0], T[k, 0, 2], T[k, 1, 2]
+        for u in range(n):
+            v = partner[k, u]
+            if v < 0:
+                continue
+            rx = ca[u, 0] - (c * cb[v, 0] - s * cb[v, 1] + tx)
+            ry = ca[u, 1] - (s * cb[v, 0] + c * cb[v, 1] + ty)
+            ks[e] = k
+            residual[e] = np.sqrt(rx * rx + ry * ry)
+            if pair_reliable[u, v]:
+                d = abs(yaw_diff[u, v] - theta[k])
+                heading[e] = min(d, _PI32_AS_64 - d)
+            else:
+                heading[e] = np.nan
+            size[e] = size_diff[u, v]
+            e += 1
+    return ks, residual, heading, size
+
+
+@numba.njit(cache=True, nogil=True)
+def track_lines(index, centres, offsets, times, at):
+    """The least-squares lines of :func:`freealign.temporal.tracks._lines` for tracks ``index``
+    ``(T, L)`` (-1 where a track has no box), the frames' centres stacked in ``centres``
+    (frame k's rows from ``offsets[k]``): velocities ``(T, 2)`` (m/s, NaN for one box),
+    positions ``(T, 2)`` at time ``at`` (s) and the RMS distance from the line ``(T,)`` (m,
+    NaN below 3 boxes)."""
+    T, L = index.shape
+    velocity = np.full((T, 2), np.nan)
+    position = np.zeros((T, 2))
+    rmse = np.full(T, np.nan)
+    t = np.empty(L, np.float64)
+    px = np.empty(L, np.float64)
+    py = np.empty(L, np.float64)
+    tmp = np.empty(L, np.float64)
+    for row in range(T):
+        K = 0
+        for k in range(L):
+            j = index[row, k]
+            if j >= 0:
+                t[K] = times[k]
+                px[K] = centres[offsets[k] + j, 0]
+                py[K] = centres[offsets[k] + j, 1]
+                K += 1
+        if K < 2:
+            for k in range(L):
+                j = index[row, k]
+                if j >= 0:
+                    position[row, 0] = centres[offsets[k] + j, 0]
+                    position[row, 1] = centres[offsets[k] + j, 1]
+                    break
+            continue
+        t_mean = _pairwise_sum(t, K) / K
+        mx, my = 0.0, 0.0
+        for i in range(K):
+            mx += px[i]
+            my += py[i]
+        mx /= K
+        my /= K
+        sx, sy = 0.0, 0.0
+        for i in range(K):
+            tc = t[i] - t_mean
+            sx += tc * (px[i] - mx)
+            sy += tc * (py[i] - my)
+            tmp[i] = tc * tc
+        denominator = _pairwise_sum(tmp, K)
+        vx, vy = sx / denominator, sy / denominator
+        velocity[row, 0], velocity[row, 1] = vx, vy
+        position[row, 0] = mx + vx * (at - t_mean)
+        position[row, 1] = my + vy * (at - t_mean)
+        if K >= 3:
+            for i in range(K):
+                tc = t[i] - t_mean
+                dx = px[i] - (mx + tc * vx)
+                dy = py[i] - (my + tc * vy)
+                tmp[i] = dx * dx + dy * dy
+            rmse[row] = np.sqrt(_pairwise_sum(tmp, K) / K)
+    return velocity, position, rmse
+
+
+@numba.njit(cache=True, nogil=True)
+def _block_sum32(a, lo, n):
+    """:func:`_block_sum` in float32 (numpy's float32 pairwise-sum leaf)."""
+    if n < 8:
+        res = np.float32(0.0)
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - (n % 8):
+        j = lo + i
+        r0 += a[j]
+        r1 += a[j + 1]
+        r2 += a[j + 2]
+        r3 += a[j + 3]
+        r4 += a[j + 4]
+        r5 += a[j + 5]
+        r6 += a[j + 6]
+        r7 += a[j + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@numba.njit(cache=True, nogil=True)
+def _pairwise_sum32(a, n):
+    """numpy's float32 ``add.reduce`` of ``a[:n]`` (:func:`_pairwise_sum` in float32)."""
+    zero = np.float32(0.0)
+    if n <= 128:
+        return zero + _block_sum32(a, 0, n)
+    depth = 2
+    size = n
+    while size > 128:
+        size //= 2
+        depth += 1
+    los = np.empty(depth, np.int64)
+    ns = np.empty(depth, np.int64)
+    stage = np.zeros(depth, np.int64)
+    left = np.empty(depth, np.float32)
+    value = zero
+    top = 0
+    los[0], ns[0] = 0, n
+    while top >= 0:
+        count = ns[top]
+        half = count // 2
+        half -= half % 8
+        if count <= 128:
+            value = _block_sum32(a, los[top], count)
+            top -= 1
+        elif stage[top] == 0:
+            stage[top] = 1
+            los[top + 1], ns[top + 1], stage[top + 1] = los[top], half, 0
+            top += 1
+            continue
+        elif stage[top] == 1:
+            stage[top] = 2
+            left[top] = value
+            los[top + 1], ns[top + 1], stage[top + 1] = los[top] + half, count - half, 0
+            top += 1
+            continue
+        else:
+            value = left[top] + value
+            top -= 1
+    return zero + value
+
+
+@numba.njit(cache=True, nogil=True)
+def finish_pass(Da, Db, dirA, dirB, angle_tol, pair_reliable, u, v, n_anchor, tol,
+                use_heading):
+    """The consistency pass of :func:`freealign.mass._finish` over the pairs ``(u[i], v[i])``
+    (anchors first): which pairs are kept ``(r,)`` (the grown pair with the most
+    inconsistent edges dropped first, until none is left) and the float32 sum of the kept
+    pairs' edge discrepancies over both directions (m)."""
+    r = u.shape[0]
+    diff = np.empty((r, r), np.float32)
+    bad = np.zeros((r, r), np.bool_)
+    for i in range(r):
+        for j in range(r):
+            d = abs(Da[u[i], u[j]] - Db[v[i], v[j]])
+            diff[i, j] = d
+            bad[i, j] = d > tol
+    if use_heading:
+        for i in range(r):
+            if pair_reliable[u[i], v[i]]:
+                for j in range(r):
+                    if _half_turn32(dirA[u[i], u[j]], dirB[v[i], v[j]]) > angle_tol[u[i], u[j]]:
+                        bad[i, j] = True
+        for i in range(r):
+            for j in range(i + 1, r):
+                either = bad[i, j] or bad[j, i]
+                bad[i, j] = either
+                bad[j, i] = either
+    counts = np.zeros(r, np.int64)
+    for i in range(r):
+        bad[i, i] = False
+    for i in range(r):
+        for j in range(r):
+            counts[i] += bad[i, j]
+    keep = np.ones(r, np.bool_)
+    while True:
+        worst = -1
+        for i in range(n_anchor, r):
+            if counts[i] > 0 and (worst < 0 or counts[i] > counts[worst]):
+                worst = i
+        if worst < 0:
+            break
+        keep[worst] = False
+        for i in range(r):
+            counts[i] -= bad[i, worst]
+        counts[worst] = 0
+        for i in range(r):
+            bad[worst, i] = False
+            bad[i, worst] = False
+    kept = np.flatnonzero(keep)
+    flat = np.empty(kept.shape[0] * kept.shape[0], np.float32)
+    e = 0
+    for i in kept:
+        for j in kept:
+            flat[e] = diff[i, j]
+            e += 1
+    return keep, _pairwise_sum32(flat, e)
+
+
+@numba.njit(cache=True, nogil=True)
+def _wrap_half_turn(angle):
+    """numpy's ``(angle + pi / 2) % pi - pi / 2`` (:func:`freealign.graph.wrap_half_turn`),
+    bit for bit: within two turns of zero the remainder is an exact subtraction (Sterbenz),
+    so ``fmod`` is only called beyond."""
+    x = angle + np.pi / 2
+    if x == 0.0:
+        mod = 0.0
+    elif 0.0 < x < np.pi:
+        mod = x
+    elif np.pi <= x < 2.0 * np.pi:
+        mod = x - np.pi
+    elif -np.pi <= x < 0.0:
+        mod = x + np.pi
+    elif -2.0 * np.pi <= x < -np.pi:
+        mod = x + np.pi
+        mod = 0.0 if mod == 0.0 else mod + np.pi
+    else:
+        mod = x % np.pi
+    return mod - np.pi / 2
+
+
+@numba.njit(cache=True, nogil=True)
+def graph_angles(edge_angle, yaw):
+    """The angle tables of :func:`freealign.graph.build_graph` from the ``(N, N)`` edge angles
+    (rad) and the ``(N,)`` yaws: ``direction`` (the edge in the source box's heading frame,
+    modulo pi, 0 on the diagonal) and ``relative_yaw``, both float32."""
+    n = yaw.shape[0]
+    direction = np.empty((n, n), np.float32)
+    relative = np.empty((n, n), np.float32)
+    for i in range(n):
+        for j in range(n):
+            direction[i, j] = np.float32(_wrap_half_turn(edge_angle[i, j] - yaw[i]))
+            relative[i, j] = np.float32(_wrap_half_turn(yaw[j] - yaw[i]))
+        direction[i, i] = 0.0
+    return direction, relative
+
+
+@numba.njit(cache=True, nogil=True)
+def yaw_differences(yaw_a, yaw_b):
+    """``(n, m)`` ego yaw minus collaborator yaw, modulo pi (rad, float64)."""
+    out = np.empty((yaw_a.shape[0], yaw_b.shape[0]), np.float64)
+    for i in range(yaw_a.shape[0]):
+        for j in range(yaw_b.shape[0]):
+            out[i, j] = _wrap_half_turn(yaw_a[i] - yaw_b[j])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def leaders(points, radius2):
+    """Cluster ids ``(P,)`` of ``(P, 2)`` points (m) and their number, as
+    :func:`freealign.temporal.link._leaders`: each point joins the first point (in order)
+    within ``sqrt(radius2)`` of it; ids number those first points in index order."""
+    P = points.shape[0]
+    first = np.empty(P, np.int64)
+    for i in range(P):
+        for j in range(P):
+            dx = points[i, 0] - points[j, 0]
+            dy = points[i, 1] - points[j, 1]
+            if dx * dx + dy * dy <= radius2:
+                first[i] = j
+                break
+    used = np.zeros(P, np.bool_)
+    for i in range(P):
+        used[first[i]] = True
+    rank = np.full(P, -1, np.int64)
+    n = 0
+    for j in range(P):
+        if used[j]:
+            rank[j] = n
+            n += 1
+    ids = np.empty(P, np.int64)
+    for i in range(P):
+        ids[i] = rank[first[i]]
+    return ids, n

@@ -1,0 +1,125 @@
+"""Which implementation of the search's hot loops runs: the numpy reference or compiled kernels.
+
+Two paths compute the same thing:
+
+* ``"numpy"``: the reference, vectorized numpy (always available);
+* ``"numba"``: loops compiled by numba (the ``fast`` extra, ``pip install 'freealign[fast]'``,
+  :mod:`freealign._numba`) for the anchor ranking (:func:`freealign.mass.anchor_ranking`), the
+  expansion of the first anchors (:func:`freealign.mass.search`), the consistency pass of a
+  finished subgraph, the batched scoring (:class:`freealign.scoring.PairTables`: the Kabsch
+  sums of ``transforms``, ``associate``, the per-pair terms of ``log_likelihood_ratio`` and
+  ``n_unexplained``) and the track lines of the temporal search
+  (:func:`freealign.temporal.tracks.estimate_motion`). The learned-feature test
+  (``MassConfig.feature_test``) always runs on numpy.
+
+The kernels repeat the reference's arithmetic (same floating-point types and order, numpy's
+pairwise summation, the same tie-breaking), so both paths give the same matches and transforms
+(``tests/core/test_kernel.py``). numba is imported on the first call that needs it, never by
+``import freealign``; its compiled code is cached on disk, so only the first process on a
+machine pays the compilation (about 10 s here; a later process loads it in about 0.3 s).
+
+The choice, in order: :func:`use` (in-process), else the environment variable
+``FREEALIGN_KERNEL`` (``numpy``, ``numba`` or ``auto``; read once, at the first search of the
+process), else ``auto``: numba when it is installed, numpy otherwise. :func:`active` says
+which path runs.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from types import ModuleType
+
+from freealign._extras import missing_extra, require
+
+__all__ = ["ENV_VAR", "KERNELS", "active", "compiled", "describe", "use"]
+
+ENV_VAR = "FREEALIGN_KERNEL"
+"""The environment variable that picks the path: ``numpy``, ``numba`` or ``auto``."""
+
+KERNELS = ("numpy", "numba")
+"""The paths, the reference first."""
+
+_CHOICES = (*KERNELS, "auto")
+_selected: str | None = None
+_numba_installed: bool | None = None
+_environment: str | None = None
+_resolved: tuple[tuple[str | None, str, bool | None], str] | None = None
+
+
+def _check(name: object, what: str) -> str:
+    if not isinstance(name, str) or name.lower() not in _CHOICES:
+        raise ValueError(f"{what}: expected one of {', '.join(_CHOICES)}, got {name!r}")
+    return name.lower()
+
+
+def _have_numba() -> bool:
+    global _numba_installed
+    if _numba_installed is None:
+        _numba_installed = missing_extra("fast") is None
+    return _numba_installed
+
+
+def active() -> str:
+    """The path the search runs now: ``"numpy"`` or ``"numba"``.
+
+    Raises:
+        ValueError: ``FREEALIGN_KERNEL`` holds something other than numpy, numba or auto.
+        freealign._extras.MissingExtraError: numba was asked for and is not installed.
+    """
+    global _resolved, _environment
+    if _environment is None:
+        _environment = os.environ.get(ENV_VAR) or "auto"
+    key = (_selected, _environment, _numba_installed)
+    if _resolved is not None and _resolved[0] == key:
+        return _resolved[1]  # the search asks on every stage: answer from the last lookup
+    choice = _selected if _selected is not None else _check(_environment, ENV_VAR)
+    if choice == "auto":
+        choice = "numba" if _have_numba() else "numpy"
+    elif choice == "numba":
+        require("the compiled kernel (FREEALIGN_KERNEL=numba)", "fast")
+    _resolved = ((_selected, _environment, _numba_installed), choice)
+    return choice
+
+
+def describe() -> str:
+    """The path that runs, in words, for version strings and benchmark records; never raises
+    (a bad ``FREEALIGN_KERNEL`` or a missing numba is described, not raised)."""
+    try:
+        name = active()
+    except (ValueError, ImportError) as exc:
+        return f"unusable: {exc}"
+    if name == "numba":
+        from importlib.metadata import version
+
+        return f"numba {version('numba')}"
+    return "numpy" + ("" if _have_numba() else " (numba not installed)")
+
+
+@contextmanager
+def use(name: str) -> Iterator[str]:
+    """Run the enclosed code on path ``name`` (``"numpy"``, ``"numba"`` or ``"auto"``),
+    whatever ``FREEALIGN_KERNEL`` says; yields the path that runs (:func:`active`). Not
+    thread-safe: it sets a process-wide choice.
+
+    Raises:
+        ValueError: ``name`` is not one of those.
+        freealign._extras.MissingExtraError: ``"numba"`` and numba is not installed.
+    """
+    global _selected
+    choice = _check(name, "name")
+    previous = _selected
+    _selected = choice
+    try:
+        yield active()
+    finally:
+        _selected = previous
+
+
+def compiled() -> ModuleType:
+    """The compiled kernels (:mod:`freealign._numba`), imported (and numba with them) on the
+    first call."""
+    import freealign._numba
+
+    return freealign._numba
