@@ -269,7 +269,7 @@ def main() -> None:
     rows = run_split(args.data, scenes, cfg, drift_m=args.drift_m, drift_deg=args.drift_deg,
                      seed=args.seed, with_align=True)
     s = summarize(rows)
-    write_results(f"link_tracker_{args.split}",
+    write_results(f"link_tracker_{args.split}{'' if args.stale_nats == -np.inf else '_stale'}",
                   {"machine": machine_info(), "split": args.split, "scenes": scenes,
                    "data": shown_path(args.data), "drift_m": args.drift_m,
                    "drift_deg": args.drift_deg, "seed": args.seed,

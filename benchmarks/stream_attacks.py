@@ -227,7 +227,7 @@ def main() -> None:
           + markdown_table(["attack", "who", "link-frames", "accepted", "false accepts",
                             "95 % upper bound", "target 0"], rows)
           + "".join(f"\n{a}: " + "; ".join(w[:8]) + "\n" for a, w in wrong.items() if w))
-    write_results(f"stream_attacks_{args.split}",
+    write_results(f"stream_attacks_{args.split}{'' if args.stale_nats == -np.inf else '_stale'}",
                   {"machine": machine_info(), "split": args.split, "scenes": scenes,
                    "data": shown_path(args.data), "replay_s": list(args.replay_s),
                    "seed": args.seed,
