@@ -225,3 +225,18 @@ def test_commands_name_the_live_extra_when_zenoh_is_missing(command, hide_module
     assert main(command) == 2
     assert "pip install 'freealign[live]'" in capsys.readouterr().err
     assert not (tmp_path / "r.json").exists()
+
+
+@pytest.mark.skipif(missing_extra("fast") is not None, reason="needs numba: freealign[fast]")
+def test_warm_up_loads_the_search_kernel_before_the_first_message():
+    """In a fresh process: the node's warm-up is what first imports the compiled kernels."""
+    code = ("import sys\n"
+            "from freealign.live.node import NodeConfig, warm_up\n"
+            "before = 'numba' in sys.modules\n"
+            "warm_up(NodeConfig(agent='a'))\n"
+            "print(before, 'numba' in sys.modules)\n")
+    env = dict(os.environ, OMP_NUM_THREADS="1", FREEALIGN_KERNEL="auto",
+               PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=120, check=True)
+    assert out.stdout.split() == ["False", "True"], out.stderr

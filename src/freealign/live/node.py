@@ -81,7 +81,7 @@ from freealign.pose import fit_covariance
 from freealign.reasons import ReasonCode
 from freealign.temporal.link import LinkConfig, LinkResult, LinkTracker
 
-__all__ = ["COUNTERS", "LiveNode", "NodeConfig", "NodeCore", "input_key"]
+__all__ = ["COUNTERS", "LiveNode", "NodeConfig", "NodeCore", "input_key", "warm_up"]
 
 log = logging.getLogger(__name__)
 
@@ -360,6 +360,20 @@ class NodeCore:
         return J @ cov @ J.T
 
 
+def warm_up(config: NodeConfig) -> None:
+    """Run one link through a throwaway tracker on a planted pair (two buffered frames), so
+    that the search's compiled kernels are loaded (``freealign.kernel``; from numba's cache,
+    or compiled on a first run) before the first real message waits on them."""
+    from freealign.evaluation.planted import make_pair
+
+    pair = make_pair(8, 4, 4, 0.05, 0)
+    tracker = LinkTracker(config.link)
+    for _ in range(2):
+        tracker.update_buffered([pair.ego_boxes, pair.ego_boxes], pair.collab_boxes,
+                                ego_odometry=[np.eye(3), np.eye(3)], ego_motion=np.eye(3),
+                                collab_motion=np.eye(3), period_s=config.period_s)
+
+
 class LiveNode:
     """A running node: a Zenoh session, its subscriptions, queues and worker thread.
 
@@ -398,7 +412,8 @@ class LiveNode:
         self.stop()
 
     def start(self) -> None:
-        """Open the session, declare the publishers and subscribers, start the worker.
+        """Warm the search up (:func:`warm_up`), open the session, declare the publishers and
+        subscribers, start the worker.
 
         Raises:
             MissingExtraError: ``zenoh`` is not installed.
@@ -406,6 +421,7 @@ class LiveNode:
         from freealign.live._zenoh import open_session, publisher
 
         cfg = self.config
+        warm_up(cfg)
         self._session = open_session(cfg.listen, cfg.connect, feature="freealign node")
         s = self._session
         self._pubs = {"detections": publisher(s, detections_key(cfg.agent)),
