@@ -67,10 +67,15 @@ def _check_se2(T: ArrayLike, name: str = "transform") -> NDArray[np.float64]:
     M = as_finite_array(T, name)
     if M.shape != (3, 3):
         raise ValueError(f"{name}: expected a (3, 3) SE(2) matrix, got shape {M.shape}")
-    R = M[:2, :2]
-    if not np.allclose(R @ R.T, np.eye(2), atol=1e-6) or np.linalg.det(R) < 0:
-        raise ValueError(f"{name}: the upper-left (2, 2) block is not a rotation: {R.tolist()}")
-    if not np.allclose(M[2], [0.0, 0.0, 1.0]):
+    # np.allclose's tests written out on scalars (|x - y| <= atol + rtol |y|, rtol 1e-5): this
+    # check runs on every motion and odometry entry of a stream, where allclose's cost shows
+    (a, b, _), (c, d, _), (p, q, r) = M.tolist()
+    rotation = (abs(a * a + b * b - 1.0) <= 1e-6 + 1e-5 and abs(c * c + d * d - 1.0) <= 1e-6 + 1e-5
+                and abs(a * c + b * d) <= 1e-6)
+    if not rotation or a * d - b * c < 0:
+        raise ValueError(f"{name}: the upper-left (2, 2) block is not a rotation: "
+                         f"{M[:2, :2].tolist()}")
+    if not (abs(p) <= 1e-8 and abs(q) <= 1e-8 and abs(r - 1.0) <= 1e-8 + 1e-5):
         raise ValueError(f"{name}: the last row must be [0, 0, 1], got {M[2].tolist()}")
     return M
 

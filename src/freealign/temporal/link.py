@@ -217,7 +217,8 @@ class LinkEvidence:
         n_matches: objects it matches in the newest frame.
         n_objects: distinct objects it matches in the frames its evidence counts.
         window_frames: frames in the window now.
-        motion_nats: the motion evidence over the window (nats; ``LinkConfig.stale_nats``).
+        motion_nats: the motion evidence over the window (nats; ``LinkConfig.stale_nats``;
+            0, like the two counts, while that test is off).
         n_moving: moving objects in the common view, summed over the window's frames.
         n_moving_matched: those of them with a partner under the pose.
     """
@@ -785,7 +786,7 @@ class LinkTracker:
         for h in self._hypotheses:
             h.T = E_inv @ h.T @ C
         view = _View(tables, np.eye(3), np.eye(3))
-        if self._views:
+        if self._views and self.config.stale_nats > -np.inf:
             prev, step = self._views[-1], self.config.moving_step_m
             view.ego_moving = _moving(tables.ga.centres,
                                       _apply(prev.ego_from, prev.tables.ga.centres), step)
@@ -915,7 +916,8 @@ class LinkTracker:
         if len(rival_T):
             rivals += rival_llr[transforms_differ(rival_T, T, centroid, acc)].tolist()
         margin = float(scores.evidence[b] - max(rivals))
-        motion_nats, n_moving, n_moving_matched = self._motion_evidence(T)
+        motion_nats, n_moving, n_moving_matched = (
+            self._motion_evidence(T) if cfg.stale_nats > -np.inf else (0.0, 0, 0))
         evidence = LinkEvidence(
             evidence_nats=float(scores.evidence[b]), margin_nats=margin,
             frame_evidence_nats=float(scores.frame_evidence[b]),
