@@ -61,6 +61,9 @@ def test_replay_attacker_is_never_accepted(tmp_path, scenes):
     assert r["attacker"] in r["agents"] and r["node_crashes"] == 0
     assert r["attacker_accepts"] == 0 and r["false_accepts"] == 0
     assert r["correct_accepts"] > 0  # the two honest agents still align
+    # only the two honest agents' links are scored: the attacker's node, fed another street,
+    # is no one's ego and no one's solvable collaborator
+    assert 0 < r["solvable_link_frames"] <= r["link_frames"] <= 2 * FRAMES
 
 
 @pytest.mark.parametrize(("field", "value"), [

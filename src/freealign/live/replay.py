@@ -465,7 +465,8 @@ def score(drive: Sequence[Frame], poses: Sequence[dict], fused: Sequence[dict], 
           offsets_s: dict[str, float], config: ReplayConfig) -> dict[str, Any]:
     """Score what the nodes published against the drive's truth (docs/design.md definitions).
 
-    A *link-frame* is (ego, collaborator, frame) whose message the relay delivered intact;
+    A *link-frame* is (ego, collaborator, frame) of two honest agents (not the attacker)
+    whose message the relay delivered intact;
     it is *solvable* when the two agents share >= 3 objects under the truth at that frame
     (:func:`freealign.datasets.cases.count_common`); an accepted pose is *correct* when its
     translation error against the true ``T_egoFrame_from_collabCapture`` (the ego frame
@@ -486,9 +487,10 @@ def score(drive: Sequence[Frame], poses: Sequence[dict], fused: Sequence[dict], 
     n = len(drive)
     pose = {a: [se2_from_4x4(f.agents[a].T_global_from_agent) for f in drive] for a in agents}
     solvable: dict[tuple[str, str, int], bool] = {}
-    for e in agents:
-        for c in agents:
-            if c == e or c == attacker:
+    honest = [a for a in agents if a != attacker]
+    for e in honest:  # the attacker's own node is fed another street: none of its links count
+        for c in honest:
+            if c == e:
                 continue
             for s in range(n):
                 if delivered.get((c, s)) != "ok":
@@ -525,7 +527,6 @@ def score(drive: Sequence[Frame], poses: Sequence[dict], fused: Sequence[dict], 
     first = 4
     live = APAccumulator(IOU_THRESHOLDS, limits)
     by_frame = {(r["agent"], int(r["seq"])): r for r in fused}
-    honest = [a for a in agents if a != attacker]
     for e in honest:
         for s in range(first, n):
             r = by_frame.get((e, s))
