@@ -94,7 +94,14 @@ def main() -> None:
              "processes on Zenoh (loopback, explicit endpoints)."), "", table, "",
              "Targets per run: " + "; ".join(
                  f"{r['run']}: " + ", ".join(f"{k} {verdict(v)}" for k, v in r["meets"].items())
-                 for r in results), "", machine_markdown(machine_info())]
+                 for r in results), ""]
+    wrong = [(r["run"], w) for r in results for w in r["false_accept_records"]]
+    if wrong:
+        lines += ["False accepts: " + "; ".join(
+            f"{run}: {w['agent']} <- {w['collaborator']} message {w['seq']} on own frame "
+            f"{w['ego_seq']}, {w['error_m']:.1f} m off (lag {w['lag_frames']} frames, "
+            f"{w['frames_tracked']} frames tracked)" for run, w in wrong), ""]
+    lines.append(machine_markdown(machine_info()))
     write_results("live_replay", {"machine": machine_info(), "runs": results},
                   "\n".join(lines) + "\n")
 

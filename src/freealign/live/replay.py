@@ -471,7 +471,8 @@ def score(drive: Sequence[Frame], poses: Sequence[dict], fused: Sequence[dict], 
     (:func:`freealign.datasets.cases.count_common`); an accepted pose is *correct* when its
     translation error against the true ``T_egoFrame_from_collabCapture`` (the ego frame
     ``ego_seq`` it names) is <= 3 m, else a *false accept*; every accept of the attacker's link
-    is a false accept. ``recall`` = solvable link-frames with a correct accept / solvable
+    is a false accept (each honest one is listed in ``false_accept_records``: ego, collaborator,
+    frames, error, lag, frames tracked). ``recall`` = solvable link-frames with a correct accept / solvable
     link-frames. Pose latency: ``published_s - received_s`` of every pose record. AP@0.5 of
     the fused records (``ap50_live``) against each ego's ground truth within the preset's
     range, over the frames the offline system scores (from ``buffer - 1`` on; a missing
@@ -500,6 +501,7 @@ def score(drive: Sequence[Frame], poses: Sequence[dict], fused: Sequence[dict], 
                 solvable[(e, c, s)] = count_common(ea.boxes[:, :2], ca.boxes[:, :2], T) >= 3
     correct: set[tuple[str, str, int]] = set()
     false_accepts = attacker_accepts = 0
+    wrong: list[dict[str, Any]] = []
     latencies: list[float] = []
     offset_errors: list[float] = []
     for r in poses:
@@ -518,6 +520,10 @@ def score(drive: Sequence[Frame], poses: Sequence[dict], fused: Sequence[dict], 
             correct.add((e, c, s))
         else:
             false_accepts += 1
+            wrong.append({"agent": e, "collaborator": c, "seq": s, "ego_seq": q,
+                          "error_m": float(err), "lag_frames": r.get("lag_frames"),
+                          "frames_tracked": r.get("frames_tracked"),
+                          "published_s": float(r["published_s"])})
         if r["clock_offset_s"] is not None:
             true_offset = offsets_s[c] - offsets_s[e]
             offset_errors.append(abs(float(r["clock_offset_s"]) - true_offset))
@@ -542,6 +548,7 @@ def score(drive: Sequence[Frame], poses: Sequence[dict], fused: Sequence[dict], 
         "correct_accepts": n_correct,
         "recall": n_correct / n_solvable if n_solvable else float("nan"),
         "false_accepts": false_accepts, "attacker_accepts": attacker_accepts,
+        "false_accept_records": wrong,
         "pose_records": len(poses),
         "pose_latency_ms_p50": _quantile_ms(latencies, 0.5),
         "pose_latency_ms_p99": _quantile_ms(latencies, 0.99),
