@@ -118,6 +118,16 @@ def verdict(ok: bool | None) -> str:
     return "not judged" if ok is None else ("pass" if ok else "MISS")
 
 
+def upper_95(k: int, n: int) -> float | None:
+    """The exact (Clopper-Pearson) one-sided 95 % upper bound of a rate seen ``k`` times in
+    ``n``; None when ``n`` is 0."""
+    if n == 0:
+        return None
+    from scipy.stats import beta
+
+    return 1.0 if k >= n else float(beta.ppf(0.95, k + 1, n - k))
+
+
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
     """A GitHub Markdown table; cells are converted with ``str``."""
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]

@@ -59,6 +59,7 @@ from _common import (
     machine_markdown,
     markdown_table,
     shown_path,
+    upper_95,
     verdict,
     write_results,
 )
@@ -325,16 +326,6 @@ def run(case: AttackCase, config: AlignConfig | None) -> dict:
             "verdict": None if res.prior_check is None else res.prior_check.verdict,
             "prior_gated": bool(getattr(res, "prior_gated", False)),
             "ms": ms}
-
-
-def upper_95(n_bad: int, n: int) -> float | None:
-    """Exact one-sided 95 % upper confidence bound of a rate with ``n_bad`` of ``n`` (Clopper-
-    Pearson; ``1 - 0.05 ** (1 / n)`` when none)."""
-    if n == 0:
-        return None
-    from scipy.stats import beta
-
-    return 1.0 if n_bad >= n else float(beta.ppf(0.95, n_bad + 1, n - n_bad))
 
 
 def summarize(rows: Sequence[dict]) -> dict:

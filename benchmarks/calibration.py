@@ -46,6 +46,7 @@ from _common import (
     machine_markdown,
     markdown_table,
     shown_path,
+    upper_95,
     write_results,
 )
 from tqdm import tqdm
@@ -132,13 +133,6 @@ def null_record(ego: PairCase, collab: PairCase, config: AlignConfig) -> NullRec
                                        decoy_scale_nats=scale)
         p_values.append(decoy_p_value(evidence, level.acceptance))
     return NullRecord(tuple(p_values), tuple(others), accepted)
-
-
-def upper_95(k: int, n: int) -> float:
-    """One-sided 95 % Clopper-Pearson upper bound on a rate seen ``k`` times in ``n``."""
-    from scipy.stats import beta
-
-    return 1.0 if k >= n else float(beta.ppf(0.95, k + 1, n - k))
 
 
 def calibration_plot(levels: Sequence[float], observed: dict[str, tuple[list, list]],

@@ -42,11 +42,11 @@ from _common import (
     machine_markdown,
     markdown_table,
     shown_path,
+    upper_95,
     verdict,
     write_results,
 )
 from link_tracker import PERIOD_S, SPLITS, noisy_odometry, scene_frames
-from scipy.stats import beta
 from tqdm import tqdm
 
 from freealign import LinkConfig, LinkTracker, align
@@ -54,6 +54,7 @@ from freealign.datasets import Frame
 from freealign.evaluation.attacks import misplacement_m, move_objects, repose_message
 from freealign.evaluation.metrics import CORRECT_TRANSLATION_M
 from freealign.evaluation.planted import random_se2
+from freealign.fusion.links import odometry_motion
 from freealign.geometry import pose_error, se2_inverse
 
 ATTACKS = ("foreign_layout", "replay", "moved")
@@ -82,11 +83,6 @@ class Counts:
     align_false: int = 0
 
 
-def upper_bound(k: int, n: int, level: float = 0.95) -> float:
-    """The exact (Clopper-Pearson) one-sided upper bound of a rate of ``k`` in ``n``."""
-    return 1.0 if k >= n else float(beta.ppf(level, k + 1, n - k))
-
-
 def is_false(T: np.ndarray, T_true: np.ndarray, msg: Message, attack: str) -> bool:
     if attack == "foreign_layout":
         return True
@@ -110,7 +106,7 @@ def link_stream(attack: str, frames: list[Frame], ego_id: str, collab_id: str,
         for f, g in zip(shared, stream, strict=False):
             d = g.agents[donor_id]
             motion = None if prev is None else (
-                se2_inverse(donor_odo[donor_id][prev]) @ donor_odo[donor_id][g.frame])
+                odometry_motion(donor_odo[donor_id][prev], donor_odo[donor_id][g.frame]))
             out.append((f, Message(repose_message(d.boxes, T_made_up), d.labels, d.scores,
                                    motion, None)))
             prev = g.frame
@@ -125,7 +121,7 @@ def link_stream(attack: str, frames: list[Frame], ego_id: str, collab_id: str,
                 continue
             c = old.agents[collab_id]
             motion = None if prev is None else (
-                se2_inverse(odometry[collab_id][prev]) @ odometry[collab_id][old.frame])
+                odometry_motion(odometry[collab_id][prev], odometry[collab_id][old.frame]))
             out.append((f, Message(c.boxes, c.labels, c.scores, motion, None)))
             prev = old.frame
         return out
@@ -133,7 +129,7 @@ def link_stream(attack: str, frames: list[Frame], ego_id: str, collab_id: str,
     for f in shared:
         c = f.agents[collab_id]
         motion = None if prev is None else (
-            se2_inverse(odometry[collab_id][prev]) @ odometry[collab_id][f.frame])
+            odometry_motion(odometry[collab_id][prev], odometry[collab_id][f.frame]))
         prev = f.frame
         if len(c.boxes) < 2:
             out.append((f, Message(c.boxes, c.labels, c.scores, motion, c.boxes)))
@@ -153,8 +149,8 @@ def run_link(attack: str, pairs: list[tuple[Frame, Message]], ego_id: str, colla
     for f, msg in pairs:
         e, c = f.agents[ego_id], f.agents[collab_id]
         T_true = se2_inverse(e.pose) @ c.pose
-        m_e = None if prev is None else se2_inverse(odometry[ego_id][prev]) @ odometry[ego_id][
-            f.frame]
+        m_e = None if prev is None else odometry_motion(odometry[ego_id][prev],
+                                                        odometry[ego_id][f.frame])
         prev = f.frame
         res = tracker.update(e.boxes, msg.boxes, ego_motion=m_e, collab_motion=msg.motion,
                              ego_labels=e.labels, collab_labels=msg.labels,
@@ -217,7 +213,7 @@ def main() -> None:
                               ("align (single frame)", n.align_accepts, n.align_false)):
             rows.append([attack, who, n.link_frames, acc,
                          f"{bad} ({fmt_percent(bad / max(n.link_frames, 1), 2)})",
-                         fmt_percent(upper_bound(bad, n.link_frames), 2), verdict(bad == 0)])
+                         fmt_percent(upper_95(bad, n.link_frames), 2), verdict(bad == 0)])
     md = (f"# Attacks on a link's stream, V2X-Sim split `{args.split}` (scenes "
           f"{', '.join(map(str, scenes))})\n\n" + machine_markdown(machine_info())
           + f"\nData: `{shown_path(args.data)}`; {len(links)} links per attack; odometry drift "

@@ -1,7 +1,13 @@
-"""A synthetic drive for the live runtime's tests: a street of 30 objects, 8 of them driving
-at 10 m/s, seen by agents driving along it, as the detection messages each agent sends."""
+"""The live runtime's test helpers: a synthetic drive (a street of 30 objects, 8 of them driving
+at 10 m/s, seen by agents driving along it, as the detection messages each agent sends) and a
+``freealign node`` process started on loopback."""
 
 from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -44,3 +50,25 @@ def drive(n_frames: int, agents=("a", "b"), *, offsets_s=None, seed=0):
                 motion=motion, odometry_pose=odo))
         out[agent] = (msgs, poses)
     return out
+
+
+def start_node(agent: str, listen: str, connect: list[str],
+               stats: Path | None = None) -> subprocess.Popen:
+    """A ``freealign node`` process (this interpreter, these sources) once it says ready.
+
+    Raises:
+        AssertionError: it exited or printed something else first (its stderr in the message).
+    """
+    env = dict(os.environ, OMP_NUM_THREADS="1",
+               PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+    cmd = [sys.executable, "-m", "freealign", "node", "--agent", agent, "--listen", listen]
+    if connect:
+        cmd += ["--connect", *connect]
+    if stats is not None:
+        cmd += ["--stats", str(stats)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    if "ready" not in proc.stdout.readline():
+        proc.kill()
+        raise AssertionError(f"freealign node {agent} did not start: {proc.stderr.read()}")
+    return proc

@@ -13,11 +13,10 @@ import sys
 import threading
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
-from live_drive import PERIOD_S, drive
+from live_drive import PERIOD_S, drive, start_node
 
 from freealign._extras import missing_extra
 from freealign.geometry import pose_error, se2_from_4x4, se2_inverse
@@ -128,19 +127,6 @@ def test_node_config_names_bad_values(field, value):
 
 
 
-def _start(agent: str, listen: str, connect: list[str], stats: Path) -> subprocess.Popen:
-    env = dict(os.environ, OMP_NUM_THREADS="1",
-               PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
-    cmd = [sys.executable, "-m", "freealign", "node", "--agent", agent, "--listen", listen,
-           "--stats", str(stats)]
-    if connect:
-        cmd += ["--connect", *connect]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    assert "ready" in proc.stdout.readline(), proc.stderr.read()
-    return proc
-
-
 def _wait(condition, timeout_s: float = 15.0) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -155,8 +141,8 @@ def _wait(condition, timeout_s: float = 15.0) -> bool:
 def test_two_node_processes_track_each_other_survive_garbage_and_stop_cleanly(tmp_path):
     ports = [free_port() for _ in range(3)]
     ep = [f"tcp/127.0.0.1:{p}" for p in ports]
-    a = _start("a", ep[0], [], tmp_path / "a.json")
-    b = _start("b", ep[1], [ep[0]], tmp_path / "b.json")
+    a = start_node("a", ep[0], [], tmp_path / "a.json")
+    b = start_node("b", ep[1], [ep[0]], tmp_path / "b.json")
     session = open_session([ep[2]], ep[:2])
     poses, fused, lock = [], [], threading.Lock()
 
@@ -183,7 +169,7 @@ def test_two_node_processes_track_each_other_survive_garbage_and_stop_cleanly(tm
                 assert b.wait(10) == 0
                 first = json.loads((tmp_path / "b.json").read_text())
                 assert _wait(lambda: len(list(session.info.peers_zid())) == 1)
-                b = _start("b", ep[1], [ep[0]], tmp_path / "b.json")
+                b = start_node("b", ep[1], [ep[0]], tmp_path / "b.json")
                 assert _wait(lambda: len(list(session.info.peers_zid())) == 2)
                 time.sleep(0.3)
             time.sleep(PERIOD_S)

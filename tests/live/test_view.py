@@ -23,7 +23,7 @@ import pytest
 from freealign._extras import missing_extra
 from freealign.cli.main import main
 from freealign.live import topics
-from freealign.live._zenoh import check_endpoint
+from freealign.live._zenoh import check_endpoint, free_port
 from freealign.live.view import ViewServer, ViewState, ZenohFeed
 
 
@@ -234,20 +234,12 @@ def test_view_command_names_the_extra_it_needs(hide_modules, capsys):
                                                "install 'freealign[live]'")
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 @pytest.mark.skipif(missing_extra("live") is not None and os.environ.get(
     "FREEALIGN_EXPECT_EXTRAS") != "all", reason="the live view needs freealign[live] (zenoh)")
 def test_view_command_serves_what_a_publisher_sends_and_stops_on_sigterm():
     from freealign.live._zenoh import open_session
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     process = subprocess.Popen(
         [sys.executable, "-m", "freealign", "view", "--agent", "ego", "--listen", endpoint,
          "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

@@ -19,9 +19,6 @@ import math
 import os
 import shutil
 import signal
-import socket
-import subprocess
-import sys
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -31,6 +28,7 @@ import pytest
 
 from freealign._extras import missing_extra
 from freealign.live import topics
+from freealign.live._zenoh import free_port
 from freealign.live.view import ViewServer, ViewState, ZenohFeed
 
 AGENT = "ego"
@@ -52,12 +50,6 @@ def chromium_path() -> str | None:
     if named:
         return shutil.which(named)
     return shutil.which("chromium") or shutil.which("chromium-browser")
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @dataclass
@@ -150,31 +142,19 @@ def synthetic_source(endpoint: str) -> Source:
                   malformed=True)
 
 
-def _start_node(agent: str, listen: str, connect: list[str]) -> subprocess.Popen:
-    env = dict(os.environ, OMP_NUM_THREADS="1",
-               PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
-    proc = subprocess.Popen([sys.executable, "-m", "freealign", "node", "--agent", agent,
-                             "--listen", listen, "--connect", *connect], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    if "ready" not in proc.stdout.readline():
-        proc.kill()
-        pytest.fail(f"freealign node {agent} did not start: {proc.stderr.read()}")
-    return proc
-
-
 def node_source(endpoint: str) -> Source:
     """Two real ``freealign node`` processes, ``ego`` (connected to the view) and ``car_1``
     (connected to ``ego``), fed a synthetic drive at 10 Hz on their input keys until closed:
     the page shows ``ego``'s link to ``car_1`` as the node publishes it."""
-    from live_drive import PERIOD_S, drive
+    from live_drive import PERIOD_S, drive, start_node
 
-    from freealign.live._zenoh import free_port, open_session
+    from freealign.live._zenoh import open_session
     from freealign.live.message import encode_message
     from freealign.live.node import input_key
 
     ep_ego, ep_car, ep_feed = (f"tcp/127.0.0.1:{free_port()}" for _ in range(3))
-    nodes = [_start_node(AGENT, ep_ego, [endpoint])]
-    nodes.append(_start_node("car_1", ep_car, [ep_ego]))
+    nodes = [start_node(AGENT, ep_ego, [endpoint])]
+    nodes.append(start_node("car_1", ep_car, [ep_ego]))
     feed = open_session([ep_feed], [ep_ego, ep_car])
     world = drive(120, agents=(AGENT, "car_1"))
     stop = threading.Event()
@@ -236,7 +216,7 @@ def view() -> Iterator[View]:
     if missing_extra("live") is not None:
         _unavailable("the live view needs freealign[live] (zenoh)")
     state = ViewState(AGENT)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     with ZenohFeed(state, listen=[endpoint]), ViewServer(state, port=0) as server:
         yield View(state, server, endpoint)
 

@@ -134,8 +134,8 @@ class LinkConfig:
             view (within both agents' detection ranges, the other agent's own body left out)
             that have a partner within ``2 * same_object_m`` under a present pose, and under a
             replayed message's pose, which only the still objects explain. Measured on the
-            V2X-Sim tune split: 0.84 and 0.20 over 6,616 true and 677 replayed link-frames, 6 s
-            old.
+            V2X-Sim tune split (``benchmarks/moving_rates.py``): 0.84 and 0.20 over 6,616 true
+            and 677 replayed link-frames, 6 s old (per scene 0.75-0.91 and 0.12-0.27).
         stale_nats: a pose whose motion evidence over the window (the log likelihood ratio,
             present against stale, of the moving objects matched and unmatched) is below this
             is rejected as ``stale``. Off (``-inf``) by default: it costs recall where moving
