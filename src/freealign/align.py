@@ -59,15 +59,21 @@ class AlignConfig:
             first noise level tried. The edge tolerance of MASS is ``6 * centre_noise_m`` (a
             difference of two noisy distances has about twice one centre's noise; three
             standard deviations of it); the acceptance test's distances scale with it too.
-        max_centre_noise_m: self-calibration: an alignment rejected at ``centre_noise_m`` is
-            searched again once at this noise level (m), every tolerance and threshold that
-            derives from the noise following it; the result reports the level that answered
-            (``AlignResult.noise_m``) and the noise its residuals show
-            (``AlignResult.noise_estimate_m``). None, or a value not above
-            ``centre_noise_m``: only ``centre_noise_m`` is tried.
-        heading_noise_factor: at that second level, the heading tolerance of the search and
-            the heading spread and largest heading residual of the acceptance test are this
-            many times wider (a detector whose centres are noisier usually has noisier yaws).
+        max_centre_noise_m: self-calibration of the centre noise: an alignment rejected at
+            ``centre_noise_m`` (and at the heading level) is searched again once at this noise
+            level (m), every tolerance and threshold that derives from the noise following it,
+            and the headings widened as at the heading level; the result reports the level
+            that answered (``AlignResult.noise_m``, ``AlignResult.heading_noise_deg``) and the
+            noise its residuals show (``AlignResult.noise_estimate_m``). None, or a value not
+            above ``centre_noise_m``: no such level.
+        calibrate_heading: self-calibration of the heading noise: an alignment rejected at the
+            first level is searched again at the same centre noise with the headings widened
+            (a detector whose yaws are a few degrees off loses most true matches to the
+            first level's heading tolerance). False: no such level. Skipped when
+            ``heading_tolerance_deg`` is None or ``heading_noise_factor`` is 1.
+        heading_noise_factor: at the heading level and at the ``max_centre_noise_m`` level,
+            the heading tolerance of the search and the heading spread and largest heading
+            residual of the acceptance test are this many times wider (at most 45 deg).
         distance_tolerance_m: overrides the derived edge tolerance (m).
         association_gate_m: re-association gate under the estimated transform (m); default
             ``10 * centre_noise_m`` within [1, 2] m (a wider gate reaches the neighbouring
@@ -104,7 +110,8 @@ class AlignConfig:
 
     centre_noise_m: float = 0.1
     max_centre_noise_m: float | None = 0.4
-    heading_noise_factor: float = 2.0
+    calibrate_heading: bool = True
+    heading_noise_factor: float = 3.0
     distance_tolerance_m: float | None = None
     association_gate_m: float | None = None
     heading_tolerance_deg: float | None = 12.0
@@ -123,6 +130,8 @@ class AlignConfig:
         check_positive("centre_noise_m", self.centre_noise_m)
         check_positive("max_centre_noise_m", self.max_centre_noise_m, optional=True)
         check_positive("heading_noise_factor", self.heading_noise_factor)
+        if not isinstance(self.calibrate_heading, bool):
+            raise ValueError(f"calibrate_heading: expected a bool, got {self.calibrate_heading!r}")
         if self.heading_noise_factor < 1.0:
             raise ValueError(f"heading_noise_factor: expected >= 1, got {self.heading_noise_factor}")
         check_positive("prior_gate_m", self.prior_gate_m, optional=True)
@@ -159,17 +168,16 @@ class AlignConfig:
         return min(max(1.0, 10.0 * self.centre_noise_m), 2.0)
 
     def levels(self) -> tuple[AlignConfig, ...]:
-        """The configurations the self-calibration tries, in order: this one, then (with
-        ``max_centre_noise_m``) the looser detector model: that centre noise, and the heading
-        tolerances and the heading noise of the evidence widened ``heading_noise_factor``
-        times."""
+        """The configurations the self-calibration tries, in order, until one accepts: this
+        one; the heading level (``calibrate_heading``: the same centre noise, the heading
+        tolerance of the search and the heading noise of the evidence widened
+        ``heading_noise_factor`` times); the noise level (``max_centre_noise_m``: that centre
+        noise, the headings widened the same). Each derived level has no levels of its own."""
         return self._levels
 
     @cached_property
     def _levels(self) -> tuple[AlignConfig, ...]:
         # computed once per (frozen) configuration: every align() call asks for it
-        if self.max_centre_noise_m is None or self.max_centre_noise_m <= self.centre_noise_m:
-            return (self,)
         f = self.heading_noise_factor
         acc = replace(self.acceptance,
                       heading_sigma_deg=self.acceptance.heading_sigma_deg * f,
@@ -177,8 +185,14 @@ class AlignConfig:
                                                    45.0))
         heading = (None if self.heading_tolerance_deg is None
                    else min(self.heading_tolerance_deg * f, 45.0))
-        return (self, replace(self, centre_noise_m=self.max_centre_noise_m,
-                              heading_tolerance_deg=heading, acceptance=acc))
+        wide = replace(self, max_centre_noise_m=None, calibrate_heading=False,
+                       heading_tolerance_deg=heading, acceptance=acc)
+        levels = [self]
+        if self.calibrate_heading and self.heading_tolerance_deg is not None and f > 1.0:
+            levels.append(wide)
+        if self.max_centre_noise_m is not None and self.max_centre_noise_m > self.centre_noise_m:
+            levels.append(replace(wide, centre_noise_m=self.max_centre_noise_m))
+        return tuple(levels)
 
     def mass_config(self) -> MassConfig:
         """The search configuration with this config's tolerances."""
@@ -209,6 +223,9 @@ class AlignResult:
             (``AlignConfig.prior_gate_m``), False when from the full search.
         noise_m: the centre-noise level (m) whose search answered (one of
             ``AlignConfig.levels()``).
+        heading_noise_deg: the heading spread of a true match (deg) that level's evidence
+            was weighed with (``AcceptanceConfig.heading_sigma_deg``, widened at the heading
+            and noise levels).
         noise_estimate_m: the per-axis centre noise (m) estimated from the matched pairs'
             residuals, with the level in use as prior (:func:`freealign.noise.noise_from_residuals`);
             nan when there are fewer than two matches.
@@ -229,6 +246,7 @@ class AlignResult:
     prior_check: PriorCheck | None = None
     prior_gated: bool = False
     noise_m: float = float("nan")
+    heading_noise_deg: float = float("nan")
     noise_estimate_m: float = float("nan")
     collab_centres: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
     left_handed: bool = False
@@ -266,7 +284,7 @@ class AlignResult:
         yaw [rad]``; None when rejected or without a fit, as from a baseline), ``x_m``,
         ``y_m``, ``yaw_deg``, ``handedness`` (``"right"`` or ``"left"``, the frames everything
         is expressed in), ``n_matches``, ``matches``, ``score``, ``noise_m``,
-        ``noise_estimate_m``, ``prior_check`` (None without a prior), and ``ego_frame_id``,
+        ``heading_noise_deg``, ``noise_estimate_m``, ``prior_check`` (None without a prior), and ``ego_frame_id``,
         ``collab_frame_id``, ``timestamp`` (s) when given (docs/formats.md, "Pose out").
 
         Raises:
@@ -290,6 +308,7 @@ class AlignResult:
             "matches": np.asarray(self.matches, dtype=np.int64).reshape(-1, 2).tolist(),
             "score": _json_number(self.score),
             "noise_m": _json_number(self.noise_m),
+            "heading_noise_deg": _json_number(self.heading_noise_deg),
             "noise_estimate_m": _json_number(self.noise_estimate_m),
             "prior_check": None if self.prior_check is None else {
                 "verdict": self.prior_check.verdict,
@@ -326,7 +345,8 @@ def _mirror_result(result: AlignResult) -> AlignResult:
 def _rejected(reason: str, matches: NDArray | None = None, score: float = float("inf"),
               evidence: Evidence | None = None, estimate: NDArray | None = None,
               noise_m: float = float("nan"), noise_estimate_m: float = float("nan"),
-              collab_centres: NDArray | None = None) -> AlignResult:
+              collab_centres: NDArray | None = None,
+              heading_noise_deg: float = float("nan")) -> AlignResult:
     return AlignResult(
         success=False,
         transform=np.eye(3),
@@ -336,6 +356,7 @@ def _rejected(reason: str, matches: NDArray | None = None, score: float = float(
         evidence=evidence,
         estimate=np.eye(3) if estimate is None else estimate,
         noise_m=noise_m,
+        heading_noise_deg=heading_noise_deg,
         noise_estimate_m=noise_estimate_m,
         collab_centres=np.zeros((0, 2)) if collab_centres is None else collab_centres,
     )
@@ -683,7 +704,9 @@ def _decide(tables: PairTables, ranked: Ranked, cfg: AlignConfig,
     if reason != "ok":
         return _rejected(reason, matches=matches, score=best.score, evidence=evidence,
                          estimate=T, noise_m=cfg.centre_noise_m, noise_estimate_m=noise,
-                         collab_centres=centres)
+                         collab_centres=centres,
+                         heading_noise_deg=cfg.acceptance.heading_sigma_deg)
     return AlignResult(success=True, transform=T, matches=matches, score=best.score,
                        reason="ok", evidence=evidence, estimate=T, noise_m=cfg.centre_noise_m,
+                       heading_noise_deg=cfg.acceptance.heading_sigma_deg,
                        noise_estimate_m=noise, collab_centres=centres)
