@@ -17,9 +17,10 @@ Usage::
 
     python benchmarks/calibration.py [--split test|tune] [--pairs-per-cell N] [--cells NAME ...]
                                      [--v2xsim-pairs N] [--levels A1 A2 ...] [--data PATH]
-                                     [--no-v2xsim]
+                                     [--no-v2xsim] [--set KEY=VALUE ...] [--name NAME]
 
-Writes ``results/calibration_<split>.json``, ``.md`` and ``.png``.
+``--set`` changes an :class:`freealign.AlignConfig` field as in ``trust.py``. Writes
+``results/calibration_<split>.json``, ``.md`` and ``.png`` (``--name``: under that name).
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ from _common import (
     write_results,
 )
 from tqdm import tqdm
-from trust import V2XSIM_ROW, grid_cases
+from trust import V2XSIM_ROW, config_from, grid_cases
 
 from freealign import AlignConfig
 from freealign.acceptance import decoy_p_value
@@ -120,7 +121,7 @@ def null_record(ego: PairCase, collab: PairCase, config: AlignConfig) -> NullRec
     accepted = ALIGN.align_graphs(ga, gb, config).success  # align() on the graphs built above
     p_values, others = [], []
     for level in config.levels():
-        plain = dataclasses.replace(level, max_centre_noise_m=None,
+        plain = dataclasses.replace(level, max_centre_noise_m=None, calibrate_heading=False,
                                     acceptance=dataclasses.replace(level.acceptance,
                                                                    decoy_level=None))
         result = ALIGN.align_graphs(ga, gb, plain)
@@ -183,6 +184,10 @@ def main(argv: list[str] | None = None) -> None:
                         default=Path(os.environ.get("FREEALIGN_DATA", DEFAULT_DATA)),
                         help=f"the V2X-Sim folder (default: $FREEALIGN_DATA, else {DEFAULT_DATA})")
     parser.add_argument("--no-v2xsim", action="store_true", help="leave out the V2X-Sim row")
+    parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                        help="an AlignConfig field, nested with dots (repeatable)")
+    parser.add_argument("--name", default=None,
+                        help="results file name (default: calibration_<split>)")
     args = parser.parse_args(argv)
     if args.pairs_per_cell < 1:
         parser.error("--pairs-per-cell must be >= 1")
@@ -190,13 +195,13 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--levels: every level must lie in (0, 0.5)")
     try:
         cells = grid_cells(args.cells)
+        config, applied = config_from(args.sets)
     except ValueError as exc:
         parser.error(str(exc))
     levels = sorted(args.levels, reverse=True)
-    default_level = AlignConfig().acceptance.decoy_level
+    default_level = config.acceptance.decoy_level
     sim_split, v2x_split = f"sim-{args.split}", f"v2xsim-{args.split}"
     info = machine_info()
-    config = AlignConfig()
 
     # twice the pairs: enough scenes that every ego view has a collaborator view of another
     sources, scenes, _ = grid_cases(sim_split, cells, 2 * args.pairs_per_cell)
@@ -257,7 +262,9 @@ def main(argv: list[str] | None = None) -> None:
     md = [f"# Decoy-test calibration on the {args.split} split\n", machine_markdown(info),
           (f"\nNull pairs: the ego view of one pair against the collaborator view of a pair of "
           f"another scene, {args.pairs_per_cell} per cell at most; simulator `{sim_split}` "
-          f"({len(scenes)} scenes), {where}. Labels and scores passed. Each entry: null pairs "
+          f"({len(scenes)} scenes), {where}. Labels and scores passed"
+          + (f"; `AlignConfig` overrides {applied}" if applied else "")
+          + ". Each entry: null pairs "
           "that pass (share in brackets); calibrated means at most the stated level. Pooled "
           "rows: `<=` is the one-sided 95 % upper bound (Clopper-Pearson) on the rate.\n"),
           ("\n## The decoy test alone\n\nThe smallest decoy p-value over `align`'s noise "
@@ -272,7 +279,8 @@ def main(argv: list[str] | None = None) -> None:
           (f"\nWorst cell: **{worst['accepted']}** "
           f"({over(results[worst['accepted']], 'accepted'):.2f}x the stated level at its worst "
           "level).\n")]
-    png = RESULTS_DIR / f"calibration_{args.split}.png"
+    name = args.name or f"calibration_{args.split}"
+    png = RESULTS_DIR / f"{name}.png"
     RESULTS_DIR.mkdir(parents=True, exist_ok=True)
     calibration_plot(levels, {n: (r["observed"], r["accepted"]) for n, r in results.items()},
                      {n: r["n_null_pairs"] for n, r in results.items()}, png, args.split,
@@ -280,11 +288,11 @@ def main(argv: list[str] | None = None) -> None:
     md.append(f"\n![calibration]({png.name})\n")
     data = {"machine": info,
             "settings": {"split": args.split, "pairs_per_cell": args.pairs_per_cell,
-                         "levels": levels,
+                         "levels": levels, "config_overrides": applied,
                          "data": None if args.no_v2xsim else shown_path(args.data),
                          "scenes": [dataclasses.asdict(s) for s in scenes]},
             "results": results, "pooled_grid": pooled, "worst": worst}
-    write_results(f"calibration_{args.split}", data, "".join(md))
+    write_results(name, data, "".join(md))
 
 
 if __name__ == "__main__":

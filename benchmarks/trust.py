@@ -25,9 +25,10 @@ Usage::
 
     python benchmarks/trust.py [--split test|tune] [--cells NAME ...] [--pairs-per-cell N]
                                [--jobs J] [--set KEY=VALUE ...] [--sweep KEY=V1,V2,...]
-                               [--data PATH] [--no-v2xsim]
+                               [--data PATH] [--no-v2xsim] [--name NAME]
 
-Writes ``results/trust_<split>.json`` and ``results/trust_<split>.md``.
+Writes ``results/trust_<split>.json`` and ``results/trust_<split>.md`` (``--name``: under that
+name instead).
 """
 
 from __future__ import annotations
@@ -310,6 +311,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="the V2X-Sim folder (default: $FREEALIGN_DATA, else "
                              f"{DEFAULT_DATA})")
     parser.add_argument("--no-v2xsim", action="store_true", help="leave out the V2X-Sim row")
+    parser.add_argument("--name", default=None,
+                        help="results file name (default: trust_<split>)")
     args = parser.parse_args(argv)
     if args.pairs_per_cell < 1 or args.jobs < 1:
         parser.error("--pairs-per-cell and --jobs must be >= 1")
@@ -411,7 +414,7 @@ def main(argv: list[str] | None = None) -> None:
         "worst": worst_cells,
         "calibration": calibration,
     }
-    write_results(f"trust_{args.split}", data, "".join(md))
+    write_results(args.name or f"trust_{args.split}", data, "".join(md))
 
 
 if __name__ == "__main__":

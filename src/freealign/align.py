@@ -66,14 +66,18 @@ class AlignConfig:
             that answered (``AlignResult.noise_m``, ``AlignResult.heading_noise_deg``) and the
             noise its residuals show (``AlignResult.noise_estimate_m``). None, or a value not
             above ``centre_noise_m``: no such level.
-        calibrate_heading: self-calibration of the heading noise: an alignment rejected at the
-            first level is searched again at the same centre noise with the headings widened
-            (a detector whose yaws are a few degrees off loses most true matches to the
-            first level's heading tolerance). False: no such level. Skipped when
+        calibrate_heading: self-calibration of the heading noise (opt-in): an alignment
+            rejected at the first level is searched again at the same centre noise with the
+            headings widened, before the ``max_centre_noise_m`` level (a detector whose yaws
+            are several degrees off loses true matches to the first level's heading
+            tolerance). It adds recall on such detectors and lets more pairs that share
+            nothing pass (``docs/trust.md``, "Noise self-calibration"). Skipped when
             ``heading_tolerance_deg`` is None or ``heading_noise_factor`` is 1.
         heading_noise_factor: at the heading level and at the ``max_centre_noise_m`` level,
             the heading tolerance of the search and the heading spread and largest heading
-            residual of the acceptance test are this many times wider (at most 45 deg).
+            residual of the acceptance test are this many times wider (at most 45 deg). 3
+            suits a detector whose yaws are several degrees off (more recall there, as many
+            null pairs pass; less on clean yaws that need the second level: docs/trust.md).
         distance_tolerance_m: overrides the derived edge tolerance (m).
         association_gate_m: re-association gate under the estimated transform (m); default
             ``10 * centre_noise_m`` within [1, 2] m (a wider gate reaches the neighbouring
@@ -110,8 +114,8 @@ class AlignConfig:
 
     centre_noise_m: float = 0.1
     max_centre_noise_m: float | None = 0.4
-    calibrate_heading: bool = True
-    heading_noise_factor: float = 3.0
+    calibrate_heading: bool = False
+    heading_noise_factor: float = 2.0
     distance_tolerance_m: float | None = None
     association_gate_m: float | None = None
     heading_tolerance_deg: float | None = 12.0
@@ -131,7 +135,8 @@ class AlignConfig:
         check_positive("max_centre_noise_m", self.max_centre_noise_m, optional=True)
         check_positive("heading_noise_factor", self.heading_noise_factor)
         if not isinstance(self.calibrate_heading, bool):
-            raise ValueError(f"calibrate_heading: expected a bool, got {self.calibrate_heading!r}")
+            got = self.calibrate_heading
+            raise ValueError(f"calibrate_heading: expected a bool, got {got!r}")  # noqa: TRY004 (docs/design.md: bad input is ValueError)
         if self.heading_noise_factor < 1.0:
             raise ValueError(f"heading_noise_factor: expected >= 1, got {self.heading_noise_factor}")
         check_positive("prior_gate_m", self.prior_gate_m, optional=True)

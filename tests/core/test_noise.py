@@ -79,13 +79,14 @@ def test_a_clean_pair_answers_at_the_first_level(planted_pair):
 
 
 def test_noise_levels_follow_the_config():
-    assert [c.centre_noise_m for c in AlignConfig().levels()] == [0.1, 0.1, 0.4]
-    assert [c.centre_noise_m for c in AlignConfig(max_centre_noise_m=None).levels()] == [0.1, 0.1]
-    assert [c.centre_noise_m for c in AlignConfig(calibrate_heading=False).levels()] == [0.1, 0.4]
-    assert [c.centre_noise_m for c in AlignConfig(centre_noise_m=0.5).levels()] == [0.5, 0.5]
-    plain = AlignConfig(max_centre_noise_m=None, calibrate_heading=False)
+    assert [c.centre_noise_m for c in AlignConfig().levels()] == [0.1, 0.4]
+    assert [c.centre_noise_m for c in AlignConfig(calibrate_heading=True).levels()] == [
+        0.1, 0.1, 0.4]
+    assert [c.centre_noise_m for c in AlignConfig(max_centre_noise_m=None).levels()] == [0.1]
+    assert [c.centre_noise_m for c in AlignConfig(centre_noise_m=0.5).levels()] == [0.5]
+    plain = AlignConfig(max_centre_noise_m=None)
     assert plain.levels() == (plain,)
-    assert len(AlignConfig(heading_noise_factor=1.0).levels()) == 2  # no heading level
+    assert len(AlignConfig(calibrate_heading=True, heading_noise_factor=1.0).levels()) == 2
     with pytest.raises(ValueError, match="max_centre_noise_m"):
         AlignConfig(max_centre_noise_m=-1.0)
     with pytest.raises(ValueError, match="calibrate_heading"):
@@ -93,16 +94,22 @@ def test_noise_levels_follow_the_config():
 
 
 def test_the_later_levels_widen_the_heading_model():
-    first, heading, noise = AlignConfig().levels()
-    assert first == AlignConfig()
+    first, noise = AlignConfig().levels()
+    _, heading, noise_h = AlignConfig(calibrate_heading=True).levels()
+    assert first == AlignConfig() and noise_h == noise
     for level in (heading, noise):
-        assert level.heading_tolerance_deg == pytest.approx(36.0)
-        assert level.acceptance.heading_sigma_deg == pytest.approx(9.0)
-        assert level.acceptance.max_heading_residual_deg == pytest.approx(30.0)
+        assert level.heading_tolerance_deg == pytest.approx(24.0)
+        assert level.acceptance.heading_sigma_deg == pytest.approx(6.0)
+        assert level.acceptance.max_heading_residual_deg == pytest.approx(20.0)
         assert level.levels() == (level,)  # a derived level has no levels of its own
+    wide = AlignConfig(heading_noise_factor=3.0).levels()[1]
+    assert wide.heading_tolerance_deg == pytest.approx(36.0)
+    assert wide.acceptance.heading_sigma_deg == pytest.approx(9.0)
+    assert wide.acceptance.max_heading_residual_deg == pytest.approx(30.0)
+    assert AlignConfig(heading_noise_factor=5.0).levels()[1].heading_tolerance_deg == 45.0
     assert heading.centre_noise_m == pytest.approx(0.1)
     assert noise.centre_noise_m == pytest.approx(0.4)
-    distance_only = AlignConfig(heading_tolerance_deg=None).levels()
+    distance_only = AlignConfig(heading_tolerance_deg=None, calibrate_heading=True).levels()
     assert len(distance_only) == 2 and distance_only[1].heading_tolerance_deg is None
     with pytest.raises(ValueError, match="heading_noise_factor"):
         AlignConfig(heading_noise_factor=0.5)
@@ -112,7 +119,6 @@ def test_noisy_headings_are_aligned_at_the_heading_level():
     """8 deg of heading noise on both sides of 10 common objects (0.05 m centre noise): the
     first level's 12 deg heading tolerance loses pairs that the heading level recovers at the
     same centre noise, and the result says which heading noise it weighed the evidence with."""
-    first_only = dict(max_centre_noise_m=None, calibrate_heading=False)
     fixed_ok = calibrated_ok = at_heading_level = 0
     for seed in range(12):
         rng = np.random.default_rng(200 + seed)
@@ -120,15 +126,16 @@ def test_noisy_headings_are_aligned_at_the_heading_level():
         ego, collab = pair.ego_boxes.copy(), pair.collab_boxes.copy()
         ego[:, 6] += np.radians(rng.normal(0.0, 8.0, len(ego)))
         collab[:, 6] += np.radians(rng.normal(0.0, 8.0, len(collab)))
-        fixed = align(ego, collab, config=AlignConfig(**first_only))
-        res = align(ego, collab, config=AlignConfig(max_centre_noise_m=None))
+        fixed = align(ego, collab, config=AlignConfig(max_centre_noise_m=None))
+        res = align(ego, collab, config=AlignConfig(max_centre_noise_m=None,
+                                                    calibrate_heading=True))
         fixed_ok += fixed.success and pose_error(fixed.transform, pair.T_ego_from_collab)[0] < 3
         if fixed.success:
             assert fixed.heading_noise_deg == pytest.approx(3.0)
         ok = res.success and pose_error(res.transform, pair.T_ego_from_collab)[0] < 3
         calibrated_ok += ok
-        if ok and res.heading_noise_deg == pytest.approx(9.0):
+        if ok and res.heading_noise_deg == pytest.approx(6.0):
             at_heading_level += 1
             assert res.noise_m == pytest.approx(0.1)
-            assert res.to_dict()["heading_noise_deg"] == pytest.approx(9.0)
+            assert res.to_dict()["heading_noise_deg"] == pytest.approx(6.0)
     assert calibrated_ok == 12 and fixed_ok <= 9 and at_heading_level >= 3
