@@ -43,6 +43,7 @@ from _common import (
 
 from freealign.align import AlignConfig
 from freealign.fusion.systems import SYSTEMS, ExperimentConfig, SystemsReport, run_systems
+from freealign.temporal.link import LinkConfig
 
 SIGMAS = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0)
 ATTACKS = ("none", "offset", "ego_pose")
@@ -125,6 +126,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--centre-noise-m", type=float, default=None,
                         help="FreeAlign's AlignConfig.centre_noise_m (default: its default)")
     parser.add_argument("--name", default=None, help="results name (default detection[_P])")
+    parser.add_argument("--calibrate-noise", action="store_true",
+                        help="the link trackers work at each link's noise "
+                             "(LinkConfig.calibrate_noise)")
     args = parser.parse_args(argv)
     from freealign.sim import make_config, simulate
 
@@ -138,7 +142,9 @@ def main(argv: list[str] | None = None) -> None:
 
     def run(label: str, **kw) -> SystemsReport:
         start = time.perf_counter()
-        rep = run_systems(frames, ExperimentConfig(align=align_cfg, **kw), period_s=period,
+        link = LinkConfig(align=align_cfg, calibrate_noise=True) if args.calibrate_noise else None
+        rep = run_systems(frames, ExperimentConfig(align=align_cfg, link=link, **kw),
+                          period_s=period,
                           limits_m=limits,
                           rng=args.seed, progress=True)
         seconds[label] = time.perf_counter() - start

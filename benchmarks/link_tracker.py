@@ -263,13 +263,18 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--stale-nats", type=float, default=LinkConfig.stale_nats,
                         help="LinkConfig.stale_nats, the motion test's threshold (default -inf: off)")
+    parser.add_argument("--calibrate-noise", action="store_true",
+                        help="LinkConfig.calibrate_noise: the tracker works at the link's noise "
+                             "(results file suffix _noise)")
     args = parser.parse_args()
     scenes = SPLITS[args.split]
-    cfg = LinkConfig(stale_nats=args.stale_nats)
+    cfg = LinkConfig(stale_nats=args.stale_nats, calibrate_noise=args.calibrate_noise)
     rows = run_split(args.data, scenes, cfg, drift_m=args.drift_m, drift_deg=args.drift_deg,
                      seed=args.seed, with_align=True)
     s = summarize(rows)
-    write_results(f"link_tracker_{args.split}{'' if args.stale_nats == -np.inf else '_stale'}",
+    suffix = ("" if args.stale_nats == -np.inf else "_stale") + (
+        "_noise" if args.calibrate_noise else "")
+    write_results(f"link_tracker_{args.split}{suffix}",
                   {"machine": machine_info(), "split": args.split, "scenes": scenes,
                    "data": shown_path(args.data), "drift_m": args.drift_m,
                    "drift_deg": args.drift_deg, "seed": args.seed,

@@ -70,6 +70,17 @@ class NoiseEstimate:
             self.sum_squares += float((r**2).sum()) / 2.0
             self.dof += dof
 
+    def add_robust(self, residuals_m: ArrayLike) -> None:
+        """Add one accepted alignment's ``(K,)`` centre residuals (m) through their median:
+        the per-axis noise a Rayleigh of scale ``sqrt(2) * sigma`` (both centres noisy) has at
+        that median, so that a few wrong associations do not inflate the estimate."""
+        r = np.abs(as_finite_array(residuals_m, "residuals_m").reshape(-1))
+        dof = 2 * len(r) - 3
+        if dof > 0:
+            sigma = float(np.median(r)) / (np.sqrt(2.0) * np.sqrt(2.0 * np.log(2.0)))
+            self.sum_squares += dof * sigma**2
+            self.dof += dof
+
     @property
     def noise_m(self) -> float:
         """Posterior mean per-axis centre noise (m)."""

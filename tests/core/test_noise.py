@@ -54,6 +54,20 @@ def test_link_estimate_accumulates_accepted_alignments():
         NoiseEstimate(prior_weight=-1.0)
 
 
+def test_the_robust_link_estimate_ignores_a_few_wrong_associations():
+    rng = np.random.default_rng(6)
+    plain, robust = NoiseEstimate(prior_m=0.1), NoiseEstimate(prior_m=0.1)
+    for _ in range(200):
+        r = _residuals(0.2, 8, rng)
+        r[0] = 1.5  # one wrong association per alignment
+        plain.add(r)
+        robust.add_robust(r)
+    assert robust.noise_m == pytest.approx(0.2, rel=0.15)
+    assert plain.noise_m > 0.3
+    with pytest.raises(ValueError, match="residuals_m"):
+        robust.add_robust([np.inf])
+
+
 def test_a_noisy_detector_is_aligned_at_the_higher_level():
     """0.35 m of per-axis noise on both sides of 10 common objects: the 0.1 m level alone
     loses pairs that the second search, at 0.4 m, recovers; its residuals say about 0.35 m."""

@@ -219,6 +219,39 @@ def test_the_link_estimates_its_detectors_noise():
     assert clean[-1][0].noise_m < 0.06
 
 
+def _sparse_stream(seed: int, frames: int, noise_m: float, n_objects: int):
+    """:func:`_stream` through a world of ``n_objects`` parked cars."""
+    rng = np.random.default_rng(seed)
+    world = make_layout(n_objects, rng, 100.0)
+    out = []
+    for t in range(frames):
+        P_ego = se2_matrix(-30.0 + 1.5 * t, -5.0, 0.3 + 0.004 * t)
+        P_col = se2_matrix(20.0 - 1.2 * t, 8.0 + 0.3 * t, 2.5 - 0.003 * t)
+        out.append((_view(world, P_ego, rng, noise_m), _view(world, P_col, rng, noise_m),
+                    P_ego, P_col))
+    return out
+
+
+def test_a_noisy_link_is_tracked_at_its_own_noise():
+    """0.4 m of per-axis noise on both sides of a sparse street: a tracker that works at the
+    link's estimated noise (``calibrate_noise``) accepts more frames than one held at the
+    0.1 m default, none of them wrong; on a clean link it stays at the default."""
+    right = {False: 0, True: 0}
+    for seed in range(4):
+        stream = _sparse_stream(30 + seed, 30, 0.4, 12)
+        for calibrate in (False, True):
+            results = _run(LinkTracker(LinkConfig(calibrate_noise=calibrate)), stream)
+            right[calibrate] += sum(r.success and pose_error(r.transform, T)[0] <= 3.0
+                                    for r, T in results)
+            assert not any(_wrong(r, T) for r, T in results)
+    assert right[True] >= right[False] + 8
+    clean = LinkTracker(LinkConfig(calibrate_noise=True))
+    _run(clean, _stream(21, 20, noise_m=0.02))
+    assert clean._working_config() is clean.config.align  # never left the 0.1 m default
+    with pytest.raises(ValueError, match="calibrate_noise"):
+        LinkConfig(calibrate_noise=1)
+
+
 def _lagged_stream(seed: int, frames: int, lag: int, buffer: int):
     """A street of 8 parked and 14 moving cars (10 m/s along x, 0.1 s frames); the
     collaborator's message at frame t is its view at t - ``lag``. Per frame: the ego's buffer

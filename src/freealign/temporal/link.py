@@ -136,6 +136,13 @@ class LinkConfig:
             replayed message's pose, which only the still objects explain. Measured on the
             V2X-Sim tune split (``benchmarks/moving_rates.py``): 0.84 and 0.20 over 6,616 true
             and 677 replayed link-frames, 6 s old (per scene 0.75-0.91 and 0.12-0.27).
+        calibrate_noise: opt-in: the tracker searches and weighs each new frame at the link's
+            centre noise (``LinkResult.noise_m``: the median residuals of the poses it
+            accepted, with ``align.centre_noise_m`` as prior), within ``align.centre_noise_m``
+            and ``align.max_centre_noise_m``, rounded to the centimetre. More accepted frames
+            from a detector noisier than ``align.centre_noise_m``; on V2X-Sim, whose detector
+            is not, more false accepts (docs/temporal.md). Off: always at
+            ``align.centre_noise_m``.
         stale_nats: a pose whose motion evidence over the window (the log likelihood ratio,
             present against stale, of the moving objects matched and unmatched) is below this
             is rejected as ``stale``. Off (``-inf``) by default: it costs recall where moving
@@ -162,6 +169,7 @@ class LinkConfig:
     moving_step_m: tuple[float, float] = (0.6, 4.0)
     moving_match_rates: tuple[float, float] = (0.84, 0.20)
     stale_nats: float = -np.inf
+    calibrate_noise: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.align, AlignConfig):
@@ -193,6 +201,8 @@ class LinkConfig:
                 self.stale_nats, bool) and self.stale_nats < np.inf):
             raise ValueError(f"stale_nats: expected a number < inf (-inf: off), got "
                              f"{self.stale_nats!r}")
+        if not isinstance(self.calibrate_noise, bool):
+            raise ValueError(f"calibrate_noise: expected a bool, got {self.calibrate_noise!r}")  # noqa: TRY004 (bad input is ValueError)
         if self.keep_margin_nats > self.min_margin_nats:
             raise ValueError(f"keep_margin_nats: expected <= min_margin_nats = "
                              f"{self.min_margin_nats}, got {self.keep_margin_nats}")
@@ -524,6 +534,7 @@ class LinkTracker:
         self.config = cfg
         self._views: deque[_View] = deque(maxlen=cfg.window_frames)
         self._noise = NoiseEstimate(prior_m=cfg.align.centre_noise_m)
+        self._working: dict[float, AlignConfig] = {cfg.align.centre_noise_m: cfg.align}
         self._hypotheses: list[_Hypothesis] = []
         self._accepted: _Hypothesis | None = None
         self._last_time_s: float | None = None
@@ -721,12 +732,13 @@ class LinkTracker:
         C = np.eye(3) if first or not isinstance(M_col, np.ndarray) else M_col
 
         node_ok = node_compatibility(ga, gb, max_size_ratio=acfg.max_size_ratio)
-        tables = PairTables(ga, gb, node_ok, gate_m=acfg.gate_m, noise_m=acfg.centre_noise_m,
-                            heading_tolerance_deg=acfg.heading_tolerance_deg,
-                            acceptance=acfg.acceptance)
+        work = self._working_config()
+        tables = PairTables(ga, gb, node_ok, gate_m=work.gate_m, noise_m=work.centre_noise_m,
+                            heading_tolerance_deg=work.heading_tolerance_deg,
+                            acceptance=work.acceptance)
         self._advance(tables, E, C)
 
-        new, rival_T, rival_llr = self._search(ga, gb, node_ok, tables)
+        new, rival_T, rival_llr = self._search(ga, gb, node_ok, tables, work)
         pool = self._hypotheses + [_Hypothesis(T) for T in new]
         if not pool:
             return self._nothing("no_hypothesis: the search found no common subgraph", dropped)
@@ -821,12 +833,27 @@ class LinkTracker:
                 + (n_moving - n_matched) * np.log((1 - present) / (1 - stale)))
         return float(nats), n_moving, n_matched
 
-    def _search(self, ga, gb, node_ok: NDArray[np.bool_], tables: PairTables
-                ) -> tuple[list[NDArray], NDArray, NDArray]:
-        """New hypotheses from the current frame's search, and its candidates (transforms
-        ``(R, 3, 3)`` and evidence ``(R,)``) as single-frame rivals."""
+    def _working_config(self) -> AlignConfig:
+        """The single-frame configuration at the link's centre noise
+        (:attr:`LinkConfig.calibrate_noise`), one per centimetre of noise."""
+        acfg = self.config.align
+        if not self.config.calibrate_noise:
+            return acfg
+        top = acfg.max_centre_noise_m if acfg.max_centre_noise_m is not None else 0.0
+        noise = round(min(max(self._noise.noise_m, acfg.centre_noise_m),
+                          max(top, acfg.centre_noise_m)), 2)
+        noise = max(noise, acfg.centre_noise_m)
+        work = self._working.get(noise)
+        if work is None:
+            work = replace(acfg, centre_noise_m=noise, max_centre_noise_m=None)
+            self._working[noise] = work
+        return work
+
+    def _search(self, ga, gb, node_ok: NDArray[np.bool_], tables: PairTables,
+                acfg: AlignConfig) -> tuple[list[NDArray], NDArray, NDArray]:
+        """New hypotheses from the current frame's search at ``acfg``, and its candidates
+        (transforms ``(R, 3, 3)`` and evidence ``(R,)``) as single-frame rivals."""
         cfg = self.config
-        acfg = cfg.align
         empty = (np.zeros((0, 3, 3)), np.zeros(0))
         if ga.n_nodes < 3 or gb.n_nodes < 3:
             return [], *empty
@@ -966,8 +993,8 @@ class LinkTracker:
         matches = matches_from_partner(tables.associate(T[None])[0])
         if len(matches):
             moved = transform_points(T, tables.gb.centres[matches[:, 1]])
-            self._noise.add(np.linalg.norm(moved - tables.ga.centres[matches[:, 0]], axis=1),
-                            cap_m=tables.gate_m)
+            self._noise.add_robust(np.linalg.norm(moved - tables.ga.centres[matches[:, 0]],
+                                                  axis=1))
 
     def _nothing(self, reason: str, dropped: str | None) -> LinkResult:
         self._accepted = None
