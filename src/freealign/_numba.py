@@ -713,3 +713,63 @@ def leaders(points, radius2):
     for i in range(P):
         ids[i] = rank[first[i]]
     return ids, n
+
+
+@numba.njit(cache=True, nogil=True)
+def object_evidence(hyp, frame, pts, llr, matched, K, F, radius2, miss, with_llr, totals,
+                    objects):
+    """One side's terms of :func:`freealign.temporal.link._object_evidence`, added into
+    ``totals`` ``(K, F)`` (and, ``with_llr``, the matched objects into ``objects``): per
+    hypothesis, its observations clustered as :func:`leaders`, counted per suffix of the
+    window, in the same order of operations as the numpy path."""
+    P = hyp.shape[0]
+    for j in range(K):
+        n = 0
+        for p in range(P):
+            if hyp[p] == j:
+                n += 1
+        if n == 0:
+            continue
+        sel = np.empty(n, np.int64)
+        q = 0
+        for p in range(P):
+            if hyp[p] == j:
+                sel[q] = p
+                q += 1
+        sub = np.empty((n, 2))
+        for a in range(n):
+            sub[a, 0] = pts[sel[a], 0]
+            sub[a, 1] = pts[sel[a], 1]
+        c, n_c = leaders(sub, radius2)
+        n_match = np.zeros((n_c, F))
+        n_any = np.zeros((n_c, F))
+        s_llr = np.zeros((n_c, F))
+        for a in range(n):
+            p = sel[a]
+            m = 1.0 if matched[p] else 0.0
+            n_match[c[a], frame[p]] += m
+            n_any[c[a], frame[p]] += 1.0
+            if with_llr:
+                s_llr[c[a], frame[p]] += llr[p] * m
+        for i in range(n_c):  # counts over the suffix of the window from each frame on
+            for f in range(F - 2, -1, -1):
+                n_match[i, f] += n_match[i, f + 1]
+                n_any[i, f] += n_any[i, f + 1]
+                if with_llr:
+                    s_llr[i, f] += s_llr[i, f + 1]
+        for f in range(F):
+            unexplained = 0
+            for i in range(n_c):
+                if n_match[i, f] == 0 and n_any[i, f] > 0:
+                    unexplained += 1
+            totals[j, f] += miss * unexplained
+        if with_llr:
+            for f in range(F):
+                acc = 0.0
+                count = 0
+                for i in range(n_c):
+                    if n_match[i, f] > 0:
+                        acc += s_llr[i, f] / max(n_match[i, f], 1.0)
+                        count += 1
+                totals[j, f] += acc
+                objects[j, f] = count

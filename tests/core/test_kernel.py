@@ -261,6 +261,10 @@ def test_the_link_tracker_agrees_on_both_paths():
         a, b = results
         assert (a.success, a.reason, a.n_hypotheses) == (b.success, b.reason, b.n_hypotheses)
         np.testing.assert_allclose(a.estimate, b.estimate, rtol=0, atol=1e-9)
+        assert (a.evidence is None) == (b.evidence is None)
+        if a.evidence is not None:  # the windowed object evidence has a kernel of its own
+            np.testing.assert_allclose(dataclasses.astuple(a.evidence),
+                                       dataclasses.astuple(b.evidence), rtol=1e-9, atol=1e-9)
         n_accepted += a.success
     assert n_accepted >= 1
     gen = np.random.default_rng(5)

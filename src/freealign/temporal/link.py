@@ -467,6 +467,17 @@ def _object_evidence(frames: list[_FrameTerms], views: list[_View], K: int, cfg:
         sides.append(tuple(np.concatenate(a) for a in (hyp, frame, pts, llr, matched)))
     totals = np.zeros((K, F))
     objects = np.zeros((K, F), dtype=np.int64)
+    if active_kernel() == "numba":
+        kernels = compiled_kernels()
+        for side, (hyp, frame, pts, llr, matched) in enumerate(sides):
+            kernels.object_evidence(
+                hyp.astype(np.int64), frame.astype(np.int64),
+                np.ascontiguousarray(pts, dtype=np.float64), llr.astype(np.float64),
+                matched.astype(np.bool_), K, F, float(cfg.same_object_m**2), miss, side == 0,
+                totals, objects)
+        best = np.argmax(totals, axis=1)
+        rows = np.arange(K)
+        return totals[rows, best], objects[rows, best]
     for side, (hyp, frame, pts, llr, matched) in enumerate(sides):
         for j in range(K):
             sel = hyp == j
