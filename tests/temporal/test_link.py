@@ -21,11 +21,11 @@ def _view(world: np.ndarray, pose: np.ndarray, rng: np.random.Generator, noise_m
     return local[rng.permutation(len(local))]
 
 
-def _stream(seed: int, frames: int, *, noise_m: float = 0.05):
-    """Ego and collaborator driving through one world of 30 parked cars: per frame the two
-    views, both true poses (world from agent)."""
+def _stream(seed: int, frames: int, *, noise_m: float = 0.05, n_objects: int = 30):
+    """Ego and collaborator driving through one world of ``n_objects`` parked cars: per frame
+    the two views, both true poses (world from agent)."""
     rng = np.random.default_rng(seed)
-    world = make_layout(30, rng, 100.0)
+    world = make_layout(n_objects, rng, 100.0)
     out = []
     for t in range(frames):
         P_ego = se2_matrix(-30.0 + 1.5 * t, -5.0, 0.3 + 0.004 * t)
@@ -219,26 +219,13 @@ def test_the_link_estimates_its_detectors_noise():
     assert clean[-1][0].noise_m < 0.06
 
 
-def _sparse_stream(seed: int, frames: int, noise_m: float, n_objects: int):
-    """:func:`_stream` through a world of ``n_objects`` parked cars."""
-    rng = np.random.default_rng(seed)
-    world = make_layout(n_objects, rng, 100.0)
-    out = []
-    for t in range(frames):
-        P_ego = se2_matrix(-30.0 + 1.5 * t, -5.0, 0.3 + 0.004 * t)
-        P_col = se2_matrix(20.0 - 1.2 * t, 8.0 + 0.3 * t, 2.5 - 0.003 * t)
-        out.append((_view(world, P_ego, rng, noise_m), _view(world, P_col, rng, noise_m),
-                    P_ego, P_col))
-    return out
-
-
 def test_a_noisy_link_is_tracked_at_its_own_noise():
     """0.4 m of per-axis noise on both sides of a sparse street: a tracker that works at the
     link's estimated noise (``calibrate_noise``) accepts more frames than one held at the
     0.1 m default, none of them wrong; on a clean link it stays at the default."""
     right = {False: 0, True: 0}
     for seed in range(4):
-        stream = _sparse_stream(30 + seed, 30, 0.4, 12)
+        stream = _stream(30 + seed, 30, noise_m=0.4, n_objects=12)
         for calibrate in (False, True):
             results = _run(LinkTracker(LinkConfig(calibrate_noise=calibrate)), stream)
             right[calibrate] += sum(r.success and pose_error(r.transform, T)[0] <= 3.0
