@@ -140,10 +140,11 @@ def main(argv: list[str] | None = None) -> None:
     align_cfg = (AlignConfig() if args.centre_noise_m is None
                  else AlignConfig(centre_noise_m=args.centre_noise_m))
 
+    link_cfg = LinkConfig(align=align_cfg, calibrate_noise=True) if args.calibrate_noise else None
+
     def run(label: str, **kw) -> SystemsReport:
         start = time.perf_counter()
-        link = LinkConfig(align=align_cfg, calibrate_noise=True) if args.calibrate_noise else None
-        rep = run_systems(frames, ExperimentConfig(align=align_cfg, link=link, **kw),
+        rep = run_systems(frames, ExperimentConfig(align=align_cfg, link=link_cfg, **kw),
                           period_s=period,
                           limits_m=limits,
                           rng=args.seed, progress=True)

@@ -718,10 +718,10 @@ def leaders(points, radius2):
 @numba.njit(cache=True, nogil=True)
 def object_evidence(hyp, frame, pts, llr, matched, K, F, radius2, miss, with_llr, totals,
                     objects):
-    """One side's terms of :func:`freealign.temporal.link._object_evidence`, added into
-    ``totals`` ``(K, F)`` (and, ``with_llr``, the matched objects into ``objects``): per
-    hypothesis, its observations clustered as :func:`leaders`, counted per suffix of the
-    window, in the same order of operations as the numpy path."""
+    """:func:`freealign.temporal.link._side_terms` (one side's terms of the windowed object
+    evidence, added into ``totals`` ``(K, F)`` and, ``with_llr``, ``objects``), in the same
+    order of operations: per hypothesis, its observations clustered as :func:`leaders`,
+    counted per suffix of the window."""
     P = hyp.shape[0]
     for j in range(K):
         n = 0

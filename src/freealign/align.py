@@ -289,8 +289,9 @@ class AlignResult:
         yaw [rad]``; None when rejected or without a fit, as from a baseline), ``x_m``,
         ``y_m``, ``yaw_deg``, ``handedness`` (``"right"`` or ``"left"``, the frames everything
         is expressed in), ``n_matches``, ``matches``, ``score``, ``noise_m``,
-        ``heading_noise_deg``, ``noise_estimate_m``, ``prior_check`` (None without a prior), and ``ego_frame_id``,
-        ``collab_frame_id``, ``timestamp`` (s) when given (docs/formats.md, "Pose out").
+        ``heading_noise_deg``, ``noise_estimate_m``, ``prior_check`` (None without a prior),
+        and ``ego_frame_id``, ``collab_frame_id``, ``timestamp`` (s) when given
+        (docs/formats.md, "Pose out").
 
         Raises:
             ValueError: a frame id that is not a non-empty string, or a timestamp that is not

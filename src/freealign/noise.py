@@ -47,7 +47,8 @@ class NoiseEstimate:
     Attributes:
         prior_m: the noise assumed before any alignment (m).
         prior_weight: the prior's weight in degrees of freedom.
-        sum_squares: accumulated ``sum(r^2) / 2`` of the accepted residuals (m^2).
+        sum_squares: accumulated ``sum(r^2) / 2`` of the accepted residuals (m^2); an
+            alignment added by :meth:`add_robust` contributes ``dof * sigma^2`` instead.
         dof: accumulated degrees of freedom (``2K - 3`` per alignment).
     """
 

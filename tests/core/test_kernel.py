@@ -269,6 +269,6 @@ def test_the_link_tracker_agrees_on_both_paths():
     assert n_accepted >= 1
     gen = np.random.default_rng(5)
     points = np.concatenate([gen.normal(0.0, 0.6, size=(40, 2)), gen.uniform(-9, 9, (40, 2))])
-    ids = [_on(p, _leaders, points, 1.0) for p in kernel.KERNELS]
+    ids = [_on(p, _leaders, points, 1.0) for p in kernel.KERNELS]  # 1 m radius
     np.testing.assert_array_equal(ids[0][0], ids[1][0])
     assert ids[0][1] == ids[1][1] < len(points)

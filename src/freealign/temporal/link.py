@@ -421,18 +421,48 @@ def _frame_terms(tables: PairTables, T: NDArray[np.float64], partner: NDArray[np
     return _FrameTerms(k, u, v, pair_llr, near_a & (partner < 0), near_b & ~matched_b)
 
 
-def _leaders(points: NDArray[np.float64], radius_m: float) -> tuple[NDArray[np.int64], int]:
+def _leaders(points: NDArray[np.float64], radius2: float) -> tuple[NDArray[np.int64], int]:
     """Cluster ids ``(P,)`` of ``(P, 2)`` points and their number: each point joins the first
-    point (in order) within ``radius_m`` of it."""
+    point (in order) within ``sqrt(radius2)`` (m) of it."""
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64), 0
     if active_kernel() == "numba":
         return compiled_kernels().leaders(np.ascontiguousarray(points, dtype=np.float64),
-                                          float(radius_m**2))
+                                          float(radius2))
     d2 = ((points[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)
-    first = np.argmax(d2 <= radius_m**2, axis=1)
+    first = np.argmax(d2 <= radius2, axis=1)
     _, ids = np.unique(first, return_inverse=True)
     return ids.astype(np.int64), int(ids.max()) + 1
+
+
+def _side_terms(hyp: NDArray[np.int64], frame: NDArray[np.int64], pts: NDArray[np.float64],
+                llr: NDArray[np.float64], matched: NDArray[np.bool_], K: int, F: int,
+                radius2: float, miss: float, with_llr: bool, totals: NDArray[np.float64],
+                objects: NDArray[np.int64]) -> None:
+    """One side's terms of :func:`_object_evidence`, added into ``totals`` ``(K, F)`` (and,
+    ``with_llr``, the matched objects into ``objects``); the numpy reference of
+    :func:`freealign._numba.object_evidence`. Observations ``(P,)``: hypothesis, frame, point
+    ``(P, 2)``, pair evidence, matched."""
+    for j in range(K):
+        sel = hyp == j
+        if not sel.any():
+            continue
+        c, n_c = _leaders(pts[sel], radius2)
+        fr, m = frame[sel], matched[sel]
+        n_match = np.zeros((n_c, F))
+        n_any = np.zeros((n_c, F))
+        np.add.at(n_match, (c, fr), m)
+        np.add.at(n_any, (c, fr), 1.0)
+        n_match = np.cumsum(n_match[:, ::-1], axis=1)[:, ::-1]
+        n_any = np.cumsum(n_any[:, ::-1], axis=1)[:, ::-1]
+        totals[j] += miss * ((n_match == 0) & (n_any > 0)).sum(axis=0)
+        if with_llr:
+            s_llr = np.zeros((n_c, F))
+            np.add.at(s_llr, (c, fr), llr[sel] * m)
+            s_llr = np.cumsum(s_llr[:, ::-1], axis=1)[:, ::-1]
+            has = n_match > 0
+            totals[j] += np.where(has, s_llr / np.maximum(n_match, 1.0), 0.0).sum(axis=0)
+            objects[j] = has.sum(axis=0)
 
 
 def _object_evidence(frames: list[_FrameTerms], views: list[_View], K: int, cfg: LinkConfig
@@ -467,38 +497,12 @@ def _object_evidence(frames: list[_FrameTerms], views: list[_View], K: int, cfg:
         sides.append(tuple(np.concatenate(a) for a in (hyp, frame, pts, llr, matched)))
     totals = np.zeros((K, F))
     objects = np.zeros((K, F), dtype=np.int64)
-    if active_kernel() == "numba":
-        kernels = compiled_kernels()
-        for side, (hyp, frame, pts, llr, matched) in enumerate(sides):
-            kernels.object_evidence(
-                hyp.astype(np.int64), frame.astype(np.int64),
-                np.ascontiguousarray(pts, dtype=np.float64), llr.astype(np.float64),
-                matched.astype(np.bool_), K, F, float(cfg.same_object_m**2), miss, side == 0,
-                totals, objects)
-        best = np.argmax(totals, axis=1)
-        rows = np.arange(K)
-        return totals[rows, best], objects[rows, best]
+    side_terms = compiled_kernels().object_evidence if active_kernel() == "numba" else _side_terms
     for side, (hyp, frame, pts, llr, matched) in enumerate(sides):
-        for j in range(K):
-            sel = hyp == j
-            if not sel.any():
-                continue
-            c, n_c = _leaders(pts[sel], cfg.same_object_m)
-            fr, m = frame[sel], matched[sel]
-            n_match = np.zeros((n_c, F))
-            n_any = np.zeros((n_c, F))
-            np.add.at(n_match, (c, fr), m)
-            np.add.at(n_any, (c, fr), 1.0)
-            n_match = np.cumsum(n_match[:, ::-1], axis=1)[:, ::-1]
-            n_any = np.cumsum(n_any[:, ::-1], axis=1)[:, ::-1]
-            totals[j] += miss * ((n_match == 0) & (n_any > 0)).sum(axis=0)
-            if side == 0:
-                s_llr = np.zeros((n_c, F))
-                np.add.at(s_llr, (c, fr), llr[sel] * m)
-                s_llr = np.cumsum(s_llr[:, ::-1], axis=1)[:, ::-1]
-                has = n_match > 0
-                totals[j] += np.where(has, s_llr / np.maximum(n_match, 1.0), 0.0).sum(axis=0)
-                objects[j] = has.sum(axis=0)
+        side_terms(hyp.astype(np.int64, copy=False), frame.astype(np.int64, copy=False),
+                   np.ascontiguousarray(pts, dtype=np.float64),
+                   llr.astype(np.float64, copy=False), matched.astype(np.bool_, copy=False),
+                   K, F, float(cfg.same_object_m**2), miss, side == 0, totals, objects)
     best = np.argmax(totals, axis=1)
     rows = np.arange(K)
     return totals[rows, best], objects[rows, best]
@@ -850,10 +854,8 @@ class LinkTracker:
         acfg = self.config.align
         if not self.config.calibrate_noise:
             return acfg
-        top = acfg.max_centre_noise_m if acfg.max_centre_noise_m is not None else 0.0
-        noise = round(min(max(self._noise.noise_m, acfg.centre_noise_m),
-                          max(top, acfg.centre_noise_m)), 2)
-        noise = max(noise, acfg.centre_noise_m)
+        top = max(acfg.max_centre_noise_m or 0.0, acfg.centre_noise_m)
+        noise = max(round(min(self._noise.noise_m, top), 2), acfg.centre_noise_m)
         work = self._working.get(noise)
         if work is None:
             work = replace(acfg, centre_noise_m=noise, max_centre_noise_m=None)
