@@ -4,11 +4,11 @@ and, when present, the real export in ``shared/data``."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+from real_data import real_data_folder
 from tolerances import ATOL
 
 from freealign.datasets import agent_pairs, load_v2xsim
@@ -225,13 +225,6 @@ def test_missing_path_raises(tmp_path):
 
 
 # --------------------------------------------------------------------------- the real export
-
-
-def real_data_folder() -> Path:
-    root = Path(os.environ.get(
-        "FREEALIGN_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"
-    ))
-    return root / "v2xsim" if (root / "v2xsim").is_dir() else root
 
 
 @pytest.fixture(scope="module")

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from real_data import real_data_folder
 
 from freealign import LinkConfig, LinkResult, LinkTracker
+from freealign.datasets import load_v2xsim
 from freealign.evaluation.planted import make_layout
 from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
 
@@ -220,12 +222,12 @@ def test_the_link_estimates_its_detectors_noise():
 
 
 def test_a_noisy_link_is_tracked_at_its_own_noise():
-    """0.4 m of per-axis noise on both sides of a sparse street: a tracker that works at the
-    link's estimated noise (``calibrate_noise``) accepts more frames than one held at the
-    0.1 m default, none of them wrong; on a clean link it stays at the default."""
+    """0.5 m of per-axis noise on both sides of a street of 20 parked cars: a tracker that works
+    at the link's estimated noise (``calibrate_noise``) accepts more frames than one held at
+    the 0.1 m default, none of them wrong; on a clean link it stays at the default."""
     right = {False: 0, True: 0}
     for seed in range(4):
-        stream = _stream(30 + seed, 30, noise_m=0.4, n_objects=12)
+        stream = _stream(30 + seed, 30, noise_m=0.5, n_objects=20)
         for calibrate in (False, True):
             results = _run(LinkTracker(LinkConfig(calibrate_noise=calibrate)), stream)
             right[calibrate] += sum(r.success and pose_error(r.transform, T)[0] <= 3.0
@@ -237,6 +239,57 @@ def test_a_noisy_link_is_tracked_at_its_own_noise():
     assert clean._working_config() is clean.config.align  # never left the 0.1 m default
     with pytest.raises(ValueError, match="calibrate_noise"):
         LinkConfig(calibrate_noise=1)
+
+
+def test_a_moving_object_followed_across_the_window_counts_once():
+    """Six cars driving along with both agents, seen in every frame: each is one object of the
+    evidence however many frames saw it (``track_objects``); counted per frame, the same six
+    cars would grow the evidence tenfold."""
+    rng = np.random.default_rng(3)
+    cars = make_layout(6, rng, 25.0)
+    cars[:, 6] = 0.0
+    stream = []
+    for t in range(10):
+        world = cars.copy()
+        world[:, 0] += 2.0 * t
+        P_ego, P_col = se2_matrix(-8.0 + 2.0 * t, -6.0, 0.1), se2_matrix(10.0 + 2.0 * t, 7.0, 2.8)
+        stream.append((_view(world, P_ego, rng, 0.05), _view(world, P_col, rng, 0.05), P_ego,
+                       P_col))
+    tracked = _run(LinkTracker(), stream)
+    per_frame = _run(LinkTracker(LinkConfig(track_objects=False)), stream)
+    assert all(r.success and pose_error(r.transform, T)[0] < 0.3 for r, T in tracked)
+    assert [r.evidence.n_objects for r, _ in tracked] == [6] * 10
+    assert per_frame[-1][0].evidence.n_objects == 6 * 8  # the window's 8 frames
+    assert per_frame[-1][0].evidence.evidence_nats > 5 * tracked[-1][0].evidence.evidence_nats
+    with pytest.raises(ValueError, match="track_objects"):
+        LinkConfig(track_objects=1)
+
+
+def test_a_convoy_coincidence_on_real_data_is_not_locked():
+    """V2X-Sim scene 1 (tune split), agents 1 and 3, 113 m apart on one road, share no object;
+    the cars around each drive in the same lanes with nearly the same spacing, so a shift of
+    84 m along the road matches 3-4 of them on every frame. Counted anew on each frame, those
+    moving cars lock the tracker on the shift for 5-7 frames; followed as tracks, never."""
+    folder = real_data_folder()
+    if not (folder / "scene_001.jsonl").is_file():
+        pytest.skip(f"V2X-Sim export not found at {folder} (set FREEALIGN_DATA to its folder)")
+    frames = sorted(load_v2xsim(folder / "scene_001.jsonl"), key=lambda f: f.frame)
+    for config, expect_wrong in ((LinkConfig(track_objects=False), True), (LinkConfig(), False)):
+        for ego_id, collab_id in (("1", "3"), ("3", "1")):
+            tracker, prev, wrong = LinkTracker(config), None, 0
+            for f in frames:
+                if ego_id not in f.agents or collab_id not in f.agents:
+                    continue
+                e, c = f.agents[ego_id], f.agents[collab_id]
+                motions = (None, None) if prev is None else (se2_inverse(prev[0]) @ e.pose,
+                                                             se2_inverse(prev[1]) @ c.pose)
+                res = tracker.update(e.boxes, c.boxes, ego_motion=motions[0],
+                                     collab_motion=motions[1], ego_labels=e.labels,
+                                     collab_labels=c.labels, ego_scores=e.scores,
+                                     collab_scores=c.scores, timestamp_s=f.frame * 0.2)
+                wrong += _wrong(res, se2_inverse(e.pose) @ c.pose)
+                prev = (e.pose, c.pose)
+            assert (wrong >= 5) == expect_wrong, (config.track_objects, ego_id, wrong)
 
 
 def _lagged_stream(seed: int, frames: int, lag: int, buffer: int):

@@ -22,7 +22,12 @@ scene of parked cars, whatever is true):
   times is still one coincidence, and parked cars seen again from a moving agent are the same
   cars. Every matched pair and every unexplained box of the window is moved into the present
   with the odometry; observations within ``same_object_m`` of each other are one object and
-  count once (a matched object by the mean of its pairs' evidence).
+  count once (a matched object by the mean of its pairs' evidence). A moving object is
+  followed from frame to frame (a box continues the track of its mutual nearest box of the
+  previous frame within ``moving_step_m[1]``) and all its observations stand where the newest
+  one is: cars that drive in the same lanes with the same spacing around two agents far apart
+  match under a shift along the road on every frame, and counted anew each frame they would
+  lock the link on it (``track_objects``).
 * **Sequential test.** A hypothesis's evidence is the largest sum, over the novel views of a
   suffix of the window that ends at the newest frame, of its per-view log-likelihood ratios
   (nats): a pose that became right recently (a collaborator that came into view, a
@@ -102,9 +107,12 @@ class LinkConfig:
 
     ``min_margin_nats`` / ``keep_margin_nats`` were chosen on the V2X-Sim tune split only
     (scenes 1, 3, 4, 5, 8, 19; ``benchmarks/link_tracker.py --split tune``, 0.02 m / 0.05 deg
-    of odometry drift per frame): recall of solvable link-frames / false accepts over 10,588
-    link-frames were 96.6 % / 38 at 12 / 6 nats, 95.8 % / 15 at 15 / 6 (the knee, the default)
-    and 94.9 % / 11 at 20 / 9; the keep margin barely mattered.
+    of odometry drift per frame, 10,588 link-frames; ``benchmarks/stream_attacks.py --split
+    tune``, 10,574 link-frames of foreign layouts). With moving objects followed as tracks
+    (``track_objects``), recall of solvable link-frames / false accepts / foreign-layout accepts
+    were 95.7 % / 0 / 68 at a margin of 12 nats, 95.3 % / 0 / 34 at 13, 94.6 % / 0 / 1 at 14
+    and 94.2 % / 0 / 0 at 15 (the default); counted per frame, 95.8 % / 15 / 9 at 15. The keep
+    margin (6) barely mattered.
 
     Attributes:
         align: the single-frame search and its evidence model (:class:`~freealign.AlignConfig`).
@@ -129,7 +137,9 @@ class LinkConfig:
         prior_gate_m: the gate (m) of that search around the accepted pose.
         moving_step_m: ``(lo, hi)``: an object whose nearest object of the same agent's
             previous frame (moved by its odometry) lies ``lo`` to ``hi`` metres away moves
-            (nearer: it stands still; farther: it is new).
+            (nearer: it stands still; farther: it is new). ``hi`` is also how far a box may be
+            from its mutual nearest box of the previous frame and continue its track
+            (``track_objects``).
         moving_match_rates: ``(present, stale)``: the share of moving objects in the common
             view (within both agents' detection ranges, the other agent's own body left out)
             that have a partner within ``2 * same_object_m`` under a present pose, and under a
@@ -143,6 +153,10 @@ class LinkConfig:
             from a detector noisier than ``align.centre_noise_m``; on V2X-Sim, whose detector
             is not, more false accepts (docs/temporal.md). Off: always at
             ``align.centre_noise_m``.
+        track_objects: follow each agent's boxes from frame to frame (mutual nearest boxes
+            within ``moving_step_m[1]``) and count a moving object once over the window, at
+            its newest place. Off: each observation stands where it was seen, so a car that
+            moved more than ``same_object_m`` since is a new object.
         stale_nats: a pose whose motion evidence over the window (the log likelihood ratio,
             present against stale, of the moving objects matched and unmatched) is below this
             is rejected as ``stale``. Off (``-inf``) by default: it costs recall where moving
@@ -170,6 +184,7 @@ class LinkConfig:
     moving_match_rates: tuple[float, float] = (0.84, 0.20)
     stale_nats: float = -np.inf
     calibrate_noise: bool = False
+    track_objects: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.align, AlignConfig):
@@ -201,8 +216,9 @@ class LinkConfig:
                 self.stale_nats, bool) and self.stale_nats < np.inf):
             raise ValueError(f"stale_nats: expected a number < inf (-inf: off), got "
                              f"{self.stale_nats!r}")
-        if not isinstance(self.calibrate_noise, bool):
-            raise ValueError(f"calibrate_noise: expected a bool, got {self.calibrate_noise!r}")  # noqa: TRY004 (bad input is ValueError)
+        for name in ("calibrate_noise", "track_objects"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected a bool, got {getattr(self, name)!r}")  # noqa: TRY004 (bad input is ValueError)
         if self.keep_margin_nats > self.min_margin_nats:
             raise ValueError(f"keep_margin_nats: expected <= min_margin_nats = "
                              f"{self.min_margin_nats}, got {self.keep_margin_nats}")
@@ -299,6 +315,11 @@ class _View:
     (``LinkConfig.moving_step_m``); None on the window's first frame."""
     collab_moving: NDArray[np.bool_] | None = None
     """``(M,)`` the collaborator's, the same way."""
+    ego_track: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """``(N,)`` the track of each ego box (:attr:`LinkConfig.track_objects`)."""
+    collab_track: NDArray[np.int64] = field(
+        default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """``(M,)`` the same for the collaborator's boxes."""
 
 
 @dataclass(eq=False)
@@ -421,6 +442,25 @@ def _frame_terms(tables: PairTables, T: NDArray[np.float64], partner: NDArray[np
     return _FrameTerms(k, u, v, pair_llr, near_a & (partner < 0), near_b & ~matched_b)
 
 
+def _link_tracks(prev: NDArray[np.float64], prev_track: NDArray[np.int64],
+                 now: NDArray[np.float64], link_m: float, next_id: int
+                 ) -> tuple[NDArray[np.int64], int]:
+    """Track ids ``(n,)`` of the boxes ``now`` ``(n, 2)``: a box continues the track of its
+    mutual nearest box of ``prev`` ``(p, 2)`` (moved into the same frame) when they lie within
+    ``link_m`` (m); the others start new tracks, numbered from ``next_id``. Returns the ids and
+    the next free id."""
+    track = np.full(len(now), -1, dtype=np.int64)
+    if len(now) and len(prev):
+        d2 = ((now[:, None, :] - prev[None, :, :]) ** 2).sum(axis=2)
+        to_prev = np.argmin(d2, axis=1)
+        rows = np.arange(len(now))
+        linked = (np.argmin(d2, axis=0)[to_prev] == rows) & (d2[rows, to_prev] <= link_m**2)
+        track[linked] = prev_track[to_prev[linked]]
+    new = track < 0
+    track[new] = next_id + np.arange(int(new.sum()))
+    return track, next_id + int(new.sum())
+
+
 def _leaders(points: NDArray[np.float64], radius2: float) -> tuple[NDArray[np.int64], int]:
     """Cluster ids ``(P,)`` of ``(P, 2)`` points and their number: each point joins the first
     point (in order) within ``sqrt(radius2)`` (m) of it."""
@@ -465,14 +505,34 @@ def _side_terms(hyp: NDArray[np.int64], frame: NDArray[np.int64], pts: NDArray[n
             objects[j] = has.sum(axis=0)
 
 
+def _places(views: list[_View], side: str, track: bool) -> list[NDArray[np.float64]]:
+    """Per view (oldest first), ``(n_f, 2)``: where each box of ``side`` ("ego" or "collab")
+    is in the present (moved by that agent's odometry); with ``track``, where the newest
+    observation of its track is."""
+    now = [_apply(v.ego_from, v.tables.ga.centres) if side == "ego"
+           else _apply(v.collab_from, v.tables.gb.centres) for v in views]
+    if not track:
+        return now
+    ids = [v.ego_track if side == "ego" else v.collab_track for v in views]
+    flat_ids = np.concatenate(ids[::-1])
+    if not len(flat_ids):
+        return now
+    _, first, inverse = np.unique(flat_ids, return_index=True, return_inverse=True)
+    place = np.concatenate(now[::-1])[first][inverse]
+    bounds = np.cumsum([0] + [len(i) for i in ids[::-1]])
+    newest_first = [place[bounds[k]:bounds[k + 1]] for k in range(len(ids))]
+    return newest_first[::-1]
+
+
 def _object_evidence(frames: list[_FrameTerms], views: list[_View], K: int, cfg: LinkConfig
                      ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Windowed evidence ``(K,)`` (nats) of each hypothesis and the distinct objects it matches
     ``(K,)``.
 
     Every observation (a matched pair, an unexplained box) of each frame is moved into the
-    present with the odometry; observations of one place (``same_object_m``) are one object.
-    An object counts once: a matched one by the mean evidence of its pairs, an unexplained one
+    present with the odometry, to where the newest observation of its box's track is (with
+    :attr:`LinkConfig.track_objects`; else to where it was); observations of one place
+    (``same_object_m``) are one object. An object counts once: a matched one by the mean evidence of its pairs, an unexplained one
     (never matched in the frames counted) by one unexplained box's evidence. The evidence is the
     largest such sum over the suffixes of the window (``frames`` oldest first) that end now."""
     F = len(frames)
@@ -480,18 +540,15 @@ def _object_evidence(frames: list[_FrameTerms], views: list[_View], K: int, cfg:
     sides = []
     for side in ("ego", "collab"):
         hyp, frame, pts, llr, matched = [], [], [], [], []
+        places = _places(views, side, cfg.track_objects)
         for f in range(F - 1, -1, -1):  # newest first: an object's leader is its newest view
-            t, view = frames[f], views[f]
-            if side == "ego":
-                centres, move, idx, unexpl = (view.tables.ga.centres, view.ego_from, t.u,
-                                              t.ego_unexplained)
-            else:
-                centres, move, idx, unexpl = (view.tables.gb.centres, view.collab_from, t.v,
-                                              t.collab_unexplained)
+            t = frames[f]
+            idx, unexpl = (t.u, t.ego_unexplained) if side == "ego" else (t.v,
+                                                                           t.collab_unexplained)
             ku, bu = np.nonzero(unexpl)
             hyp += [t.k, ku]
             frame.append(np.full(len(t.k) + len(ku), f))
-            pts.append(_apply(move, centres[np.concatenate([idx, bu])]))
+            pts.append(places[f][np.concatenate([idx, bu])])
             llr += [t.pair_llr, np.zeros(len(ku))]
             matched.append(np.arange(len(t.k) + len(ku)) < len(t.k))
         sides.append(tuple(np.concatenate(a) for a in (hyp, frame, pts, llr, matched)))
@@ -560,6 +617,7 @@ class LinkTracker:
         """The buffered frame of the last successful temporal search; None before one."""
         self._used_from_now: NDArray[np.float64] | None = None
         self._updates_since_vote = 0
+        self._next_track = 0
 
     @property
     def n_hypotheses(self) -> int:
@@ -813,6 +871,21 @@ class LinkTracker:
         for h in self._hypotheses:
             h.T = E_inv @ h.T @ C
         view = _View(tables, np.eye(3), np.eye(3))
+        if self.config.track_objects:
+            link_m = self.config.moving_step_m[1]
+            prev = self._views[-1] if self._views else None
+            for side, centres in (("ego", tables.ga.centres), ("collab", tables.gb.centres)):
+                if prev is None:
+                    before, before_track = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+                elif side == "ego":
+                    before = _apply(prev.ego_from, prev.tables.ga.centres)
+                    before_track = prev.ego_track
+                else:
+                    before = _apply(prev.collab_from, prev.tables.gb.centres)
+                    before_track = prev.collab_track
+                track, self._next_track = _link_tracks(before, before_track, centres, link_m,
+                                                       self._next_track)
+                setattr(view, f"{side}_track", track)
         if self._views and self.config.stale_nats > -np.inf:
             prev, step = self._views[-1], self.config.moving_step_m
             view.ego_moving = _moving(tables.ga.centres,
