@@ -126,9 +126,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--centre-noise-m", type=float, default=None,
                         help="FreeAlign's AlignConfig.centre_noise_m (default: its default)")
     parser.add_argument("--name", default=None, help="results name (default detection[_P])")
-    parser.add_argument("--calibrate-noise", action="store_true",
-                        help="the link trackers work at each link's noise "
-                             "(LinkConfig.calibrate_noise)")
+    parser.add_argument("--fixed-noise", action="store_true",
+                        help="the link trackers work at align.centre_noise_m "
+                             "(LinkConfig.calibrate_noise off)")
     args = parser.parse_args(argv)
     from freealign.sim import make_config, simulate
 
@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> None:
     align_cfg = (AlignConfig() if args.centre_noise_m is None
                  else AlignConfig(centre_noise_m=args.centre_noise_m))
 
-    link_cfg = LinkConfig(align=align_cfg, calibrate_noise=True) if args.calibrate_noise else None
+    link_cfg = LinkConfig(align=align_cfg, calibrate_noise=False) if args.fixed_noise else None
 
     def run(label: str, **kw) -> SystemsReport:
         start = time.perf_counter()

@@ -253,6 +253,16 @@ def report(split: str, scenes: tuple[int, ...], s: dict, cfg: LinkConfig, args) 
                if s["false_accept_links"] else ""))
 
 
+def add_variant_arguments(parser: argparse.ArgumentParser) -> None:
+    """The tracker settings a variant run may change, and its results file's name."""
+    parser.add_argument("--min-margin-nats", type=float, default=LinkConfig.min_margin_nats,
+                        help="LinkConfig.min_margin_nats")
+    parser.add_argument("--no-track-objects", dest="track_objects", action="store_false",
+                        help="LinkConfig.track_objects off: each observation counts where it "
+                             "was seen")
+    parser.add_argument("--name", help="results file name (default: from the split and flags)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--split", choices=sorted(SPLITS), default="test")
@@ -263,18 +273,20 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--stale-nats", type=float, default=LinkConfig.stale_nats,
                         help="LinkConfig.stale_nats, the motion test's threshold (default -inf: off)")
-    parser.add_argument("--calibrate-noise", action="store_true",
-                        help="LinkConfig.calibrate_noise: the tracker works at the link's noise "
-                             "(results file suffix _noise)")
+    parser.add_argument("--fixed-noise", action="store_true",
+                        help="LinkConfig.calibrate_noise off: the tracker works at "
+                             "align.centre_noise_m (results file suffix _fixed)")
+    add_variant_arguments(parser)
     args = parser.parse_args()
     scenes = SPLITS[args.split]
-    cfg = LinkConfig(stale_nats=args.stale_nats, calibrate_noise=args.calibrate_noise)
+    cfg = LinkConfig(stale_nats=args.stale_nats, calibrate_noise=not args.fixed_noise,
+                     min_margin_nats=args.min_margin_nats, track_objects=args.track_objects)
     rows = run_split(args.data, scenes, cfg, drift_m=args.drift_m, drift_deg=args.drift_deg,
                      seed=args.seed, with_align=True)
     s = summarize(rows)
     suffix = ("" if args.stale_nats == -np.inf else "_stale") + (
-        "_noise" if args.calibrate_noise else "")
-    write_results(f"link_tracker_{args.split}{suffix}",
+        "_fixed" if args.fixed_noise else "")
+    write_results(args.name or f"link_tracker_{args.split}{suffix}",
                   {"machine": machine_info(), "split": args.split, "scenes": scenes,
                    "data": shown_path(args.data), "drift_m": args.drift_m,
                    "drift_deg": args.drift_deg, "seed": args.seed,

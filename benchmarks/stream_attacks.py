@@ -46,7 +46,7 @@ from _common import (
     verdict,
     write_results,
 )
-from link_tracker import PERIOD_S, SPLITS, noisy_odometry, scene_frames
+from link_tracker import PERIOD_S, SPLITS, add_variant_arguments, noisy_odometry, scene_frames
 from tqdm import tqdm
 
 from freealign import LinkConfig, LinkTracker, align
@@ -184,11 +184,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--stale-nats", type=float, default=LinkConfig.stale_nats,
                         help="LinkConfig.stale_nats, the motion test's threshold (default -inf: off)")
+    add_variant_arguments(parser)
     args = parser.parse_args()
     if not args.data.is_dir():
         parser.error(f"--data: {args.data} is not a folder (the V2X-Sim detections)")
     scenes = SPLITS[args.split]
-    cfg = LinkConfig(stale_nats=args.stale_nats)
+    cfg = LinkConfig(stale_nats=args.stale_nats, min_margin_nats=args.min_margin_nats,
+                     track_objects=args.track_objects)
     loaded = {s: scene_frames(args.data, s) for s in ALL_SCENES
               if (args.data / f"scene_{s:03d}.jsonl").exists()}
     odometry = {s: noisy_odometry(fr, args.drift_m, args.drift_deg, args.seed + s)
@@ -214,16 +216,20 @@ def main() -> None:
             rows.append([attack, who, n.link_frames, acc,
                          f"{bad} ({fmt_percent(bad / max(n.link_frames, 1), 2)})",
                          fmt_percent(upper_95(bad, n.link_frames), 2), verdict(bad == 0)])
+    default = LinkConfig()
+    changed = ", ".join(f"{k}={getattr(cfg, k)}" for k in cfg.__dataclass_fields__
+                        if k != "align" and getattr(cfg, k) != getattr(default, k))
     md = (f"# Attacks on a link's stream, V2X-Sim split `{args.split}` (scenes "
           f"{', '.join(map(str, scenes))})\n\n" + machine_markdown(machine_info())
           + f"\nData: `{shown_path(args.data)}`; {len(links)} links per attack; odometry drift "
           f"{args.drift_m} m / {args.drift_deg} deg per frame; replay delay "
-          f"{args.replay_s[0]:g}-{args.replay_s[1]:g} s; seed {args.seed}. Default "
-          "`LinkConfig` and `AlignConfig`.\n\n"
+          f"{args.replay_s[0]:g}-{args.replay_s[1]:g} s; seed {args.seed}. `LinkConfig`: "
+          f"{changed or 'default'}; default `AlignConfig`.\n\n"
           + markdown_table(["attack", "who", "link-frames", "accepted", "false accepts",
                             "95 % upper bound", "target 0"], rows)
           + "".join(f"\n{a}: " + "; ".join(w[:8]) + "\n" for a, w in wrong.items() if w))
-    write_results(f"stream_attacks_{args.split}{'' if args.stale_nats == -np.inf else '_stale'}",
+    write_results(args.name or (f"stream_attacks_{args.split}"
+                                f"{'' if args.stale_nats == -np.inf else '_stale'}"),
                   {"machine": machine_info(), "split": args.split, "scenes": scenes,
                    "data": shown_path(args.data), "replay_s": list(args.replay_s),
                    "seed": args.seed,

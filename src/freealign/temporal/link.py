@@ -108,11 +108,12 @@ class LinkConfig:
     ``min_margin_nats`` / ``keep_margin_nats`` were chosen on the V2X-Sim tune split only
     (scenes 1, 3, 4, 5, 8, 19; ``benchmarks/link_tracker.py --split tune``, 0.02 m / 0.05 deg
     of odometry drift per frame, 10,588 link-frames; ``benchmarks/stream_attacks.py --split
-    tune``, 10,574 link-frames of foreign layouts). With moving objects followed as tracks
-    (``track_objects``), recall of solvable link-frames / false accepts / foreign-layout accepts
-    were 95.7 % / 0 / 68 at a margin of 12 nats, 95.3 % / 0 / 34 at 13, 94.6 % / 0 / 1 at 14
-    and 94.2 % / 0 / 0 at 15 (the default); counted per frame, 95.8 % / 15 / 9 at 15. The keep
-    margin (6) barely mattered.
+    tune``, 10,574 link-frames of foreign layouts; ``--min-margin-nats``, with
+    ``calibrate_noise`` off). With moving objects followed as tracks (``track_objects``), recall
+    of solvable link-frames / false accepts / foreign-layout accepts were 95.7 % / 0 / 68 at a
+    margin of 12 nats, 95.3 % / 0 / 34 at 13, 94.6 % / 0 / 1 at 14 and 94.2 % / 0 / 0 at 15 (the
+    default; the same with ``calibrate_noise`` on); counted per frame, 95.8 % / 15 / 9 at 15.
+    The keep margin (6) barely mattered.
 
     Attributes:
         align: the single-frame search and its evidence model (:class:`~freealign.AlignConfig`).
@@ -146,13 +147,12 @@ class LinkConfig:
             replayed message's pose, which only the still objects explain. Measured on the
             V2X-Sim tune split (``benchmarks/moving_rates.py``): 0.84 and 0.20 over 6,616 true
             and 677 replayed link-frames, 6 s old (per scene 0.75-0.91 and 0.12-0.27).
-        calibrate_noise: opt-in: the tracker searches and weighs each new frame at the link's
-            centre noise (``LinkResult.noise_m``: the median residuals of the poses it
-            accepted, with ``align.centre_noise_m`` as prior), within ``align.centre_noise_m``
-            and ``align.max_centre_noise_m``, rounded to the centimetre. More accepted frames
-            from a detector noisier than ``align.centre_noise_m``; on V2X-Sim, whose detector
-            is not, more false accepts (docs/temporal.md). Off: always at
-            ``align.centre_noise_m``.
+        calibrate_noise: the tracker searches and weighs each new frame at the link's centre
+            noise (``LinkResult.noise_m``: the median residuals of the poses it accepted, with
+            ``align.centre_noise_m`` as prior), within ``align.centre_noise_m`` and
+            ``align.max_centre_noise_m``, rounded to the centimetre. More accepted frames from
+            a detector noisier than ``align.centre_noise_m``, the same on V2X-Sim, whose
+            detector is not (docs/temporal.md). Off: always at ``align.centre_noise_m``.
         track_objects: follow each agent's boxes from frame to frame (mutual nearest boxes
             within ``moving_step_m[1]``) and count a moving object once over the window, at
             its newest place. Off: each observation stands where it was seen, so a car that
@@ -183,7 +183,7 @@ class LinkConfig:
     moving_step_m: tuple[float, float] = (0.6, 4.0)
     moving_match_rates: tuple[float, float] = (0.84, 0.20)
     stale_nats: float = -np.inf
-    calibrate_noise: bool = False
+    calibrate_noise: bool = True
     track_objects: bool = True
 
     def __post_init__(self) -> None:
