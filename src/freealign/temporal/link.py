@@ -310,6 +310,8 @@ class _View:
     """``(3, 3)`` ``T_egoNow_from_egoThen``."""
     collab_from: NDArray[np.float64]
     """``(3, 3)`` ``T_collabNow_from_collabThen``."""
+    ego_to: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
+    """``(3, 3)`` ``T_egoThen_from_egoNow``, the inverse of :attr:`ego_from`."""
     ego_moving: NDArray[np.bool_] | None = None
     """``(N,)`` the ego's boxes that moved since its previous frame
     (``LinkConfig.moving_step_m``); None on the window's first frame."""
@@ -864,10 +866,11 @@ class LinkTracker:
 
     def _advance(self, tables: PairTables, E: NDArray, C: NDArray) -> None:
         """Carry the window and the hypotheses into the new frame and add it."""
-        E_inv = _inverse(E)
+        E_inv, C_inv = _inverse(E), _inverse(C)
         for v in self._views:
             v.ego_from = E_inv @ v.ego_from
-            v.collab_from = _inverse(C) @ v.collab_from
+            v.ego_to = v.ego_to @ E
+            v.collab_from = C_inv @ v.collab_from
         for h in self._hypotheses:
             h.T = E_inv @ h.T @ C
         view = _View(tables, np.eye(3), np.eye(3))
@@ -906,7 +909,7 @@ class LinkTracker:
             ego, col = v.tables.ga.centres, v.tables.gb.centres
             if not len(ego) or not len(col):
                 continue
-            T_then = _inverse(v.ego_from) @ T @ v.collab_from
+            T_then = v.ego_to @ T @ v.collab_from
             moved = _apply(T_then, col)
             ego_range = float(np.linalg.norm(ego, axis=1).max())
             col_range = float(np.linalg.norm(col, axis=1).max())
@@ -977,7 +980,7 @@ class LinkTracker:
         for _ in range(cfg.refine_rounds):
             hyp, src, dst = [], [], []
             for v in views:
-                T_then = _inverse(v.ego_from) @ T @ v.collab_from
+                T_then = v.ego_to @ T @ v.collab_from
                 partner = v.tables.associate(T_then)
                 k, u = np.nonzero(partner >= 0)
                 hyp.append(k)
@@ -986,7 +989,7 @@ class LinkTracker:
             T = _joint_fit(np.concatenate(hyp), np.concatenate(src), np.concatenate(dst), T)
         frames = []
         for v in views:
-            T_then = _inverse(v.ego_from) @ T @ v.collab_from
+            T_then = v.ego_to @ T @ v.collab_from
             frames.append(_frame_terms(v.tables, T_then, v.tables.associate(T_then)))
         newest = frames[-1]
         evidence, n_objects = _object_evidence(frames, views, K, cfg)
@@ -1001,8 +1004,8 @@ class LinkTracker:
             self._views[-1].tables.gb.n_nodes) else np.zeros(2)
         keep: list[int] = []
         for k in np.argsort(-scores.evidence, kind="stable"):
-            same = [j for j in keep
-                    if not transforms_differ(scores.T[j][None], scores.T[k], centroid, acc)[0]]
+            same = ([keep[i] for i in np.flatnonzero(
+                ~transforms_differ(scores.T[keep], scores.T[k], centroid, acc))] if keep else [])
             if not same:
                 keep.append(int(k))
                 continue
