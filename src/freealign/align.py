@@ -474,10 +474,13 @@ def _scored_candidates(tables: PairTables, candidates: Candidates) -> Scored:
 def transforms_differ(Ts: NDArray, T: NDArray, centroid: NDArray, cfg: AcceptanceConfig
              ) -> NDArray[np.bool_]:
     """``(K,)``: whether each of ``Ts`` ``(K, 3, 3)`` moves ``centroid`` (m) away from where
-    ``T`` puts it, or rotates differently, beyond the limits."""
-    shift = np.einsum("kij,j->ki", Ts[:, :2, :2] - T[:2, :2], centroid) + Ts[:, :2, 2] - T[:2, 2]
-    cos = np.clip(Ts[:, 0, 0] * T[0, 0] + Ts[:, 1, 0] * T[1, 0], -1.0, 1.0)
-    return ((shift**2).sum(axis=1) > cfg.different_translation_m**2) | (
+    ``T`` ``(3, 3)`` puts it, or rotates differently, beyond the limits; ``(K, L)`` against
+    each of a stack ``T`` ``(L, 3, 3)``."""
+    A = Ts if T.ndim == 2 else Ts[:, None]
+    shift = (np.einsum("...ij,j->...i", A[..., :2, :2] - T[..., :2, :2], centroid)
+             + A[..., :2, 2] - T[..., :2, 2])
+    cos = np.clip(A[..., 0, 0] * T[..., 0, 0] + A[..., 1, 0] * T[..., 1, 0], -1.0, 1.0)
+    return ((shift**2).sum(axis=-1) > cfg.different_translation_m**2) | (
         np.degrees(np.arccos(cos)) > cfg.different_rotation_deg)
 
 

@@ -397,51 +397,88 @@ def _apply(T: NDArray[np.float64], points: NDArray[np.float64]) -> NDArray[np.fl
 
 
 @dataclass(frozen=True)
-class _FrameTerms:
-    """The evidence of K hypotheses on one frame, term by term."""
+class _WindowTerms:
+    """The evidence of K hypotheses on every frame of the window, term by term. The boxes of
+    all frames are concatenated, oldest frame first: ego boxes ``N`` in all, collaborator
+    boxes ``M``."""
 
+    n_frames: int
+    """F, the frames of the window."""
     k: NDArray[np.int64]
     """``(P,)`` the hypothesis of each matched pair."""
     u: NDArray[np.int64]
-    """``(P,)`` its ego box."""
+    """``(P,)`` its ego box (index into the concatenated ego boxes)."""
     v: NDArray[np.int64]
-    """``(P,)`` its collaborator box."""
+    """``(P,)`` its collaborator box (index into the concatenated collaborator boxes)."""
+    frame: NDArray[np.int64]
+    """``(P,)`` its frame (0: the oldest)."""
     pair_llr: NDArray[np.float64]
     """``(P,)`` its evidence (nats)."""
+    ego_frame: NDArray[np.int64]
+    """``(N,)`` the frame of each ego box."""
+    collab_frame: NDArray[np.int64]
+    """``(M,)`` the frame of each collaborator box."""
     ego_unexplained: NDArray[np.bool_]
-    """``(K, n)`` ego boxes the collaborator should have seen, unmatched."""
+    """``(K, N)`` ego boxes the collaborator should have seen, unmatched."""
     collab_unexplained: NDArray[np.bool_]
-    """``(K, m)`` the same for the collaborator's boxes."""
+    """``(K, M)`` the same for the collaborator's boxes."""
 
-    def total(self, K: int, cfg: AcceptanceConfig) -> NDArray[np.float64]:
-        """``(K,)`` the frame's evidence (nats), as
-        :meth:`~freealign.scoring.PairTables.log_likelihood_ratio` weighs it."""
-        n_unexplained = self.ego_unexplained.sum(axis=1) + self.collab_unexplained.sum(axis=1)
-        return (np.bincount(self.k, weights=self.pair_llr, minlength=K)
-                + unexplained_log_likelihood_ratio(n_unexplained, cfg))
+    def newest(self, K: int, cfg: AcceptanceConfig) -> tuple[NDArray[np.float64],
+                                                           NDArray[np.int64]]:
+        """``(K,)`` the newest frame's evidence (nats), as
+        :meth:`~freealign.scoring.PairTables.log_likelihood_ratio` weighs it, and ``(K,)`` its
+        matches."""
+        last = self.n_frames - 1
+        sel = self.frame == last
+        n_unexplained = (self.ego_unexplained[:, self.ego_frame == last].sum(axis=1)
+                         + self.collab_unexplained[:, self.collab_frame == last].sum(axis=1))
+        return (np.bincount(self.k[sel], weights=self.pair_llr[sel], minlength=K)
+                + unexplained_log_likelihood_ratio(n_unexplained, cfg),
+                np.bincount(self.k[sel], minlength=K))
 
 
-def _frame_terms(tables: PairTables, T: NDArray[np.float64], partner: NDArray[np.int64]
-                 ) -> _FrameTerms:
-    """The terms of :meth:`~freealign.scoring.PairTables.log_likelihood_ratio` for ``T``
-    ``(K, 3, 3)`` with ``partner`` ``(K, n)``: each matched pair's and each unexplained box."""
-    acc = tables.acceptance
+def _window_terms(views: list[_View], T_then: NDArray[np.float64],
+                  partners: list[NDArray[np.int64]]) -> _WindowTerms:
+    """The terms of :meth:`~freealign.scoring.PairTables.log_likelihood_ratio` on every view:
+    ``T_then`` ``(F, K, 3, 3)`` the hypotheses in each view's frames, ``partners`` the F
+    ``(K, n_f)`` associations under them."""
+    acc = views[-1].tables.acceptance
+    n = np.array([v.tables.ga.n_nodes for v in views])
+    m = np.array([v.tables.gb.n_nodes for v in views])
+    off_b = np.concatenate([[0], np.cumsum(m)[:-1]])
+    off_t = np.concatenate([[0], np.cumsum(n * m)[:-1]])
+    frames = np.arange(len(views))
+    ego_frame, collab_frame = np.repeat(frames, n), np.repeat(frames, m)
+    ca = np.concatenate([v.tables.ga.centres for v in views])
+    cb = np.concatenate([v.tables.gb.centres for v in views])
+    partner = np.concatenate(partners, axis=1)
     k, u = np.nonzero(partner >= 0)
-    v = partner[k, u]
-    moved_b = np.einsum("kij,mj->kmi", T[:, :2, :2], tables.gb.centres) + T[:, None, :2, 2]
-    res = tables.ga.centres[u] - moved_b[k, v]
-    theta = wrap_half_turn(np.arctan2(T[k, 1, 0], T[k, 0, 0]))
-    heading = half_turn_distance(tables.yaw_diff[u, v], theta)
-    heading = np.where(tables.pair_reliable[u, v], heading, np.nan)
-    pair_llr = match_log_likelihood_ratio(np.sqrt((res**2).sum(axis=1)), heading,
-                                          tables.size_diff[u, v], tables.gate_m,
-                                          tables.noise_m, acc)
+    f = ego_frame[u]
+    v_local = partner[k, u]
+    v = off_b[f] + v_local
+    pair = off_t[f] + (u - (np.cumsum(n) - n)[f]) * m[f] + v_local
+    Tk = T_then[f, k]
+    res_x = ca[u, 0] - (Tk[:, 0, 0] * cb[v, 0] + Tk[:, 0, 1] * cb[v, 1] + Tk[:, 0, 2])
+    res_y = ca[u, 1] - (Tk[:, 1, 0] * cb[v, 0] + Tk[:, 1, 1] * cb[v, 1] + Tk[:, 1, 2])
+    theta = wrap_half_turn(np.arctan2(Tk[:, 1, 0], Tk[:, 0, 0]))
+    yaw = np.concatenate([v.tables.yaw_diff.ravel() for v in views])[pair]
+    reliable = np.concatenate([v.tables.pair_reliable.ravel() for v in views])[pair]
+    size = np.concatenate([v.tables.size_diff.ravel() for v in views])[pair]
+    gate = np.array([v.tables.gate_m for v in views])[f]
+    noise = np.array([v.tables.noise_m for v in views])[f]
+    heading = np.where(reliable, half_turn_distance(yaw, theta), np.nan)
+    pair_llr = match_log_likelihood_ratio(np.sqrt(res_x**2 + res_y**2), heading, size, gate,
+                                          noise, acc)
     radius2 = acc.visibility_radius_m**2
-    near_b = (moved_b**2).sum(axis=2) < radius2
-    near_a = ((tables.ga.centres[None] - T[:, None, :2, 2]) ** 2).sum(axis=2) < radius2
-    matched_b = np.zeros_like(near_b)
+    origin = T_then[:, :, :2, 2]
+    near_a = ((ca[None] - np.swapaxes(origin[ego_frame], 0, 1)) ** 2).sum(axis=2) < radius2
+    Tb = np.swapaxes(T_then[collab_frame], 0, 1)
+    mx = Tb[:, :, 0, 0] * cb[:, 0] + Tb[:, :, 0, 1] * cb[:, 1] + Tb[:, :, 0, 2]
+    my = Tb[:, :, 1, 0] * cb[:, 0] + Tb[:, :, 1, 1] * cb[:, 1] + Tb[:, :, 1, 2]
+    matched_b = np.zeros(mx.shape, dtype=bool)
     matched_b[k, v] = True
-    return _FrameTerms(k, u, v, pair_llr, near_a & (partner < 0), near_b & ~matched_b)
+    return _WindowTerms(len(views), k, u, v, f, pair_llr, ego_frame, collab_frame,
+                        near_a & (partner < 0), (mx**2 + my**2 < radius2) & ~matched_b)
 
 
 def _link_tracks(prev: NDArray[np.float64], prev_track: NDArray[np.int64],
@@ -526,7 +563,7 @@ def _places(views: list[_View], side: str, track: bool) -> list[NDArray[np.float
     return newest_first[::-1]
 
 
-def _object_evidence(frames: list[_FrameTerms], views: list[_View], K: int, cfg: LinkConfig
+def _object_evidence(terms: _WindowTerms, views: list[_View], K: int, cfg: LinkConfig
                      ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Windowed evidence ``(K,)`` (nats) of each hypothesis and the distinct objects it matches
     ``(K,)``.
@@ -534,34 +571,30 @@ def _object_evidence(frames: list[_FrameTerms], views: list[_View], K: int, cfg:
     Every observation (a matched pair, an unexplained box) of each frame is moved into the
     present with the odometry, to where the newest observation of its box's track is (with
     :attr:`LinkConfig.track_objects`; else to where it was); observations of one place
-    (``same_object_m``) are one object. An object counts once: a matched one by the mean evidence of its pairs, an unexplained one
-    (never matched in the frames counted) by one unexplained box's evidence. The evidence is the
-    largest such sum over the suffixes of the window (``frames`` oldest first) that end now."""
-    F = len(frames)
+    (``same_object_m``) are one object. An object counts once: a matched one by the mean
+    evidence of its pairs, an unexplained one (never matched in the frames counted) by one
+    unexplained box's evidence. The evidence is the largest such sum over the suffixes of the
+    window (oldest frame first) that end now."""
+    F = len(views)
     miss = float(unexplained_log_likelihood_ratio(1, cfg.align.acceptance))
-    sides = []
-    for side in ("ego", "collab"):
-        hyp, frame, pts, llr, matched = [], [], [], [], []
-        places = _places(views, side, cfg.track_objects)
-        for f in range(F - 1, -1, -1):  # newest first: an object's leader is its newest view
-            t = frames[f]
-            idx, unexpl = (t.u, t.ego_unexplained) if side == "ego" else (t.v,
-                                                                           t.collab_unexplained)
-            ku, bu = np.nonzero(unexpl)
-            hyp += [t.k, ku]
-            frame.append(np.full(len(t.k) + len(ku), f))
-            pts.append(places[f][np.concatenate([idx, bu])])
-            llr += [t.pair_llr, np.zeros(len(ku))]
-            matched.append(np.arange(len(t.k) + len(ku)) < len(t.k))
-        sides.append(tuple(np.concatenate(a) for a in (hyp, frame, pts, llr, matched)))
     totals = np.zeros((K, F))
     objects = np.zeros((K, F), dtype=np.int64)
     side_terms = compiled_kernels().object_evidence if active_kernel() == "numba" else _side_terms
-    for side, (hyp, frame, pts, llr, matched) in enumerate(sides):
-        side_terms(hyp.astype(np.int64, copy=False), frame.astype(np.int64, copy=False),
-                   np.ascontiguousarray(pts, dtype=np.float64),
-                   llr.astype(np.float64, copy=False), matched.astype(np.bool_, copy=False),
-                   K, F, float(cfg.same_object_m**2), miss, side == 0, totals, objects)
+    for side in ("ego", "collab"):
+        places = np.concatenate(_places(views, side, cfg.track_objects))
+        box, box_frame, unexplained = ((terms.u, terms.ego_frame, terms.ego_unexplained)
+                                       if side == "ego" else
+                                       (terms.v, terms.collab_frame, terms.collab_unexplained))
+        ku, bu = np.nonzero(unexplained)
+        frame = np.concatenate([terms.frame, box_frame[bu]])
+        matched = np.arange(len(frame)) < len(terms.k)
+        # newest frame first, its matched pairs before its unexplained boxes: an object's
+        # leader is its newest view
+        order = np.argsort((F - 1 - frame) * 2 + ~matched, kind="stable")
+        side_terms(np.concatenate([terms.k, ku])[order], frame[order],
+                   np.ascontiguousarray(places[np.concatenate([box, bu])][order]),
+                   np.concatenate([terms.pair_llr, np.zeros(len(ku))])[order], matched[order],
+                   K, F, float(cfg.same_object_m**2), miss, side == "ego", totals, objects)
     best = np.argmax(totals, axis=1)
     rows = np.arange(K)
     return totals[rows, best], objects[rows, best]
@@ -987,14 +1020,13 @@ class LinkTracker:
                 dst.append(_apply(v.ego_from, v.tables.ga.centres[u]))
                 src.append(_apply(v.collab_from, v.tables.gb.centres[partner[k, u]]))
             T = _joint_fit(np.concatenate(hyp), np.concatenate(src), np.concatenate(dst), T)
-        frames = []
-        for v in views:
-            T_then = v.ego_to @ T @ v.collab_from
-            frames.append(_frame_terms(v.tables, T_then, v.tables.associate(T_then)))
-        newest = frames[-1]
-        evidence, n_objects = _object_evidence(frames, views, K, cfg)
-        return _Scores(T, evidence, newest.total(K, cfg.align.acceptance),
-                       np.bincount(newest.k, minlength=K), n_objects)
+        T_then = np.stack([v.ego_to @ T @ v.collab_from for v in views])
+        terms = _window_terms(views, T_then,
+                              [v.tables.associate(T_f) for v, T_f in zip(views, T_then,
+                                                                         strict=True)])
+        evidence, n_objects = _object_evidence(terms, views, K, cfg)
+        frame_evidence, n_matches = terms.newest(K, cfg.align.acceptance)
+        return _Scores(T, evidence, frame_evidence, n_matches, n_objects)
 
     def _deduplicate(self, pool: list[_Hypothesis], scores: _Scores) -> list[int]:
         """Indices of ``pool`` to keep: of hypotheses whose transforms do not differ, the one of
@@ -1002,10 +1034,10 @@ class LinkTracker:
         acc = self.config.align.acceptance
         centroid = self._views[-1].tables.gb.centres.mean(axis=0) if (
             self._views[-1].tables.gb.n_nodes) else np.zeros(2)
+        differ = transforms_differ(scores.T, scores.T, centroid, acc)
         keep: list[int] = []
         for k in np.argsort(-scores.evidence, kind="stable"):
-            same = ([keep[i] for i in np.flatnonzero(
-                ~transforms_differ(scores.T[keep], scores.T[k], centroid, acc))] if keep else [])
+            same = [j for j in keep if not differ[j, k]]
             if not same:
                 keep.append(int(k))
                 continue
