@@ -544,23 +544,18 @@ def _side_terms(hyp: NDArray[np.int64], frame: NDArray[np.int64], pts: NDArray[n
             objects[j] = has.sum(axis=0)
 
 
-def _places(views: list[_View], side: str, track: bool) -> list[NDArray[np.float64]]:
-    """Per view (oldest first), ``(n_f, 2)``: where each box of ``side`` ("ego" or "collab")
-    is in the present (moved by that agent's odometry); with ``track``, where the newest
-    observation of its track is."""
-    now = [_apply(v.ego_from, v.tables.ga.centres) if side == "ego"
-           else _apply(v.collab_from, v.tables.gb.centres) for v in views]
-    if not track:
+def _places(views: list[_View], side: str, track: bool) -> NDArray[np.float64]:
+    """``(N, 2)``: where each box of ``side`` ("ego" or "collab") of every view (concatenated,
+    oldest view first) is in the present (moved by that agent's odometry); with ``track``,
+    where the newest observation of its track is."""
+    now = np.concatenate([_apply(v.ego_from, v.tables.ga.centres) if side == "ego"
+                          else _apply(v.collab_from, v.tables.gb.centres) for v in views])
+    if not track or not len(now):
         return now
-    ids = [v.ego_track if side == "ego" else v.collab_track for v in views]
-    flat_ids = np.concatenate(ids[::-1])
-    if not len(flat_ids):
-        return now
-    _, first, inverse = np.unique(flat_ids, return_index=True, return_inverse=True)
-    place = np.concatenate(now[::-1])[first][inverse]
-    bounds = np.cumsum([0] + [len(i) for i in ids[::-1]])
-    newest_first = [place[bounds[k]:bounds[k + 1]] for k in range(len(ids))]
-    return newest_first[::-1]
+    newest_first = np.concatenate([v.ego_track if side == "ego" else v.collab_track
+                                   for v in views])[::-1]
+    _, first, inverse = np.unique(newest_first, return_index=True, return_inverse=True)
+    return now[::-1][first][inverse][::-1]
 
 
 def _object_evidence(terms: _WindowTerms, views: list[_View], K: int, cfg: LinkConfig
@@ -581,7 +576,7 @@ def _object_evidence(terms: _WindowTerms, views: list[_View], K: int, cfg: LinkC
     objects = np.zeros((K, F), dtype=np.int64)
     side_terms = compiled_kernels().object_evidence if active_kernel() == "numba" else _side_terms
     for side in ("ego", "collab"):
-        places = np.concatenate(_places(views, side, cfg.track_objects))
+        places = _places(views, side, cfg.track_objects)
         box, box_frame, unexplained = ((terms.u, terms.ego_frame, terms.ego_unexplained)
                                        if side == "ego" else
                                        (terms.v, terms.collab_frame, terms.collab_unexplained))
