@@ -129,6 +129,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--fixed-noise", action="store_true",
                         help="the link trackers work at align.centre_noise_m "
                              "(LinkConfig.calibrate_noise off)")
+    parser.add_argument("--stale-nats", type=float, default=LinkConfig.stale_nats,
+                        help="the link trackers' motion test (LinkConfig.stale_nats; default "
+                             "off)")
     args = parser.parse_args(argv)
     from freealign.sim import make_config, simulate
 
@@ -140,7 +143,9 @@ def main(argv: list[str] | None = None) -> None:
     align_cfg = (AlignConfig() if args.centre_noise_m is None
                  else AlignConfig(centre_noise_m=args.centre_noise_m))
 
-    link_cfg = LinkConfig(align=align_cfg, calibrate_noise=False) if args.fixed_noise else None
+    link_cfg = (LinkConfig(align=align_cfg, calibrate_noise=not args.fixed_noise,
+                           stale_nats=args.stale_nats)
+                if args.fixed_noise or args.stale_nats != LinkConfig.stale_nats else None)
 
     def run(label: str, **kw) -> SystemsReport:
         start = time.perf_counter()
