@@ -143,9 +143,8 @@ def main(argv: list[str] | None = None) -> None:
     align_cfg = (AlignConfig() if args.centre_noise_m is None
                  else AlignConfig(centre_noise_m=args.centre_noise_m))
 
-    link_cfg = (LinkConfig(align=align_cfg, calibrate_noise=not args.fixed_noise,
-                           stale_nats=args.stale_nats)
-                if args.fixed_noise or args.stale_nats != LinkConfig.stale_nats else None)
+    link_cfg = LinkConfig(align=align_cfg, calibrate_noise=not args.fixed_noise,
+                          stale_nats=args.stale_nats)
 
     def run(label: str, **kw) -> SystemsReport:
         start = time.perf_counter()

@@ -17,7 +17,8 @@ translation error > 3 m (over all link-frames), *first correct accept* = frames 
 of each run of solvable frames to the tracker's first correct accept in it (0: on that frame;
 runs never accepted are counted apart), the median translation error of correct accepts, and
 the time of one ``update`` against one ``freealign.align`` on the same frame (median and 95th
-percentile; the single-frame aligner's own recall and false accepts beside it). Targets (issue
+percentile; the single-frame aligner's own recall and false accepts beside it), and the worst
+scene's recall and false accepts (every scene's in the JSON). Targets (issue
 11): recall >= 98 % of solvable link-frames, false accepts <= 0.05 % of link-frames, first
 correct accept <= 2 frames (median), update median <= one align.
 
@@ -177,6 +178,20 @@ def first_accepts(rows: list[LinkFrame]) -> tuple[list[int], int]:
     return delays, never
 
 
+def per_scene(rows: list[LinkFrame]) -> dict[int, dict]:
+    """Scene -> its solvable link-frames, recall of them and false accepts."""
+    out = {}
+    for scene in sorted({r.scene for r in rows}):
+        mine = [r for r in rows if r.scene == scene]
+        solvable = [r for r in mine if r.n_common >= 3]
+        correct = sum(r.accepted and r.error_m <= CORRECT_TRANSLATION_M for r in solvable)
+        out[scene] = {"solvable": len(solvable),
+                      "recall": correct / len(solvable) if solvable else float("nan"),
+                      "false_accepts": sum(r.accepted and r.error_m > CORRECT_TRANSLATION_M
+                                           for r in mine)}
+    return out
+
+
 def summarize(rows: list[LinkFrame]) -> dict:
     solvable = np.array([r.n_common >= 3 for r in rows])
     accepted = np.array([r.accepted for r in rows])
@@ -197,6 +212,7 @@ def summarize(rows: list[LinkFrame]) -> dict:
         "first_accept_p90_frames": float(np.percentile(delays, 90)) if delays else float("nan"),
         "solvable_runs": len(delays) + never, "runs_never_accepted": never,
         "update_median_ms": float(np.median(upd)), "update_p95_ms": float(np.percentile(upd, 95)),
+        "per_scene": per_scene(rows),
     }
     if rows and rows[0].align_accepted is not None:
         a_acc = np.array([bool(r.align_accepted) for r in rows])
@@ -216,6 +232,9 @@ def config_dict(cfg: LinkConfig) -> dict:
 
 
 def report(split: str, scenes: tuple[int, ...], s: dict, cfg: LinkConfig, args) -> str:
+    scenes_with_solvable = [kv for kv in s["per_scene"].items() if kv[1]["solvable"]]
+    worst_recall = min(scenes_with_solvable, key=lambda kv: kv[1]["recall"])
+    worst_fa = max(s["per_scene"].items(), key=lambda kv: kv[1]["false_accepts"])
     rows = [
         ["links / link-frames", f"{s['links']} / {s['link_frames']}", ""],
         ["solvable link-frames (n_common >= 3)", s["solvable"], ""],
@@ -226,6 +245,9 @@ def report(split: str, scenes: tuple[int, ...], s: dict, cfg: LinkConfig, args) 
          f"{s['false_accepts']} ({fmt_percent(s['false_accept_rate'], 3)})",
          f"<= 0.05 %: {verdict(s['false_accept_rate'] <= 0.0005)}"],
         ["false accepts (single-frame align)", s.get("align_false_accepts", "–"), ""],
+        ["worst scene: recall / false accepts",
+         (f"{fmt_percent(worst_recall[1]['recall'], 2)} (scene {worst_recall[0]}) / "
+          f"{worst_fa[1]['false_accepts']} (scene {worst_fa[0]})"), ""],
         ["correct accepts on unsolvable link-frames (carried)", s["correct_accepts_unsolvable"],
          ""],
         ["median translation error of correct accepts", fmt(s["median_error_m"], 3, " m"), ""],
@@ -254,13 +276,32 @@ def report(split: str, scenes: tuple[int, ...], s: dict, cfg: LinkConfig, args) 
 
 
 def add_variant_arguments(parser: argparse.ArgumentParser) -> None:
-    """The tracker settings a variant run may change, and its results file's name."""
+    """The tracker settings a variant run may change (:func:`variant_config`), and its results
+    file's name."""
+    parser.add_argument("--stale-nats", type=float, default=LinkConfig.stale_nats,
+                        help="LinkConfig.stale_nats, the motion test's threshold (default -inf: "
+                             "off; results file suffix _stale)")
+    parser.add_argument("--fixed-noise", action="store_true",
+                        help="LinkConfig.calibrate_noise off: the tracker works at "
+                             "align.centre_noise_m (results file suffix _fixed)")
     parser.add_argument("--min-margin-nats", type=float, default=LinkConfig.min_margin_nats,
                         help="LinkConfig.min_margin_nats")
     parser.add_argument("--no-track-objects", dest="track_objects", action="store_false",
                         help="LinkConfig.track_objects off: each observation counts where it "
                              "was seen")
     parser.add_argument("--name", help="results file name (default: from the split and flags)")
+
+
+def variant_config(args: argparse.Namespace) -> LinkConfig:
+    """The :class:`LinkConfig` of the arguments of :func:`add_variant_arguments`."""
+    return LinkConfig(stale_nats=args.stale_nats, calibrate_noise=not args.fixed_noise,
+                      min_margin_nats=args.min_margin_nats, track_objects=args.track_objects)
+
+
+def results_name(stem: str, args: argparse.Namespace) -> str:
+    """``--name``, or ``stem`` with the suffixes of the variant's flags."""
+    return args.name or (stem + ("" if args.stale_nats == LinkConfig.stale_nats else "_stale")
+                         + ("_fixed" if args.fixed_noise else ""))
 
 
 def main() -> None:
@@ -271,22 +312,14 @@ def main() -> None:
     parser.add_argument("--drift-m", type=float, default=0.02)
     parser.add_argument("--drift-deg", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--stale-nats", type=float, default=LinkConfig.stale_nats,
-                        help="LinkConfig.stale_nats, the motion test's threshold (default -inf: off)")
-    parser.add_argument("--fixed-noise", action="store_true",
-                        help="LinkConfig.calibrate_noise off: the tracker works at "
-                             "align.centre_noise_m (results file suffix _fixed)")
     add_variant_arguments(parser)
     args = parser.parse_args()
     scenes = SPLITS[args.split]
-    cfg = LinkConfig(stale_nats=args.stale_nats, calibrate_noise=not args.fixed_noise,
-                     min_margin_nats=args.min_margin_nats, track_objects=args.track_objects)
+    cfg = variant_config(args)
     rows = run_split(args.data, scenes, cfg, drift_m=args.drift_m, drift_deg=args.drift_deg,
                      seed=args.seed, with_align=True)
     s = summarize(rows)
-    suffix = ("" if args.stale_nats == -np.inf else "_stale") + (
-        "_fixed" if args.fixed_noise else "")
-    write_results(args.name or f"link_tracker_{args.split}{suffix}",
+    write_results(results_name(f"link_tracker_{args.split}", args),
                   {"machine": machine_info(), "split": args.split, "scenes": scenes,
                    "data": shown_path(args.data), "drift_m": args.drift_m,
                    "drift_deg": args.drift_deg, "seed": args.seed,

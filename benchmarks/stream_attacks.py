@@ -46,7 +46,15 @@ from _common import (
     verdict,
     write_results,
 )
-from link_tracker import PERIOD_S, SPLITS, add_variant_arguments, noisy_odometry, scene_frames
+from link_tracker import (
+    PERIOD_S,
+    SPLITS,
+    add_variant_arguments,
+    noisy_odometry,
+    results_name,
+    scene_frames,
+    variant_config,
+)
 from tqdm import tqdm
 
 from freealign import LinkConfig, LinkTracker, align
@@ -182,15 +190,12 @@ def main() -> None:
     parser.add_argument("--drift-m", type=float, default=0.02)
     parser.add_argument("--drift-deg", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--stale-nats", type=float, default=LinkConfig.stale_nats,
-                        help="LinkConfig.stale_nats, the motion test's threshold (default -inf: off)")
     add_variant_arguments(parser)
     args = parser.parse_args()
     if not args.data.is_dir():
         parser.error(f"--data: {args.data} is not a folder (the V2X-Sim detections)")
     scenes = SPLITS[args.split]
-    cfg = LinkConfig(stale_nats=args.stale_nats, min_margin_nats=args.min_margin_nats,
-                     track_objects=args.track_objects)
+    cfg = variant_config(args)
     loaded = {s: scene_frames(args.data, s) for s in ALL_SCENES
               if (args.data / f"scene_{s:03d}.jsonl").exists()}
     odometry = {s: noisy_odometry(fr, args.drift_m, args.drift_deg, args.seed + s)
@@ -228,8 +233,7 @@ def main() -> None:
           + markdown_table(["attack", "who", "link-frames", "accepted", "false accepts",
                             "95 % upper bound", "target 0"], rows)
           + "".join(f"\n{a}: " + "; ".join(w[:8]) + "\n" for a, w in wrong.items() if w))
-    write_results(args.name or (f"stream_attacks_{args.split}"
-                                f"{'' if args.stale_nats == -np.inf else '_stale'}"),
+    write_results(results_name(f"stream_attacks_{args.split}", args),
                   {"machine": machine_info(), "split": args.split, "scenes": scenes,
                    "data": shown_path(args.data), "replay_s": list(args.replay_s),
                    "seed": args.seed,

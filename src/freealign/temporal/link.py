@@ -902,27 +902,23 @@ class LinkTracker:
         for h in self._hypotheses:
             h.T = E_inv @ h.T @ C
         view = _View(tables, np.eye(3), np.eye(3))
-        if self.config.track_objects:
-            link_m = self.config.moving_step_m[1]
-            prev = self._views[-1] if self._views else None
-            for side, centres in (("ego", tables.ga.centres), ("collab", tables.gb.centres)):
-                if prev is None:
-                    before, before_track = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
-                elif side == "ego":
-                    before = _apply(prev.ego_from, prev.tables.ga.centres)
-                    before_track = prev.ego_track
-                else:
-                    before = _apply(prev.collab_from, prev.tables.gb.centres)
-                    before_track = prev.collab_track
-                track, self._next_track = _link_tracks(before, before_track, centres, link_m,
-                                                       self._next_track)
-                setattr(view, f"{side}_track", track)
-        if self._views and self.config.stale_nats > -np.inf:
-            prev, step = self._views[-1], self.config.moving_step_m
-            view.ego_moving = _moving(tables.ga.centres,
-                                      _apply(prev.ego_from, prev.tables.ga.centres), step)
-            view.collab_moving = _moving(tables.gb.centres,
-                                         _apply(prev.collab_from, prev.tables.gb.centres), step)
+        cfg = self.config
+        if self._views and (cfg.track_objects or cfg.stale_nats > -np.inf):
+            prev = self._views[-1]  # its boxes in the new frame, each agent's own odometry
+            ego_before = _apply(prev.ego_from, prev.tables.ga.centres)
+            collab_before = _apply(prev.collab_from, prev.tables.gb.centres)
+        else:
+            prev, ego_before, collab_before = None, np.zeros((0, 2)), np.zeros((0, 2))
+        if cfg.track_objects:
+            view.ego_track, self._next_track = _link_tracks(
+                ego_before, view.ego_track if prev is None else prev.ego_track,
+                tables.ga.centres, cfg.moving_step_m[1], self._next_track)
+            view.collab_track, self._next_track = _link_tracks(
+                collab_before, view.collab_track if prev is None else prev.collab_track,
+                tables.gb.centres, cfg.moving_step_m[1], self._next_track)
+        if prev is not None and cfg.stale_nats > -np.inf:
+            view.ego_moving = _moving(tables.ga.centres, ego_before, cfg.moving_step_m)
+            view.collab_moving = _moving(tables.gb.centres, collab_before, cfg.moving_step_m)
         self._views.append(view)
 
     def _motion_evidence(self, T: NDArray[np.float64]) -> tuple[float, int, int]:
