@@ -289,13 +289,18 @@ def add_variant_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-track-objects", dest="track_objects", action="store_false",
                         help="LinkConfig.track_objects off: each observation counts where it "
                              "was seen")
+    parser.add_argument("--no-velocity-evidence", dest="velocity_evidence",
+                        action="store_false",
+                        help="LinkConfig.velocity_evidence off: matched tracks' velocities are "
+                             "not weighed")
     parser.add_argument("--name", help="results file name (default: from the split and flags)")
 
 
 def variant_config(args: argparse.Namespace) -> LinkConfig:
     """The :class:`LinkConfig` of the arguments of :func:`add_variant_arguments`."""
     return LinkConfig(stale_nats=args.stale_nats, calibrate_noise=not args.fixed_noise,
-                      min_margin_nats=args.min_margin_nats, track_objects=args.track_objects)
+                      min_margin_nats=args.min_margin_nats, track_objects=args.track_objects,
+                      velocity_evidence=args.velocity_evidence)
 
 
 def results_name(stem: str, args: argparse.Namespace) -> str:

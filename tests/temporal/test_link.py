@@ -265,6 +265,53 @@ def test_a_moving_object_followed_across_the_window_counts_once():
         LinkConfig(track_objects=1)
 
 
+def _moving_cars_stream(velocities: np.ndarray, frames: int = 6):
+    """Cars on a 12 m grid moving at ``velocities`` ``(n, 2)`` (m per frame), seen by two
+    parked agents 22 m apart."""
+    rng = np.random.default_rng(5)
+    side = int(np.ceil(np.sqrt(len(velocities))))
+    grid = np.stack(np.meshgrid(np.arange(side), np.arange(side)), axis=-1).reshape(-1, 2)
+    cars = make_layout(len(velocities), rng, 10.0)
+    cars[:, :2] = 12.0 * (grid[:len(velocities)] - (side - 1) / 2.0)
+    cars[:, 6] = np.arctan2(velocities[:, 1], velocities[:, 0])
+    P_ego, P_col = se2_matrix(-8.0, -6.0, 0.1), se2_matrix(10.0, 7.0, 2.8)
+    out = []
+    for t in range(frames):
+        world = cars.copy()
+        world[:, :2] += t * velocities
+        out.append((_view(world, P_ego, rng, 0.05), _view(world, P_col, rng, 0.05), P_ego,
+                    P_col))
+    return out
+
+
+def test_velocities_that_agree_weigh_unless_every_track_moves_alike():
+    """Under the true pose, each matched car's velocity agrees with the ego's track of it.
+    Where cars cross in six directions, a car drawn at random from the ego's tracks rarely
+    moves that way, so the windowed evidence grows with every moving car
+    (``velocity_evidence``); in a convoy, whose cars all move alike, agreeing velocities tell
+    nothing and the evidence stays as it was."""
+    angles = np.arange(10) * np.pi / 3.0
+    crossing = np.r_[np.zeros((2, 2)), np.stack([np.cos(angles), np.sin(angles)], axis=1)]
+    convoy = np.tile([1.0, 0.0], (12, 1))
+    for velocities, n_moving, lo, hi in ((crossing, 10, 0.8, 3.0), (convoy, 12, -0.2, 0.2)):
+        stream = _moving_cars_stream(velocities)
+        with_v = _run(LinkTracker(), stream)
+        without = _run(LinkTracker(LinkConfig(velocity_evidence=False)), stream)
+        assert all(r.success and pose_error(r.transform, T)[0] < 0.3 for r, T in with_v)
+        gain = with_v[-1][0].evidence.evidence_nats - without[-1][0].evidence.evidence_nats
+        assert lo * n_moving < gain < hi * n_moving, (n_moving, gain)
+        first_gain = (with_v[0][0].evidence.evidence_nats
+                      - without[0][0].evidence.evidence_nats)
+        assert first_gain == 0.0  # one frame: no track has a velocity yet
+    for bad in (0.0, 1.0, True):
+        with pytest.raises(ValueError, match="velocity_outlier_share"):
+            LinkConfig(velocity_outlier_share=bad)
+    with pytest.raises(ValueError, match="velocity_floor_m"):
+        LinkConfig(velocity_floor_m=0.0)
+    with pytest.raises(ValueError, match="velocity_evidence"):
+        LinkConfig(velocity_evidence=1)
+
+
 def test_a_convoy_coincidence_on_real_data_is_not_locked():
     """V2X-Sim scene 1 (tune split), agents 1 and 3, 113 m apart on one road, share no object;
     the cars around each drive in the same lanes with nearly the same spacing, so a shift of

@@ -28,6 +28,14 @@ scene of parked cars, whatever is true):
   one is: cars that drive in the same lanes with the same spacing around two agents far apart
   match under a shift along the road on every frame, and counted anew each frame they would
   lock the link on it (``track_objects``).
+* **Velocities.** What a track adds beyond its place is its velocity: under the true pose the
+  collaborator's velocity of a car, turned by the pose, is the ego's velocity of it; under a
+  coincidence of places the ego's car moves as any of its cars moves. A matched pair of
+  tracks that both have a velocity, one of them moving, weighs the log likelihood ratio of
+  the ego's velocity under the pose against the ego's own tracks' velocities
+  (``velocity_evidence``): crossing traffic agreeing in velocity is strong evidence; a
+  convoy, all of whose cars move alike, gets none; a pair whose velocities disagree loses at
+  most ln(``velocity_outlier_share``).
 * **Sequential test.** A hypothesis's evidence is the largest sum, over the novel views of a
   suffix of the window that ends at the newest frame, of its per-view log-likelihood ratios
   (nats): a pose that became right recently (a collaborator that came into view, a
@@ -113,7 +121,9 @@ class LinkConfig:
     of solvable link-frames / false accepts / foreign-layout accepts were 95.7 % / 0 / 68 at a
     margin of 12 nats, 95.3 % / 0 / 34 at 13, 94.6 % / 0 / 1 at 14 and 94.2 % / 0 / 0 at 15 (the
     default; the same with ``calibrate_noise`` on); counted per frame, 95.8 % / 15 / 9 at 15.
-    The keep margin (6) barely mattered.
+    With ``velocity_evidence`` (on, ``calibrate_noise`` on): 96.0 % / 24 / 46 at 12, 95.8 % /
+    0 / 32 at 13, 94.9 % / 0 / 0 at 15, so the margin stays. The keep margin (6) barely
+    mattered.
 
     Attributes:
         align: the single-frame search and its evidence model (:class:`~freealign.AlignConfig`).
@@ -157,6 +167,19 @@ class LinkConfig:
             within ``moving_step_m[1]``) and count a moving object once over the window, at
             its newest place. Off: each observation stands where it was seen, so a car that
             moved more than ``same_object_m`` since is a new object.
+        velocity_evidence: with ``track_objects``, a matched pair whose tracks both have a
+            velocity over the window (seen on two frames or more) and one of which moves
+            (``moving_step_m[0]`` per frame or more) also weighs whether the collaborator's
+            velocity, turned by the pose, agrees with the ego's: the log likelihood ratio of
+            the ego's velocity given the collaborator's, under the pose against drawn from the
+            ego's own tracks' velocities (a coincidence of places does not make velocities
+            agree, unless every track moves alike). Heavy-tailed (``velocity_outlier_share``),
+            so a wrong track link costs at most ln(share) nats. Off: velocities are ignored.
+        velocity_floor_m: the velocity noise (m per frame) beyond the centre noise of the two
+            track ends: accelerations and turns seen over different spans by the two agents
+            (0.2: 1 m/s at 5 Hz; set, not swept).
+        velocity_outlier_share: the share of true pairs whose velocities disagree (a wrong
+            track link, a turn), the heavy tail of the velocity likelihood (set, not swept).
         stale_nats: a pose whose motion evidence over the window (the log likelihood ratio,
             present against stale, of the moving objects matched and unmatched) is below this
             is rejected as ``stale``. Off (``-inf``) by default: it costs recall where moving
@@ -185,6 +208,9 @@ class LinkConfig:
     stale_nats: float = -np.inf
     calibrate_noise: bool = True
     track_objects: bool = True
+    velocity_evidence: bool = True
+    velocity_floor_m: float = 0.2
+    velocity_outlier_share: float = 0.1
 
     def __post_init__(self) -> None:
         if not isinstance(self.align, AlignConfig):
@@ -202,8 +228,8 @@ class LinkConfig:
         for name in ("min_evidence_nats", "min_margin_nats", "keep_margin_nats",
                      "drop_evidence_nats"):
             finite_float(getattr(self, name), name)
-        for name in ("same_object_m",
-                     "max_gap_s", "max_motion_m", "prior_gate_m"):
+        for name in ("same_object_m", "max_gap_s", "max_motion_m", "prior_gate_m",
+                     "velocity_floor_m"):
             check_positive(name, getattr(self, name))
         lo, hi = _pair(self.moving_step_m, "moving_step_m")
         if not 0 < lo < hi:
@@ -216,7 +242,12 @@ class LinkConfig:
                 self.stale_nats, bool) and self.stale_nats < np.inf):
             raise ValueError(f"stale_nats: expected a number < inf (-inf: off), got "
                              f"{self.stale_nats!r}")
-        for name in ("calibrate_noise", "track_objects"):
+        if not (isinstance(self.velocity_outlier_share, (int, float))
+                and not isinstance(self.velocity_outlier_share, bool)
+                and 0 < self.velocity_outlier_share < 1):
+            raise ValueError(f"velocity_outlier_share: expected a number in (0, 1), got "
+                             f"{self.velocity_outlier_share!r}")
+        for name in ("calibrate_noise", "track_objects", "velocity_evidence"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected a bool, got {getattr(self, name)!r}")  # noqa: TRY004 (bad input is ValueError)
         if self.keep_margin_nats > self.min_margin_nats:
@@ -544,21 +575,85 @@ def _side_terms(hyp: NDArray[np.int64], frame: NDArray[np.int64], pts: NDArray[n
             objects[j] = has.sum(axis=0)
 
 
-def _places(views: list[_View], side: str, track: bool) -> NDArray[np.float64]:
-    """``(N, 2)``: where each box of ``side`` ("ego" or "collab") of every view (concatenated,
-    oldest view first) is in the present (moved by that agent's odometry); with ``track``,
-    where the newest observation of its track is."""
+@dataclass(frozen=True)
+class _SideTracks:
+    """One agent's boxes over the window: every view's, concatenated oldest view first (N in
+    all), moved into the agent's present frame by its odometry, and their tracks (U)."""
+
+    places: NDArray[np.float64]
+    """``(N, 2)`` where each box stands for the evidence (m): with
+    :attr:`LinkConfig.track_objects`, where the newest box of its track is; else where it
+    was seen."""
+    track: NDArray[np.int64]
+    """``(N,)`` each box's track, 0 to U - 1 (each box its own without ``track_objects``)."""
+    velocity: NDArray[np.float64]
+    """``(U, 2)`` each track's velocity (m per frame): from its oldest to its newest box."""
+    span: NDArray[np.int64]
+    """``(U,)`` the frames between them (0: seen once, no velocity)."""
+
+
+def _side_tracks(views: list[_View], side: str, track: bool) -> _SideTracks:
+    """The :class:`_SideTracks` of ``side`` ("ego" or "collab"); ``track``:
+    :attr:`LinkConfig.track_objects`."""
     now = np.concatenate([_apply(v.ego_from, v.tables.ga.centres) if side == "ego"
                           else _apply(v.collab_from, v.tables.gb.centres) for v in views])
     if not track or not len(now):
-        return now
-    newest_first = np.concatenate([v.ego_track if side == "ego" else v.collab_track
-                                   for v in views])[::-1]
-    _, first, inverse = np.unique(newest_first, return_index=True, return_inverse=True)
-    return now[::-1][first][inverse][::-1]
+        return _SideTracks(now, np.arange(len(now)), np.zeros((len(now), 2)),
+                           np.zeros(len(now), dtype=np.int64))
+    ids = np.concatenate([v.ego_track if side == "ego" else v.collab_track for v in views])
+    frame = np.repeat(np.arange(len(views)), [v.tables.ga.n_nodes if side == "ego"
+                                              else v.tables.gb.n_nodes for v in views])
+    # oldest view first and one box per track and view: a track's first box in a stable sort
+    # by track is its oldest, its last its newest
+    order = np.argsort(ids, kind="stable")
+    starts = np.flatnonzero(np.r_[True, ids[order][1:] != ids[order][:-1]])
+    lengths = np.diff(np.r_[starts, len(order)])
+    oldest, newest = order[starts], order[starts + lengths - 1]
+    inverse = np.empty(len(ids), dtype=np.int64)
+    inverse[order] = np.repeat(np.arange(len(starts)), lengths)
+    span = frame[newest] - frame[oldest]
+    velocity = (now[newest] - now[oldest]) / np.maximum(span, 1)[:, None]
+    return _SideTracks(now[newest][inverse], inverse, velocity, span)
 
 
-def _object_evidence(terms: _WindowTerms, views: list[_View], K: int, cfg: LinkConfig
+def _velocity_evidence(terms: _WindowTerms, ego: _SideTracks, collab: _SideTracks,
+                       T: NDArray[np.float64], noise_m: float, cfg: LinkConfig
+                       ) -> NDArray[np.float64]:
+    """``(P,)`` the velocity evidence (nats) of each matched pair of ``terms`` under its
+    hypothesis ``T`` ``(K, 3, 3)`` (now) (:attr:`LinkConfig.velocity_evidence`): the log
+    likelihood ratio of the ego track's velocity given the collaborator track's, turned by
+    the pose, against the ego's velocities over its own tracks, with ``noise_m`` (m) the centre
+    noise of a track's ends. 0 where a track has no velocity or neither moves."""
+    out = np.zeros(len(terms.k))
+    if not len(terms.k):
+        return out
+    te, tc = ego.track[terms.u], collab.track[terms.v]
+    mine = ego.velocity[te]
+    turned = np.einsum("pij,pj->pi", T[terms.k, :2, :2], collab.velocity[tc])
+    lo = cfg.moving_step_m[0]
+    use = ((ego.span[te] > 0) & (collab.span[tc] > 0)
+           & ((np.linalg.norm(mine, axis=1) >= lo) | (np.linalg.norm(turned, axis=1) >= lo)))
+    if not use.any():
+        return out
+    var = (2.0 * noise_m**2 / np.maximum(ego.span[te[use]], 1) ** 2
+           + 2.0 * noise_m**2 / np.maximum(collab.span[tc[use]], 1) ** 2
+           + cfg.velocity_floor_m**2)
+    # the ego's tracks that have a velocity, each once: what an ego velocity drawn by chance is
+    pool = ego.velocity[ego.span > 0]
+    mine, turned = mine[use], turned[use]
+
+    def density(d2: NDArray[np.float64], var: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.exp(-0.5 * d2 / var) / (2.0 * np.pi * var)
+
+    under_pose = density(((mine - turned) ** 2).sum(axis=1), var)
+    by_chance = density(((mine[:, None] - pool[None]) ** 2).sum(axis=2), var[:, None]).mean(axis=1)
+    share = cfg.velocity_outlier_share
+    out[use] = np.log((1.0 - share) * under_pose / by_chance + share)
+    return out
+
+
+def _object_evidence(terms: _WindowTerms, sides: dict[str, _SideTracks], K: int,
+                     cfg: LinkConfig, pair_llr: NDArray[np.float64]
                      ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Windowed evidence ``(K,)`` (nats) of each hypothesis and the distinct objects it matches
     ``(K,)``.
@@ -569,14 +664,16 @@ def _object_evidence(terms: _WindowTerms, views: list[_View], K: int, cfg: LinkC
     (``same_object_m``) are one object. An object counts once: a matched one by the mean
     evidence of its pairs, an unexplained one (never matched in the frames counted) by one
     unexplained box's evidence. The evidence is the largest such sum over the suffixes of the
-    window (oldest frame first) that end now."""
-    F = len(views)
+    window (oldest frame first) that end now. ``sides``: the ego's and the collaborator's
+    :class:`_SideTracks` ("ego", "collab"); ``pair_llr`` ``(P,)`` the matched pairs' evidence
+    (nats)."""
+    F = terms.n_frames
     miss = float(unexplained_log_likelihood_ratio(1, cfg.align.acceptance))
     totals = np.zeros((K, F))
     objects = np.zeros((K, F), dtype=np.int64)
     side_terms = compiled_kernels().object_evidence if active_kernel() == "numba" else _side_terms
     for side in ("ego", "collab"):
-        places = _places(views, side, cfg.track_objects)
+        places = sides[side].places
         box, box_frame, unexplained = ((terms.u, terms.ego_frame, terms.ego_unexplained)
                                        if side == "ego" else
                                        (terms.v, terms.collab_frame, terms.collab_unexplained))
@@ -588,7 +685,7 @@ def _object_evidence(terms: _WindowTerms, views: list[_View], K: int, cfg: LinkC
         order = np.argsort((F - 1 - frame) * 2 + ~matched, kind="stable")
         side_terms(np.concatenate([terms.k, ku])[order], frame[order],
                    np.ascontiguousarray(places[np.concatenate([box, bu])][order]),
-                   np.concatenate([terms.pair_llr, np.zeros(len(ku))])[order], matched[order],
+                   np.concatenate([pair_llr, np.zeros(len(ku))])[order], matched[order],
                    K, F, float(cfg.same_object_m**2), miss, side == "ego", totals, objects)
     best = np.argmax(totals, axis=1)
     rows = np.arange(K)
@@ -1015,7 +1112,12 @@ class LinkTracker:
         terms = _window_terms(views, T_then,
                               [v.tables.associate(T_f) for v, T_f in zip(views, T_then,
                                                                          strict=True)])
-        evidence, n_objects = _object_evidence(terms, views, K, cfg)
+        sides = {side: _side_tracks(views, side, cfg.track_objects) for side in ("ego", "collab")}
+        pair_llr = terms.pair_llr
+        if cfg.track_objects and cfg.velocity_evidence:
+            pair_llr = pair_llr + _velocity_evidence(terms, sides["ego"], sides["collab"], T,
+                                                     views[-1].tables.noise_m, cfg)
+        evidence, n_objects = _object_evidence(terms, sides, K, cfg, pair_llr)
         frame_evidence, n_matches = terms.newest(K, cfg.align.acceptance)
         return _Scores(T, evidence, frame_evidence, n_matches, n_objects)
 
