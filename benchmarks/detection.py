@@ -129,6 +129,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--fixed-noise", action="store_true",
                         help="the link trackers work at align.centre_noise_m "
                              "(LinkConfig.calibrate_noise off)")
+    parser.add_argument("--fixed-miss-rate", action="store_true",
+                        help="the link trackers weigh unexplained boxes at "
+                             "align.acceptance.miss_rate_true (LinkConfig.calibrate_miss_rate "
+                             "off)")
     parser.add_argument("--stale-nats", type=float, default=LinkConfig.stale_nats,
                         help="the link trackers' motion test (LinkConfig.stale_nats; default "
                              "off)")
@@ -144,6 +148,7 @@ def main(argv: list[str] | None = None) -> None:
                  else AlignConfig(centre_noise_m=args.centre_noise_m))
 
     link_cfg = LinkConfig(align=align_cfg, calibrate_noise=not args.fixed_noise,
+                          calibrate_miss_rate=not args.fixed_miss_rate,
                           stale_nats=args.stale_nats)
 
     def run(label: str, **kw) -> SystemsReport:

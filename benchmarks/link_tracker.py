@@ -284,6 +284,10 @@ def add_variant_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fixed-noise", action="store_true",
                         help="LinkConfig.calibrate_noise off: the tracker works at "
                              "align.centre_noise_m (results file suffix _fixed)")
+    parser.add_argument("--fixed-miss-rate", action="store_true",
+                        help="LinkConfig.calibrate_miss_rate off: the tracker weighs unexplained "
+                             "boxes at align.acceptance.miss_rate_true (results file suffix "
+                             "_fixedmiss)")
     parser.add_argument("--min-margin-nats", type=float, default=LinkConfig.min_margin_nats,
                         help="LinkConfig.min_margin_nats")
     parser.add_argument("--no-track-objects", dest="track_objects", action="store_false",
@@ -300,13 +304,15 @@ def variant_config(args: argparse.Namespace) -> LinkConfig:
     """The :class:`LinkConfig` of the arguments of :func:`add_variant_arguments`."""
     return LinkConfig(stale_nats=args.stale_nats, calibrate_noise=not args.fixed_noise,
                       min_margin_nats=args.min_margin_nats, track_objects=args.track_objects,
-                      velocity_evidence=args.velocity_evidence)
+                      velocity_evidence=args.velocity_evidence,
+                      calibrate_miss_rate=not args.fixed_miss_rate)
 
 
 def results_name(stem: str, args: argparse.Namespace) -> str:
     """``--name``, or ``stem`` with the suffixes of the variant's flags."""
     return args.name or (stem + ("" if args.stale_nats == LinkConfig.stale_nats else "_stale")
-                         + ("_fixed" if args.fixed_noise else ""))
+                         + ("_fixed" if args.fixed_noise else "")
+                         + ("_fixedmiss" if args.fixed_miss_rate else ""))
 
 
 def main() -> None:

@@ -21,7 +21,7 @@ from numpy.typing import ArrayLike
 
 from freealign._validation import as_finite_array, check_positive
 
-__all__ = ["NoiseEstimate", "noise_from_residuals"]
+__all__ = ["MissRateEstimate", "NoiseEstimate", "noise_from_residuals"]
 
 
 def noise_from_residuals(residuals_m: ArrayLike, *, prior_m: float, prior_weight: float = 4.0,
@@ -87,3 +87,43 @@ class NoiseEstimate:
         """Posterior mean per-axis centre noise (m)."""
         return float(np.sqrt((self.prior_weight * self.prior_m**2 + self.sum_squares)
                              / (self.prior_weight + self.dof)))
+
+
+@dataclass
+class MissRateEstimate:
+    """The running estimate of one link's miss rate over its accepted alignments: the share
+    of the boxes one agent should have seen (within the visibility radius) that it did not.
+
+    Attributes:
+        prior_rate: the rate assumed before any alignment, in (0, 1).
+        prior_weight: the prior's weight in pseudo-boxes.
+        visible: accumulated boxes that should have been seen.
+        missed: accumulated boxes of those that were not.
+    """
+
+    prior_rate: float = 0.135
+    prior_weight: float = 20.0
+    visible: int = 0
+    missed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.prior_rate, (int, float)) and 0.0 < self.prior_rate < 1.0):
+            raise ValueError(f"prior_rate: expected a number in (0, 1), got {self.prior_rate!r}")
+        check_positive("prior_weight", self.prior_weight)
+
+    def add(self, visible: int, missed: int) -> None:
+        """Add one accepted alignment's count of boxes that should have been seen
+        (``visible``) and of those missed (``missed <= visible``)."""
+        if isinstance(visible, bool) or isinstance(missed, bool) or not (
+                isinstance(visible, (int, np.integer)) and isinstance(missed, (int, np.integer))
+                and 0 <= missed <= visible):
+            raise ValueError(f"visible, missed: expected integers 0 <= missed <= visible, got "
+                             f"{visible!r}, {missed!r}")
+        self.visible += int(visible)
+        self.missed += int(missed)
+
+    @property
+    def rate(self) -> float:
+        """Posterior mean miss rate."""
+        return float((self.prior_weight * self.prior_rate + self.missed)
+                     / (self.prior_weight + self.visible))

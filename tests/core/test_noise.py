@@ -9,7 +9,7 @@ import pytest
 from freealign import AlignConfig, align
 from freealign.evaluation.planted import make_pair
 from freealign.geometry import pose_error, transform_points
-from freealign.noise import NoiseEstimate, noise_from_residuals
+from freealign.noise import MissRateEstimate, NoiseEstimate, noise_from_residuals
 from freealign.pose import kabsch_2d
 
 
@@ -153,3 +153,23 @@ def test_noisy_headings_are_aligned_at_the_heading_level():
             assert res.noise_m == pytest.approx(0.1)
             assert res.to_dict()["heading_noise_deg"] == pytest.approx(6.0)
     assert calibrated_ok == 12 and fixed_ok <= 9 and at_heading_level >= 3
+
+
+def test_the_miss_rate_estimate_moves_from_its_prior_to_the_counts():
+    est = MissRateEstimate()
+    assert est.rate == pytest.approx(0.135)
+    est.add(100, 50)
+    assert est.rate == pytest.approx((20 * 0.135 + 50) / 120)
+    est.add(0, 0)
+    assert est.rate == pytest.approx((20 * 0.135 + 50) / 120)
+    for _ in range(100):
+        est.add(10, 6)
+    assert est.rate == pytest.approx((20 * 0.135 + 650) / 1120)
+    for visible, missed in ((3, 4), (-1, 0), (2.0, 1), (True, 0)):
+        with pytest.raises(ValueError, match="visible, missed"):
+            est.add(visible, missed)
+    for bad in (0.0, 1.0, -0.1):
+        with pytest.raises(ValueError, match="prior_rate"):
+            MissRateEstimate(prior_rate=bad)
+    with pytest.raises(ValueError, match="prior_weight"):
+        MissRateEstimate(prior_weight=0.0)

@@ -14,26 +14,31 @@ from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_bo
 RANGE_M = 40.0
 
 
-def _view(world: np.ndarray, pose: np.ndarray, rng: np.random.Generator, noise_m: float
-          ) -> np.ndarray:
-    """The boxes of ``world`` within ``RANGE_M`` of an agent at ``pose``, in its frame."""
+def _view(world: np.ndarray, pose: np.ndarray, rng: np.random.Generator, noise_m: float,
+          miss: float = 0.0) -> np.ndarray:
+    """The boxes of ``world`` within ``RANGE_M`` of an agent at ``pose``, in its frame; each
+    missed with probability ``miss``."""
     local = transform_boxes(se2_inverse(pose), world)
     local = local[np.hypot(local[:, 0], local[:, 1]) <= RANGE_M]
+    if miss > 0.0:
+        local = local[rng.random(len(local)) >= miss]
     local[:, :2] += rng.normal(0.0, noise_m, size=(len(local), 2))
     return local[rng.permutation(len(local))]
 
 
-def _stream(seed: int, frames: int, *, noise_m: float = 0.05, n_objects: int = 30):
+def _stream(seed: int, frames: int, *, noise_m: float = 0.05, n_objects: int = 30,
+            miss: float = 0.0):
     """Ego and collaborator driving through one world of ``n_objects`` parked cars: per frame
-    the two views, both true poses (world from agent)."""
+    the two views (each box missed with probability ``miss``), both true poses (world from
+    agent)."""
     rng = np.random.default_rng(seed)
     world = make_layout(n_objects, rng, 100.0)
     out = []
     for t in range(frames):
         P_ego = se2_matrix(-30.0 + 1.5 * t, -5.0, 0.3 + 0.004 * t)
         P_col = se2_matrix(20.0 - 1.2 * t, 8.0 + 0.3 * t, 2.5 - 0.003 * t)
-        out.append((_view(world, P_ego, rng, noise_m), _view(world, P_col, rng, noise_m),
-                    P_ego, P_col))
+        out.append((_view(world, P_ego, rng, noise_m, miss), _view(world, P_col, rng, noise_m,
+                                                                   miss), P_ego, P_col))
     return out
 
 
@@ -224,12 +229,15 @@ def test_the_link_estimates_its_detectors_noise():
 def test_a_noisy_link_is_tracked_at_its_own_noise():
     """0.5 m of per-axis noise on both sides of a street of 20 parked cars: a tracker that works
     at the link's estimated noise (``calibrate_noise``) accepts more frames than one held at
-    the 0.1 m default, none of them wrong; on a clean link it stays at the default."""
+    the 0.1 m default, none of them wrong (the miss rate held at its prior in both, since
+    matches lost to a noise model too narrow count as misses); on a clean link it stays at the
+    default."""
     right = {False: 0, True: 0}
     for seed in range(4):
         stream = _stream(30 + seed, 30, noise_m=0.5, n_objects=20)
         for calibrate in (False, True):
-            results = _run(LinkTracker(LinkConfig(calibrate_noise=calibrate)), stream)
+            results = _run(LinkTracker(LinkConfig(calibrate_noise=calibrate,
+                                                  calibrate_miss_rate=False)), stream)
             right[calibrate] += sum(r.success and pose_error(r.transform, T)[0] <= 3.0
                                     for r, T in results)
             assert not any(_wrong(r, T) for r, T in results)
@@ -239,6 +247,34 @@ def test_a_noisy_link_is_tracked_at_its_own_noise():
     assert clean._working_config() is clean.config.align  # never left the 0.1 m default
     with pytest.raises(ValueError, match="calibrate_noise"):
         LinkConfig(calibrate_noise=1)
+
+
+def test_a_link_whose_detectors_miss_boxes_is_weighed_at_its_own_miss_rate():
+    """Each agent misses 60 % of the boxes in its view: the boxes one should have seen under
+    the accepted poses move the link's miss rate from the 0.135 prior towards the planted
+    level, and a tracker that weighs unexplained boxes at it (``calibrate_miss_rate``) accepts
+    more frames than one held at the prior, none of them wrong; on a link that misses
+    nothing it stays at the prior."""
+    right = {False: 0, True: 0}
+    for seed in range(4):
+        stream = _stream(40 + seed, 30, miss=0.6, n_objects=40)
+        for calibrate in (False, True):
+            results = _run(LinkTracker(LinkConfig(calibrate_miss_rate=calibrate)), stream)
+            right[calibrate] += sum(r.success and pose_error(r.transform, T)[0] <= 3.0
+                                    for r, T in results)
+            assert not any(_wrong(r, T) for r, T in results)
+            assert results[0][0].miss_rate == pytest.approx(0.135, abs=0.1)
+            assert results[-1][0].miss_rate > 0.4
+    assert right[True] >= right[False] + 5
+    clean = LinkTracker()
+    results = _run(clean, _stream(21, 20, noise_m=0.02))
+    assert results[-1][0].miss_rate < 0.05
+    assert clean._working_config() is clean.config.align  # never left the prior
+    with pytest.raises(ValueError, match="calibrate_miss_rate"):
+        LinkConfig(calibrate_miss_rate=1)
+    for bad in (0.1, 0.69, 0.9, True):
+        with pytest.raises(ValueError, match="max_miss_rate"):
+            LinkConfig(max_miss_rate=bad)
 
 
 def test_a_moving_object_followed_across_the_window_counts_once():

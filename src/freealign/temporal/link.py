@@ -101,7 +101,7 @@ from freealign.graph import build_graph, half_turn_distance, wrap_half_turn
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
 from freealign.mass import anchor_ranking, node_compatibility
-from freealign.noise import NoiseEstimate
+from freealign.noise import MissRateEstimate, NoiseEstimate
 from freealign.reasons import ReasonCode
 from freealign.scoring import PairTables, matches_from_partner
 from freealign.temporal.search import align_temporal, per_frame
@@ -163,6 +163,18 @@ class LinkConfig:
             ``align.max_centre_noise_m``, rounded to the centimetre. More accepted frames from
             a detector noisier than ``align.centre_noise_m``, the same on V2X-Sim, whose
             detector is not (docs/temporal.md). Off: always at ``align.centre_noise_m``.
+        calibrate_miss_rate: the tracker also weighs each new frame's unexplained boxes at the
+            link's miss rate (``LinkResult.miss_rate``: the share of the boxes that either
+            agent should have seen under the poses it accepted, within
+            ``align.acceptance.visibility_radius_m``, and did not; with
+            ``align.acceptance.miss_rate_true`` as prior, worth 20 boxes), within
+            ``align.acceptance.miss_rate_true`` and ``max_miss_rate``, in steps of 0.05. For
+            detectors that miss more than V2X-Sim's: occlusion, range, a roadside unit's view
+            that a vehicle's sensor does not share. Off: always at ``miss_rate_true``.
+        max_miss_rate: the largest miss rate the link may reach: below
+            ``align.acceptance.miss_rate_chance``, so that a box the other agent should have
+            seen always counts against a pose (at 0.5 against 0.69: -0.32 nats; set, not
+            swept).
         track_objects: follow each agent's boxes from frame to frame (mutual nearest boxes
             within ``moving_step_m[1]``) and count a moving object once over the window, at
             its newest place. Off: each observation stands where it was seen, so a car that
@@ -207,6 +219,8 @@ class LinkConfig:
     moving_match_rates: tuple[float, float] = (0.84, 0.20)
     stale_nats: float = -np.inf
     calibrate_noise: bool = True
+    calibrate_miss_rate: bool = True
+    max_miss_rate: float = 0.5
     track_objects: bool = True
     velocity_evidence: bool = True
     velocity_floor_m: float = 0.2
@@ -247,7 +261,17 @@ class LinkConfig:
                 and 0 < self.velocity_outlier_share < 1):
             raise ValueError(f"velocity_outlier_share: expected a number in (0, 1), got "
                              f"{self.velocity_outlier_share!r}")
-        for name in ("calibrate_noise", "track_objects", "velocity_evidence"):
+        if not (isinstance(self.max_miss_rate, (int, float))
+                and not isinstance(self.max_miss_rate, bool)
+                and self.align.acceptance.miss_rate_true <= self.max_miss_rate
+                < self.align.acceptance.miss_rate_chance):
+            raise ValueError(f"max_miss_rate: expected a number in [align.acceptance."
+                             f"miss_rate_true, align.acceptance.miss_rate_chance) = "
+                             f"[{self.align.acceptance.miss_rate_true}, "
+                             f"{self.align.acceptance.miss_rate_chance}), got "
+                             f"{self.max_miss_rate!r}")
+        for name in ("calibrate_noise", "calibrate_miss_rate", "track_objects",
+                     "velocity_evidence"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected a bool, got {getattr(self, name)!r}")  # noqa: TRY004 (bad input is ValueError)
         if self.keep_margin_nats > self.min_margin_nats:
@@ -310,6 +334,10 @@ class LinkResult:
         noise_m: the link's centre noise (m) estimated from the residuals of every pose it
             accepted so far, with ``LinkConfig.align.centre_noise_m`` as prior
             (:class:`freealign.noise.NoiseEstimate`; kept across resets: it is the detectors').
+        miss_rate: the link's miss rate estimated from every pose it accepted so far (the
+            share of boxes that should have been seen and were not), with
+            ``LinkConfig.align.acceptance.miss_rate_true`` as prior
+            (:class:`freealign.noise.MissRateEstimate`; kept across resets).
         lag_frames: the message's age in ego frames that the tracker worked with: 0 for
             :meth:`LinkTracker.update`; for :meth:`LinkTracker.update_buffered`, the index of
             the buffered ego frame the message was paired with.
@@ -325,6 +353,7 @@ class LinkResult:
     dropped: str | None = None
     noise_m: float = float("nan")
     lag_frames: int = 0
+    miss_rate: float = float("nan")
 
     @property
     def reason_code(self) -> ReasonCode:
@@ -653,7 +682,8 @@ def _velocity_evidence(terms: _WindowTerms, ego: _SideTracks, collab: _SideTrack
 
 
 def _object_evidence(terms: _WindowTerms, sides: dict[str, _SideTracks], K: int,
-                     cfg: LinkConfig, pair_llr: NDArray[np.float64]
+                     cfg: LinkConfig, pair_llr: NDArray[np.float64],
+                     acceptance: AcceptanceConfig
                      ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Windowed evidence ``(K,)`` (nats) of each hypothesis and the distinct objects it matches
     ``(K,)``.
@@ -666,9 +696,10 @@ def _object_evidence(terms: _WindowTerms, sides: dict[str, _SideTracks], K: int,
     unexplained box's evidence. The evidence is the largest such sum over the suffixes of the
     window (oldest frame first) that end now. ``sides``: the ego's and the collaborator's
     :class:`_SideTracks` ("ego", "collab"); ``pair_llr`` ``(P,)`` the matched pairs' evidence
-    (nats)."""
+    (nats); ``acceptance`` weighs an unexplained box (the newest frame's, at the link's miss
+    rate)."""
     F = terms.n_frames
-    miss = float(unexplained_log_likelihood_ratio(1, cfg.align.acceptance))
+    miss = float(unexplained_log_likelihood_ratio(1, acceptance))
     totals = np.zeros((K, F))
     objects = np.zeros((K, F), dtype=np.int64)
     side_terms = compiled_kernels().object_evidence if active_kernel() == "numba" else _side_terms
@@ -733,7 +764,10 @@ class LinkTracker:
         self.config = cfg
         self._views: deque[_View] = deque(maxlen=cfg.window_frames)
         self._noise = NoiseEstimate(prior_m=cfg.align.centre_noise_m)
-        self._working: dict[float, AlignConfig] = {cfg.align.centre_noise_m: cfg.align}
+        self._misses = MissRateEstimate(prior_rate=cfg.align.acceptance.miss_rate_true)
+        self._sides: dict[str, _SideTracks] = {}
+        self._working: dict[tuple[float, float], AlignConfig] = {
+            (cfg.align.centre_noise_m, cfg.align.acceptance.miss_rate_true): cfg.align}
         self._hypotheses: list[_Hypothesis] = []
         self._accepted: _Hypothesis | None = None
         self._last_time_s: float | None = None
@@ -1047,16 +1081,24 @@ class LinkTracker:
 
     def _working_config(self) -> AlignConfig:
         """The single-frame configuration at the link's centre noise
-        (:attr:`LinkConfig.calibrate_noise`), one per centimetre of noise."""
-        acfg = self.config.align
-        if not self.config.calibrate_noise:
-            return acfg
-        top = max(acfg.max_centre_noise_m or 0.0, acfg.centre_noise_m)
-        noise = max(round(min(self._noise.noise_m, top), 2), acfg.centre_noise_m)
-        work = self._working.get(noise)
+        (:attr:`LinkConfig.calibrate_noise`, one per centimetre) and miss rate
+        (:attr:`LinkConfig.calibrate_miss_rate`, one per 0.05)."""
+        cfg = self.config
+        acfg = cfg.align
+        noise, miss = acfg.centre_noise_m, acfg.acceptance.miss_rate_true
+        if cfg.calibrate_noise:
+            top = max(acfg.max_centre_noise_m or 0.0, acfg.centre_noise_m)
+            noise = max(round(min(self._noise.noise_m, top), 2), acfg.centre_noise_m)
+        if cfg.calibrate_miss_rate:
+            steps = np.floor(min(self._misses.rate, cfg.max_miss_rate) / 0.05)
+            miss = max(round(float(steps) * 0.05, 2), acfg.acceptance.miss_rate_true)
+        work = self._working.get((noise, miss))
         if work is None:
-            work = replace(acfg, centre_noise_m=noise, max_centre_noise_m=None)
-            self._working[noise] = work
+            work = replace(acfg, centre_noise_m=noise,
+                           max_centre_noise_m=None if cfg.calibrate_noise
+                           else acfg.max_centre_noise_m,
+                           acceptance=replace(acfg.acceptance, miss_rate_true=miss))
+            self._working[(noise, miss)] = work
         return work
 
     def _search(self, ga, gb, node_ok: NDArray[np.bool_], tables: PairTables,
@@ -1113,12 +1155,14 @@ class LinkTracker:
                               [v.tables.associate(T_f) for v, T_f in zip(views, T_then,
                                                                          strict=True)])
         sides = {side: _side_tracks(views, side, cfg.track_objects) for side in ("ego", "collab")}
+        self._sides = sides
         pair_llr = terms.pair_llr
         if cfg.track_objects and cfg.velocity_evidence:
             pair_llr = pair_llr + _velocity_evidence(terms, sides["ego"], sides["collab"], T,
                                                      views[-1].tables.noise_m, cfg)
-        evidence, n_objects = _object_evidence(terms, sides, K, cfg, pair_llr)
-        frame_evidence, n_matches = terms.newest(K, cfg.align.acceptance)
+        acceptance = views[-1].tables.acceptance
+        evidence, n_objects = _object_evidence(terms, sides, K, cfg, pair_llr, acceptance)
+        frame_evidence, n_matches = terms.newest(K, acceptance)
         return _Scores(T, evidence, frame_evidence, n_matches, n_objects)
 
     def _deduplicate(self, pool: list[_Hypothesis], scores: _Scores) -> list[int]:
@@ -1199,20 +1243,46 @@ class LinkTracker:
         return LinkResult(success=success, transform=T.copy() if success else np.eye(3),
                           reason=reason, evidence=evidence, frames_tracked=best.age - 1,
                           estimate=T.copy(), n_hypotheses=len(self._hypotheses),
-                          dropped=dropped, noise_m=self._noise.noise_m)
+                          dropped=dropped, noise_m=self._noise.noise_m,
+                          miss_rate=self._misses.rate)
 
     def _add_residuals(self, T: NDArray[np.float64]) -> None:
-        """The accepted pose's centre residuals on the newest frame, into the link's noise."""
+        """The accepted pose's centre residuals on the newest frame, into the link's noise,
+        and the boxes either agent should have seen under it, and missed, into its miss
+        rate. Boxes whose track moves are left out of the rate: a replayed message's pose
+        leaves the moving objects unexplained, and counted as misses they would lower the
+        bar for it."""
         tables = self._views[-1].tables
-        matches = matches_from_partner(tables.associate(T[None])[0])
+        partner = tables.associate(T[None])[0]
+        matches = matches_from_partner(partner)
         if len(matches):
             moved = transform_points(T, tables.gb.centres[matches[:, 1]])
             self._noise.add_robust(np.linalg.norm(moved - tables.ga.centres[matches[:, 0]],
                                                   axis=1))
+        radius = self.config.align.acceptance.visibility_radius_m
+        ego_visible = ((np.linalg.norm(tables.ga.centres - T[:2, 2], axis=1) < radius)
+                       & ~self._newest_moving("ego", tables.ga.n_nodes))
+        collab_visible = ((np.linalg.norm(transform_points(T, tables.gb.centres), axis=1)
+                           < radius) & ~self._newest_moving("collab", tables.gb.n_nodes))
+        collab_matched = np.zeros(tables.gb.n_nodes, dtype=bool)
+        collab_matched[matches[:, 1]] = True
+        self._misses.add(int(ego_visible.sum() + collab_visible.sum()),
+                         int((ego_visible & (partner < 0)).sum()
+                             + (collab_visible & ~collab_matched).sum()))
+
+    def _newest_moving(self, side: str, n: int) -> NDArray[np.bool_]:
+        """``(n,)`` the newest frame's boxes of ``side`` whose track moves
+        (``moving_step_m[0]`` per frame or more over the window)."""
+        tracks = self._sides.get(side)
+        if tracks is None or len(tracks.track) < n:
+            return np.zeros(n, dtype=bool)
+        track = tracks.track[len(tracks.track) - n:]
+        return ((tracks.span[track] > 0)
+                & (np.linalg.norm(tracks.velocity[track], axis=1) >= self.config.moving_step_m[0]))
 
     def _nothing(self, reason: str, dropped: str | None) -> LinkResult:
         self._accepted = None
         self._hypotheses = []
         return LinkResult(success=False, transform=np.eye(3), reason=dropped or reason,
                           evidence=None, frames_tracked=0, n_hypotheses=0, dropped=dropped,
-                          noise_m=self._noise.noise_m)
+                          noise_m=self._noise.noise_m, miss_rate=self._misses.rate)
