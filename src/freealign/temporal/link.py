@@ -36,6 +36,12 @@ scene of parked cars, whatever is true):
   (``velocity_evidence``): crossing traffic agreeing in velocity is strong evidence; a
   convoy, all of whose cars move alike, gets none; a pair whose velocities disagree loses at
   most ln(``velocity_outlier_share``).
+* **The link's detectors.** Every accepted frame tells what the two detectors do: its matched
+  pairs' residuals (the centre noise, ``calibrate_noise``) and the share of the still boxes
+  either agent should have seen under the pose and missed (the miss rate,
+  ``calibrate_miss_rate``). The next frames are searched and weighed at both, each within its
+  bounds: a detector that misses more than the prior assumes does not have every box it
+  misses count against the true pose at the prior's weight.
 * **Sequential test.** A hypothesis's evidence is the largest sum, over the novel views of a
   suffix of the window that ends at the newest frame, of its per-view log-likelihood ratios
   (nats): a pose that became right recently (a collaborator that came into view, a
@@ -1237,7 +1243,7 @@ class LinkTracker:
                 self._accepted = None
         if success:
             self._accepted = best
-            self._add_residuals(T)
+            self._calibrate(T)
         elif dropped is not None:
             reason = f"{dropped}; {reason}"
         return LinkResult(success=success, transform=T.copy() if success else np.eye(3),
@@ -1246,10 +1252,10 @@ class LinkTracker:
                           dropped=dropped, noise_m=self._noise.noise_m,
                           miss_rate=self._misses.rate)
 
-    def _add_residuals(self, T: NDArray[np.float64]) -> None:
-        """The accepted pose's centre residuals on the newest frame, into the link's noise,
-        and the boxes either agent should have seen under it, and missed, into its miss
-        rate. Boxes whose track moves are left out of the rate: a replayed message's pose
+    def _calibrate(self, T: NDArray[np.float64]) -> None:
+        """What the accepted pose ``T`` leaves on the newest frame: its centre residuals, into
+        the link's noise, and the boxes either agent should have seen under it and missed,
+        into its miss rate. Boxes whose track moves are left out of the rate: a replayed message's pose
         leaves the moving objects unexplained, and counted as misses they would lower the
         bar for it."""
         tables = self._views[-1].tables
