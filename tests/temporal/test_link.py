@@ -277,6 +277,31 @@ def test_a_link_whose_detectors_miss_boxes_is_weighed_at_its_own_miss_rate():
             LinkConfig(max_miss_rate=bad)
 
 
+def test_the_miss_rate_counts_still_boxes_only():
+    """The collaborator never reports 14 of the 28 cars around it. Parked, they are misses, and
+    the link's miss rate rises; driving, they are left out of it (a replayed message leaves
+    exactly the moving objects unexplained), and the rate stays near its prior."""
+    rates = {}
+    for moving in (False, True):
+        rng = np.random.default_rng(9)
+        world = make_layout(28, rng, 40.0)
+        velocity = np.zeros((28, 2))
+        if moving:
+            velocity[14:] = [1.5, 0.0]
+        P_ego, P_col = se2_matrix(-6.0, -4.0, 0.2), se2_matrix(6.0, 5.0, 2.9)
+        stream = []
+        for t in range(12):
+            now = world.copy()
+            now[:, :2] += t * velocity
+            stream.append((_view(now, P_ego, rng, 0.05), _view(now[:14], P_col, rng, 0.05),
+                           P_ego, P_col))
+        results = _run(LinkTracker(), stream)
+        assert all(r.success and pose_error(r.transform, T)[0] < 0.3 for r, T in results[1:])
+        rates[moving] = results[-1][0].miss_rate
+    assert rates[False] > 0.25, rates
+    assert rates[True] < 0.135, rates
+
+
 def test_a_moving_object_followed_across_the_window_counts_once():
     """Six cars driving along with both agents, seen in every frame: each is one object of the
     evidence however many frames saw it (``track_objects``); counted per frame, the same six
