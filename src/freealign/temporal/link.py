@@ -626,6 +626,10 @@ class _SideTracks:
     span: NDArray[np.int64]
     """``(U,)`` the frames between them (0: seen once, no velocity)."""
 
+    def moving(self, step_m: float) -> NDArray[np.bool_]:
+        """``(U,)`` the tracks that move ``step_m`` (m) per frame or more."""
+        return (self.span > 0) & (np.linalg.norm(self.velocity, axis=1) >= step_m)
+
 
 def _side_tracks(views: list[_View], side: str, track: bool) -> _SideTracks:
     """The :class:`_SideTracks` of ``side`` ("ego" or "collab"); ``track``:
@@ -667,7 +671,7 @@ def _velocity_evidence(terms: _WindowTerms, ego: _SideTracks, collab: _SideTrack
     turned = np.einsum("pij,pj->pi", T[terms.k, :2, :2], collab.velocity[tc])
     lo = cfg.moving_step_m[0]
     use = ((ego.span[te] > 0) & (collab.span[tc] > 0)
-           & ((np.linalg.norm(mine, axis=1) >= lo) | (np.linalg.norm(turned, axis=1) >= lo)))
+           & (ego.moving(lo)[te] | collab.moving(lo)[tc]))
     if not use.any():
         return out
     var = (2.0 * noise_m**2 / np.maximum(ego.span[te[use]], 1) ** 2
@@ -771,7 +775,6 @@ class LinkTracker:
         self._views: deque[_View] = deque(maxlen=cfg.window_frames)
         self._noise = NoiseEstimate(prior_m=cfg.align.centre_noise_m)
         self._misses = MissRateEstimate(prior_rate=cfg.align.acceptance.miss_rate_true)
-        self._sides: dict[str, _SideTracks] = {}
         self._working: dict[tuple[float, float], AlignConfig] = {
             (cfg.align.centre_noise_m, cfg.align.acceptance.miss_rate_true): cfg.align}
         self._hypotheses: list[_Hypothesis] = []
@@ -982,7 +985,7 @@ class LinkTracker:
         pool = self._hypotheses + [_Hypothesis(T) for T in new]
         if not pool:
             return self._nothing("no_hypothesis: the search found no common subgraph", dropped)
-        scores = self._score(np.stack([h.T for h in pool]))
+        scores, sides = self._score(np.stack([h.T for h in pool]))
         for h, T in zip(pool, scores.T, strict=True):
             h.T = T
         keep = self._deduplicate(pool, scores)
@@ -1005,7 +1008,7 @@ class LinkTracker:
             h.age += 1
         if not order:
             return self._nothing("no_hypothesis: every hypothesis was dropped", dropped)
-        return self._decide(pool, scores, order, rival_T, rival_llr, dropped)
+        return self._decide(pool, scores, sides, order, rival_T, rival_llr, dropped)
 
     def _check_continuity(self, M_ego: NDArray | None | str, M_col: NDArray | None | str,
                           time_s: float | None) -> str | None:
@@ -1141,7 +1144,7 @@ class LinkTracker:
                 chosen.append(T)
         return chosen, rival_T, rival_llr
 
-    def _score(self, T: NDArray[np.float64]) -> _Scores:
+    def _score(self, T: NDArray[np.float64]) -> tuple[_Scores, dict[str, _SideTracks]]:
         """Refit ``T`` ``(K, 3, 3)`` jointly over the window and score it on every frame."""
         cfg = self.config
         views = list(self._views)
@@ -1161,7 +1164,6 @@ class LinkTracker:
                               [v.tables.associate(T_f) for v, T_f in zip(views, T_then,
                                                                          strict=True)])
         sides = {side: _side_tracks(views, side, cfg.track_objects) for side in ("ego", "collab")}
-        self._sides = sides
         pair_llr = terms.pair_llr
         if cfg.track_objects and cfg.velocity_evidence:
             pair_llr = pair_llr + _velocity_evidence(terms, sides["ego"], sides["collab"], T,
@@ -1169,7 +1171,7 @@ class LinkTracker:
         acceptance = views[-1].tables.acceptance
         evidence, n_objects = _object_evidence(terms, sides, K, cfg, pair_llr, acceptance)
         frame_evidence, n_matches = terms.newest(K, acceptance)
-        return _Scores(T, evidence, frame_evidence, n_matches, n_objects)
+        return _Scores(T, evidence, frame_evidence, n_matches, n_objects), sides
 
     def _deduplicate(self, pool: list[_Hypothesis], scores: _Scores) -> list[int]:
         """Indices of ``pool`` to keep: of hypotheses whose transforms do not differ, the one of
@@ -1190,8 +1192,9 @@ class LinkTracker:
                 self._accepted = winner
         return keep
 
-    def _decide(self, pool: list[_Hypothesis], scores: _Scores, order: list[int],
-                rival_T: NDArray, rival_llr: NDArray, dropped: str | None) -> LinkResult:
+    def _decide(self, pool: list[_Hypothesis], scores: _Scores,
+                sides: dict[str, _SideTracks], order: list[int], rival_T: NDArray,
+                rival_llr: NDArray, dropped: str | None) -> LinkResult:
         cfg = self.config
         acc = cfg.align.acceptance
         b = order[0]
@@ -1243,7 +1246,7 @@ class LinkTracker:
                 self._accepted = None
         if success:
             self._accepted = best
-            self._calibrate(T)
+            self._calibrate(T, sides)
         elif dropped is not None:
             reason = f"{dropped}; {reason}"
         return LinkResult(success=success, transform=T.copy() if success else np.eye(3),
@@ -1252,12 +1255,12 @@ class LinkTracker:
                           dropped=dropped, noise_m=self._noise.noise_m,
                           miss_rate=self._misses.rate)
 
-    def _calibrate(self, T: NDArray[np.float64]) -> None:
+    def _calibrate(self, T: NDArray[np.float64], sides: dict[str, _SideTracks]) -> None:
         """What the accepted pose ``T`` leaves on the newest frame: its centre residuals, into
         the link's noise, and the boxes either agent should have seen under it and missed,
-        into its miss rate. Boxes whose track moves are left out of the rate: a replayed message's pose
-        leaves the moving objects unexplained, and counted as misses they would lower the
-        bar for it."""
+        into its miss rate. Boxes whose track moves (``sides``, this update's tracks) are left
+        out of the rate: a replayed message's pose leaves the moving objects unexplained, and
+        counted as misses they would lower the bar for it."""
         tables = self._views[-1].tables
         partner = tables.associate(T[None])[0]
         matches = matches_from_partner(partner)
@@ -1265,26 +1268,21 @@ class LinkTracker:
             moved = transform_points(T, tables.gb.centres[matches[:, 1]])
             self._noise.add_robust(np.linalg.norm(moved - tables.ga.centres[matches[:, 0]],
                                                   axis=1))
+        lo = self.config.moving_step_m[0]
+        ego, collab = sides["ego"], sides["collab"]
+        # the newest view's boxes are the last of each side's concatenation
+        ego_moving = ego.moving(lo)[ego.track[len(ego.track) - tables.ga.n_nodes:]]
+        collab_moving = collab.moving(lo)[collab.track[len(collab.track) - tables.gb.n_nodes:]]
         radius = self.config.align.acceptance.visibility_radius_m
         ego_visible = ((np.linalg.norm(tables.ga.centres - T[:2, 2], axis=1) < radius)
-                       & ~self._newest_moving("ego", tables.ga.n_nodes))
+                       & ~ego_moving)
         collab_visible = ((np.linalg.norm(transform_points(T, tables.gb.centres), axis=1)
-                           < radius) & ~self._newest_moving("collab", tables.gb.n_nodes))
+                           < radius) & ~collab_moving)
         collab_matched = np.zeros(tables.gb.n_nodes, dtype=bool)
         collab_matched[matches[:, 1]] = True
         self._misses.add(int(ego_visible.sum() + collab_visible.sum()),
                          int((ego_visible & (partner < 0)).sum()
                              + (collab_visible & ~collab_matched).sum()))
-
-    def _newest_moving(self, side: str, n: int) -> NDArray[np.bool_]:
-        """``(n,)`` the newest frame's boxes of ``side`` whose track moves
-        (``moving_step_m[0]`` per frame or more over the window)."""
-        tracks = self._sides.get(side)
-        if tracks is None or len(tracks.track) < n:
-            return np.zeros(n, dtype=bool)
-        track = tracks.track[len(tracks.track) - n:]
-        return ((tracks.span[track] > 0)
-                & (np.linalg.norm(tracks.velocity[track], axis=1) >= self.config.moving_step_m[0]))
 
     def _nothing(self, reason: str, dropped: str | None) -> LinkResult:
         self._accepted = None
