@@ -136,6 +136,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--stale-nats", type=float, default=LinkConfig.stale_nats,
                         help="the link trackers' motion test (LinkConfig.stale_nats; default "
                              "off)")
+    parser.add_argument("--stale-keep-nats", type=float, default=LinkConfig.stale_keep_nats,
+                        help="the motion test's bar for an accepted pose that what moves once "
+                             "agreed with (LinkConfig.stale_keep_nats)")
     args = parser.parse_args(argv)
     from freealign.sim import make_config, simulate
 
@@ -149,7 +152,7 @@ def main(argv: list[str] | None = None) -> None:
 
     link_cfg = LinkConfig(align=align_cfg, calibrate_noise=not args.fixed_noise,
                           calibrate_miss_rate=not args.fixed_miss_rate,
-                          stale_nats=args.stale_nats)
+                          stale_nats=args.stale_nats, stale_keep_nats=args.stale_keep_nats)
 
     def run(label: str, **kw) -> SystemsReport:
         start = time.perf_counter()

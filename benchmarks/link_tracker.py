@@ -281,6 +281,10 @@ def add_variant_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stale-nats", type=float, default=LinkConfig.stale_nats,
                         help="LinkConfig.stale_nats, the motion test's threshold (default -inf: "
                              "off; results file suffix _stale)")
+    parser.add_argument("--stale-keep-nats", type=float, default=LinkConfig.stale_keep_nats,
+                        help="LinkConfig.stale_keep_nats, the motion test's bar for an accepted "
+                             "pose that what moves once agreed with (default -20; results file "
+                             "suffix _keep)")
     parser.add_argument("--fixed-noise", action="store_true",
                         help="LinkConfig.calibrate_noise off: the tracker works at "
                              "align.centre_noise_m (results file suffix _fixed)")
@@ -302,7 +306,8 @@ def add_variant_arguments(parser: argparse.ArgumentParser) -> None:
 
 def variant_config(args: argparse.Namespace) -> LinkConfig:
     """The :class:`LinkConfig` of the arguments of :func:`add_variant_arguments`."""
-    return LinkConfig(stale_nats=args.stale_nats, calibrate_noise=not args.fixed_noise,
+    return LinkConfig(stale_nats=args.stale_nats, stale_keep_nats=args.stale_keep_nats,
+                      calibrate_noise=not args.fixed_noise,
                       min_margin_nats=args.min_margin_nats, track_objects=args.track_objects,
                       velocity_evidence=args.velocity_evidence,
                       calibrate_miss_rate=not args.fixed_miss_rate)
@@ -311,6 +316,7 @@ def variant_config(args: argparse.Namespace) -> LinkConfig:
 def results_name(stem: str, args: argparse.Namespace) -> str:
     """``--name``, or ``stem`` with the suffixes of the variant's flags."""
     return args.name or (stem + ("" if args.stale_nats == LinkConfig.stale_nats else "_stale")
+                         + ("" if args.stale_keep_nats == LinkConfig.stale_keep_nats else "_keep")
                          + ("_fixed" if args.fixed_noise else "")
                          + ("_fixedmiss" if args.fixed_miss_rate else ""))
 

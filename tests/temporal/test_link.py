@@ -515,12 +515,14 @@ def test_no_pose_is_reported_before_the_temporal_search_has_aligned_the_link(mon
     assert "lag is not known" in res.reason
 
 
-def _traffic_stream(seed: int, frames: int, *, replay_frames: int = 0):
+def _traffic_stream(seed: int, frames: int, *, replay_frames: int = 0,
+                    ego_blind: range = range(0), miss: float = 0.0):
     """30 parked cars and 10 moving ones (8 m/s, 1.6 m per 0.2 s frame) around two driving
     agents. With ``replay_frames`` > 0 the collaborator's message at frame t is its own view of
     frame ``t - replay_frames`` (a recorded, self-consistent stream); its motions are those of
-    that time. Per frame: ego view, message, true ego pose, the pose the message was taken at,
-    and the collaborator's true pose now."""
+    that time. On the frames of ``ego_blind`` the ego sees none of the moving cars (occluded).
+    Each agent misses each box with probability ``miss``. Per frame: ego view, message, true ego pose, the pose the message was taken at, and the
+    collaborator's true pose now."""
     rng = np.random.default_rng(seed)
     parked = make_layout(30, rng, 100.0)
     start = make_layout(10, rng, 60.0)
@@ -542,8 +544,9 @@ def _traffic_stream(seed: int, frames: int, *, replay_frames: int = 0):
     out = []
     for t in range(replay_frames, replay_frames + frames):
         then = t - replay_frames
-        out.append((_view(world(t), P_ego(t), rng, 0.05),
-                    _view(world(then), P_col(then), rng, 0.05), P_ego(t), P_col(then),
+        out.append((_view(world(t)[:30] if t - replay_frames in ego_blind else world(t),
+                          P_ego(t), rng, 0.05, miss),
+                    _view(world(then), P_col(then), rng, 0.05, miss), P_ego(t), P_col(then),
                     P_col(t)))
     return out
 
@@ -589,9 +592,50 @@ def test_a_replayed_stream_is_rejected_as_stale():
     assert results[-1][0].evidence.n_moving_matched <= 0.2 * results[-1][0].evidence.n_moving
 
 
+def test_a_present_link_keeps_its_pose_while_its_moving_objects_are_hidden():
+    """The ego loses sight of every moving car for 6 frames: the collaborator's go unmatched and
+    the window's motion evidence falls to about -17 nats. The pose had shown what moves agree
+    (+6 nats and more), so it meets ``stale_keep_nats`` (-20), not ``stale_nats`` (-6): kept.
+    With the keep bar at -6, the same frames are rejected as stale."""
+    stream = _traffic_stream(11, 20, ego_blind=range(8, 14))
+    kept = _run_messages(LinkTracker(LinkConfig(stale_nats=-6.0)), stream)
+    assert all(res.success and not _wrong(res, T) for res, T in kept), [
+        res.reason for res, _ in kept]
+    assert min(res.evidence.motion_nats for res, _ in kept) < -6.0
+    strict = _run_messages(LinkTracker(LinkConfig(stale_nats=-6.0, stale_keep_nats=-6.0)),
+                           stream)
+    assert sum(res.reason_code == "stale" for res, _ in strict) >= 2
+
+
+def test_a_replay_never_earns_the_keep_bar():
+    """Accepted on its first frame (nothing seen to move yet), a replay's moving objects never
+    agree with its pose: however low ``stale_keep_nats``, it meets ``stale_nats`` and is
+    dropped on the next frame."""
+    stream = _traffic_stream(12, 15, replay_frames=20)
+    results = _run_messages(LinkTracker(LinkConfig(stale_nats=-6.0, stale_keep_nats=-1000.0)),
+                            stream)
+    assert [t for t, (res, T_true) in enumerate(results) if _wrong(res, T_true)] == [0]
+
+
+@pytest.mark.parametrize("miss, seed", [(0.6, 12), (0.7, 13)])
+def test_motion_rates_follow_the_link_miss_rate(miss, seed):
+    """Detectors that miss 60-70 % of the boxes match few moving objects on a present link.
+    Held at V2X-Sim's rates (the link's miss rate off), the motion test rejects some of its
+    frames as stale; scaled by the link's miss rate, none."""
+    stream = _traffic_stream(seed, 30, miss=miss)
+    scaled = _run_messages(LinkTracker(LinkConfig(stale_nats=-6.0)), stream)
+    assert not any(res.reason_code == "stale" for res, _ in scaled)
+    assert not any(_wrong(res, T) for res, T in scaled)
+    assert scaled[-1][0].miss_rate > 0.4
+    held = _run_messages(LinkTracker(LinkConfig(stale_nats=-6.0, calibrate_miss_rate=False)),
+                         stream)
+    assert any(res.reason_code == "stale" for res, _ in held)
+
+
 @pytest.mark.parametrize("field, value", [
     ("moving_step_m", (2.0, 1.0)), ("moving_step_m", (0.5,)), ("moving_match_rates", (0.2, 0.5)),
-    ("moving_match_rates", (0.9, 0.0)), ("stale_nats", np.inf), ("stale_nats", "x")])
+    ("moving_match_rates", (0.9, 0.0)), ("stale_nats", np.inf), ("stale_nats", "x"),
+    ("stale_keep_nats", np.inf), ("stale_keep_nats", True)])
 def test_motion_test_settings_are_checked(field, value):
     with pytest.raises(ValueError, match=field):
         LinkConfig(**{field: value})

@@ -203,7 +203,17 @@ class LinkConfig:
             is rejected as ``stale``. Off (``-inf``) by default: it costs recall where moving
             objects go unmatched on a true link (occlusion, range) and where a message is
             paired with an ego frame off in time (docs/temporal.md, *Stale messages*); opt in
-            with e.g. ``-6``.
+            with e.g. ``-6``. The rates scale with the share of boxes the link's detectors
+            report (``(1 - miss) / (1 - align.acceptance.miss_rate_true)`` at the link's miss
+            rate, :attr:`calibrate_miss_rate`): a detector that misses more matches fewer
+            moving objects on a present link and by chance alike.
+        stale_keep_nats: once the motion evidence of a pose has reached ``-stale_nats`` (what
+            moves agreed with it), it stays accepted while its motion evidence is above the
+            lower of this and ``stale_nats``: a present link whose moving objects go unmatched
+            for a while (occlusion, range) keeps its pose, while a replay, whose moving objects
+            never agree, meets ``stale_nats`` throughout. Chosen on the tune split
+            (docs/temporal.md): at ``stale_nats=-6``, recall 92.8 % with this at -6, 93.3 % at
+            -12, 93.5 % at -20, replayed-stream false accepts 40 at each.
     """
 
     align: AlignConfig = field(default_factory=AlignConfig)
@@ -224,6 +234,7 @@ class LinkConfig:
     moving_step_m: tuple[float, float] = (0.6, 4.0)
     moving_match_rates: tuple[float, float] = (0.84, 0.20)
     stale_nats: float = -np.inf
+    stale_keep_nats: float = -20.0
     calibrate_noise: bool = True
     calibrate_miss_rate: bool = True
     max_miss_rate: float = 0.5
@@ -258,10 +269,11 @@ class LinkConfig:
         if not 0 < stale < present < 1:
             raise ValueError("moving_match_rates: expected 0 < stale < present < 1, got "
                              f"{self.moving_match_rates!r}")
-        if not (isinstance(self.stale_nats, (int, float)) and not isinstance(
-                self.stale_nats, bool) and self.stale_nats < np.inf):
-            raise ValueError(f"stale_nats: expected a number < inf (-inf: off), got "
-                             f"{self.stale_nats!r}")
+        for name in ("stale_nats", "stale_keep_nats"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool)
+                    and value < np.inf):
+                raise ValueError(f"{name}: expected a number < inf (-inf: off), got {value!r}")
         if not (isinstance(self.velocity_outlier_share, (int, float))
                 and not isinstance(self.velocity_outlier_share, bool)
                 and 0 < self.velocity_outlier_share < 1):
@@ -395,6 +407,8 @@ class _Hypothesis:
     T: NDArray[np.float64]
     age: int = 1
     unconfirmed: int = 0
+    present: bool = False
+    """Its motion evidence has once reached ``-stale_nats``: what moves agreed with it."""
 
 
 @dataclass(frozen=True)
@@ -1063,9 +1077,14 @@ class LinkTracker:
 
     def _motion_evidence(self, T: NDArray[np.float64]) -> tuple[float, int, int]:
         """The motion evidence (nats) of the pose ``T`` (now) over the window, with the moving
-        objects in the common view and those matched (:attr:`LinkConfig.stale_nats`)."""
+        objects in the common view and those matched (:attr:`LinkConfig.stale_nats`). The
+        match rates (:attr:`LinkConfig.moving_match_rates`, measured at
+        ``align.acceptance.miss_rate_true``) scale with the share of boxes the link's detectors
+        report: ``(1 - miss) / (1 - miss_rate_true)`` at the link's miss rate."""
         cfg = self.config
-        present, stale = cfg.moving_match_rates
+        reported = ((1.0 - self._views[-1].tables.acceptance.miss_rate_true)
+                    / (1.0 - cfg.align.acceptance.miss_rate_true))
+        present, stale = (rate * reported for rate in cfg.moving_match_rates)
         n_moving = n_matched = 0
         for v in self._views:
             if v.ego_moving is None or v.collab_moving is None:
@@ -1188,6 +1207,7 @@ class LinkTracker:
                 continue
             winner, loser = pool[same[0]], pool[int(k)]
             winner.age = max(winner.age, loser.age)
+            winner.present = winner.present or loser.present
             if loser is self._accepted:
                 self._accepted = winner
         return keep
@@ -1220,6 +1240,10 @@ class LinkTracker:
             n_moving_matched=n_moving_matched)
         was_accepted = best is self._accepted
         need = cfg.keep_margin_nats if was_accepted else cfg.min_margin_nats
+        if motion_nats >= -cfg.stale_nats:
+            best.present = True
+        stale_bar = (min(cfg.stale_keep_nats, cfg.stale_nats) if was_accepted and best.present
+                     else cfg.stale_nats)
         if evidence.evidence_nats < cfg.min_evidence_nats:
             reason = (f"weak_evidence: {evidence.evidence_nats:.1f} nats < "
                       f"{cfg.min_evidence_nats:g} over the window")
@@ -1229,10 +1253,10 @@ class LinkTracker:
         elif evidence.frame_evidence_nats < cfg.drop_evidence_nats:
             reason = (f"unconfirmed: evidence on the newest frame "
                       f"{evidence.frame_evidence_nats:.1f} nats < {cfg.drop_evidence_nats:g}")
-        elif motion_nats < cfg.stale_nats:
+        elif motion_nats < stale_bar:
             reason = (f"stale: {n_moving_matched} of {n_moving} moving objects in the common "
                       f"view agree over the window (motion evidence {motion_nats:.1f} nats < "
-                      f"{cfg.stale_nats:g}); a replayed or long-delayed message?")
+                      f"{stale_bar:g}); a replayed or long-delayed message?")
         else:
             reason = "ok"
         success = reason == "ok"
