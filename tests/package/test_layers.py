@@ -9,6 +9,8 @@ and inside functions alike), so the check needs none of the optional extras inst
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import freealign
@@ -152,3 +154,15 @@ def test_the_checker_sees_an_upward_import(tmp_path):
         assert _imports(bad, "freealign.geometry") == {"freealign.align", "freealign.cli"}
     finally:
         PACKAGE = saved
+
+
+def test_import_freealign_stays_light():
+    """``import freealign`` (the core: align, the trackers) pulls in numpy and scipy's core,
+    not the heavy modules only some calls need (scipy.optimize alone took 0.34 s); the speed
+    benchmark times it (issue target 0.5 s)."""
+    heavy = ("scipy.optimize", "scipy.spatial", "matplotlib", "torch", "shapely", "numba")
+    code = ("import sys, freealign\n"
+            f"print([m for m in {heavy!r} if m in sys.modules])\n")
+    out = subprocess.run([sys.executable, "-c", code], check=True, timeout=60,
+                         capture_output=True, text=True)
+    assert out.stdout.strip() == "[]", out.stdout

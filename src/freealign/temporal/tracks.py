@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import linear_sum_assignment
 
 from freealign._validation import (
     as_boxes,
@@ -61,6 +60,9 @@ def associate_frames(
         allowed &= la[:, None] == lb[None, :]
     if not allowed.any():
         return np.zeros((0, 2), dtype=np.int64)
+    # imported here: scipy.optimize alone took 0.34 s of `import freealign`
+    from scipy.optimize import linear_sum_assignment
+
     big = gate_m * (len(a) + len(b) + 1) + 1.0
     rows, cols = linear_sum_assignment(np.where(allowed, cost, big))
     keep = allowed[rows, cols]
