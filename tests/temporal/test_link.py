@@ -521,8 +521,8 @@ def _traffic_stream(seed: int, frames: int, *, replay_frames: int = 0,
     agents. With ``replay_frames`` > 0 the collaborator's message at frame t is its own view of
     frame ``t - replay_frames`` (a recorded, self-consistent stream); its motions are those of
     that time. On the frames of ``ego_blind`` the ego sees none of the moving cars (occluded).
-    Each agent misses each box with probability ``miss``. Per frame: ego view, message, true ego pose, the pose the message was taken at, and the
-    collaborator's true pose now."""
+    Each agent misses each box with probability ``miss``. Per frame: ego view, message, true
+    ego pose, the pose the message was taken at, and the collaborator's true pose now."""
     rng = np.random.default_rng(seed)
     parked = make_layout(30, rng, 100.0)
     start = make_layout(10, rng, 60.0)

@@ -425,6 +425,9 @@ class _Scores:
     """``(K,)`` matches in the newest frame."""
     n_objects: NDArray[np.int64]
     """``(K,)`` distinct objects it matches in the frames its evidence counts."""
+    partner: NDArray[np.int64]
+    """``(K, n)`` the newest frame's association under each (collaborator box per ego box,
+    -1: none)."""
 
 
 def _motion(value: ArrayLike | None, name: str) -> NDArray[np.float64] | None | str:
@@ -1005,7 +1008,8 @@ class LinkTracker:
         keep = self._deduplicate(pool, scores)
         pool = [pool[k] for k in keep]
         scores = _Scores(*(getattr(scores, f)[keep] for f in
-                           ("T", "evidence", "frame_evidence", "n_matches", "n_objects")))
+                           ("T", "evidence", "frame_evidence", "n_matches", "n_objects",
+                            "partner")))
 
         for h, e in zip(pool, scores.frame_evidence, strict=True):
             h.unconfirmed = h.unconfirmed + 1 if e < cfg.drop_evidence_nats else 0
@@ -1179,9 +1183,8 @@ class LinkTracker:
                 src.append(_apply(v.collab_from, v.tables.gb.centres[partner[k, u]]))
             T = _joint_fit(np.concatenate(hyp), np.concatenate(src), np.concatenate(dst), T)
         T_then = np.stack([v.ego_to @ T @ v.collab_from for v in views])
-        terms = _window_terms(views, T_then,
-                              [v.tables.associate(T_f) for v, T_f in zip(views, T_then,
-                                                                         strict=True)])
+        partners = [v.tables.associate(T_f) for v, T_f in zip(views, T_then, strict=True)]
+        terms = _window_terms(views, T_then, partners)
         sides = {side: _side_tracks(views, side, cfg.track_objects) for side in ("ego", "collab")}
         pair_llr = terms.pair_llr
         if cfg.track_objects and cfg.velocity_evidence:
@@ -1190,7 +1193,7 @@ class LinkTracker:
         acceptance = views[-1].tables.acceptance
         evidence, n_objects = _object_evidence(terms, sides, K, cfg, pair_llr, acceptance)
         frame_evidence, n_matches = terms.newest(K, acceptance)
-        return _Scores(T, evidence, frame_evidence, n_matches, n_objects), sides
+        return _Scores(T, evidence, frame_evidence, n_matches, n_objects, partners[-1]), sides
 
     def _deduplicate(self, pool: list[_Hypothesis], scores: _Scores) -> list[int]:
         """Indices of ``pool`` to keep: of hypotheses whose transforms do not differ, the one of
@@ -1270,7 +1273,7 @@ class LinkTracker:
                 self._accepted = None
         if success:
             self._accepted = best
-            self._calibrate(T, sides)
+            self._calibrate(T, scores.partner[b], sides)
         elif dropped is not None:
             reason = f"{dropped}; {reason}"
         return LinkResult(success=success, transform=T.copy() if success else np.eye(3),
@@ -1279,14 +1282,14 @@ class LinkTracker:
                           dropped=dropped, noise_m=self._noise.noise_m,
                           miss_rate=self._misses.rate)
 
-    def _calibrate(self, T: NDArray[np.float64], sides: dict[str, _SideTracks]) -> None:
-        """What the accepted pose ``T`` leaves on the newest frame: its centre residuals, into
-        the link's noise, and the boxes either agent should have seen under it and missed,
-        into its miss rate. Boxes whose track moves (``sides``, this update's tracks) are left
+    def _calibrate(self, T: NDArray[np.float64], partner: NDArray[np.int64],
+                   sides: dict[str, _SideTracks]) -> None:
+        """What the accepted pose ``T`` leaves on the newest frame (``partner`` ``(n,)``, its
+        association there): its centre residuals, into the link's noise, and the boxes either
+        agent should have seen under it and missed, into its miss rate. Boxes whose track moves (``sides``, this update's tracks) are left
         out of the rate: a replayed message's pose leaves the moving objects unexplained, and
         counted as misses they would lower the bar for it."""
         tables = self._views[-1].tables
-        partner = tables.associate(T[None])[0]
         matches = matches_from_partner(partner)
         if len(matches):
             moved = transform_points(T, tables.gb.centres[matches[:, 1]])
