@@ -1,16 +1,28 @@
 """The compiled kernels of :mod:`freealign.kernel`'s ``"numba"`` path (imports numba).
 
-Each function computes exactly what its numpy reference computes, in the same floating-point
-types and order of operations (float32 where the reference is float32, no fast-math), so that
-both paths give the same candidates, matches and transforms:
+Each function computes what its numpy reference computes, in the same floating-point types and
+order of operations (float32 where the reference is float32, no fast-math). Two things differ
+in the last bit only: ``arctan2`` and ``exp`` come from the C library, where numpy on a CPU with
+AVX-512 uses its own SIMD versions (they differ by one unit in the last place on a few percent
+of inputs; ``sin``, ``cos``, ``log`` and ``sqrt`` agree), and the rigid fit of a match list sums
+in a loop where the reference calls BLAS. Both paths give the same candidates, matches and
+verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
 
 * :func:`anchor_scores`: :func:`freealign.mass.anchor_ranking` (the edge histograms and their
   products; integer counts, so exact);
 * :func:`grow`: the expansion of :func:`freealign.mass.search` (edge tests against the first
   anchor, the next anchors, the mutual best pairs), one first anchor at a time in O(n m)
   memory instead of the reference's ``(K, n, m)`` batch;
+* :func:`finish_candidates`: the consistency pass and score of the chosen candidates
+  (:meth:`freealign.mass.MassResult.finish`), all in one call;
 * :func:`associate`: :meth:`freealign.scoring.PairTables.associate` (mutual nearest neighbours
-  within the gate under each of K transforms).
+  within the gate under each of K transforms);
+* :func:`score_partners` / :func:`score_transforms`: :meth:`freealign.scoring.PairTables.score`
+  and ``score_transforms`` in one call each (the Kabsch fits, the association and the
+  evidence of every candidate);
+* :func:`refine`: the fit / re-associate loop of :func:`freealign.align.align` with the Kabsch
+  fit;
+* :func:`transforms_differ`: :func:`freealign.align.transforms_differ` against one transform.
 """
 
 from __future__ import annotations
@@ -18,7 +30,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["anchor_scores", "associate", "grow"]
+__all__ = ["anchor_scores", "associate", "finish_candidates", "grow", "refine", "score_partners",
+           "score_transforms", "transforms_differ"]
 
 _PI32 = np.float32(np.pi)
 _HALF_PI32 = np.float32(np.pi / 2)
@@ -383,6 +396,176 @@ def kabsch_sums(ca, cb, partner):
 
 
 @numba.njit(cache=True, nogil=True)
+def rigid_transforms(ca, cb, partner):
+    """``(K, 3, 3)`` :meth:`freealign.scoring.PairTables.transforms`: the closed-form 2D Kabsch
+    fit of each correspondence set from :func:`kabsch_sums` (the identity below two pairs)."""
+    sums = kabsch_sums(ca, cb, partner)
+    K = sums.shape[0]
+    T = np.zeros((K, 3, 3), np.float64)
+    for k in range(K):
+        ok = sums[k, 0] >= 2
+        theta = np.arctan2(sums[k, 5], sums[k, 6]) if ok else 0.0
+        c, s = np.cos(theta), np.sin(theta)
+        T[k, 0, 0], T[k, 0, 1], T[k, 1, 0], T[k, 1, 1], T[k, 2, 2] = c, -s, s, c, 1.0
+        if ok:
+            T[k, 0, 2] = sums[k, 3] - (c * sums[k, 1] - s * sums[k, 2])
+            T[k, 1, 2] = sums[k, 4] - (s * sums[k, 1] + c * sums[k, 2])
+    return T
+
+
+@numba.njit(cache=True, nogil=True)
+def evidence_totals(ca, cb, T, theta, partner, yaw_diff, size_diff, pair_reliable, consts,
+                    heading_outlier_rate, min_match_llr, radius2, unexplained_nats):
+    """``(K,)`` :meth:`freealign.scoring.PairTables.log_likelihood_ratio`: each matched pair's
+    :func:`freealign.acceptance.match_log_likelihood_ratio` (constants ``consts`` of
+    :func:`freealign.acceptance.match_llr_constants`) summed per set in the reference's order
+    (k, then u ascending), plus ``unexplained_nats`` per :func:`unexplained_counts` box."""
+    ks, residual, heading, size = match_terms(ca, cb, T, theta, partner, yaw_diff, size_diff,
+                                              pair_reliable)
+    eps = heading_outlier_rate
+    total = np.zeros(T.shape[0], np.float64)
+    for e in range(ks.shape[0]):
+        llr = consts[0] - residual[e] ** 2 / consts[1]
+        h = heading[e]
+        if not np.isnan(h):
+            llr = llr + np.log((1.0 - eps) * (consts[2] * np.exp(-h ** 2 / consts[3])) + eps)
+        llr = llr + consts[4] - size[e] * consts[5]
+        total[ks[e]] += max(llr, min_match_llr)
+    counts = unexplained_counts(ca, cb, T, partner, radius2)
+    for k in range(T.shape[0]):
+        total[k] = total[k] + counts[k] * unexplained_nats
+    return total
+
+
+@numba.njit(cache=True, nogil=True)
+def _thetas(T):
+    """``(K,)`` rotation angles of ``T`` ``(K, 3, 3)`` modulo pi (rad)."""
+    out = np.empty(T.shape[0], np.float64)
+    for k in range(T.shape[0]):
+        out[k] = _wrap_half_turn(np.arctan2(T[k, 1, 0], T[k, 0, 0]))
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def score_transforms(ca, cb, T, node_ok, pair_reliable, yaw_diff, gate2, heading_limit,
+                     use_heading, size_diff, consts, heading_outlier_rate, min_match_llr,
+                     radius2, unexplained_nats):
+    """:meth:`freealign.scoring.PairTables.score_transforms` in one call: the partners
+    :func:`associate` finds under each ``T[k]`` and their :func:`evidence_totals`."""
+    theta = _thetas(T)
+    partner = associate(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2,
+                        heading_limit, use_heading)
+    llr = evidence_totals(ca, cb, T, theta, partner, yaw_diff, size_diff, pair_reliable,
+                          consts, heading_outlier_rate, min_match_llr, radius2,
+                          unexplained_nats)
+    return partner, llr
+
+
+@numba.njit(cache=True, nogil=True)
+def score_partners(ca, cb, partner, node_ok, pair_reliable, yaw_diff, gate2, heading_limit,
+                   use_heading, size_diff, consts, heading_outlier_rate, min_match_llr,
+                   radius2, unexplained_nats):
+    """:meth:`freealign.scoring.PairTables.score` in one call: :func:`rigid_transforms` of
+    each correspondence set, then :func:`score_transforms`."""
+    T = rigid_transforms(ca, cb, partner)
+    new, llr = score_transforms(ca, cb, T, node_ok, pair_reliable, yaw_diff, gate2,
+                                heading_limit, use_heading, size_diff, consts,
+                                heading_outlier_rate, min_match_llr, radius2, unexplained_nats)
+    return T, new, llr
+
+
+@numba.njit(cache=True, nogil=True)
+def kabsch_matches(ca, cb, matches):
+    """:func:`freealign.pose.kabsch_2d` (unit weights) of the collaborator centres
+    ``cb[matches[:, 1]]`` onto the ego's ``ca[matches[:, 0]]``: ``(3, 3)`` and the RMSE (m)."""
+    r = matches.shape[0]
+    w = 1.0 / r
+    ax = ay = bx = by = 0.0
+    for i in range(r):
+        ax += w * cb[matches[i, 1], 0]
+        ay += w * cb[matches[i, 1], 1]
+        bx += w * ca[matches[i, 0], 0]
+        by += w * ca[matches[i, 0], 1]
+    h00 = h01 = h10 = h11 = 0.0
+    for i in range(r):
+        px, py = cb[matches[i, 1], 0] - ax, cb[matches[i, 1], 1] - ay
+        qx, qy = (ca[matches[i, 0], 0] - bx) * w, (ca[matches[i, 0], 1] - by) * w
+        h00 += px * qx
+        h01 += px * qy
+        h10 += py * qx
+        h11 += py * qy
+    theta = np.arctan2(h01 - h10, h00 + h11)
+    c, s = np.cos(theta), np.sin(theta)
+    T = np.eye(3)
+    T[0, 0], T[0, 1], T[1, 0], T[1, 1] = c, -s, s, c
+    T[0, 2] = bx - (c * ax - s * ay)
+    T[1, 2] = by - (s * ax + c * ay)
+    total = 0.0
+    for i in range(r):
+        px, py = cb[matches[i, 1], 0], cb[matches[i, 1], 1]
+        dx = px * c - py * s + T[0, 2] - ca[matches[i, 0], 0]
+        dy = px * s + py * c + T[1, 2] - ca[matches[i, 0], 1]
+        total += dx * dx + dy * dy
+    return T, np.sqrt(total / r)
+
+
+@numba.njit(cache=True, nogil=True)
+def refine(ca, cb, matches, node_ok, pair_reliable, yaw_diff, gate2, heading_limit,
+           use_heading, max_refinements):
+    """``_refine`` of :mod:`freealign.align` with the Kabsch fit: fit ``matches`` ``(r, 2)``,
+    then re-associate under the fit and refit until the matches repeat (at most
+    ``max_refinements`` times, stopping when fewer than two are found): the last fit
+    ``(3, 3)``, its RMSE (m) and its matches, ego index ascending."""
+    T, rmse = kabsch_matches(ca, cb, matches)
+    current = matches.copy()
+    sorted_current = current[np.argsort(current[:, 0], kind="mergesort")]
+    n = ca.shape[0]
+    for _ in range(max_refinements):
+        Tk = np.empty((1, 3, 3))
+        Tk[0] = T
+        partner = associate(ca, cb, Tk, _thetas(Tk), node_ok, pair_reliable, yaw_diff, gate2,
+                            heading_limit, use_heading)[0]
+        count = 0
+        for u in range(n):
+            if partner[u] >= 0:
+                count += 1
+        if count < 2:
+            break
+        new = np.empty((count, 2), np.int64)
+        e = 0
+        for u in range(n):
+            if partner[u] >= 0:
+                new[e, 0], new[e, 1] = u, partner[u]
+                e += 1
+        same = new.shape[0] == sorted_current.shape[0]
+        if same:
+            for i in range(count):
+                if new[i, 0] != sorted_current[i, 0] or new[i, 1] != sorted_current[i, 1]:
+                    same = False
+                    break
+        T, rmse = kabsch_matches(ca, cb, new)
+        current = new
+        sorted_current = new
+        if same:
+            break
+    return T, rmse, current
+
+
+@numba.njit(cache=True, nogil=True)
+def transforms_differ(A, T, cx, cy, max_shift2, max_rotation_deg):
+    """``(K,)`` :func:`freealign.align.transforms_differ` of each ``A[k]`` ``(3, 3)`` against
+    ``T`` ``(3, 3)`` (centroid ``(cx, cy)``, m; limits m^2 and deg)."""
+    K = A.shape[0]
+    out = np.empty(K, np.bool_)
+    for k in range(K):
+        sx = ((A[k, 0, 0] - T[0, 0]) * cx + (A[k, 0, 1] - T[0, 1]) * cy) + A[k, 0, 2] - T[0, 2]
+        sy = ((A[k, 1, 0] - T[1, 0]) * cx + (A[k, 1, 1] - T[1, 1]) * cy) + A[k, 1, 2] - T[1, 2]
+        cos = min(max(A[k, 0, 0] * T[0, 0] + A[k, 1, 0] * T[1, 0], -1.0), 1.0)
+        out[k] = (sx**2 + sy**2 > max_shift2) or np.degrees(np.arccos(cos)) > max_rotation_deg
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def unexplained_counts(ca, cb, T, partner, radius2):
     """``(K,)`` :meth:`freealign.scoring.PairTables.n_unexplained`: the boxes of either agent
     within ``sqrt(radius2)`` (m) of the other agent's origin that ``partner[k]`` leaves
@@ -636,6 +819,49 @@ def finish_pass(Da, Db, dirA, dirB, angle_tol, pair_reliable, u, v, n_anchor, to
             flat[e] = diff[i, j]
             e += 1
     return keep, _pairwise_sum32(flat, e)
+
+
+@numba.njit(cache=True, nogil=True)
+def finish_candidates(Da, Db, dirA, dirB, angle_tol, pair_reliable, partner, anchors_a,
+                      anchors_b, n_anchor, discrepancy, chosen, tol, use_heading):
+    """:meth:`freealign.mass.MassResult.finish` of each candidate ``chosen[i]``: its anchors,
+    then its grown pairs by ascending discrepancy (stable), through :func:`finish_pass`. The
+    kept pairs of all of them stacked ``(R, 2)``, the offsets ``(len(chosen) + 1,)`` of each
+    one's rows, and the float32 discrepancy sums."""
+    n = partner.shape[1]
+    count = 0
+    for i in range(chosen.shape[0]):
+        for u in range(n):
+            count += partner[chosen[i], u] >= 0
+    pairs = np.empty((count, 2), np.int64)
+    offsets = np.zeros(chosen.shape[0] + 1, np.int64)
+    totals = np.empty(chosen.shape[0], np.float32)
+    e = 0
+    for i in range(chosen.shape[0]):
+        k = chosen[i]
+        na = n_anchor[k]
+        is_anchor = np.zeros(n, np.bool_)
+        for a in range(na):
+            is_anchor[anchors_a[k, a]] = True
+        us = np.array([u for u in range(n) if partner[k, u] >= 0 and not is_anchor[u]],
+                      dtype=np.int64)
+        order = np.argsort(discrepancy[k][us], kind="mergesort")
+        r = na + us.shape[0]
+        u = np.empty(r, np.int64)
+        v = np.empty(r, np.int64)
+        for a in range(na):
+            u[a], v[a] = anchors_a[k, a], anchors_b[k, a]
+        for j in range(us.shape[0]):
+            u[na + j] = us[order[j]]
+            v[na + j] = partner[k, us[order[j]]]
+        keep, totals[i] = finish_pass(Da, Db, dirA, dirB, angle_tol, pair_reliable, u, v, na,
+                                      tol, use_heading)
+        for j in range(r):
+            if keep[j]:
+                pairs[e, 0], pairs[e, 1] = u[j], v[j]
+                e += 1
+        offsets[i + 1] = e
+    return pairs[:e], offsets, totals
 
 
 @numba.njit(cache=True, nogil=True)

@@ -19,7 +19,7 @@ def as_finite_array(value: ArrayLike, name: str) -> NDArray[np.float64]:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name}: expected a numeric array, got {type(value).__name__}") from exc
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         bad = np.argwhere(~np.isfinite(arr))[:5].tolist()
         raise ValueError(f"{name}: expected finite values, got NaN or inf at {bad}")
     return arr
@@ -45,13 +45,16 @@ def as_boxes(value: ArrayLike, name: str, max_boxes: int | None = None) -> NDArr
         raise ValueError(
             f"{name}: expected at most max_boxes={max_boxes} boxes, got {arr.shape[0]}"
         )
+    if arr.shape[0] == 0:
+        return arr
     sizes = arr[:, 3:6]
-    if np.any(sizes <= 0) or np.any(sizes > MAX_SIZE_M):
+    # min / max first (one pass each, finite values): the row-wise search only on failure
+    if sizes.min() <= 0 or sizes.max() > MAX_SIZE_M:
         rows = np.flatnonzero(np.any((sizes <= 0) | (sizes > MAX_SIZE_M), axis=1))[:10].tolist()
         raise ValueError(f"{name}: expected positive sizes l, w, h; boxes {rows} are not "
                          f"(sizes must lie in (0, {MAX_SIZE_M:g}] m)")
-    far = np.any(np.abs(arr[:, :3]) > MAX_COORDINATE_M, axis=1)
-    if far.any():
+    if np.abs(arr[:, :3]).max() > MAX_COORDINATE_M:
+        far = np.any(np.abs(arr[:, :3]) > MAX_COORDINATE_M, axis=1)
         raise ValueError(f"{name}: expected centres within {MAX_COORDINATE_M:g} m of the agent; "
                          f"boxes {np.flatnonzero(far)[:10].tolist()} are not")
     return arr

@@ -49,6 +49,7 @@ __all__ = [
     "decoy_lead_threshold",
     "decoy_p_value",
     "judge",
+    "match_llr_constants",
     "match_log_likelihood_ratio",
     "unexplained_log_likelihood_ratio",
 ]
@@ -162,18 +163,30 @@ def match_log_likelihood_ratio(
         gate_m: the association gate (m).
         noise_m: the centre noise ``sigma`` in use (m).
     """
-    s2 = (cfg.position_sigma_noise * noise_m) ** 2
-    llr = np.log(gate_m**2 / (2.0 * s2)) - residual_m**2 / (2.0 * s2)
-    sh = np.radians(cfg.heading_sigma_deg)
+    k = match_llr_constants(gate_m, noise_m, cfg)
+    llr = k[0] - residual_m**2 / k[1]
     eps = cfg.heading_outlier_rate
     with np.errstate(invalid="ignore"):
-        ratio = (np.pi / (np.sqrt(2.0 * np.pi) * sh)) * np.exp(
-            -heading_residual_rad**2 / (2.0 * sh**2))
+        ratio = k[2] * np.exp(-heading_residual_rad**2 / k[3])
         head = np.log((1.0 - eps) * ratio + eps)
     llr = llr + np.where(np.isnan(heading_residual_rad), 0.0, head)
-    t, c = cfg.size_difference_true_m, cfg.size_difference_chance_m
-    llr = llr + np.log(c / t) - size_difference_m * (1.0 / t - 1.0 / c)
+    llr = llr + k[4] - size_difference_m * k[5]
     return np.maximum(llr, cfg.min_match_llr)
+
+
+def match_llr_constants(gate_m: float | NDArray[np.float64], noise_m: float | NDArray[np.float64],
+                        cfg: AcceptanceConfig) -> tuple:
+    """The constants of :func:`match_log_likelihood_ratio` (nats, m^2, rad^2), computed once
+    for both paths of :mod:`freealign.kernel`: the position term's log normaliser and
+    ``2 sigma^2`` (scalars, or ``(K,)`` for per-pair ``gate_m`` / ``noise_m``), the heading
+    density's peak ratio and ``2 sigma_h^2``, the size term's log ratio and its rate
+    difference (1/m)."""
+    s2 = (cfg.position_sigma_noise * noise_m) ** 2
+    sh = np.radians(cfg.heading_sigma_deg)
+    t, c = cfg.size_difference_true_m, cfg.size_difference_chance_m
+    return (np.log(gate_m**2 / (2.0 * s2)), 2.0 * s2,
+            float(np.pi / (np.sqrt(2.0 * np.pi) * sh)), float(2.0 * sh**2),
+            float(np.log(c / t)), 1.0 / t - 1.0 / c)
 
 
 def unexplained_log_likelihood_ratio(n_unexplained: int | NDArray[np.int64],

@@ -19,6 +19,8 @@ from freealign.geometry import (
     se2_to_4x4,
 )
 from freealign.graph import SalientGraph, build_graph, half_turn_distance, wrap_half_turn
+from freealign.kernel import active as active_kernel
+from freealign.kernel import compiled as compiled_kernels
 from freealign.mass import (
     Candidates,
     Hypothesis,
@@ -385,6 +387,11 @@ def _refine(tables: PairTables, matches: NDArray[np.int64], cfg: AlignConfig
             ) -> tuple[RigidFit, NDArray[np.int64]]:
     """Fit, then re-associate all boxes under the estimate and refit, until stable: the last
     fit and its inlier matches ``(r, 2)``."""
+    if cfg.fit_method == "kabsch" and active_kernel() == "numba":
+        T, rmse, fit_matches = compiled_kernels().refine(
+            tables.ga.centres, tables.gb.centres, np.ascontiguousarray(matches, dtype=np.int64),
+            *tables.association_arguments, cfg.max_refinements)
+        return RigidFit(T, np.ones(len(fit_matches), dtype=bool), float(rmse)), fit_matches
     fit = _fit(tables, matches, cfg)
     fit_matches = matches[fit.inliers]
     for _ in range(cfg.max_refinements):
@@ -476,6 +483,11 @@ def transforms_differ(Ts: NDArray, T: NDArray, centroid: NDArray, cfg: Acceptanc
     """``(K,)``: whether each of ``Ts`` ``(K, 3, 3)`` moves ``centroid`` (m) away from where
     ``T`` ``(3, 3)`` puts it, or rotates differently, beyond the limits; ``(K, L)`` against
     each of a stack ``T`` ``(L, 3, 3)``."""
+    if T.ndim == 2 and active_kernel() == "numba":
+        return compiled_kernels().transforms_differ(
+            np.ascontiguousarray(Ts, dtype=np.float64), np.ascontiguousarray(T, dtype=np.float64),
+            float(centroid[0]), float(centroid[1]), float(cfg.different_translation_m**2),
+            float(cfg.different_rotation_deg))
     A = Ts if T.ndim == 2 else Ts[:, None]
     shift = (np.einsum("...ij,j->...i", A[..., :2, :2] - T[..., :2, :2], centroid)
              + A[..., :2, 2] - T[..., :2, 2])
@@ -665,11 +677,11 @@ def _distinct_best(T: NDArray, llr: NDArray, centroid: NDArray, cfg: AcceptanceC
     order = np.argsort(-llr, kind="stable")
     order = order[np.isfinite(llr[order])]
     kept: list[int] = []
-    for k in order:
-        if not kept or transforms_differ(T[kept], T[k], centroid, cfg).all():
-            kept.append(int(k))
-            if len(kept) >= cfg.decoy_pool:
-                break
+    # greedy in evidence order: each kept transform removes the later ones it does not differ
+    # from (the test is symmetric), so the next one left differs from every kept one
+    while len(order) and len(kept) < cfg.decoy_pool:
+        kept.append(int(order[0]))
+        order = order[1:][transforms_differ(T[order[1:]], T[order[0]], centroid, cfg)]
     return llr[kept] if kept else np.zeros(1)
 
 

@@ -5,18 +5,22 @@ Two paths compute the same thing:
 * ``"numpy"``: the reference, vectorized numpy (always available);
 * ``"numba"``: loops compiled by numba (the ``fast`` extra, ``pip install 'freealign[fast]'``,
   :mod:`freealign._numba`) for the anchor ranking (:func:`freealign.mass.anchor_ranking`), the
-  expansion of the first anchors (:func:`freealign.mass.search`), the consistency pass of a
-  finished subgraph, the batched scoring (:class:`freealign.scoring.PairTables`: the Kabsch
-  sums of ``transforms``, ``associate``, the per-pair terms of ``log_likelihood_ratio`` and
-  ``n_unexplained``) and the track lines of the temporal search
-  (:func:`freealign.temporal.tracks.estimate_motion`). The learned-feature test
-  (``MassConfig.feature_test``) always runs on numpy.
+  expansion of the first anchors (:func:`freealign.mass.search`), the consistency pass of the
+  finished subgraphs, the batched scoring (:class:`freealign.scoring.PairTables`: fit,
+  association and evidence of every candidate in one call), the fit / re-association loop of
+  the decision, the test of whether two transforms differ, and the track lines of the
+  temporal search (:func:`freealign.temporal.tracks.estimate_motion`). The learned-feature
+  test (``MassConfig.feature_test``) always runs on numpy.
 
 The kernels repeat the reference's arithmetic (same floating-point types and order, numpy's
-pairwise summation, the same tie-breaking), so both paths give the same matches and transforms
-(``tests/core/test_kernel.py``). numba is imported on the first call that needs it, never by
-``import freealign``; its compiled code is cached on disk, so only the first process on a
-machine pays the compilation (about 10 s here; a later process loads it in about 0.3 s).
+pairwise summation, the same tie-breaking) but for ``arctan2`` and ``exp``, which numpy on an
+AVX-512 CPU computes with its own SIMD code and the kernels with the C library's (they differ
+in the last bit on a few percent of inputs), and the rigid fit of a match list, which sums in
+a loop where numpy calls BLAS. Both paths give the same matches and verdicts, and transforms
+within 1e-9 (``tests/core/test_kernel.py``). numba is imported on the first call that needs
+it, never by ``import freealign``; its compiled code is cached on disk, so only the first
+process on a machine pays the compilation (about 25 s here; a later process loads it in
+about 0.3 s).
 
 The choice, in order: :func:`use` (in-process), else the environment variable
 ``FREEALIGN_KERNEL`` (``numpy``, ``numba`` or ``auto``; read once, at the first search of the

@@ -332,6 +332,15 @@ def _checked_features(test: EdgeFeatureTest, g: SalientGraph, side: str) -> NDAr
     return W
 
 
+def _edge_tolerances(edges: EdgeTests) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    """The heading tolerances ``(n, n)`` and reliable pairs ``(n, m)`` the compiled kernels
+    take (zeros without the heading test)."""
+    if edges.use_heading:
+        return edges.angle_tol_a, edges.pair_reliable
+    n, m = edges.ga.n_nodes, edges.gb.n_nodes
+    return np.zeros((n, n), np.float32), np.zeros((n, m), bool)
+
+
 def _finish(
     anchors: list[tuple[int, int]], grown: NDArray[np.int64], edges: EdgeTests
 ) -> Hypothesis:
@@ -341,10 +350,7 @@ def _finish(
     n_anchor = len(anchors)
     u, v = pairs[:, 0], pairs[:, 1]
     if edges.features is None and active_kernel() == "numba":
-        n = ga.n_nodes
-        angle_tol, reliable = ((edges.angle_tol_a, edges.pair_reliable) if edges.use_heading
-                               else (np.zeros((n, n), np.float32),
-                                     np.zeros((n, gb.n_nodes), bool)))
+        angle_tol, reliable = _edge_tolerances(edges)
         keep, total32 = compiled_kernels().finish_pass(
             ga.distance, gb.distance, ga.direction, gb.direction, angle_tol, reliable,
             np.ascontiguousarray(u), np.ascontiguousarray(v), n_anchor, edges.tol,
@@ -475,8 +481,29 @@ class MassResult:
             if key not in seen:
                 seen.add(key)
                 chosen.append(int(k))
-        finished = [self.finish(k) for k in chosen]
+        if self.edges.features is None and active_kernel() == "numba":
+            finished = self._finish_compiled(np.array(chosen, dtype=np.int64))
+        else:
+            finished = [self.finish(k) for k in chosen]
         return [h for h in finished if h.size >= 2]
+
+    def _finish_compiled(self, chosen: NDArray[np.int64]) -> list[Hypothesis]:
+        """:meth:`finish` of each candidate ``chosen`` in one call of the compiled kernel
+        (:func:`freealign._numba.finish_candidates`)."""
+        edges, c = self.edges, self.candidates
+        ga, gb = edges.ga, edges.gb
+        angle_tol, reliable = _edge_tolerances(edges)
+        pairs, offsets, totals = compiled_kernels().finish_candidates(
+            ga.distance, gb.distance, ga.direction, gb.direction, angle_tol, reliable,
+            c.partner, c.anchors_a, c.anchors_b, c.n_anchor, c.discrepancy, chosen, edges.tol,
+            edges.use_heading)
+        out = []
+        for i, k in enumerate(chosen.tolist()):
+            rows = pairs[offsets[i]:offsets[i + 1]]
+            r = len(rows)
+            score = float(totals[i]) / 2.0 / r**edges.cfg.size_exponent if r else float("inf")
+            out.append(Hypothesis(matches=rows, n_anchors=int(c.n_anchor[k]), score=score))
+        return out
 
 
 def search(
@@ -585,12 +612,7 @@ def _grow_compiled(edges: EdgeTests, ranking: NDArray[np.float32], ia: NDArray[n
     """Steps 2-3 of :func:`search` (from the first anchors on) on the compiled kernel
     (:func:`freealign._numba.grow`): the same candidates as the numpy code above."""
     ga, gb, cfg = edges.ga, edges.gb, edges.cfg
-    n = ga.n_nodes
-    if edges.use_heading:
-        angle_tol, reliable = edges.angle_tol_a, edges.pair_reliable
-    else:
-        angle_tol = np.zeros((n, n), dtype=np.float32)
-        reliable = np.zeros((n, gb.n_nodes), dtype=bool)
+    angle_tol, reliable = _edge_tolerances(edges)
     partner, discrepancy, A, B, n_anchor = compiled_kernels().grow(
         ga.distance, gb.distance, ga.direction, gb.direction, angle_tol, reliable,
         edges.node_ok, ranking, ia, ib, edges.tol, np.float32(cfg.min_anchor_separation_m),

@@ -10,6 +10,7 @@ each ego node, -1 where none.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,6 +18,7 @@ from numpy.typing import NDArray
 from freealign._segments import first_per_group
 from freealign.acceptance import (
     AcceptanceConfig,
+    match_llr_constants,
     match_log_likelihood_ratio,
     unexplained_log_likelihood_ratio,
 )
@@ -89,33 +91,47 @@ class PairTables:
     def score(self, partner: NDArray[np.int64]) -> Scored:
         """Fit each correspondence set ``(K, n)`` (:meth:`transforms`), re-associate under the
         fit (:meth:`associate`) and weigh the evidence (:meth:`log_likelihood_ratio`)."""
+        if active_kernel() == "numba" and self.ga.n_nodes and self.gb.n_nodes:
+            return Scored(*compiled_kernels().score_partners(
+                self.ga.centres, self.gb.centres, np.ascontiguousarray(partner, dtype=np.int64),
+                *self.association_arguments, self.size_diff, *self._evidence_constants))
         return self.score_transforms(self.transforms(partner))
 
     def score_transforms(self, T: NDArray[np.float64]) -> Scored:
         """Re-associate under each of ``T`` ``(K, 3, 3)`` and weigh the evidence."""
+        if active_kernel() == "numba" and self.ga.n_nodes and self.gb.n_nodes:
+            T = np.ascontiguousarray(T, dtype=np.float64)
+            return Scored(T, *compiled_kernels().score_transforms(
+                self.ga.centres, self.gb.centres, T, *self.association_arguments,
+                self.size_diff, *self._evidence_constants))
         partner = self.associate(T)
         return Scored(T, partner, self.log_likelihood_ratio(T, partner))
+
+    @cached_property
+    def association_arguments(self) -> tuple:
+        """The table and scalar arguments of the compiled :meth:`associate` after ``theta``."""
+        use_heading = self.heading_tol is not None
+        return (self.node_ok, self.pair_reliable, self.yaw_diff, float(self.gate_m**2),
+                float(2 * self.heading_tol) if use_heading else 0.0, use_heading)
 
     def transforms(self, partner: NDArray[np.int64]) -> NDArray[np.float64]:
         """``(K, 3, 3)`` least-squares rigid ``T_ego_from_collab`` of each correspondence set
         (identity where a set has fewer than 2 pairs)."""
         if active_kernel() == "numba":
-            sums = compiled_kernels().kabsch_sums(self.ga.centres, self.gb.centres,
-                                                 np.ascontiguousarray(partner, dtype=np.int64))
-            total, ca_x, ca_y, cb_x, cb_y, cross, dot = sums.T
-        else:
-            w = (partner >= 0).astype(np.float64)
-            total = w.sum(axis=1)
-            safe = np.maximum(total, 1.0)
-            src = self.gb.centres[np.maximum(partner, 0)]
-            ax, ay = src[:, :, 0], src[:, :, 1]
-            bx, by = self.ga.centres[None, :, 0], self.ga.centres[None, :, 1]
-            ca_x, ca_y = (w * ax).sum(axis=1) / safe, (w * ay).sum(axis=1) / safe
-            cb_x, cb_y = (w * bx).sum(axis=1) / safe, (w * by).sum(axis=1) / safe
-            ax, ay = (ax - ca_x[:, None]) * w, (ay - ca_y[:, None]) * w
-            bx, by = bx - cb_x[:, None], by - cb_y[:, None]
-            cross = (ax * by - ay * bx).sum(axis=1)
-            dot = (ax * bx + ay * by).sum(axis=1)
+            return compiled_kernels().rigid_transforms(
+                self.ga.centres, self.gb.centres, np.ascontiguousarray(partner, dtype=np.int64))
+        w = (partner >= 0).astype(np.float64)
+        total = w.sum(axis=1)
+        safe = np.maximum(total, 1.0)
+        src = self.gb.centres[np.maximum(partner, 0)]
+        ax, ay = src[:, :, 0], src[:, :, 1]
+        bx, by = self.ga.centres[None, :, 0], self.ga.centres[None, :, 1]
+        ca_x, ca_y = (w * ax).sum(axis=1) / safe, (w * ay).sum(axis=1) / safe
+        cb_x, cb_y = (w * bx).sum(axis=1) / safe, (w * by).sum(axis=1) / safe
+        ax, ay = (ax - ca_x[:, None]) * w, (ay - ca_y[:, None]) * w
+        bx, by = bx - cb_x[:, None], by - cb_y[:, None]
+        cross = (ax * by - ay * bx).sum(axis=1)
+        dot = (ax * bx + ay * by).sum(axis=1)
         # closed-form 2D Kabsch: the angle maximising sum of b . R a
         theta = np.arctan2(cross, dot)
         theta = np.where(total >= 2, theta, 0.0)
@@ -142,12 +158,10 @@ class PairTables:
         if n == 0 or m == 0:
             return partner
         if active_kernel() == "numba":
-            use_heading = self.heading_tol is not None
             theta = wrap_half_turn(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
             return compiled_kernels().associate(
                 self.ga.centres, self.gb.centres, np.ascontiguousarray(T, dtype=np.float64),
-                theta, self.node_ok, self.pair_reliable, self.yaw_diff, float(self.gate_m**2),
-                float(2 * self.heading_tol) if use_heading else 0.0, use_heading)
+                theta, *self.association_arguments)
         mx, my = self._moved(T)
         dx = self.ga.centres[None, :, None, 0] - mx[:, None, :]
         dy = self.ga.centres[None, :, None, 1] - my[:, None, :]
@@ -182,28 +196,36 @@ class PairTables:
         return ((near_a & (partner < 0)).sum(axis=1)
                 + (near_b & ~matched_b).sum(axis=1)).astype(np.int64)
 
+    @cached_property
+    def _evidence_constants(self) -> tuple:
+        """The scalar arguments of the compiled :meth:`log_likelihood_ratio`."""
+        acc = self.acceptance
+        return (np.array(match_llr_constants(self.gate_m, self.noise_m, acc)),
+                float(acc.heading_outlier_rate), float(acc.min_match_llr),
+                float(acc.visibility_radius_m**2), float(unexplained_log_likelihood_ratio(1, acc)))
+
     def log_likelihood_ratio(self, T: NDArray, partner: NDArray[np.int64]
                              ) -> NDArray[np.float64]:
         """``(K,)`` evidence (nats) that each alignment is right rather than a coincidence:
         the matched pairs (position, heading, size) and the unexplained boxes."""
         if active_kernel() == "numba":
             theta = wrap_half_turn(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
-            k, residual, heading, size = compiled_kernels().match_terms(
+            return compiled_kernels().evidence_totals(
                 self.ga.centres, self.gb.centres, np.ascontiguousarray(T, dtype=np.float64),
                 theta, np.ascontiguousarray(partner, dtype=np.int64), self.yaw_diff,
-                self.size_diff, self.pair_reliable)
-        else:
-            k, u = np.nonzero(partner >= 0)
-            v = partner[k, u]
-            c, s = T[k, 0, 0], T[k, 1, 0]
-            bx, by = self.gb.centres[v, 0], self.gb.centres[v, 1]
-            rx = self.ga.centres[u, 0] - (c * bx - s * by + T[k, 0, 2])
-            ry = self.ga.centres[u, 1] - (s * bx + c * by + T[k, 1, 2])
-            residual = np.sqrt(rx * rx + ry * ry)
-            theta = wrap_half_turn(np.arctan2(T[k, 1, 0], T[k, 0, 0]))
-            heading = half_turn_distance(self.yaw_diff[u, v], theta)
-            heading = np.where(self.pair_reliable[u, v], heading, np.nan)
-            size = self.size_diff[u, v]
+                self.size_diff, self.pair_reliable,
+                *self._evidence_constants)
+        k, u = np.nonzero(partner >= 0)
+        v = partner[k, u]
+        c, s = T[k, 0, 0], T[k, 1, 0]
+        bx, by = self.gb.centres[v, 0], self.gb.centres[v, 1]
+        rx = self.ga.centres[u, 0] - (c * bx - s * by + T[k, 0, 2])
+        ry = self.ga.centres[u, 1] - (s * bx + c * by + T[k, 1, 2])
+        residual = np.sqrt(rx * rx + ry * ry)
+        theta = wrap_half_turn(np.arctan2(T[k, 1, 0], T[k, 0, 0]))
+        heading = half_turn_distance(self.yaw_diff[u, v], theta)
+        heading = np.where(self.pair_reliable[u, v], heading, np.nan)
+        size = self.size_diff[u, v]
         per_pair = match_log_likelihood_ratio(residual, heading, size, self.gate_m,
                                               self.noise_m, self.acceptance)
         total = np.bincount(k, weights=per_pair, minlength=len(T))

@@ -12,7 +12,7 @@ import pytest
 
 from freealign import AlignConfig, LinkTracker, align, align_temporal, kernel
 from freealign._extras import MissingExtraError
-from freealign.align import mirrored
+from freealign.align import _refine, mirrored, transforms_differ
 from freealign.datasets import demo_path
 from freealign.datasets.cases import v2xsim_cases
 from freealign.evaluation.planted import make_pair
@@ -155,8 +155,39 @@ def test_each_stage_gives_the_same_arrays_on_both_paths():
                 T = tables.transforms(grown[0].candidates.partner)
                 np.testing.assert_array_equal(*(_on(p, tables.associate, T)
                                                 for p in kernel.KERNELS))
+                _same_scoring(tables, grown[0], level)
                 n_checked += 1
     assert n_checked >= 40
+
+
+def _same_scoring(tables: PairTables, grown, cfg: AlignConfig) -> None:
+    """The batched scoring, the finished hypotheses, the refinement and the test of whether
+    transforms differ agree on both paths (transforms to 1e-12, evidence to 1e-9 nats)."""
+    partner = grown.candidates.partner
+    for score in (lambda: tables.score(partner),
+                  lambda: tables.score_transforms(tables.transforms(partner))):
+        a, b = (_on(p, score) for p in kernel.KERNELS)
+        np.testing.assert_allclose(a.transforms, b.transforms, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(a.partner, b.partner)
+        np.testing.assert_allclose(a.log_likelihood_ratio, b.log_likelihood_ratio, rtol=0,
+                                   atol=1e-9)
+    llr = tables.score(partner).log_likelihood_ratio
+    hypotheses = [_on(p, grown.hypotheses, llr, cfg.mass.max_hypotheses)
+                  for p in kernel.KERNELS]
+    assert len(hypotheses[0]) == len(hypotheses[1])
+    for h, g in zip(*hypotheses, strict=True):
+        np.testing.assert_array_equal(h.matches, g.matches)
+        assert h.n_anchors == g.n_anchors and h.score == pytest.approx(g.score, rel=1e-12)
+        fits = [_on(p, _refine, tables, h.matches, cfg) for p in kernel.KERNELS]
+        np.testing.assert_array_equal(fits[0][1], fits[1][1])
+        np.testing.assert_allclose(fits[0][0].transform, fits[1][0].transform, rtol=0,
+                                   atol=1e-12)
+        assert fits[0][0].rmse_m == pytest.approx(fits[1][0].rmse_m, rel=1e-9, abs=1e-12)
+        T = tables.transforms(partner)
+        centroid = tables.gb.centres[h.matches[:, 1]].mean(axis=0)
+        np.testing.assert_array_equal(*(_on(p, transforms_differ, T, fits[0][0].transform,
+                                            centroid, cfg.acceptance)
+                                        for p in kernel.KERNELS))
 
 
 @needs_numba
