@@ -22,7 +22,10 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
   evidence of every candidate);
 * :func:`refine`: the fit / re-associate loop of :func:`freealign.align.align` with the Kabsch
   fit;
-* :func:`transforms_differ`: :func:`freealign.align.transforms_differ` against one transform.
+* :func:`transforms_differ`: :func:`freealign.align.transforms_differ` against one transform;
+* :func:`window_refit`, :func:`window_transforms`, :func:`window_associate`,
+  :func:`window_terms`: the link tracker's re-association, joint refit and evidence terms
+  over its window, every view in one call.
 """
 
 from __future__ import annotations
@@ -31,7 +34,8 @@ import numba
 import numpy as np
 
 __all__ = ["anchor_scores", "associate", "finish_candidates", "grow", "refine", "score_partners",
-           "score_transforms", "transforms_differ"]
+           "score_transforms", "transforms_differ", "window_associate", "window_refit",
+           "window_terms", "window_transforms"]
 
 _PI32 = np.float32(np.pi)
 _HALF_PI32 = np.float32(np.pi / 2)
@@ -549,6 +553,186 @@ def refine(ca, cb, matches, node_ok, pair_reliable, yaw_diff, gate2, heading_lim
         if same:
             break
     return T, rmse, current
+
+
+@numba.njit(cache=True, nogil=True)
+def window_transforms(ego_to, T, collab_from):
+    """``(F, K, 3, 3)`` each hypothesis ``T[k]`` (now) in each view's frames:
+    ``ego_to[f] @ T[k] @ collab_from[f]`` (the link tracker's window)."""
+    F, K = ego_to.shape[0], T.shape[0]
+    out = np.empty((F, K, 3, 3), np.float64)
+    left = np.empty((3, 3), np.float64)
+    for f in range(F):
+        for k in range(K):
+            for i in range(3):
+                for j in range(3):
+                    left[i, j] = (ego_to[f, i, 0] * T[k, 0, j] + ego_to[f, i, 1] * T[k, 1, j]
+                                  + ego_to[f, i, 2] * T[k, 2, j])
+            for i in range(3):
+                for j in range(3):
+                    out[f, k, i, j] = (left[i, 0] * collab_from[f, 0, j]
+                                       + left[i, 1] * collab_from[f, 1, j]
+                                       + left[i, 2] * collab_from[f, 2, j])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def window_associate(ca, cb, n_off, m_off, T_then, node_ok, pair_reliable, yaw_diff, t_off,
+                     gate2, heading_limit, use_heading):
+    """``(K, N)`` :func:`associate` on every view ``f`` of the window under ``T_then[f]``
+    ``(K, 3, 3)``: the boxes of all views concatenated (ego ``ca`` ``(N, 2)``, collaborator
+    ``cb`` ``(M, 2)``, view ``f`` at rows ``n_off[f]:n_off[f + 1]`` / ``m_off[f]:...``), the
+    pair tables flattened and concatenated (view ``f`` at ``t_off[f]``), per-view gate,
+    heading limit and heading test; each view's partners are its own collaborator indices."""
+    F, K = T_then.shape[0], T_then.shape[1]
+    out = np.full((K, ca.shape[0]), -1, np.int64)
+    for f in range(F):
+        n, m = n_off[f + 1] - n_off[f], m_off[f + 1] - m_off[f]
+        if n == 0 or m == 0:
+            continue
+        lo = t_off[f]
+        part = associate(ca[n_off[f]:n_off[f + 1]], cb[m_off[f]:m_off[f + 1]], T_then[f],
+                         _thetas(T_then[f]), node_ok[lo:lo + n * m].reshape((n, m)),
+                         pair_reliable[lo:lo + n * m].reshape((n, m)),
+                         yaw_diff[lo:lo + n * m].reshape((n, m)), gate2[f], heading_limit[f],
+                         use_heading[f])
+        out[:, n_off[f]:n_off[f + 1]] = part
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def window_refit(T, ego_to, collab_from, ego_from, ca, cb, n_off, m_off, node_ok,
+                 pair_reliable, yaw_diff, t_off, gate2, heading_limit, use_heading):
+    """One re-association / joint refit round of the link tracker's window
+    (``LinkTracker._score``): associate under each hypothesis in every view
+    (:func:`window_associate`), move the pairs into the present with each agent's odometry
+    (``ego_from``, ``collab_from`` ``(F, 3, 3)``), and fit each hypothesis to its pooled pairs
+    (``_joint_fit``: sums in the reference's order, view, then hypothesis, then ego box; kept
+    where it has fewer than 3)."""
+    T_then = window_transforms(ego_to, T, collab_from)
+    partner = window_associate(ca, cb, n_off, m_off, T_then, node_ok, pair_reliable, yaw_diff,
+                               t_off, gate2, heading_limit, use_heading)
+    K = T.shape[0]
+    count = np.zeros(K, np.float64)
+    sums = np.zeros((K, 4), np.float64)
+    P = 0
+    for k in range(K):
+        for u in range(ca.shape[0]):
+            P += partner[k, u] >= 0
+    hyp = np.empty(P, np.int64)
+    src = np.empty((P, 2), np.float64)
+    dst = np.empty((P, 2), np.float64)
+    e = 0
+    for f in range(ego_to.shape[0]):
+        E, C = ego_from[f], collab_from[f]
+        for k in range(K):
+            for u in range(n_off[f], n_off[f + 1]):
+                j = partner[k, u]
+                if j < 0:
+                    continue
+                x, y = ca[u, 0], ca[u, 1]
+                dst[e, 0] = x * E[0, 0] + y * E[0, 1] + E[0, 2]
+                dst[e, 1] = x * E[1, 0] + y * E[1, 1] + E[1, 2]
+                x, y = cb[m_off[f] + j, 0], cb[m_off[f] + j, 1]
+                src[e, 0] = x * C[0, 0] + y * C[0, 1] + C[0, 2]
+                src[e, 1] = x * C[1, 0] + y * C[1, 1] + C[1, 2]
+                hyp[e] = k
+                count[k] += 1.0
+                sums[k, 0] += src[e, 0]
+                sums[k, 1] += src[e, 1]
+                sums[k, 2] += dst[e, 0]
+                sums[k, 3] += dst[e, 1]
+                e += 1
+    centre = np.empty((K, 4), np.float64)
+    for k in range(K):
+        safe = max(count[k], 1.0)
+        for i in range(4):
+            centre[k, i] = sums[k, i] / safe
+    cross = np.zeros(K, np.float64)
+    dot = np.zeros(K, np.float64)
+    for e in range(P):
+        k = hyp[e]
+        ax, ay = src[e, 0] - centre[k, 0], src[e, 1] - centre[k, 1]
+        bx, by = dst[e, 0] - centre[k, 2], dst[e, 1] - centre[k, 3]
+        cross[k] += ax * by - ay * bx
+        dot[k] += ax * bx + ay * by
+    out = T.copy()
+    for k in range(K):
+        if count[k] < 3:
+            continue
+        theta = np.arctan2(cross[k], dot[k])
+        c, s = np.cos(theta), np.sin(theta)
+        out[k, 0, 0], out[k, 0, 1], out[k, 1, 0], out[k, 1, 1] = c, -s, s, c
+        out[k, 0, 2] = centre[k, 2] - (c * centre[k, 0] - s * centre[k, 1])
+        out[k, 1, 2] = centre[k, 3] - (s * centre[k, 0] + c * centre[k, 1])
+        out[k, 2, 0], out[k, 2, 1], out[k, 2, 2] = 0.0, 0.0, 1.0
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def window_terms(ca, cb, n_off, m_off, T_then, partner, pair_reliable, yaw_diff, size_diff,
+                 t_off, consts, heading_outlier_rate, min_match_llr, radius2):
+    """The terms of the link tracker's window evidence (``_window_terms``) from the
+    concatenated views of :func:`window_associate` and their partners ``(K, N)``: each matched
+    pair's hypothesis, ego box, collaborator box (both concatenated indices), view and
+    :func:`freealign.acceptance.match_log_likelihood_ratio` (view ``f``'s constants
+    ``consts[f]``), in the reference's order (hypothesis, then ego box); and the unexplained
+    ego ``(K, N)`` and collaborator ``(K, M)`` boxes (within ``sqrt(radius2)`` m of the other
+    agent, unmatched)."""
+    F, K = T_then.shape[0], T_then.shape[1]
+    N, M = ca.shape[0], cb.shape[0]
+    ego_frame = np.empty(N, np.int64)
+    for f in range(F):
+        for u in range(n_off[f], n_off[f + 1]):
+            ego_frame[u] = f
+    P = 0
+    for k in range(K):
+        for u in range(N):
+            P += partner[k, u] >= 0
+    ks = np.empty(P, np.int64)
+    us = np.empty(P, np.int64)
+    vs = np.empty(P, np.int64)
+    frames = np.empty(P, np.int64)
+    llr = np.empty(P, np.float64)
+    eps = heading_outlier_rate
+    ego_unexplained = np.zeros((K, N), np.bool_)
+    collab_unexplained = np.zeros((K, M), np.bool_)
+    matched_b = np.zeros(M, np.bool_)
+    e = 0
+    for k in range(K):
+        matched_b[:] = False
+        for u in range(N):
+            f = ego_frame[u]
+            Tk = T_then[f, k]
+            j = partner[k, u]
+            if j < 0:
+                dx, dy = ca[u, 0] - Tk[0, 2], ca[u, 1] - Tk[1, 2]
+                ego_unexplained[k, u] = dx**2 + dy**2 < radius2
+                continue
+            v = m_off[f] + j
+            matched_b[v] = True
+            rx = ca[u, 0] - (Tk[0, 0] * cb[v, 0] + Tk[0, 1] * cb[v, 1] + Tk[0, 2])
+            ry = ca[u, 1] - (Tk[1, 0] * cb[v, 0] + Tk[1, 1] * cb[v, 1] + Tk[1, 2])
+            pair = t_off[f] + (u - n_off[f]) * (m_off[f + 1] - m_off[f]) + j
+            x = consts[f, 0] - np.sqrt(rx**2 + ry**2) ** 2 / consts[f, 1]
+            if pair_reliable[pair]:
+                theta = _wrap_half_turn(np.arctan2(Tk[1, 0], Tk[0, 0]))
+                d = abs(yaw_diff[pair] - theta)
+                h = min(d, _PI32_AS_64 - d)
+                x = x + np.log((1.0 - eps) * (consts[f, 2] * np.exp(-h**2 / consts[f, 3]))
+                               + eps)
+            x = x + consts[f, 4] - size_diff[pair] * consts[f, 5]
+            ks[e], us[e], vs[e], frames[e], llr[e] = k, u, v, f, max(x, min_match_llr)
+            e += 1
+        for f in range(F):
+            Tk = T_then[f, k]
+            for v in range(m_off[f], m_off[f + 1]):
+                if matched_b[v]:
+                    continue
+                mx = Tk[0, 0] * cb[v, 0] + Tk[0, 1] * cb[v, 1] + Tk[0, 2]
+                my = Tk[1, 0] * cb[v, 0] + Tk[1, 1] * cb[v, 1] + Tk[1, 2]
+                collab_unexplained[k, v] = mx**2 + my**2 < radius2
+    return ks, us, vs, frames, llr, ego_frame, ego_unexplained, collab_unexplained
 
 
 @numba.njit(cache=True, nogil=True)

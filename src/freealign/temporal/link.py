@@ -92,6 +92,7 @@ from freealign._validation import (
 )
 from freealign.acceptance import (
     AcceptanceConfig,
+    match_llr_constants,
     match_log_likelihood_ratio,
     unexplained_log_likelihood_ratio,
 )
@@ -772,6 +773,46 @@ def _joint_fit(hyp: NDArray[np.int64], src: NDArray[np.float64], dst: NDArray[np
     return np.where((n >= 3)[:, None, None], fit, T)
 
 
+def _window_compiled(views: list[_View], T: NDArray[np.float64], rounds: int
+                     ) -> tuple[NDArray[np.float64], list[NDArray[np.int64]], _WindowTerms]:
+    """The refit, association and evidence terms of :meth:`LinkTracker._score` on the
+    compiled kernels (:func:`freealign._numba.window_refit`, ``window_terms``): the refitted
+    ``T`` ``(K, 3, 3)``, each view's partners ``(K, n_f)`` and :func:`_window_terms`."""
+    kernels = compiled_kernels()
+    tables = [v.tables for v in views]
+    n_off = np.cumsum([0] + [t.ga.n_nodes for t in tables])
+    m_off = np.cumsum([0] + [t.gb.n_nodes for t in tables])
+    t_off = np.cumsum([0] + [t.ga.n_nodes * t.gb.n_nodes for t in tables])
+    ego_to = np.stack([v.ego_to for v in views])
+    collab_from = np.stack([v.collab_from for v in views])
+    args = (np.concatenate([t.ga.centres for t in tables]),
+            np.concatenate([t.gb.centres for t in tables]), n_off, m_off)
+    per_view = [t.association_arguments for t in tables]
+    tables_args = (np.concatenate([a[0].ravel() for a in per_view]),
+                   np.concatenate([a[1].ravel() for a in per_view]),
+                   np.concatenate([a[2].ravel() for a in per_view]), t_off,
+                   np.array([a[3] for a in per_view]), np.array([a[4] for a in per_view]),
+                   np.array([a[5] for a in per_view]))
+    T = np.ascontiguousarray(T, dtype=np.float64)
+    if rounds:
+        ego_from = np.stack([v.ego_from for v in views])
+        for _ in range(rounds):
+            T = kernels.window_refit(T, ego_to, collab_from, ego_from, *args, *tables_args)
+    T_then = kernels.window_transforms(ego_to, T, collab_from)
+    partner = kernels.window_associate(*args, T_then, *tables_args)
+    acc = tables[-1].acceptance
+    consts = np.array([match_llr_constants(t.gate_m, t.noise_m, acc) for t in tables])
+    k, u, v, frame, llr, ego_frame, ego_unexplained, collab_unexplained = kernels.window_terms(
+        *args, T_then, partner, tables_args[1], tables_args[2],
+        np.concatenate([t.size_diff.ravel() for t in tables]), t_off, consts,
+        float(acc.heading_outlier_rate), float(acc.min_match_llr),
+        float(acc.visibility_radius_m**2))
+    collab_frame = np.repeat(np.arange(len(views)), np.diff(m_off))
+    terms = _WindowTerms(len(views), k, u, v, frame, llr, ego_frame, collab_frame,
+                         ego_unexplained, collab_unexplained)
+    return T, [partner[:, n_off[f]:n_off[f + 1]] for f in range(len(views))], terms
+
+
 class LinkTracker:
     """The pose of one (ego, collaborator) link from the stream of its frames (see the module
     docstring for the method).
@@ -1172,19 +1213,23 @@ class LinkTracker:
         cfg = self.config
         views = list(self._views)
         K = len(T)
-        for _ in range(cfg.refine_rounds):
-            hyp, src, dst = [], [], []
-            for v in views:
-                T_then = v.ego_to @ T @ v.collab_from
-                partner = v.tables.associate(T_then)
-                k, u = np.nonzero(partner >= 0)
-                hyp.append(k)
-                dst.append(_apply(v.ego_from, v.tables.ga.centres[u]))
-                src.append(_apply(v.collab_from, v.tables.gb.centres[partner[k, u]]))
-            T = _joint_fit(np.concatenate(hyp), np.concatenate(src), np.concatenate(dst), T)
-        T_then = np.stack([v.ego_to @ T @ v.collab_from for v in views])
-        partners = [v.tables.associate(T_f) for v, T_f in zip(views, T_then, strict=True)]
-        terms = _window_terms(views, T_then, partners)
+        if active_kernel() == "numba":
+            T, partners, terms = _window_compiled(views, T, cfg.refine_rounds)
+        else:
+            for _ in range(cfg.refine_rounds):
+                hyp, src, dst = [], [], []
+                for v in views:
+                    T_then = v.ego_to @ T @ v.collab_from
+                    partner = v.tables.associate(T_then)
+                    k, u = np.nonzero(partner >= 0)
+                    hyp.append(k)
+                    dst.append(_apply(v.ego_from, v.tables.ga.centres[u]))
+                    src.append(_apply(v.collab_from, v.tables.gb.centres[partner[k, u]]))
+                T = _joint_fit(np.concatenate(hyp), np.concatenate(src), np.concatenate(dst),
+                               T)
+            T_then = np.stack([v.ego_to @ T @ v.collab_from for v in views])
+            partners = [v.tables.associate(T_f) for v, T_f in zip(views, T_then, strict=True)]
+            terms = _window_terms(views, T_then, partners)
         sides = {side: _side_tracks(views, side, cfg.track_objects) for side in ("ego", "collab")}
         pair_llr = terms.pair_llr
         if cfg.track_objects and cfg.velocity_evidence:
