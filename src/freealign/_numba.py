@@ -24,8 +24,9 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
   fit;
 * :func:`transforms_differ`: :func:`freealign.align.transforms_differ` against one transform;
 * :func:`window_refit`, :func:`window_transforms`, :func:`window_associate`,
-  :func:`window_terms`: the link tracker's re-association, joint refit and evidence terms
-  over its window, every view in one call.
+  :func:`window_terms`, :func:`side_tracks`, :func:`velocity_evidence`,
+  :func:`side_object_evidence`: the link tracker's re-association, joint refit, evidence
+  terms, object tracks, velocity and object evidence over its window, in one call each.
 """
 
 from __future__ import annotations
@@ -33,9 +34,24 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["anchor_scores", "associate", "finish_candidates", "grow", "refine", "score_partners",
-           "score_transforms", "transforms_differ", "window_associate", "window_refit",
-           "window_terms", "window_transforms"]
+__all__ = [
+    "anchor_scores",
+    "associate",
+    "finish_candidates",
+    "grow",
+    "refine",
+    "score_partners",
+    "score_transforms",
+    "side_object_evidence",
+    "side_tracks",
+    "transforms_differ",
+    "transforms_differ_all",
+    "velocity_evidence",
+    "window_associate",
+    "window_refit",
+    "window_terms",
+    "window_transforms",
+]
 
 _PI32 = np.float32(np.pi)
 _HALF_PI32 = np.float32(np.pi / 2)
@@ -736,16 +752,80 @@ def window_terms(ca, cb, n_off, m_off, T_then, partner, pair_reliable, yaw_diff,
 
 
 @numba.njit(cache=True, nogil=True)
+def side_tracks(centres, offsets, moves, ids, track):
+    """The link tracker's ``_side_tracks`` of one agent: its boxes of every view concatenated
+    (``centres`` ``(N, 2)``, view ``f`` at rows ``offsets[f]:offsets[f + 1]``) moved into its
+    present frame by ``moves[f]`` ``(3, 3)``, and, with ``track``, the tracks ``ids`` ``(N,)``:
+    where each box's newest track box stands ``(N, 2)``, its track ``(N,)`` (0 to U - 1, in
+    ascending id order), each track's velocity ``(U, 2)`` (m per frame, oldest to newest box)
+    and span ``(U,)`` (frames)."""
+    N = centres.shape[0]
+    now = np.empty((N, 2), np.float64)
+    frame = np.empty(N, np.int64)
+    for f in range(moves.shape[0]):
+        R = moves[f]
+        for i in range(offsets[f], offsets[f + 1]):
+            x, y = centres[i, 0], centres[i, 1]
+            now[i, 0] = x * R[0, 0] + y * R[0, 1] + R[0, 2]
+            now[i, 1] = x * R[1, 0] + y * R[1, 1] + R[1, 2]
+            frame[i] = f
+    if not track or N == 0:
+        return now, np.arange(N), np.zeros((N, 2), np.float64), np.zeros(N, np.int64)
+    order = np.argsort(ids, kind="mergesort")
+    U = 1
+    for i in range(1, N):
+        U += ids[order[i]] != ids[order[i - 1]]
+    oldest = np.empty(U, np.int64)
+    newest = np.empty(U, np.int64)
+    inverse = np.empty(N, np.int64)
+    t = 0
+    oldest[0] = order[0]
+    for i in range(N):
+        if i > 0 and ids[order[i]] != ids[order[i - 1]]:
+            newest[t] = order[i - 1]
+            t += 1
+            oldest[t] = order[i]
+        inverse[order[i]] = t
+    newest[t] = order[N - 1]
+    velocity = np.empty((U, 2), np.float64)
+    span = np.empty(U, np.int64)
+    for t in range(U):
+        span[t] = frame[newest[t]] - frame[oldest[t]]
+        d = max(span[t], 1)
+        velocity[t, 0] = (now[newest[t], 0] - now[oldest[t], 0]) / d
+        velocity[t, 1] = (now[newest[t], 1] - now[oldest[t], 1]) / d
+    places = np.empty((N, 2), np.float64)
+    for i in range(N):
+        places[i, 0], places[i, 1] = now[newest[inverse[i]], 0], now[newest[inverse[i]], 1]
+    return places, inverse, velocity, span
+
+
+@numba.njit(cache=True, nogil=True)
+def _differ(A, T, cx, cy, max_shift2, max_rotation_deg):
+    sx = ((A[0, 0] - T[0, 0]) * cx + (A[0, 1] - T[0, 1]) * cy) + A[0, 2] - T[0, 2]
+    sy = ((A[1, 0] - T[1, 0]) * cx + (A[1, 1] - T[1, 1]) * cy) + A[1, 2] - T[1, 2]
+    cos = min(max(A[0, 0] * T[0, 0] + A[1, 0] * T[1, 0], -1.0), 1.0)
+    return (sx**2 + sy**2 > max_shift2) or np.degrees(np.arccos(cos)) > max_rotation_deg
+
+
+@numba.njit(cache=True, nogil=True)
 def transforms_differ(A, T, cx, cy, max_shift2, max_rotation_deg):
     """``(K,)`` :func:`freealign.align.transforms_differ` of each ``A[k]`` ``(3, 3)`` against
     ``T`` ``(3, 3)`` (centroid ``(cx, cy)``, m; limits m^2 and deg)."""
     K = A.shape[0]
     out = np.empty(K, np.bool_)
     for k in range(K):
-        sx = ((A[k, 0, 0] - T[0, 0]) * cx + (A[k, 0, 1] - T[0, 1]) * cy) + A[k, 0, 2] - T[0, 2]
-        sy = ((A[k, 1, 0] - T[1, 0]) * cx + (A[k, 1, 1] - T[1, 1]) * cy) + A[k, 1, 2] - T[1, 2]
-        cos = min(max(A[k, 0, 0] * T[0, 0] + A[k, 1, 0] * T[1, 0], -1.0), 1.0)
-        out[k] = (sx**2 + sy**2 > max_shift2) or np.degrees(np.arccos(cos)) > max_rotation_deg
+        out[k] = _differ(A[k], T, cx, cy, max_shift2, max_rotation_deg)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def transforms_differ_all(A, T, cx, cy, max_shift2, max_rotation_deg):
+    """``(K, L)`` :func:`transforms_differ` of each ``A[k]`` against each ``T[l]``."""
+    out = np.empty((A.shape[0], T.shape[0]), np.bool_)
+    for k in range(A.shape[0]):
+        for j in range(T.shape[0]):
+            out[k, j] = _differ(A[k], T[j], cx, cy, max_shift2, max_rotation_deg)
     return out
 
 
@@ -1123,6 +1203,87 @@ def leaders(points, radius2):
     for i in range(P):
         ids[i] = rank[first[i]]
     return ids, n
+
+
+@numba.njit(cache=True, nogil=True)
+def velocity_evidence(k, u, v, T, ego_track, ego_velocity, ego_span, collab_track,
+                      collab_velocity, collab_span, step_m, noise_m, floor_m, share):
+    """``(P,)`` the link tracker's ``_velocity_evidence`` of the matched pairs (hypothesis
+    ``k``, ego box ``u``, collaborator box ``v``) under ``T`` ``(K, 3, 3)``, from both agents'
+    tracks (box -> track, track velocities m per frame, spans in frames); ``step_m`` the
+    moving threshold (m per frame), ``noise_m`` the tracks' end noise (m), ``floor_m`` the
+    velocity floor, ``share`` the outlier share. The chance density averages over the ego's
+    tracks with a velocity with numpy's pairwise sum."""
+    P = k.shape[0]
+    out = np.zeros(P, np.float64)
+    pool_n = 0
+    for t in range(ego_span.shape[0]):
+        pool_n += ego_span[t] > 0
+    pool = np.empty((pool_n, 2), np.float64)
+    q = 0
+    for t in range(ego_span.shape[0]):
+        if ego_span[t] > 0:
+            pool[q, 0], pool[q, 1] = ego_velocity[t, 0], ego_velocity[t, 1]
+            q += 1
+    terms = np.empty(pool_n, np.float64)
+    two_pi = 2.0 * np.pi
+    for p in range(P):
+        te, tc = ego_track[u[p]], collab_track[v[p]]
+        se, sc = ego_span[te], collab_span[tc]
+        if se <= 0 or sc <= 0:
+            continue
+        mx, my = ego_velocity[te, 0], ego_velocity[te, 1]
+        cx, cy = collab_velocity[tc, 0], collab_velocity[tc, 1]
+        if not (np.sqrt(mx**2 + my**2) >= step_m or np.sqrt(cx**2 + cy**2) >= step_m):
+            continue
+        R = T[k[p]]
+        tx = R[0, 0] * cx + R[0, 1] * cy
+        ty = R[1, 0] * cx + R[1, 1] * cy
+        var = (2.0 * noise_m**2 / max(se, 1) ** 2 + 2.0 * noise_m**2 / max(sc, 1) ** 2
+               + floor_m**2)
+        under = np.exp(-0.5 * ((mx - tx) ** 2 + (my - ty) ** 2) / var) / (two_pi * var)
+        for i in range(pool_n):
+            d2 = (mx - pool[i, 0]) ** 2 + (my - pool[i, 1]) ** 2
+            terms[i] = np.exp(-0.5 * d2 / var) / (two_pi * var)
+        chance = _pairwise_sum(terms, pool_n) / pool_n
+        out[p] = np.log((1.0 - share) * under / chance + share)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def side_object_evidence(k, frame, box, box_frame, unexplained, places, pair_llr, K, F,
+                         radius2, miss, with_llr, totals, objects):
+    """One side's part of the link tracker's ``_object_evidence``: its observations, the
+    matched pairs (hypothesis ``k``, view ``frame``, this side's box ``box``, evidence
+    ``pair_llr``, all ``(P,)``) and its unexplained boxes (``unexplained`` ``(K, B)``, box
+    views ``box_frame`` ``(B,)``), put at ``places`` ``(B, 2)``, newest view first and in each
+    view the matched pairs before the unexplained boxes (the reference's stable sort), then
+    :func:`object_evidence`."""
+    P, B = k.shape[0], box_frame.shape[0]
+    n = P
+    for j in range(K):
+        for b in range(B):
+            n += unexplained[j, b]
+    hyp = np.empty(n, np.int64)
+    fr = np.empty(n, np.int64)
+    pts = np.empty((n, 2), np.float64)
+    llr = np.empty(n, np.float64)
+    matched = np.empty(n, np.bool_)
+    e = 0
+    for f in range(F - 1, -1, -1):
+        for p in range(P):
+            if frame[p] == f:
+                hyp[e], fr[e], llr[e], matched[e] = k[p], f, pair_llr[p], True
+                pts[e, 0], pts[e, 1] = places[box[p], 0], places[box[p], 1]
+                e += 1
+        for j in range(K):
+            for b in range(B):
+                if unexplained[j, b] and box_frame[b] == f:
+                    hyp[e], fr[e], llr[e], matched[e] = j, f, 0.0, False
+                    pts[e, 0], pts[e, 1] = places[b, 0], places[b, 1]
+                    e += 1
+    object_evidence(hyp, fr, pts, llr, matched, K, F, radius2, miss, with_llr, totals,
+                    objects)
 
 
 @numba.njit(cache=True, nogil=True)

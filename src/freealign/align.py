@@ -483,11 +483,13 @@ def transforms_differ(Ts: NDArray, T: NDArray, centroid: NDArray, cfg: Acceptanc
     """``(K,)``: whether each of ``Ts`` ``(K, 3, 3)`` moves ``centroid`` (m) away from where
     ``T`` ``(3, 3)`` puts it, or rotates differently, beyond the limits; ``(K, L)`` against
     each of a stack ``T`` ``(L, 3, 3)``."""
-    if T.ndim == 2 and active_kernel() == "numba":
-        return compiled_kernels().transforms_differ(
-            np.ascontiguousarray(Ts, dtype=np.float64), np.ascontiguousarray(T, dtype=np.float64),
-            float(centroid[0]), float(centroid[1]), float(cfg.different_translation_m**2),
-            float(cfg.different_rotation_deg))
+    if active_kernel() == "numba":
+        kernel = (compiled_kernels().transforms_differ if T.ndim == 2
+                  else compiled_kernels().transforms_differ_all)
+        return kernel(np.ascontiguousarray(Ts, dtype=np.float64),
+                      np.ascontiguousarray(T, dtype=np.float64), float(centroid[0]),
+                      float(centroid[1]), float(cfg.different_translation_m**2),
+                      float(cfg.different_rotation_deg))
     A = Ts if T.ndim == 2 else Ts[:, None]
     shift = (np.einsum("...ij,j->...i", A[..., :2, :2] - T[..., :2, :2], centroid)
              + A[..., :2, 2] - T[..., :2, 2])

@@ -185,9 +185,9 @@ def _same_scoring(tables: PairTables, grown, cfg: AlignConfig) -> None:
         assert fits[0][0].rmse_m == pytest.approx(fits[1][0].rmse_m, rel=1e-9, abs=1e-12)
         T = tables.transforms(partner)
         centroid = tables.gb.centres[h.matches[:, 1]].mean(axis=0)
-        np.testing.assert_array_equal(*(_on(p, transforms_differ, T, fits[0][0].transform,
-                                            centroid, cfg.acceptance)
-                                        for p in kernel.KERNELS))
+        for other in (fits[0][0].transform, T):  # one transform, and the pairwise table
+            np.testing.assert_array_equal(*(_on(p, transforms_differ, T, other, centroid,
+                                                cfg.acceptance) for p in kernel.KERNELS))
 
 
 @needs_numba

@@ -652,6 +652,15 @@ class _SideTracks:
 def _side_tracks(views: list[_View], side: str, track: bool) -> _SideTracks:
     """The :class:`_SideTracks` of ``side`` ("ego" or "collab"); ``track``:
     :attr:`LinkConfig.track_objects`."""
+    if active_kernel() == "numba":
+        ego = side == "ego"
+        centres = [v.tables.ga.centres if ego else v.tables.gb.centres for v in views]
+        ids = np.concatenate([v.ego_track if ego else v.collab_track for v in views]
+                             ) if track else np.zeros(0, dtype=np.int64)
+        return _SideTracks(*compiled_kernels().side_tracks(
+            np.concatenate(centres), np.cumsum([0] + [len(c) for c in centres]),
+            np.stack([v.ego_from if ego else v.collab_from for v in views]),
+            ids.astype(np.int64), bool(track)))
     now = np.concatenate([_apply(v.ego_from, v.tables.ga.centres) if side == "ego"
                           else _apply(v.collab_from, v.tables.gb.centres) for v in views])
     if not track or not len(now):
@@ -684,6 +693,12 @@ def _velocity_evidence(terms: _WindowTerms, ego: _SideTracks, collab: _SideTrack
     out = np.zeros(len(terms.k))
     if not len(terms.k):
         return out
+    if active_kernel() == "numba":
+        return compiled_kernels().velocity_evidence(
+            terms.k, terms.u, terms.v, np.ascontiguousarray(T, dtype=np.float64), ego.track,
+            ego.velocity, ego.span, collab.track, collab.velocity, collab.span,
+            float(cfg.moving_step_m[0]), float(noise_m), float(cfg.velocity_floor_m),
+            float(cfg.velocity_outlier_share))
     te, tc = ego.track[terms.u], collab.track[terms.v]
     mine = ego.velocity[te]
     turned = np.einsum("pij,pj->pi", T[terms.k, :2, :2], collab.velocity[tc])
@@ -730,19 +745,26 @@ def _object_evidence(terms: _WindowTerms, sides: dict[str, _SideTracks], K: int,
     miss = float(unexplained_log_likelihood_ratio(1, acceptance))
     totals = np.zeros((K, F))
     objects = np.zeros((K, F), dtype=np.int64)
-    side_terms = compiled_kernels().object_evidence if active_kernel() == "numba" else _side_terms
+    compiled = active_kernel() == "numba"
     for side in ("ego", "collab"):
         places = sides[side].places
         box, box_frame, unexplained = ((terms.u, terms.ego_frame, terms.ego_unexplained)
                                        if side == "ego" else
                                        (terms.v, terms.collab_frame, terms.collab_unexplained))
+        if compiled:
+            compiled_kernels().side_object_evidence(
+                terms.k, terms.frame, box, box_frame, unexplained,
+                np.ascontiguousarray(places, dtype=np.float64),
+                np.ascontiguousarray(pair_llr, dtype=np.float64), K, F,
+                float(cfg.same_object_m**2), miss, side == "ego", totals, objects)
+            continue
         ku, bu = np.nonzero(unexplained)
         frame = np.concatenate([terms.frame, box_frame[bu]])
         matched = np.arange(len(frame)) < len(terms.k)
         # newest frame first, its matched pairs before its unexplained boxes: an object's
         # leader is its newest view
         order = np.argsort((F - 1 - frame) * 2 + ~matched, kind="stable")
-        side_terms(np.concatenate([terms.k, ku])[order], frame[order],
+        _side_terms(np.concatenate([terms.k, ku])[order], frame[order],
                    np.ascontiguousarray(places[np.concatenate([box, bu])][order]),
                    np.concatenate([pair_llr, np.zeros(len(ku))])[order], matched[order],
                    K, F, float(cfg.same_object_m**2), miss, side == "ego", totals, objects)
@@ -1201,11 +1223,12 @@ class LinkTracker:
                                     rival_T[np.argsort(-rival_llr, kind="stable")]])
         centroid = gb.centres.mean(axis=0)
         chosen: list[NDArray] = []
-        for T in proposals:
-            if len(chosen) >= cfg.new_hypotheses_per_frame:
-                break
-            if not chosen or transforms_differ(np.stack(chosen), T, centroid, acfg.acceptance).all():
-                chosen.append(T)
+        # greedy in order: each chosen transform removes the later ones it does not differ
+        # from (the test is symmetric), so the next one left differs from every chosen one
+        while len(proposals) and len(chosen) < cfg.new_hypotheses_per_frame:
+            chosen.append(proposals[0])
+            proposals = proposals[1:][transforms_differ(proposals[1:], proposals[0], centroid,
+                                                        acfg.acceptance)]
         return chosen, rival_T, rival_llr
 
     def _score(self, T: NDArray[np.float64]) -> tuple[_Scores, dict[str, _SideTracks]]:
