@@ -24,7 +24,7 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
   fit;
 * :func:`transforms_differ`: :func:`freealign.align.transforms_differ` against one transform;
 * :func:`window_refit`, :func:`window_transforms`, :func:`window_associate`,
-  :func:`window_terms`, :func:`side_tracks`, :func:`velocity_evidence`,
+  :func:`window_terms`, :func:`link_tracks`, :func:`side_tracks`, :func:`velocity_evidence`,
   :func:`side_object_evidence`: the link tracker's re-association, joint refit, evidence
   terms, object tracks, velocity and object evidence over its window, in one call each.
 """
@@ -39,6 +39,7 @@ __all__ = [
     "associate",
     "finish_candidates",
     "grow",
+    "link_tracks",
     "refine",
     "score_partners",
     "score_transforms",
@@ -749,6 +750,40 @@ def window_terms(ca, cb, n_off, m_off, T_then, partner, pair_reliable, yaw_diff,
                 my = Tk[1, 0] * cb[v, 0] + Tk[1, 1] * cb[v, 1] + Tk[1, 2]
                 collab_unexplained[k, v] = mx**2 + my**2 < radius2
     return ks, us, vs, frames, llr, ego_frame, ego_unexplained, collab_unexplained
+
+
+@numba.njit(cache=True, nogil=True)
+def link_tracks(prev, prev_track, now, link2, next_id):
+    """The link tracker's ``_link_tracks``: each box of ``now`` ``(n, 2)`` continues the
+    track of its mutual nearest box of ``prev`` ``(p, 2)`` (squared distance within
+    ``link2``, ties to the lower index); the others get new ids from ``next_id`` on. Returns
+    the ids ``(n,)`` and the next free id."""
+    n, p = now.shape[0], prev.shape[0]
+    track = np.full(n, -1, np.int64)
+    if n and p:
+        d2 = np.empty((n, p), np.float64)
+        for i in range(n):
+            for j in range(p):
+                d2[i, j] = (now[i, 0] - prev[j, 0]) ** 2 + (now[i, 1] - prev[j, 1]) ** 2
+        to_now = np.empty(p, np.int64)
+        for j in range(p):
+            best = 0
+            for i in range(1, n):
+                if d2[i, j] < d2[best, j]:
+                    best = i
+            to_now[j] = best
+        for i in range(n):
+            best = 0
+            for j in range(1, p):
+                if d2[i, j] < d2[i, best]:
+                    best = j
+            if to_now[best] == i and d2[i, best] <= link2:
+                track[i] = prev_track[best]
+    for i in range(n):
+        if track[i] < 0:
+            track[i] = next_id
+            next_id += 1
+    return track, next_id
 
 
 @numba.njit(cache=True, nogil=True)

@@ -106,6 +106,29 @@ def test_streaming_aligner_equals_the_function():
     np.testing.assert_allclose(streamed.transform, direct.transform, atol=1e-9)
 
 
+def test_streaming_aligner_reuses_its_tracks_only_while_the_buffer_stays():
+    """Messages against one buffer share the buffer's own tracks; a new frame starts them
+    afresh: every result equals the function's on the same frames."""
+    history, _, odometry, _, ego_pose = _scenario(11, lag=0, frames=6)
+    messages = [_scenario(11, lag=lag, frames=6)[1] for lag in (1, 3, 1)]
+    stream = TemporalAligner(buffer_size=5, period_s=PERIOD_S)
+    for k in range(5, 0, -1):  # frames 5 .. 1: the newest buffered frame is frame 1
+        stream.push_ego(history[k], None if k == 5 else se2_inverse(ego_pose[k + 1]) @ ego_pose[k])
+    n_constrained = 0
+    for newest in (1, 0):
+        if newest == 0:
+            stream.push_ego(history[0], se2_inverse(ego_pose[1]) @ ego_pose[0])
+        frames = history[newest:newest + 5]
+        odo = [se2_inverse(odometry[newest]) @ T for T in odometry[newest:newest + 5]]
+        for msg in messages:
+            a, b = stream.align(msg), align_temporal(frames, msg, odo, period_s=PERIOD_S)
+            assert (a.success, a.lag, a.reason) == (b.success, b.lag, b.reason)
+            np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(a.clock_offset_s, b.clock_offset_s, rtol=0, atol=1e-9)
+            n_constrained += bool(a.success and np.isfinite(a.clock_offset_std_s))
+    assert n_constrained >= 4  # the tracks entered most fits
+
+
 def test_streaming_buffer_keeps_the_newest_frames():
     history, collab, _, _, ego_pose = _scenario(13, lag=0)
     stream = _streamed(history, ego_pose, buffer_size=2)

@@ -572,6 +572,11 @@ def _link_tracks(prev: NDArray[np.float64], prev_track: NDArray[np.int64],
     mutual nearest box of ``prev`` ``(p, 2)`` (moved into the same frame) when they lie within
     ``link_m`` (m); the others start new tracks, numbered from ``next_id``. Returns the ids and
     the next free id."""
+    if active_kernel() == "numba":
+        track, next_id = compiled_kernels().link_tracks(
+            np.ascontiguousarray(prev, dtype=np.float64), prev_track.astype(np.int64),
+            np.ascontiguousarray(now, dtype=np.float64), float(link_m**2), int(next_id))
+        return track, int(next_id)
     track = np.full(len(now), -1, dtype=np.int64)
     if len(now) and len(prev):
         d2 = ((now[:, None, :] - prev[None, :, :]) ** 2).sum(axis=2)

@@ -46,7 +46,7 @@ from freealign.geometry import SE2
 from freealign.graph import SalientGraph, build_graph
 from freealign.prior import PriorCheck, as_prior, check_prior
 from freealign.temporal.subframe import SubframeFit, refine_subframe
-from freealign.temporal.tracks import estimate_motion, frame_times
+from freealign.temporal.tracks import Motion, estimate_motion, frame_times
 
 __all__ = ["TemporalAligner", "TemporalResult", "align_temporal"]
 
@@ -156,12 +156,25 @@ class _Buffer:
 
     def __init__(self, ego_graphs: list[SalientGraph], gb: SalientGraph,
                  odometry: list[NDArray], times: NDArray[np.float64], cfg: AlignConfig,
-                 prior: NDArray | None):
+                 prior: NDArray | None, motions: dict[int, Motion] | None = None):
         self.graphs, self.gb, self.odometry, self.times = ego_graphs, gb, odometry, times
         self.cfg = _corrected(cfg, len(ego_graphs))
         self.prior = prior
         self.period = float(np.abs(np.diff(times)).mean()) if len(times) > 1 else 0.0
         self.results: dict[int, AlignResult] = {}
+        # the ego's own tracks depend on the buffer only: a streaming aligner keeps them for
+        # every message until the next frame is pushed
+        self.motions: dict[int, Motion] = {} if motions is None else motions
+
+    def motion(self, k: int) -> Motion:
+        """The short tracks of frame ``k``'s boxes over the buffer."""
+        if k not in self.motions:
+            step = float(np.abs(np.diff(self.times)).max())
+            self.motions[k] = estimate_motion(
+                [g.boxes for g in self.graphs], self.odometry, times_s=self.times,
+                gate_m=max(2.0, MAX_SPEED_MPS * step),
+                labels_history=[g.labels for g in self.graphs], frame=k)
+        return self.motions[k]
 
     def __len__(self) -> int:
         return len(self.graphs)
@@ -178,11 +191,7 @@ class _Buffer:
         a buffer of one frame."""
         if len(self) < 2:
             return None
-        step = float(np.abs(np.diff(self.times)).max())
-        motion = estimate_motion(
-            [g.boxes for g in self.graphs], self.odometry, times_s=self.times,
-            gate_m=max(2.0, MAX_SPEED_MPS * step),
-            labels_history=[g.labels for g in self.graphs], frame=k)
+        motion = self.motion(k)
         result = self.results[k]
         trusted = (motion.track_length >= 3) & (motion.track_rmse_m <= MAX_TRACK_RMSE_M)
         velocities = np.where(trusted[:, None], motion.velocities, np.nan)
@@ -216,12 +225,14 @@ def _corrected(cfg: AlignConfig, n_frames: int) -> AlignConfig:
 
 
 def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDArray],
-            times: NDArray[np.float64], cfg: AlignConfig, prior: NDArray | None
-            ) -> TemporalResult:
+            times: NDArray[np.float64], cfg: AlignConfig, prior: NDArray | None,
+            motions: dict[int, Motion] | None = None) -> TemporalResult:
     """Full alignment on the newest frame that accepts; then the lag: from the objects' motion
     when it constrains the offset (the nearest frame is aligned in its turn), else from the
-    frame-level evidence of that pose moved into every frame; then the sub-frame offset."""
-    buf = _Buffer(ego_graphs, gb, odometry, times, cfg, prior)
+    frame-level evidence of that pose moved into every frame; then the sub-frame offset.
+    ``motions``: the buffer's :class:`~freealign.temporal.tracks.Motion` per frame, filled
+    as they are computed (kept by a streaming caller while its buffer stays the same)."""
+    buf = _Buffer(ego_graphs, gb, odometry, times, cfg, prior, motions)
     n = len(buf)
     first = next((k for k in range(n) if buf.aligned(k).success), -1)
     if first < 0:
@@ -373,6 +384,7 @@ class TemporalAligner:
         self._graphs: deque[SalientGraph] = deque(maxlen=buffer_size)
         self._poses: deque[NDArray[np.float64]] = deque(maxlen=buffer_size)
         self._times: deque[float | None] = deque(maxlen=buffer_size)
+        self._motions: dict[int, Motion] = {}  # the buffer's own tracks, until the next push
 
     def __len__(self) -> int:
         return len(self._graphs)
@@ -411,6 +423,7 @@ class TemporalAligner:
         self._graphs.append(graph)
         self._poses.append(pose)
         self._times.append(None if timestamp_s is None else float(timestamp_s))
+        self._motions = {}
 
     def align(self, collab_boxes: ArrayLike, *, labels: ArrayLike | None = None,
               scores: ArrayLike | None = None, prior: ArrayLike | None = None
@@ -431,5 +444,5 @@ class TemporalAligner:
         else:
             times = np.asarray(stamps) - stamps[0]
         reported = None if prior is None else as_prior(prior)
-        return _with_prior_check(_search(graphs, gb, odometry, times, self.config, reported),
-                                 reported, self.config)
+        return _with_prior_check(_search(graphs, gb, odometry, times, self.config, reported,
+                                         self._motions), reported, self.config)
