@@ -13,6 +13,7 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
 * :func:`grow`: the expansion of :func:`freealign.mass.search` (edge tests against the first
   anchor, the next anchors, the mutual best pairs), one first anchor at a time in O(n m)
   memory instead of the reference's ``(K, n, m)`` batch;
+* :func:`first_of_each_row`: the repeats :meth:`freealign.mass.Candidates.unique` drops;
 * :func:`finish_candidates`: the consistency pass and score of the chosen candidates
   (:meth:`freealign.mass.MassResult.finish`), all in one call;
 * :func:`associate`: :meth:`freealign.scoring.PairTables.associate` (mutual nearest neighbours
@@ -38,6 +39,7 @@ __all__ = [
     "anchor_scores",
     "associate",
     "finish_candidates",
+    "first_of_each_row",
     "grow",
     "link_tracks",
     "refine",
@@ -1118,6 +1120,28 @@ def finish_pass(Da, Db, dirA, dirB, angle_tol, pair_reliable, u, v, n_anchor, to
             flat[e] = diff[i, j]
             e += 1
     return keep, _pairwise_sum32(flat, e)
+
+
+@numba.njit(cache=True, nogil=True)
+def first_of_each_row(partner, weights):
+    """The ascending indices of the first of each distinct row of ``partner`` ``(K, n)``, rows
+    told apart by the hash of :meth:`freealign.mass.Candidates.unique` (``partner + 1`` times
+    ``weights`` ``(n,)`` uint64, wrapping sums)."""
+    K, n = partner.shape
+    keys = np.zeros(K, np.uint64)
+    for k in range(K):
+        h = np.uint64(0)
+        for u in range(n):
+            h += np.uint64(partner[k, u] + 1) * weights[u]
+        keys[k] = h
+    order = np.argsort(keys, kind="mergesort")
+    first = np.empty(K, np.int64)
+    count = 0
+    for i in range(K):
+        if i == 0 or keys[order[i]] != keys[order[i - 1]]:
+            first[count] = order[i]
+            count += 1
+    return np.sort(first[:count])
 
 
 @numba.njit(cache=True, nogil=True)

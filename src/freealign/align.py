@@ -18,7 +18,13 @@ from freealign.geometry import (
     mirror_transform,
     se2_to_4x4,
 )
-from freealign.graph import SalientGraph, build_graph, half_turn_distance, wrap_half_turn
+from freealign.graph import (
+    SalientGraph,
+    build_graph,
+    graph_of_checked,
+    half_turn_distance,
+    wrap_half_turn,
+)
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
 from freealign.mass import (
@@ -418,8 +424,11 @@ def _evidence(tables: PairTables, T: NDArray, matches: NDArray[np.int64], rmse: 
     rel = tables.pair_reliable[u, v]
     if rel.any():
         theta = np.arctan2(T[1, 0], T[0, 0])
-        res = half_turn_distance(tables.yaw_diff[u[rel], v[rel]], wrap_half_turn(theta))
-        heading = float(np.degrees(np.median(res)))
+        res = np.sort(half_turn_distance(tables.yaw_diff[u[rel], v[rel]], wrap_half_turn(theta)))
+        # np.median without its overhead: the middle value, or the mean of the middle two
+        half = len(res) // 2
+        middle = res[half] if len(res) % 2 else (res[half - 1] + res[half]) / 2
+        heading = float(np.degrees(middle))
     else:
         heading = 0.0
     partner = partner_from_matches(matches, tables.ga.n_nodes)
@@ -649,7 +658,10 @@ def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg:
 def mirrored(graph: SalientGraph) -> SalientGraph:
     """The graph of ``graph``'s boxes mirrored (``y -> -y``, ``yaw -> -yaw``): the same
     distances, the opposite handedness."""
-    return build_graph(mirror_boxes(graph.boxes), scores=graph.scores, labels=graph.labels)
+    boxes = graph.boxes.copy()  # mirror_boxes, on boxes the graph has validated
+    boxes[:, 1] *= -1.0
+    boxes[:, 6] *= -1.0
+    return graph_of_checked(boxes, scores=graph.scores, labels=graph.labels)
 
 
 def decoy_evidence(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig) -> tuple[float, float]:

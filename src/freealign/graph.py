@@ -21,7 +21,8 @@ from freealign._validation import as_boxes, as_per_box
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
 
-__all__ = ["SalientGraph", "build_graph", "half_turn_distance", "wrap_half_turn"]
+__all__ = ["SalientGraph", "build_graph", "graph_of_checked", "half_turn_distance",
+           "wrap_half_turn"]
 
 
 def wrap_half_turn(angle: NDArray) -> NDArray:
@@ -83,8 +84,17 @@ def build_graph(
     """
     B = as_boxes(boxes, name, max_boxes=max_boxes)
     n = B.shape[0]
-    s = as_per_box(scores, n, f"{name} scores", float)
-    lab = as_per_box(labels, n, f"{name} labels", int)
+    return graph_of_checked(B, scores=as_per_box(scores, n, f"{name} scores", float),
+                            labels=as_per_box(labels, n, f"{name} labels", int),
+                            min_aspect_ratio=min_aspect_ratio)
+
+
+def graph_of_checked(B: NDArray[np.float64], *, scores: NDArray[np.float64] | None,
+                     labels: NDArray[np.int64] | None, min_aspect_ratio: float = 1.4
+                     ) -> SalientGraph:
+    """:func:`build_graph` of boxes, scores and labels already validated (float64 ``(N, 7)``,
+    ``(N,)`` float64 / int64 or None): for graphs derived from a graph, as the decoy's."""
+    s, lab = scores, labels
     centres = B[:, :2].copy()
     delta = centres[None, :, :] - centres[:, None, :]
     distance = np.sqrt((delta**2).sum(-1)).astype(np.float32)

@@ -32,6 +32,7 @@ expansion with K first anchors, K chosen so that K n m stays within ``expansion_
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -415,9 +416,9 @@ class Candidates:
     n_anchor: NDArray[np.int64]
     discrepancy: NDArray[np.float32]
 
-    @property
+    @cached_property
     def size(self) -> NDArray[np.int64]:
-        """``(K,)`` number of matched pairs of each subgraph."""
+        """``(K,)`` number of matched pairs of each subgraph (computed once)."""
         return (self.partner >= 0).sum(axis=1)
 
     def largest(self, limit: int) -> Candidates:
@@ -437,6 +438,8 @@ class Candidates:
         # collide with probability about 2^-64, which would only drop a candidate
         n = self.partner.shape[1]
         weights = _HASH_WEIGHTS[:n] if n <= len(_HASH_WEIGHTS) else _hash_weights(n)
+        if active_kernel() == "numba":
+            return self._subset(compiled_kernels().first_of_each_row(self.partner, weights))
         keys = ((self.partner + 1).astype(np.uint64) * weights[None]).sum(axis=1)
         _, first = np.unique(keys, return_index=True)
         return self._subset(np.sort(first))
