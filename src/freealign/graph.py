@@ -97,7 +97,8 @@ def graph_of_checked(B: NDArray[np.float64], *, scores: NDArray[np.float64] | No
     s, lab = scores, labels
     centres = B[:, :2].copy()
     delta = centres[None, :, :] - centres[:, None, :]
-    distance = np.sqrt((delta**2).sum(-1)).astype(np.float32)
+    # dx^2 + dy^2 spelled out: the same sum as .sum(-1) over the pair, without a reduction
+    distance = np.sqrt(delta[..., 0] ** 2 + delta[..., 1] ** 2).astype(np.float32)
     yaw = B[:, 6]
     edge_angle = np.arctan2(delta[..., 1], delta[..., 0])
     if active_kernel() == "numba":

@@ -86,7 +86,8 @@ class PairTables:
                 np.ascontiguousarray(ga.boxes[:, 6]), np.ascontiguousarray(gb.boxes[:, 6]))
         else:
             self.yaw_diff = wrap_half_turn(ga.boxes[:, 6][:, None] - gb.boxes[:, 6][None, :])
-        self.size_diff = np.abs(ga.boxes[:, None, 3:6] - gb.boxes[None, :, 3:6]).sum(axis=2)
+        d = np.abs(ga.boxes[:, None, 3:6] - gb.boxes[None, :, 3:6])
+        self.size_diff = d[..., 0] + d[..., 1] + d[..., 2]  # numpy's order of .sum(axis=2)
 
     def score(self, partner: NDArray[np.int64]) -> Scored:
         """Fit each correspondence set ``(K, n)`` (:meth:`transforms`), re-associate under the
