@@ -612,7 +612,7 @@ def _align_level(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_],
     ranking = anchor_ranking(ga, gb, mass_cfg)
     if prior is not None and cfg.prior_gate_m is not None:
         gated = node_ok & prior_gate(ga, gb, prior, cfg.prior_gate_m)
-        result = _search(ga, gb, gated, cfg, ranking)
+        result = _search(ga, gb, gated, cfg, ranking, compatible=node_ok)
         if result.success or not cfg.prior_fallback:
             return replace(result, prior_gated=True)
     return _search(ga, gb, node_ok, cfg, ranking)
@@ -628,8 +628,11 @@ def prior_gate(ga: SalientGraph, gb: SalientGraph, T_prior: NDArray, gate_m: flo
 
 
 def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: AlignConfig,
-            ranking: NDArray[np.float32]) -> AlignResult:
-    """The search (:func:`rank_hypotheses`), then :func:`_decide`."""
+            ranking: NDArray[np.float32], compatible: NDArray[np.bool_] | None = None
+            ) -> AlignResult:
+    """The search (:func:`rank_hypotheses`) over the node pairs ``node_ok`` allows, then
+    :func:`_decide`; ``compatible``: the pair's :func:`~freealign.mass.node_compatibility`
+    when ``node_ok`` is narrower (the decoy's search is never gated)."""
     tables = _tables(ga, gb, node_ok, cfg)
     ranked = rank_hypotheses(ga, gb, node_ok, cfg, ranking, tables)
     if ranked is None:
@@ -646,7 +649,7 @@ def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg:
     result = _decide(tables, ranked, cfg, rivals)
     if not result.success or cfg.acceptance.decoy_level is None:
         return result
-    best, scale = decoy_evidence(ga, gb, cfg)
+    best, scale = decoy_evidence(ga, gb, cfg, node_ok if compatible is None else compatible)
     evidence = replace(result.evidence, decoy_log_likelihood_ratio=best, decoy_scale_nats=scale)
     reason = judge(evidence, cfg.acceptance)
     if reason != "ok":
@@ -664,13 +667,16 @@ def mirrored(graph: SalientGraph) -> SalientGraph:
     return graph_of_checked(boxes, scores=graph.scores, labels=graph.labels)
 
 
-def decoy_evidence(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig) -> tuple[float, float]:
+def decoy_evidence(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
+                   node_ok: NDArray[np.bool_] | None = None) -> tuple[float, float]:
     """The best evidence (nats, 0 when nothing is found) the search finds between ``ga`` and
     the mirrored ``gb``, and the scale of the tail it comes from (nats; nan with fewer than
     three distinct decoy candidates): the decoy of the acceptance test
-    (:mod:`freealign.acceptance`)."""
+    (:mod:`freealign.acceptance`). ``node_ok``: :func:`~freealign.mass.node_compatibility` of
+    ``ga`` and ``gb``, when known (mirroring changes no label or size, so it is the decoy's)."""
     decoy = mirrored(gb)
-    node_ok = node_compatibility(ga, decoy, max_size_ratio=cfg.max_size_ratio)
+    if node_ok is None:
+        node_ok = node_compatibility(ga, decoy, max_size_ratio=cfg.max_size_ratio)
     ranked = rank_hypotheses(ga, decoy, node_ok, cfg)
     if ranked is None:
         return 0.0, float("nan")
