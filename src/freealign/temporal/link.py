@@ -103,7 +103,7 @@ from freealign.align import (
     rank_hypotheses,
     transforms_differ,
 )
-from freealign.geometry import rigid_se2, transform_points
+from freealign.geometry import rigid_se2
 from freealign.graph import build_graph, half_turn_distance, wrap_half_turn
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
@@ -1365,7 +1365,7 @@ class LinkTracker:
         tables = self._views[-1].tables
         matches = matches_from_partner(partner)
         if len(matches):
-            moved = transform_points(T, tables.gb.centres[matches[:, 1]])
+            moved = _apply(T, tables.gb.centres[matches[:, 1]])
             self._noise.add_robust(np.linalg.norm(moved - tables.ga.centres[matches[:, 0]],
                                                   axis=1))
         lo = self.config.moving_step_m[0]
@@ -1376,7 +1376,7 @@ class LinkTracker:
         radius = self.config.align.acceptance.visibility_radius_m
         ego_visible = ((np.linalg.norm(tables.ga.centres - T[:2, 2], axis=1) < radius)
                        & ~ego_moving)
-        collab_visible = ((np.linalg.norm(transform_points(T, tables.gb.centres), axis=1)
+        collab_visible = ((np.linalg.norm(_apply(T, tables.gb.centres), axis=1)
                            < radius) & ~collab_moving)
         collab_matched = np.zeros(tables.gb.n_nodes, dtype=bool)
         collab_matched[matches[:, 1]] = True
