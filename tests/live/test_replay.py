@@ -38,8 +38,23 @@ def _replay(tmp_path, scenes, *extra):
     return json.loads(out.read_text())
 
 
-def test_replay_scores_three_nodes_under_loss_latency_and_garbage(tmp_path, scenes, capsys):
+def _recorded(calls: list[str], name: str, real):
+    """``real``, appending ``name`` to ``calls`` on each call."""
+    def wrapper(*args, **kwargs):
+        calls.append(name)
+        return real(*args, **kwargs)
+    return wrapper
+
+
+def test_replay_scores_three_nodes_under_loss_latency_and_garbage(tmp_path, scenes, capsys,
+                                                                  monkeypatch):
+    from freealign.live import node, replay
+
+    calls: list[str] = []  # the driver fills numba's cache before its nodes start
+    for module, name in ((node, "warm_up"), (replay, "_start_nodes")):
+        monkeypatch.setattr(module, name, _recorded(calls, name, getattr(module, name)))
     r = _replay(tmp_path, scenes, "--loss", "0.1", "--malformed", "0.1")
+    assert calls == ["warm_up", "_start_nodes"]
     assert "recall=" in capsys.readouterr().out
     assert r["transport"] == "zenoh" and r["nodes"] == 3 and r["node_crashes"] == 0
     assert r["messages_sent"] + r["messages_lost"] == r["messages_seen"] == 3 * FRAMES

@@ -360,7 +360,7 @@ def replay(config: ReplayConfig, *, scenes: str | Path | None = None,
     from tqdm import tqdm
 
     from freealign.live._zenoh import free_port, open_session, zenoh_module
-    from freealign.live.node import input_key
+    from freealign.live.node import NodeConfig, input_key, warm_up
 
     zenoh = zenoh_module("freealign replay")
     drive, other = _drive(config, scenes)
@@ -390,6 +390,10 @@ def replay(config: ReplayConfig, *, scenes: str | Path | None = None,
                                        allowed_origin=zenoh.Locality.REMOTE),
             session.declare_subscriber(poses_key("*"), collect(poses, "poses")),
             session.declare_subscriber(fused_key("*"), collect(fused, "fused"))]
+    # the search's compiled kernels, compiled here on a machine's first run (numba's cache):
+    # N nodes compiling at once would share the CPU for tens of seconds and could miss
+    # start_timeout_s; after this they only load the cache
+    warm_up(NodeConfig(agent=agents[0], period_s=period_s))
     start = time.perf_counter()
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="freealign-replay-") as tmp:
