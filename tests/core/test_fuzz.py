@@ -35,7 +35,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import array_shapes, arrays
 
 from freealign import AlignConfig, AlignResult, TemporalResult, align, align_temporal
-from freealign.evaluation.planted import make_layout
+from freealign.evaluation.planted import make_layout, make_pair
 from freealign.geometry import se2_matrix
 
 SMALL_MAX_BOXES = 48
@@ -43,6 +43,17 @@ BOUND_SMALL_S = 2.0
 BOUND_MAX_BOXES_S = 10.0
 FUZZ = settings(max_examples=40, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compiled_kernels():
+    """The bounds time the search, not numba compiling it: a machine's first run compiles the
+    kernels (about 25 s) into the on-disk cache that the timed calls, and their child
+    processes, then load."""
+    pair = make_pair(12, 6, 6, 0.05, 0)
+    align(pair.ego_boxes, pair.collab_boxes)
+    align_temporal([pair.ego_boxes, pair.ego_boxes], pair.collab_boxes, [np.eye(3), np.eye(3)],
+                   period_s=0.1)
 
 
 class _Hang(Exception):
