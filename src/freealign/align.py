@@ -50,6 +50,7 @@ __all__ = [
     "align_graphs",
     "check_config",
     "decoy_evidence",
+    "distinct_transforms",
     "evidence_under",
     "mirrored",
     "prior_gate",
@@ -507,6 +508,19 @@ def transforms_differ(Ts: NDArray, T: NDArray, centroid: NDArray, cfg: Acceptanc
         np.degrees(np.arccos(cos)) > cfg.different_rotation_deg)
 
 
+def distinct_transforms(T: NDArray, order: NDArray[np.int64], centroid: NDArray,
+                        cfg: AcceptanceConfig, limit: int) -> list[int]:
+    """Up to ``limit`` indices into ``T`` ``(K, 3, 3)``, taken in ``order``: each one whose
+    transform differs (:func:`transforms_differ`, about ``centroid``, m) from every one taken
+    before it. Each taken transform removes the later ones it does not differ from (the test
+    is symmetric), so the next one left differs from all taken."""
+    kept: list[int] = []
+    while len(order) and len(kept) < limit:
+        kept.append(int(order[0]))
+        order = order[1:][transforms_differ(T[order[1:]], T[order[0]], centroid, cfg)]
+    return kept
+
+
 def align(
     ego_boxes: ArrayLike,
     collab_boxes: ArrayLike,
@@ -661,10 +675,8 @@ def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg:
 def mirrored(graph: SalientGraph) -> SalientGraph:
     """The graph of ``graph``'s boxes mirrored (``y -> -y``, ``yaw -> -yaw``): the same
     distances, the opposite handedness."""
-    boxes = graph.boxes.copy()  # mirror_boxes, on boxes the graph has validated
-    boxes[:, 1] *= -1.0
-    boxes[:, 6] *= -1.0
-    return graph_of_checked(boxes, scores=graph.scores, labels=graph.labels)
+    return graph_of_checked(mirror_boxes(graph.boxes), scores=graph.scores,
+                            labels=graph.labels)
 
 
 def decoy_evidence(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
@@ -695,13 +707,7 @@ def _distinct_best(T: NDArray, llr: NDArray, centroid: NDArray, cfg: AcceptanceC
     """The evidence, highest first, of up to ``cfg.decoy_pool`` transforms of ``T``
     ``(K, 3, 3)`` that differ from each other (:func:`transforms_differ`)."""
     order = np.argsort(-llr, kind="stable")
-    order = order[np.isfinite(llr[order])]
-    kept: list[int] = []
-    # greedy in evidence order: each kept transform removes the later ones it does not differ
-    # from (the test is symmetric), so the next one left differs from every kept one
-    while len(order) and len(kept) < cfg.decoy_pool:
-        kept.append(int(order[0]))
-        order = order[1:][transforms_differ(T[order[1:]], T[order[0]], centroid, cfg)]
+    kept = distinct_transforms(T, order[np.isfinite(llr[order])], centroid, cfg, cfg.decoy_pool)
     return llr[kept] if kept else np.zeros(1)
 
 

@@ -94,7 +94,6 @@ def graph_of_checked(B: NDArray[np.float64], *, scores: NDArray[np.float64] | No
                      ) -> SalientGraph:
     """:func:`build_graph` of boxes, scores and labels already validated (float64 ``(N, 7)``,
     ``(N,)`` float64 / int64 or None): for graphs derived from a graph, as the decoy's."""
-    s, lab = scores, labels
     centres = B[:, :2].copy()
     delta = centres[None, :, :] - centres[:, None, :]
     # dx^2 + dy^2 spelled out: the same sum as .sum(-1) over the pair, without a reduction
@@ -111,8 +110,8 @@ def graph_of_checked(B: NDArray[np.float64], *, scores: NDArray[np.float64] | No
     return SalientGraph(
         boxes=B,
         centres=centres,
-        labels=lab,
-        scores=s,
+        labels=labels,
+        scores=scores,
         heading_reliable=reliable,
         distance=distance,
         direction=direction,

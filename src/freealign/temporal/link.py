@@ -99,6 +99,7 @@ from freealign.acceptance import (
 from freealign.align import (
     AlignConfig,
     check_config,
+    distinct_transforms,
     prior_gate,
     rank_hypotheses,
     transforms_differ,
@@ -815,11 +816,10 @@ def _window_compiled(views: list[_View], T: NDArray[np.float64], rounds: int
     args = (np.concatenate([t.ga.centres for t in tables]),
             np.concatenate([t.gb.centres for t in tables]), n_off, m_off)
     per_view = [t.association_arguments for t in tables]
-    tables_args = (np.concatenate([a[0].ravel() for a in per_view]),
-                   np.concatenate([a[1].ravel() for a in per_view]),
-                   np.concatenate([a[2].ravel() for a in per_view]), t_off,
-                   np.array([a[3] for a in per_view]), np.array([a[4] for a in per_view]),
-                   np.array([a[5] for a in per_view]))
+    node_ok, reliable, yaw_diff = (np.concatenate([a[i].ravel() for a in per_view])
+                                   for i in range(3))
+    tables_args = (node_ok, reliable, yaw_diff, t_off, *(np.array([a[i] for a in per_view])
+                                                         for i in range(3, 6)))
     T = np.ascontiguousarray(T, dtype=np.float64)
     if rounds:
         ego_from = np.stack([v.ego_from for v in views])
@@ -830,7 +830,7 @@ def _window_compiled(views: list[_View], T: NDArray[np.float64], rounds: int
     acc = tables[-1].acceptance
     consts = np.array([match_llr_constants(t.gate_m, t.noise_m, acc) for t in tables])
     k, u, v, frame, llr, ego_frame, ego_unexplained, collab_unexplained = kernels.window_terms(
-        *args, T_then, partner, tables_args[1], tables_args[2],
+        *args, T_then, partner, reliable, yaw_diff,
         np.concatenate([t.size_diff.ravel() for t in tables]), t_off, consts,
         float(acc.heading_outlier_rate), float(acc.min_match_llr),
         float(acc.visibility_radius_m**2))
@@ -1227,14 +1227,9 @@ class LinkTracker:
         proposals = np.concatenate([ranked.scored.transforms,
                                     rival_T[np.argsort(-rival_llr, kind="stable")]])
         centroid = gb.centres.mean(axis=0)
-        chosen: list[NDArray] = []
-        # greedy in order: each chosen transform removes the later ones it does not differ
-        # from (the test is symmetric), so the next one left differs from every chosen one
-        while len(proposals) and len(chosen) < cfg.new_hypotheses_per_frame:
-            chosen.append(proposals[0])
-            proposals = proposals[1:][transforms_differ(proposals[1:], proposals[0], centroid,
-                                                        acfg.acceptance)]
-        return chosen, rival_T, rival_llr
+        chosen = distinct_transforms(proposals, np.arange(len(proposals)), centroid,
+                                     acfg.acceptance, cfg.new_hypotheses_per_frame)
+        return [proposals[k] for k in chosen], rival_T, rival_llr
 
     def _score(self, T: NDArray[np.float64]) -> tuple[_Scores, dict[str, _SideTracks]]:
         """Refit ``T`` ``(K, 3, 3)`` jointly over the window and score it on every frame."""
@@ -1359,9 +1354,10 @@ class LinkTracker:
                    sides: dict[str, _SideTracks]) -> None:
         """What the accepted pose ``T`` leaves on the newest frame (``partner`` ``(n,)``, its
         association there): its centre residuals, into the link's noise, and the boxes either
-        agent should have seen under it and missed, into its miss rate. Boxes whose track moves (``sides``, this update's tracks) are left
-        out of the rate: a replayed message's pose leaves the moving objects unexplained, and
-        counted as misses they would lower the bar for it."""
+        agent should have seen under it and missed, into its miss rate. Boxes whose track
+        moves (``sides``, this update's tracks) are left out of the rate: a replayed message's
+        pose leaves the moving objects unexplained, and counted as misses they would lower
+        the bar for it."""
         tables = self._views[-1].tables
         matches = matches_from_partner(partner)
         if len(matches):
