@@ -7,11 +7,11 @@ ego view of one pair against the collaborator view of a pair from another scene 
 object can be common, whatever the street layout), and for each it computes the decoy test's
 p-value (:func:`freealign.acceptance.decoy_p_value`) with the other acceptance tests set
 aside: the search and its evidence as ``align`` computes them, the decoy searched on every
-pair, the smallest p-value over ``align``'s noise levels (it tries each). The observed rate at
-a stated level ``a`` is the share of null pairs with ``p <= a``; a calibrated test has
-observed <= stated. A second table gives the whole acceptance test at each stated level: the
-share of null pairs ``align`` accepts with ``decoy_level = a`` and every other test at its
-default (any accept of a null pair is a false accept).
+pair, the smallest p-value over the searches ``align`` makes (noise and miss-rate levels).
+The observed rate at a stated level ``a`` is the share of null pairs with ``p <= a``; a
+calibrated test has observed <= stated. A second table gives the whole acceptance test at
+each stated level: the share of null pairs ``align`` accepts with ``decoy_level = a`` and
+every other test at its default (any accept of a null pair is a false accept).
 
 Usage::
 
@@ -92,18 +92,20 @@ def null_pairs(cases: Sequence[PairCase], n: int) -> list[tuple[PairCase, PairCa
 
 @dataclass(frozen=True)
 class NullRecord:
-    """One null pair's verdicts at every noise level ``align`` tries (in its order)."""
+    """One null pair's verdicts at every search ``align`` makes (its noise levels, each
+    followed by its miss-rate level when the first level's estimate asks for one; in its
+    order)."""
 
     p_values: tuple[float, ...]
-    """The decoy test's p-value per level (1 where the search finds fewer than
+    """The decoy test's p-value per search (1 where the search finds fewer than
     ``min_matches`` matches)."""
     others_pass: tuple[bool, ...]
-    """Whether every other acceptance test passes per level."""
+    """Whether every other acceptance test passes per search."""
     default_accepted: bool
     """Whether the default ``align`` accepts the pair (a cross-check of :meth:`accepted`)."""
 
     def decoy_passes(self, level: float) -> bool:
-        """The decoy test alone at ``level``, at any noise level."""
+        """The decoy test alone at ``level``, at any of the searches."""
         return min(self.p_values) <= level
 
     def accepted(self, level: float) -> bool:
@@ -120,19 +122,31 @@ def null_record(ego: PairCase, collab: PairCase, config: AlignConfig) -> NullRec
                      labels=collab.collab_labels)
     accepted = ALIGN.align_graphs(ga, gb, config).success  # align() on the graphs built above
     p_values, others = [], []
-    for level in config.levels():
+
+    def verdicts(level: AlignConfig) -> ALIGN.AlignResult:
+        # one search align makes, with the decoy test set aside
         plain = dataclasses.replace(level, max_centre_noise_m=None, calibrate_heading=False,
+                                    max_miss_rate=None,
                                     acceptance=dataclasses.replace(level.acceptance,
                                                                    decoy_level=None))
         result = ALIGN.align_graphs(ga, gb, plain)
         others.append(bool(result.success))
         if result.evidence is None or result.evidence.n_matches < level.acceptance.min_matches:
             p_values.append(1.0)
-            continue
+            return result
         best, scale = ALIGN.decoy_evidence(ga, gb, level)
         evidence = dataclasses.replace(result.evidence, decoy_log_likelihood_ratio=best,
                                        decoy_scale_nats=scale)
         p_values.append(decoy_p_value(evidence, level.acceptance))
+        return result
+
+    first = None
+    for level in config.levels():
+        result = verdicts(level)
+        first = result if first is None else first
+        missing = level.at_miss_rate(first.miss_rate_estimate)  # as align_graphs does
+        if missing is not None:
+            verdicts(missing)
     return NullRecord(tuple(p_values), tuple(others), accepted)
 
 
@@ -273,7 +287,7 @@ def main(argv: list[str] | None = None) -> None:
           f"({over(results[worst['observed']], 'observed'):.2f}x the stated level at its worst "
           "level).\n"),
           ("\n## The whole acceptance test\n\n`align` with `decoy_level` = the stated level "
-          "and every other test at its default: accepted at some noise level. (Cross-check: "
+          "and every other test at its default: accepted at some level. (Cross-check: "
           f"at the default {default_level:g} this differs from the default `align` on "
           f"{mismatches} null pairs.)\n\n"), table("n_accepted", "accepted"),
           (f"\nWorst cell: **{worst['accepted']}** "

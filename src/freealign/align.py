@@ -36,7 +36,7 @@ from freealign.mass import (
     node_compatibility,
 )
 from freealign.mass import search as mass_search
-from freealign.noise import noise_from_residuals
+from freealign.noise import MissRateEstimate, miss_rate_level, noise_from_residuals
 from freealign.pose import FitMethod, RigidFit, fit_covariance, fit_rigid
 from freealign.prior import PriorCheck, PriorCheckConfig, as_prior, check_prior
 from freealign.reasons import ReasonCode
@@ -87,6 +87,16 @@ class AlignConfig:
             residual of the acceptance test are this many times wider (at most 45 deg). 3
             suits a detector whose yaws are several degrees off (more recall there, as many
             null pairs pass; less on clean yaws that need the second level: docs/trust.md).
+        max_miss_rate: self-calibration of the miss rate: an alignment rejected at a level is
+            searched again at the miss rate that the first level's estimate shows
+            (its ``AlignResult.miss_rate_estimate``), rounded down to a multiple of 0.05 and at
+            most this, when that is above ``acceptance.miss_rate_true``. A detector that misses
+            more than V2X-Sim's (occlusion, range, a roadside unit's view that a vehicle does
+            not share) loses a right alignment's evidence to the boxes the other agent should
+            have seen; the result reports the rate that answered (``AlignResult.miss_rate``).
+            Below ``acceptance.miss_rate_chance``, so that such a box always counts against an
+            alignment. None, or a value not above ``acceptance.miss_rate_true``: always at
+            ``acceptance.miss_rate_true``.
         distance_tolerance_m: overrides the derived edge tolerance (m).
         association_gate_m: re-association gate under the estimated transform (m); default
             ``10 * centre_noise_m`` within [1, 2] m (a wider gate reaches the neighbouring
@@ -125,6 +135,7 @@ class AlignConfig:
     max_centre_noise_m: float | None = 0.4
     calibrate_heading: bool = False
     heading_noise_factor: float = 2.0
+    max_miss_rate: float | None = 0.5
     distance_tolerance_m: float | None = None
     association_gate_m: float | None = None
     heading_tolerance_deg: float | None = 12.0
@@ -149,6 +160,13 @@ class AlignConfig:
         if self.heading_noise_factor < 1.0:
             raise ValueError(f"heading_noise_factor: expected >= 1, got {self.heading_noise_factor}")
         check_positive("prior_gate_m", self.prior_gate_m, optional=True)
+        chance = self.acceptance.miss_rate_chance
+        if self.max_miss_rate is not None and not (
+                isinstance(self.max_miss_rate, (int, float))
+                and not isinstance(self.max_miss_rate, bool)
+                and 0.0 < self.max_miss_rate < chance):
+            raise ValueError(f"max_miss_rate: expected None or a number in (0, acceptance."
+                             f"miss_rate_chance) = (0, {chance}), got {self.max_miss_rate!r}")
         check_positive("distance_tolerance_m", self.distance_tolerance_m, optional=True)
         check_positive("association_gate_m", self.association_gate_m, optional=True)
         check_positive("heading_tolerance_deg", self.heading_tolerance_deg, optional=True,
@@ -208,6 +226,28 @@ class AlignConfig:
             levels.append(replace(wide, centre_noise_m=self.max_centre_noise_m))
         return tuple(levels)
 
+    def at_miss_rate(self, rate: float) -> AlignConfig | None:
+        """This configuration weighing unexplained boxes at the miss rate an estimated
+        ``rate`` asks for (:func:`freealign.noise.miss_rate_level` up to ``max_miss_rate``),
+        without a miss-rate level of its own; None when ``max_miss_rate`` is None, ``rate`` is
+        nan or that rate is not above ``acceptance.miss_rate_true``."""
+        if self.max_miss_rate is None or not math.isfinite(rate):
+            return None
+        rate = miss_rate_level(rate, self.acceptance.miss_rate_true, self.max_miss_rate)
+        if rate <= self.acceptance.miss_rate_true:
+            return None
+        level = self._miss_levels.get(rate)
+        if level is None:
+            level = replace(self, max_miss_rate=None,
+                            acceptance=replace(self.acceptance, miss_rate_true=rate))
+            self._miss_levels[rate] = level
+        return level
+
+    @cached_property
+    def _miss_levels(self) -> dict[float, AlignConfig]:
+        # the configurations at_miss_rate made, one per rate: each keeps its derived levels
+        return {}
+
     def mass_config(self) -> MassConfig:
         """The search configuration with this config's tolerances."""
         return self._mass_config
@@ -243,6 +283,14 @@ class AlignResult:
         noise_estimate_m: the per-axis centre noise (m) estimated from the matched pairs'
             residuals, with the level in use as prior (:func:`freealign.noise.noise_from_residuals`);
             nan when there are fewer than two matches.
+        miss_rate: the miss rate the answering level weighed unexplained boxes with
+            (``AcceptanceConfig.miss_rate_true``, or the level of
+            ``AlignConfig.max_miss_rate``).
+        miss_rate_estimate: the share of the boxes either agent should have seen under
+            ``estimate`` (within ``AcceptanceConfig.visibility_radius_m`` of the other) and
+            did not match, as a posterior mean with the rate in use (``miss_rate``) as prior
+            worth 20 boxes (:class:`freealign.noise.MissRateEstimate`); nan without an
+            estimate.
         collab_centres: ``(K, 2)`` the collaborator's box centres (m, its frame) of
             ``matches``, the points the final fit moved (empty when there was no fit).
         left_handed: True when the boxes were given in left-handed frames
@@ -262,6 +310,8 @@ class AlignResult:
     noise_m: float = float("nan")
     heading_noise_deg: float = float("nan")
     noise_estimate_m: float = float("nan")
+    miss_rate: float = float("nan")
+    miss_rate_estimate: float = float("nan")
     collab_centres: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
     left_handed: bool = False
 
@@ -298,7 +348,8 @@ class AlignResult:
         yaw [rad]``; None when rejected or without a fit, as from a baseline), ``x_m``,
         ``y_m``, ``yaw_deg``, ``handedness`` (``"right"`` or ``"left"``, the frames everything
         is expressed in), ``n_matches``, ``matches``, ``score``, ``noise_m``,
-        ``heading_noise_deg``, ``noise_estimate_m``, ``prior_check`` (None without a prior),
+        ``heading_noise_deg``, ``noise_estimate_m``, ``miss_rate``, ``miss_rate_estimate``,
+        ``prior_check`` (None without a prior),
         and ``ego_frame_id``, ``collab_frame_id``, ``timestamp`` (s) when given
         (docs/formats.md, "Pose out").
 
@@ -325,6 +376,8 @@ class AlignResult:
             "noise_m": _json_number(self.noise_m),
             "heading_noise_deg": _json_number(self.heading_noise_deg),
             "noise_estimate_m": _json_number(self.noise_estimate_m),
+            "miss_rate": _json_number(self.miss_rate),
+            "miss_rate_estimate": _json_number(self.miss_rate_estimate),
             "prior_check": None if self.prior_check is None else {
                 "verdict": self.prior_check.verdict,
                 "translation_error_m": _json_number(self.prior_check.translation_error_m),
@@ -361,7 +414,8 @@ def _rejected(reason: str, matches: NDArray | None = None, score: float = float(
               evidence: Evidence | None = None, estimate: NDArray | None = None,
               noise_m: float = float("nan"), noise_estimate_m: float = float("nan"),
               collab_centres: NDArray | None = None,
-              heading_noise_deg: float = float("nan")) -> AlignResult:
+              heading_noise_deg: float = float("nan"), miss_rate: float = float("nan"),
+              miss_rate_estimate: float = float("nan")) -> AlignResult:
     return AlignResult(
         success=False,
         transform=np.eye(3),
@@ -373,6 +427,8 @@ def _rejected(reason: str, matches: NDArray | None = None, score: float = float(
         noise_m=noise_m,
         heading_noise_deg=heading_noise_deg,
         noise_estimate_m=noise_estimate_m,
+        miss_rate=miss_rate,
+        miss_rate_estimate=miss_rate_estimate,
         collab_centres=np.zeros((0, 2)) if collab_centres is None else collab_centres,
     )
 
@@ -614,6 +670,13 @@ def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
         if result.success:
             return result
         first = result if first is None else first
+        # the pair's miss rate comes from the first level's estimate, the most precise one: a
+        # wider level's coincidence explains few boxes and would excuse itself
+        missing = level.at_miss_rate(first.miss_rate_estimate)
+        if missing is not None:
+            result = _align_level(ga, gb, node_ok, missing, prior)
+            if result.success:
+                return result
     return first
 
 
@@ -746,14 +809,20 @@ def _decide(tables: PairTables, ranked: Ranked, cfg: AlignConfig,
     moved = tables.gb.centres[matches[:, 1]] @ T[:2, :2].T + T[:2, 2]  # T is a fitted SE(2)
     residuals = np.linalg.norm(moved - tables.ga.centres[matches[:, 0]], axis=1)
     noise = noise_from_residuals(residuals, prior_m=cfg.centre_noise_m, cap_m=cfg.gate_m)
+    ego_visible, collab_visible = tables.visible(T)
+    misses = MissRateEstimate(prior_rate=cfg.acceptance.miss_rate_true)
+    misses.add(int(ego_visible.sum() + collab_visible.sum()), evidence.n_unexplained)
     reason = judge(evidence, cfg.acceptance)
     centres = tables.gb.centres[matches[:, 1]]
     if reason != "ok":
         return _rejected(reason, matches=matches, score=best.score, evidence=evidence,
                          estimate=T, noise_m=cfg.centre_noise_m, noise_estimate_m=noise,
                          collab_centres=centres,
-                         heading_noise_deg=cfg.acceptance.heading_sigma_deg)
+                         heading_noise_deg=cfg.acceptance.heading_sigma_deg,
+                         miss_rate=cfg.acceptance.miss_rate_true,
+                         miss_rate_estimate=misses.rate)
     return AlignResult(success=True, transform=T, matches=matches, score=best.score,
                        reason="ok", evidence=evidence, estimate=T, noise_m=cfg.centre_noise_m,
                        heading_noise_deg=cfg.acceptance.heading_sigma_deg,
-                       noise_estimate_m=noise, collab_centres=centres)
+                       noise_estimate_m=noise, miss_rate=cfg.acceptance.miss_rate_true,
+                       miss_rate_estimate=misses.rate, collab_centres=centres)

@@ -21,7 +21,11 @@ from numpy.typing import ArrayLike
 
 from freealign._validation import as_finite_array, check_positive
 
-__all__ = ["MissRateEstimate", "NoiseEstimate", "noise_from_residuals"]
+__all__ = ["MISS_RATE_STEP", "MissRateEstimate", "NoiseEstimate", "miss_rate_level",
+           "noise_from_residuals"]
+
+MISS_RATE_STEP = 0.05
+"""The miss rates a search weighs with are multiples of this (few distinct configurations)."""
 
 
 def noise_from_residuals(residuals_m: ArrayLike, *, prior_m: float, prior_weight: float = 4.0,
@@ -127,3 +131,10 @@ class MissRateEstimate:
         """Posterior mean miss rate."""
         return float((self.prior_weight * self.prior_rate + self.missed)
                      / (self.prior_weight + self.visible))
+
+
+def miss_rate_level(rate: float, prior_rate: float, max_rate: float) -> float:
+    """The miss rate to weigh unexplained boxes with, for an estimated ``rate``: rounded down
+    to a multiple of :data:`MISS_RATE_STEP`, within ``[prior_rate, max_rate]``."""
+    steps = np.floor(min(rate, max_rate) / MISS_RATE_STEP)
+    return max(round(float(steps) * MISS_RATE_STEP, 2), prior_rate)

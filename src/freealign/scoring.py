@@ -181,6 +181,16 @@ class PairTables:
         partner[k[mutual], u[mutual]] = v[mutual]
         return partner
 
+    def visible(self, T: NDArray) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+        """The boxes each agent should have seen under one ``(3, 3)`` ``T``: ``(n,)`` the ego's
+        within the visibility radius of the collaborator's origin, ``(m,)`` the
+        collaborator's within that of the ego's (the boxes :meth:`n_unexplained` counts when
+        they are unmatched)."""
+        radius2 = self.acceptance.visibility_radius_m**2
+        mx, my = self._moved(T[None])
+        return (((self.ga.centres - T[:2, 2]) ** 2).sum(axis=1) < radius2,
+                mx[0] * mx[0] + my[0] * my[0] < radius2)
+
     def n_unexplained(self, T: NDArray, partner: NDArray[np.int64]) -> NDArray[np.int64]:
         """``(K,)`` unmatched boxes within the visibility radius of the other agent's origin."""
         radius2 = self.acceptance.visibility_radius_m**2

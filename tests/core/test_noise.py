@@ -6,10 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from freealign import AlignConfig, align
+from freealign import AcceptanceConfig, AlignConfig, align
 from freealign.evaluation.planted import make_pair
 from freealign.geometry import pose_error, transform_points
-from freealign.noise import MissRateEstimate, NoiseEstimate, noise_from_residuals
+from freealign.noise import (
+    MissRateEstimate,
+    NoiseEstimate,
+    miss_rate_level,
+    noise_from_residuals,
+)
 from freealign.pose import kabsch_2d
 
 
@@ -173,3 +178,49 @@ def test_the_miss_rate_estimate_moves_from_its_prior_to_the_counts():
             MissRateEstimate(prior_rate=bad)
     with pytest.raises(ValueError, match="prior_weight"):
         MissRateEstimate(prior_weight=0.0)
+
+
+def test_a_detector_that_misses_much_is_aligned_at_its_miss_rate():
+    """5 common objects and 7 more on each side, all within the 30 m visibility radius: each
+    agent misses more than half of what the other sees. Weighed at V2X-Sim's miss rate
+    (0.135) the right alignment's evidence goes to those boxes; the pair's own estimate of the
+    rate recovers it, and the result says at which rate it answered."""
+    fixed_ok = calibrated_ok = at_miss_level = 0
+    for seed in range(12):
+        pair = make_pair(5, 7, 7, 0.1, np.random.default_rng(300 + seed), extent_m=40.0,
+                         max_translation_m=15.0, ego_noise_m=0.1)
+        fixed = align(pair.ego_boxes, pair.collab_boxes, config=AlignConfig(max_miss_rate=None))
+        res = align(pair.ego_boxes, pair.collab_boxes)
+        assert fixed.miss_rate == pytest.approx(0.135)
+        fixed_ok += fixed.success and pose_error(fixed.transform, pair.T_ego_from_collab)[0] < 3
+        ok = res.success and pose_error(res.transform, pair.T_ego_from_collab)[0] < 3
+        calibrated_ok += ok
+        if ok and res.miss_rate > 0.135:
+            at_miss_level += 1
+            # the level is the first level's estimate (0.135 prior, 20 boxes) rounded down
+            assert res.miss_rate == pytest.approx(miss_rate_level(
+                fixed.miss_rate_estimate, 0.135, 0.5))
+            assert res.to_dict()["miss_rate"] == pytest.approx(res.miss_rate)
+            assert res.miss_rate_estimate > res.miss_rate  # the counts say more than 0.135
+    assert calibrated_ok == 12 and fixed_ok <= 4 and at_miss_level >= 8
+
+
+def test_miss_rate_levels_follow_the_config():
+    cfg = AlignConfig()
+    assert cfg.at_miss_rate(0.1) is None and cfg.at_miss_rate(float("nan")) is None
+    assert cfg.at_miss_rate(0.14) is None  # rounds down to 0.1, under the prior
+    assert cfg.at_miss_rate(0.18).acceptance.miss_rate_true == pytest.approx(0.15)
+    level = cfg.at_miss_rate(0.33)
+    assert level.acceptance.miss_rate_true == pytest.approx(0.3)
+    assert level.max_miss_rate is None and level.at_miss_rate(0.45) is None
+    assert cfg.at_miss_rate(0.34) is level  # one configuration per rate
+    assert cfg.at_miss_rate(0.68).acceptance.miss_rate_true == pytest.approx(0.5)
+    assert AlignConfig(max_miss_rate=None).at_miss_rate(0.4) is None
+    assert miss_rate_level(0.18, 0.135, 0.5) == pytest.approx(0.15)
+    assert miss_rate_level(0.12, 0.135, 0.5) == pytest.approx(0.135)
+    assert AlignConfig(max_miss_rate=0.1).at_miss_rate(0.4) is None  # not above 0.135
+    high = AlignConfig(acceptance=AcceptanceConfig(miss_rate_true=0.6))  # above the default max
+    assert high.at_miss_rate(0.65) is None
+    for bad in (0.0, 0.69, True, "0.3"):
+        with pytest.raises(ValueError, match="max_miss_rate"):
+            AlignConfig(max_miss_rate=bad)

@@ -109,7 +109,7 @@ from freealign.graph import build_graph, half_turn_distance, wrap_half_turn
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
 from freealign.mass import anchor_ranking, node_compatibility
-from freealign.noise import MissRateEstimate, NoiseEstimate
+from freealign.noise import MissRateEstimate, NoiseEstimate, miss_rate_level
 from freealign.reasons import ReasonCode
 from freealign.scoring import PairTables, matches_from_partner
 from freealign.temporal.search import align_temporal, per_frame
@@ -1190,8 +1190,8 @@ class LinkTracker:
             top = max(acfg.max_centre_noise_m or 0.0, acfg.centre_noise_m)
             noise = max(round(min(self._noise.noise_m, top), 2), acfg.centre_noise_m)
         if cfg.calibrate_miss_rate:
-            steps = np.floor(min(self._misses.rate, cfg.max_miss_rate) / 0.05)
-            miss = max(round(float(steps) * 0.05, 2), acfg.acceptance.miss_rate_true)
+            miss = miss_rate_level(self._misses.rate, acfg.acceptance.miss_rate_true,
+                                   cfg.max_miss_rate)
         work = self._working.get((noise, miss))
         if work is None:
             work = replace(acfg, centre_noise_m=noise,
@@ -1369,11 +1369,9 @@ class LinkTracker:
         # the newest view's boxes are the last of each side's concatenation
         ego_moving = ego.moving(lo)[ego.track[len(ego.track) - tables.ga.n_nodes:]]
         collab_moving = collab.moving(lo)[collab.track[len(collab.track) - tables.gb.n_nodes:]]
-        radius = self.config.align.acceptance.visibility_radius_m
-        ego_visible = ((np.linalg.norm(tables.ga.centres - T[:2, 2], axis=1) < radius)
-                       & ~ego_moving)
-        collab_visible = ((np.linalg.norm(_apply(T, tables.gb.centres), axis=1)
-                           < radius) & ~collab_moving)
+        ego_visible, collab_visible = tables.visible(T)
+        ego_visible &= ~ego_moving
+        collab_visible &= ~collab_moving
         collab_matched = np.zeros(tables.gb.n_nodes, dtype=bool)
         collab_matched[matches[:, 1]] = True
         self._misses.add(int(ego_visible.sum() + collab_visible.sum()),
