@@ -59,6 +59,7 @@ from freealign.datasets.cases import PairCase
 from freealign.evaluation.grid import GRID, grid_cells
 from freealign.evaluation.splits import v2xsim_cases
 from freealign.graph import build_graph
+from freealign.reasons import ReasonCode
 
 ALIGN = sys.modules["freealign.align"]  # the module (``freealign.align`` is also the function)
 LEVELS = (0.4, 0.25, 0.1, 0.03, 0.01, 0.003, 0.001)
@@ -93,26 +94,29 @@ def null_pairs(cases: Sequence[PairCase], n: int) -> list[tuple[PairCase, PairCa
 @dataclass(frozen=True)
 class NullRecord:
     """One null pair's verdicts at every search ``align`` makes (its noise levels, each
-    followed by its miss-rate level when the first level's estimate asks for one; in its
-    order)."""
+    followed by its miss-rate level where ``align`` would search one; in its order)."""
 
     p_values: tuple[float, ...]
     """The decoy test's p-value per search (1 where the search finds fewer than
     ``min_matches`` matches)."""
     others_pass: tuple[bool, ...]
     """Whether every other acceptance test passes per search."""
+    shares: tuple[float, ...]
+    """The share of the stated level each search's decoy test runs at (1, or
+    ``AlignConfig.miss_rate_decoy_share`` at a miss-rate level)."""
     default_accepted: bool
     """Whether the default ``align`` accepts the pair (a cross-check of :meth:`accepted`)."""
 
     def decoy_passes(self, level: float) -> bool:
         """The decoy test alone at ``level``, at any of the searches."""
-        return min(self.p_values) <= level
+        return any(p <= level * share for p, share in zip(self.p_values, self.shares,
+                                                          strict=True))
 
     def accepted(self, level: float) -> bool:
-        """The whole test with ``decoy_level=level``: ``align`` accepts at the first noise
-        level whose tests all pass."""
-        return any(ok and p <= level for ok, p in zip(self.others_pass, self.p_values,
-                                                      strict=True))
+        """The whole test with ``decoy_level=level``: ``align`` accepts at the first search
+        whose tests all pass."""
+        return any(ok and p <= level * share for ok, p, share in zip(
+            self.others_pass, self.p_values, self.shares, strict=True))
 
 
 def null_record(ego: PairCase, collab: PairCase, config: AlignConfig) -> NullRecord:
@@ -121,9 +125,9 @@ def null_record(ego: PairCase, collab: PairCase, config: AlignConfig) -> NullRec
     gb = build_graph(collab.collab_boxes, scores=collab.collab_scores,
                      labels=collab.collab_labels)
     accepted = ALIGN.align_graphs(ga, gb, config).success  # align() on the graphs built above
-    p_values, others = [], []
+    p_values, others, shares = [], [], []
 
-    def verdicts(level: AlignConfig) -> ALIGN.AlignResult:
+    def verdicts(level: AlignConfig, share: float = 1.0) -> ALIGN.AlignResult:
         # one search align makes, with the decoy test set aside
         plain = dataclasses.replace(level, max_centre_noise_m=None, calibrate_heading=False,
                                     max_miss_rate=None,
@@ -131,6 +135,7 @@ def null_record(ego: PairCase, collab: PairCase, config: AlignConfig) -> NullRec
                                                                    decoy_level=None))
         result = ALIGN.align_graphs(ga, gb, plain)
         others.append(bool(result.success))
+        shares.append(share)
         if result.evidence is None or result.evidence.n_matches < level.acceptance.min_matches:
             p_values.append(1.0)
             return result
@@ -144,10 +149,13 @@ def null_record(ego: PairCase, collab: PairCase, config: AlignConfig) -> NullRec
     for level in config.levels():
         result = verdicts(level)
         first = result if first is None else first
-        missing = level.at_miss_rate(first.miss_rate_estimate)  # as align_graphs does
-        if missing is not None:
-            verdicts(missing)
-    return NullRecord(tuple(p_values), tuple(others), accepted)
+        # as align_graphs does: a miss-rate level after a rejection by a comparative test
+        # (with the decoy set aside, a pass here is "ok" or "like_decoy" there)
+        if result.success or result.reason_code == ReasonCode.AMBIGUOUS:
+            missing = level.at_miss_rate(first.miss_rate_estimate)
+            if missing is not None:
+                verdicts(missing, config.miss_rate_decoy_share)
+    return NullRecord(tuple(p_values), tuple(others), tuple(shares), accepted)
 
 
 def calibration_plot(levels: Sequence[float], observed: dict[str, tuple[list, list]],

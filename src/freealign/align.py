@@ -87,16 +87,21 @@ class AlignConfig:
             residual of the acceptance test are this many times wider (at most 45 deg). 3
             suits a detector whose yaws are several degrees off (more recall there, as many
             null pairs pass; less on clean yaws that need the second level: docs/trust.md).
-        max_miss_rate: self-calibration of the miss rate: an alignment rejected at a level is
-            searched again at the miss rate that the first level's estimate shows
-            (its ``AlignResult.miss_rate_estimate``), rounded down to a multiple of 0.05 and at
-            most this, when that is above ``acceptance.miss_rate_true``. A detector that misses
+        max_miss_rate: self-calibration of the miss rate: an alignment that a level rejects
+            as ``ambiguous`` or ``like_decoy`` (the tests that compare hypotheses) is searched
+            again at the miss rate that the first level's estimate shows (its
+            ``AlignResult.miss_rate_estimate``), rounded down to a multiple of 0.05 and at most
+            this, when that is above ``acceptance.miss_rate_true``. A detector that misses
             more than V2X-Sim's (occlusion, range, a roadside unit's view that a vehicle does
             not share) loses a right alignment's evidence to the boxes the other agent should
             have seen; the result reports the rate that answered (``AlignResult.miss_rate``).
             Below ``acceptance.miss_rate_chance``, so that such a box always counts against an
             alignment. None, or a value not above ``acceptance.miss_rate_true``: always at
             ``acceptance.miss_rate_true``.
+        miss_rate_decoy_share: the miss-rate level's decoy test runs at this share of
+            ``acceptance.decoy_level``. It is one more look at a pair the first rate rejected,
+            which a pair that shares nothing gets too: at the full level, twice the null pairs
+            of the tuning split's densest cells passed (docs/trust.md).
         distance_tolerance_m: overrides the derived edge tolerance (m).
         association_gate_m: re-association gate under the estimated transform (m); default
             ``10 * centre_noise_m`` within [1, 2] m (a wider gate reaches the neighbouring
@@ -136,6 +141,7 @@ class AlignConfig:
     calibrate_heading: bool = False
     heading_noise_factor: float = 2.0
     max_miss_rate: float | None = 0.5
+    miss_rate_decoy_share: float = 1.0 / 3.0
     distance_tolerance_m: float | None = None
     association_gate_m: float | None = None
     heading_tolerance_deg: float | None = 12.0
@@ -161,6 +167,11 @@ class AlignConfig:
             raise ValueError(f"heading_noise_factor: expected >= 1, got {self.heading_noise_factor}")
         check_positive("prior_gate_m", self.prior_gate_m, optional=True)
         chance = self.acceptance.miss_rate_chance
+        if not (isinstance(self.miss_rate_decoy_share, (int, float))
+                and not isinstance(self.miss_rate_decoy_share, bool)
+                and 0.0 < self.miss_rate_decoy_share <= 1.0):
+            raise ValueError(f"miss_rate_decoy_share: expected a number in (0, 1], got "
+                             f"{self.miss_rate_decoy_share!r}")
         if self.max_miss_rate is not None and not (
                 isinstance(self.max_miss_rate, (int, float))
                 and not isinstance(self.max_miss_rate, bool)
@@ -229,7 +240,8 @@ class AlignConfig:
     def at_miss_rate(self, rate: float) -> AlignConfig | None:
         """This configuration weighing unexplained boxes at the miss rate an estimated
         ``rate`` asks for (:func:`freealign.noise.miss_rate_level` up to ``max_miss_rate``),
-        without a miss-rate level of its own; None when ``max_miss_rate`` is None, ``rate`` is
+        its decoy test at ``miss_rate_decoy_share`` of the level, without a miss-rate level of
+        its own; None when ``max_miss_rate`` is None, ``rate`` is
         nan or that rate is not above ``acceptance.miss_rate_true``."""
         if self.max_miss_rate is None or not math.isfinite(rate):
             return None
@@ -238,8 +250,11 @@ class AlignConfig:
             return None
         level = self._miss_levels.get(rate)
         if level is None:
+            acc = self.acceptance
+            decoy = (None if acc.decoy_level is None
+                     else acc.decoy_level * self.miss_rate_decoy_share)
             level = replace(self, max_miss_rate=None,
-                            acceptance=replace(self.acceptance, miss_rate_true=rate))
+                            acceptance=replace(acc, miss_rate_true=rate, decoy_level=decoy))
             self._miss_levels[rate] = level
         return level
 
@@ -639,6 +654,10 @@ def align(
     return _mirror_result(result) if left_handed else result
 
 
+_COMPARATIVE = (ReasonCode.AMBIGUOUS, ReasonCode.LIKE_DECOY)
+"""The rejections a miss-rate level may turn (:attr:`AlignConfig.max_miss_rate`)."""
+
+
 @lru_cache(maxsize=1)
 def _default_config() -> AlignConfig:
     """One default configuration for every call without one (it is frozen; its derived
@@ -672,7 +691,10 @@ def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
         first = result if first is None else first
         # the pair's miss rate comes from the first level's estimate, the most precise one: a
         # wider level's coincidence explains few boxes and would excuse itself
-        missing = level.at_miss_rate(first.miss_rate_estimate)
+        # only the comparative tests can turn: the miss rate changes how hypotheses that leave
+        # different numbers of boxes unexplained compare, not the bar of the absolute tests
+        missing = (level.at_miss_rate(first.miss_rate_estimate)
+                   if result.reason_code in _COMPARATIVE else None)
         if missing is not None:
             result = _align_level(ga, gb, node_ok, missing, prior)
             if result.success:

@@ -3,6 +3,8 @@ later searches at a wider heading model and at a higher noise level."""
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 
@@ -16,6 +18,7 @@ from freealign.noise import (
     noise_from_residuals,
 )
 from freealign.pose import kabsch_2d
+from freealign.reasons import ReasonCode
 
 
 def _residuals(sigma: float, k: int, rng: np.random.Generator) -> np.ndarray:
@@ -202,7 +205,51 @@ def test_a_detector_that_misses_much_is_aligned_at_its_miss_rate():
                 fixed.miss_rate_estimate, 0.135, 0.5))
             assert res.to_dict()["miss_rate"] == pytest.approx(res.miss_rate)
             assert res.miss_rate_estimate > res.miss_rate  # the counts say more than 0.135
-    assert calibrated_ok == 12 and fixed_ok <= 4 and at_miss_level >= 8
+    assert calibrated_ok >= 8 and fixed_ok <= 4 and at_miss_level >= 6
+
+
+def test_only_a_comparative_rejection_is_searched_at_the_miss_rate(monkeypatch):
+    """A miss-rate level may turn ``ambiguous`` / ``like_decoy`` (how hypotheses compare), not
+    a pair whose best hypothesis fails an absolute test at the prior rate, however many boxes
+    it leaves unexplained; its decoy test runs at a third of the level."""
+    align_module = sys.modules["freealign.align"]
+    searched = []
+    level_search = align_module._align_level
+
+    def counting(ga, gb, node_ok, cfg, prior):
+        result = level_search(ga, gb, node_ok, cfg, prior)
+        searched.append((cfg.acceptance.miss_rate_true, result))
+        return result
+
+    monkeypatch.setattr(align_module, "_align_level", counting)
+    turned = held = 0
+    for seed in range(12):
+        pair = make_pair(5, 7, 7, 0.1, np.random.default_rng(300 + seed), extent_m=40.0,
+                         max_translation_m=15.0, ego_noise_m=0.1)
+        for ego, collab in ((pair.ego_boxes, pair.collab_boxes),
+                            (pair.ego_boxes[:6], pair.collab_boxes[-9:])):  # shares <= 1
+            searched.clear()
+            align(ego, collab)
+            first_estimate = searched[0][1].miss_rate_estimate
+            for k, (rate, result) in enumerate(searched):
+                follows = k + 1 < len(searched) and searched[k + 1][0] > 0.135
+                if rate > 0.135 or result.success:
+                    continue
+                asks = AlignConfig().at_miss_rate(first_estimate) is not None
+                if result.reason_code in (ReasonCode.AMBIGUOUS, ReasonCode.LIKE_DECOY):
+                    assert follows == asks
+                    turned += follows
+                else:
+                    assert not follows
+                    held += asks
+    assert turned >= 6 and held >= 3
+    level = AlignConfig().at_miss_rate(0.3)
+    assert level.acceptance.decoy_level == pytest.approx(0.05)
+    assert AlignConfig(acceptance=AcceptanceConfig(decoy_level=None)).at_miss_rate(
+        0.3).acceptance.decoy_level is None
+    for bad in (0.0, 1.5, True):
+        with pytest.raises(ValueError, match="miss_rate_decoy_share"):
+            AlignConfig(miss_rate_decoy_share=bad)
 
 
 def test_miss_rate_levels_follow_the_config():
