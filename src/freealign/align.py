@@ -241,8 +241,8 @@ class AlignConfig:
         """This configuration weighing unexplained boxes at the miss rate an estimated
         ``rate`` asks for (:func:`freealign.noise.miss_rate_level` up to ``max_miss_rate``),
         its decoy test at ``miss_rate_decoy_share`` of the level, without a miss-rate level of
-        its own; None when ``max_miss_rate`` is None, ``rate`` is
-        nan or that rate is not above ``acceptance.miss_rate_true``."""
+        its own; None when ``max_miss_rate`` is None, ``rate`` is nan or that rate is not above
+        ``acceptance.miss_rate_true``."""
         if self.max_miss_rate is None or not math.isfinite(rate):
             return None
         rate = miss_rate_level(rate, self.acceptance.miss_rate_true, self.max_miss_rate)
@@ -689,10 +689,10 @@ def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
         if result.success:
             return result
         first = result if first is None else first
-        # the pair's miss rate comes from the first level's estimate, the most precise one: a
-        # wider level's coincidence explains few boxes and would excuse itself
-        # only the comparative tests can turn: the miss rate changes how hypotheses that leave
-        # different numbers of boxes unexplained compare, not the bar of the absolute tests
+        # a miss-rate level may turn only the comparative tests (the rate changes how hypotheses
+        # that leave different numbers of boxes unexplained compare, not the absolute bars),
+        # at the rate of the first level's estimate (a wider level's coincidences, explaining
+        # few boxes, would excuse themselves)
         missing = (level.at_miss_rate(first.miss_rate_estimate)
                    if result.reason_code in _COMPARATIVE else None)
         if missing is not None:
