@@ -20,6 +20,10 @@ with the sub-frame estimate, false accepts <= 0.5 % of all cases.
     python benchmarks/temporal.py --preset opv2v --frames 300
     python benchmarks/temporal.py --preset dair --frames 300
     python benchmarks/temporal.py --data ../shared/data/v2xsim --stride 2
+    python benchmarks/temporal.py --preset opv2v --set max_miss_rate=None --name temporal_opv2v_off
+
+``--set KEY=VALUE`` changes an :class:`freealign.AlignConfig` field for both searches, as in
+``trust.py``.
 """
 
 from __future__ import annotations
@@ -45,8 +49,9 @@ from _common import (
     write_results,
 )
 from tqdm import tqdm
+from trust import config_from
 
-from freealign import align, align_temporal
+from freealign import AlignConfig, align, align_temporal
 from freealign.datasets import AgentFrame
 from freealign.datasets.cases import common_correspondences, count_common
 from freealign.geometry import pose_error, se2_from_4x4, se2_inverse
@@ -124,7 +129,8 @@ def _has_moving_common(ego: list[AgentFrame], k: int, message: AgentFrame, T_k: 
     return bool((moving[nearest] & (d.min(axis=1) <= 1.0)).any())
 
 
-def run_window(w: Window, ego_id: str, rng: np.random.Generator) -> list[dict]:
+def run_window(w: Window, ego_id: str, rng: np.random.Generator,
+               config: AlignConfig | None = None) -> list[dict]:
     ego = [a[ego_id] for a in w.agents]
     poses = [se2_from_4x4(a.T_global_from_agent) for a in ego]
     odometry = [se2_inverse(poses[0]) @ P for P in poses]
@@ -143,10 +149,11 @@ def run_window(w: Window, ego_id: str, rng: np.random.Generator) -> list[dict]:
         start = time.perf_counter()
         res = align_temporal(history, message.boxes, odometry, period_s=w.period_s,
                              ego_times_s=ego_times, ego_labels_history=[a.labels for a in ego],
-                             collab_labels=message.labels)
+                             collab_labels=message.labels, config=config)
         ms_temporal = (time.perf_counter() - start) * 1e3
         start = time.perf_counter()
-        align(history[k], message.boxes, ego_labels=ego[k].labels, collab_labels=message.labels)
+        align(history[k], message.boxes, ego_labels=ego[k].labels, collab_labels=message.labels,
+              config=config)
         ms_single = (time.perf_counter() - start) * 1e3
         error_m = pose_error(res.transform, T_true)[0] if res.success else float("inf")
         rows.append({
@@ -226,7 +233,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--stride", type=int, default=1, help="V2X-Sim: every n-th window")
     parser.add_argument("--seed", type=int, default=0, help="seed of the scenes and the lags")
     parser.add_argument("--name", default=None, help="results file stem")
+    parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                        help="an AlignConfig field for both searches, as in trust.py "
+                             "(e.g. max_miss_rate=None); repeatable")
     args = parser.parse_args(argv)
+    config, applied = config_from(args.sets)
     if args.data is None and args.preset is None:
         args.preset = "opv2v"
     if args.data is not None:
@@ -243,10 +254,11 @@ def main(argv: list[str] | None = None) -> None:
         egos = sorted(w.agents[0]) if args.data is not None else ["1"]
         for ego_id in egos:
             if all(ego_id in a for a in w.agents):
-                rows.extend(run_window(w, ego_id, rng))
+                rows.extend(run_window(w, ego_id, rng, config))
     info = machine_info()
     text = (f"# Temporal alignment: {source_text}\n{machine_markdown(info)}\n"
-            f"Buffer {BUFFER} frames; message lag k uniform in 0..{BUFFER - 1}.\n\n"
+            f"Buffer {BUFFER} frames; message lag k uniform in 0..{BUFFER - 1}; "
+            f"`AlignConfig` overrides {applied or 'none'}.\n\n"
             f"{summary_table(rows)}\n")
     write_results(stem, {"machine": info, "settings": {
         k: shown_path(v) if isinstance(v, Path) else str(v) for k, v in vars(args).items()},
