@@ -74,6 +74,7 @@ def test_align_npy_and_text_output(tmp_path, capsys):
     assert main(["align", str(tmp_path / "ego.npy"), str(tmp_path / "collab.npy")]) == 0
     text = capsys.readouterr().out
     assert "success:   True" in text
+    assert "level:     centre noise 0.1 m, heading 3 deg, miss rate 0.135 (the matches show" in text
     assert "x = 18.000 m, y = -7.500 m, yaw = 35.000 deg" in text
     assert "matches (ego, collab): (" in text
 

@@ -291,6 +291,11 @@ def _cmd_align(args: argparse.Namespace) -> int:
     print(f"reason:    {record['reason']} [{record['reason_code']}]")
     print(f"n_matches: {record['n_matches']}")
     print(f"score:     {fmt(result.score, 4)} (MASS discrepancy, lower is better)")
+    if math.isfinite(result.noise_m):
+        print(f"level:     centre noise {result.noise_m:g} m, heading "
+              f"{result.heading_noise_deg:g} deg, miss rate {result.miss_rate:g} (the matches "
+              f"show {fmt(result.noise_estimate_m, 3)} m and a miss rate of "
+              f"{fmt(result.miss_rate_estimate, 2)})")
     frames = f"{record['handedness']}-handed frames"
     if "ego_frame_id" in record or "collab_frame_id" in record:
         frames += (f", {record.get('collab_frame_id', 'collab')} -> "
