@@ -62,8 +62,8 @@ from freealign.graph import build_graph
 from freealign.reasons import ReasonCode
 
 ALIGN = sys.modules["freealign.align"]  # the module (``freealign.align`` is also the function)
-LEVELS = (0.4, 0.25, 0.1, 0.03, 0.01, 0.003, 0.001)
-"""Stated levels of the table and the curve."""
+LEVELS = (0.4, 0.25, 0.2, 0.15, 0.1, 0.03, 0.01, 0.003, 0.001)
+"""Stated levels of the table and the curve (0.15: the default decoy level)."""
 
 
 def scene_of(case: PairCase) -> str:
