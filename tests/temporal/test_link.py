@@ -639,3 +639,28 @@ def test_motion_rates_follow_the_link_miss_rate(miss, seed):
 def test_motion_test_settings_are_checked(field, value):
     with pytest.raises(ValueError, match=field):
         LinkConfig(**{field: value})
+
+
+def test_the_lag_vote_searches_at_the_prior_miss_rate(monkeypatch):
+    """The lag vote's temporal search weighs misses at ``miss_rate_true``, without ``align``'s
+    miss-rate level (the link learns its own rate); everything else is the link's
+    configuration."""
+    import freealign.temporal.link as link_module
+    from freealign import AcceptanceConfig, AlignConfig
+
+    seen = []
+    real = link_module.align_temporal
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["config"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(link_module, "align_temporal", spy)
+    (history, odometry, message, _, _), = _lagged_stream(4, 1, lag=1, buffer=3)
+    align_cfg = AlignConfig(centre_noise_m=0.12, acceptance=AcceptanceConfig(min_margin=10.0))
+    tracker = LinkTracker(LinkConfig(align=align_cfg))
+    tracker.update_buffered(history, message, ego_odometry=odometry, ego_motion=None,
+                            collab_motion=None)
+    assert len(seen) == 1 and seen[0].max_miss_rate is None
+    assert seen[0].centre_noise_m == 0.12 and seen[0].acceptance.min_margin == 10.0
+    assert align_cfg.max_miss_rate == 0.5  # the single-frame default keeps its level

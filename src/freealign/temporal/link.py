@@ -862,6 +862,10 @@ class LinkTracker:
         self._misses = MissRateEstimate(prior_rate=cfg.align.acceptance.miss_rate_true)
         self._working: dict[tuple[float, float], AlignConfig] = {
             (cfg.align.centre_noise_m, cfg.align.acceptance.miss_rate_true): cfg.align}
+        # the lag vote's temporal search weighs misses at the prior, without align's
+        # miss-rate level: the link learns its own rate (calibrate_miss_rate), and the extra
+        # searches of every buffered frame cost a live node its real time
+        self._vote_align = replace(cfg.align, max_miss_rate=None)
         self._hypotheses: list[_Hypothesis] = []
         self._accepted: _Hypothesis | None = None
         self._last_time_s: float | None = None
@@ -970,7 +974,7 @@ class LinkTracker:
             temporal = align_temporal(ego_history, collab_boxes, odometry, period_s=period_s,
                                       ego_labels_history=labels, ego_scores_history=scores,
                                       collab_labels=collab_labels, collab_scores=collab_scores,
-                                      config=cfg.align)
+                                      config=self._vote_align)
             if temporal.success:
                 # the lag is known (observable: a vote) or barely matters (static objects:
                 # the search's best frame is kept as a guess until a vote comes)
