@@ -166,18 +166,12 @@ class AlignConfig:
         if self.heading_noise_factor < 1.0:
             raise ValueError(f"heading_noise_factor: expected >= 1, got {self.heading_noise_factor}")
         check_positive("prior_gate_m", self.prior_gate_m, optional=True)
-        chance = self.acceptance.miss_rate_chance
-        if not (isinstance(self.miss_rate_decoy_share, (int, float))
-                and not isinstance(self.miss_rate_decoy_share, bool)
-                and 0.0 < self.miss_rate_decoy_share <= 1.0):
-            raise ValueError(f"miss_rate_decoy_share: expected a number in (0, 1], got "
+        check_positive("max_miss_rate", self.max_miss_rate, optional=True,
+                       upper=self.acceptance.miss_rate_chance)
+        check_positive("miss_rate_decoy_share", self.miss_rate_decoy_share)
+        if self.miss_rate_decoy_share > 1.0:
+            raise ValueError(f"miss_rate_decoy_share: expected a share in (0, 1], got "
                              f"{self.miss_rate_decoy_share!r}")
-        if self.max_miss_rate is not None and not (
-                isinstance(self.max_miss_rate, (int, float))
-                and not isinstance(self.max_miss_rate, bool)
-                and 0.0 < self.max_miss_rate < chance):
-            raise ValueError(f"max_miss_rate: expected None or a number in (0, acceptance."
-                             f"miss_rate_chance) = (0, {chance}), got {self.max_miss_rate!r}")
         check_positive("distance_tolerance_m", self.distance_tolerance_m, optional=True)
         check_positive("association_gate_m", self.association_gate_m, optional=True)
         check_positive("heading_tolerance_deg", self.heading_tolerance_deg, optional=True,
@@ -831,7 +825,7 @@ def _decide(tables: PairTables, ranked: Ranked, cfg: AlignConfig,
     moved = tables.gb.centres[matches[:, 1]] @ T[:2, :2].T + T[:2, 2]  # T is a fitted SE(2)
     residuals = np.linalg.norm(moved - tables.ga.centres[matches[:, 0]], axis=1)
     noise = noise_from_residuals(residuals, prior_m=cfg.centre_noise_m, cap_m=cfg.gate_m)
-    ego_visible, collab_visible = tables.visible(T)
+    ego_visible, collab_visible = tables.visible(T[None])
     misses = MissRateEstimate(prior_rate=cfg.acceptance.miss_rate_true)
     misses.add(int(ego_visible.sum() + collab_visible.sum()), evidence.n_unexplained)
     reason = judge(evidence, cfg.acceptance)

@@ -182,25 +182,23 @@ class PairTables:
         return partner
 
     def visible(self, T: NDArray) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-        """The boxes each agent should have seen under one ``(3, 3)`` ``T``: ``(n,)`` the ego's
-        within the visibility radius of the collaborator's origin, ``(m,)`` the
+        """The boxes each agent should have seen under each ``(K, 3, 3)`` ``T``: ``(K, n)`` the
+        ego's within the visibility radius of the collaborator's origin, ``(K, m)`` the
         collaborator's within that of the ego's (the boxes :meth:`n_unexplained` counts when
         they are unmatched)."""
         radius2 = self.acceptance.visibility_radius_m**2
-        mx, my = self._moved(T[None])
-        return (((self.ga.centres - T[:2, 2]) ** 2).sum(axis=1) < radius2,
-                mx[0] * mx[0] + my[0] * my[0] < radius2)
+        mx, my = self._moved(T)
+        return (((self.ga.centres[None] - T[:, None, :2, 2]) ** 2).sum(axis=2) < radius2,
+                mx * mx + my * my < radius2)
 
     def n_unexplained(self, T: NDArray, partner: NDArray[np.int64]) -> NDArray[np.int64]:
         """``(K,)`` unmatched boxes within the visibility radius of the other agent's origin."""
-        radius2 = self.acceptance.visibility_radius_m**2
         if active_kernel() == "numba":
             return compiled_kernels().unexplained_counts(
                 self.ga.centres, self.gb.centres, np.ascontiguousarray(T, dtype=np.float64),
-                np.ascontiguousarray(partner, dtype=np.int64), float(radius2))
-        mx, my = self._moved(T)
-        near_b = mx * mx + my * my < radius2
-        near_a = ((self.ga.centres[None] - T[:, None, :2, 2]) ** 2).sum(axis=2) < radius2
+                np.ascontiguousarray(partner, dtype=np.int64),
+                float(self.acceptance.visibility_radius_m**2))
+        near_a, near_b = self.visible(T)
         matched_b = np.zeros_like(near_b)
         k, u = np.nonzero(partner >= 0)
         matched_b[k, partner[k, u]] = True

@@ -1373,7 +1373,7 @@ class LinkTracker:
         # the newest view's boxes are the last of each side's concatenation
         ego_moving = ego.moving(lo)[ego.track[len(ego.track) - tables.ga.n_nodes:]]
         collab_moving = collab.moving(lo)[collab.track[len(collab.track) - tables.gb.n_nodes:]]
-        ego_visible, collab_visible = tables.visible(T)
+        ego_visible, collab_visible = (near[0] for near in tables.visible(T[None]))
         ego_visible &= ~ego_moving
         collab_visible &= ~collab_moving
         collab_matched = np.zeros(tables.gb.n_nodes, dtype=bool)
