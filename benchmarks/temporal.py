@@ -1,6 +1,7 @@
 """The synchronization table: lag and clock offset from the ego's frame buffer, and its cost.
 
-For every frame t >= 4 of a ``freealign.sim`` preset (or of the V2X-Sim scenes with ``--data``),
+For every frame t >= 4 of a ``freealign.sim`` preset (or of the V2X-Sim scenes with ``--data``:
+the test split's by default, ``--split tune`` for tuning work),
 the ego holds its frames t, t-1, ..., t-4 with the true odometry and its own frame timestamps;
 each other agent's message is taken from frame t - k, k drawn uniformly in 0..4 (seeded).
 
@@ -13,13 +14,16 @@ Reported, docs/design.md section 5: cases, solvable (n_common >= 3 at the messag
 false accepts (accepted and wrong, or accepted unsolvable) and the poses more than 3 m wrong;
 *sync accuracy* = correct lag among accepted solvable cases (all, and moving ones); mean
 |delta t| (ms) of ``clock_offset_s`` with the sub-frame estimate and of the matched frame's time
-alone; and the time of one ``align_temporal`` call against one ``align`` on the message's own
-frame, side by side (target <= 3x). Targets: sync >= 95 % on moving cases, mean |delta t| <= 10 ms
+alone; how often ``clock_offset_std_s`` covers the error (within two standard deviations,
+95 % if calibrated; cases with a correct pose, by ``lag_observable``); and the time of one
+``align_temporal`` call against one ``align`` on the message's own frame, side by side
+(target <= 3x). Targets: sync >= 95 % on moving cases, mean |delta t| <= 10 ms
 with the sub-frame estimate, false accepts <= 0.5 % of all cases.
 
     python benchmarks/temporal.py --preset opv2v --frames 300
     python benchmarks/temporal.py --preset dair --frames 300
-    python benchmarks/temporal.py --data ../shared/data/v2xsim --stride 2
+    python benchmarks/temporal.py --data ../shared/data/v2xsim --stride 3
+    python benchmarks/temporal.py --data ../shared/data/v2xsim --stride 3 --split tune
     python benchmarks/temporal.py --preset opv2v --set max_miss_rate=None --name temporal_opv2v_off
 
 ``--set KEY=VALUE`` changes an :class:`freealign.AlignConfig` field for both searches, as in
@@ -34,7 +38,7 @@ os.environ["OMP_NUM_THREADS"] = "1"  # before numpy is imported (docs/design.md 
 
 import argparse
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from itertools import groupby
 from pathlib import Path
@@ -54,10 +58,12 @@ from trust import config_from
 from freealign import AlignConfig, align, align_temporal
 from freealign.datasets import AgentFrame
 from freealign.datasets.cases import common_correspondences, count_common
+from freealign.evaluation.splits import V2XSIM_TEST_SCENES, V2XSIM_TUNE_SCENES
 from freealign.geometry import pose_error, se2_from_4x4, se2_inverse
 from freealign.temporal.tracks import associate_frames
 
 BUFFER = 5
+V2XSIM_SPLITS = {"test": V2XSIM_TEST_SCENES, "tune": V2XSIM_TUNE_SCENES}
 MOVING_MPS = 1.0
 V2XSIM_PERIOD_S = 0.2
 
@@ -86,10 +92,12 @@ def sim_windows(preset: str, n_frames: int, seed: int) -> Iterator[Window]:
                      name=f"{preset} scene {w[0].frame.scene} frame {w[0].frame.frame}")
 
 
-def data_windows(path: Path, stride: int) -> Iterator[Window]:
+def data_windows(path: Path, stride: int, scenes: Sequence[int]) -> Iterator[Window]:
+    """The windows of the V2X-Sim scenes ``scenes`` in the folder ``path``, every
+    ``stride``-th."""
     from freealign.datasets import load_v2xsim
 
-    frames = list(load_v2xsim(path))
+    frames = [f for s in scenes for f in load_v2xsim(path / f"scene_{s:03d}.jsonl")]
     for _, group in groupby(frames, key=lambda f: f.scene):
         scene = sorted(group, key=lambda f: f.frame)
         for t in range(BUFFER - 1, len(scene), stride):
@@ -175,6 +183,13 @@ def _mean_ms(values: list[float]) -> str:
     return f"{1e3 * float(np.mean(values)):.1f}" if values else "–"
 
 
+def _covered(subset: list[dict]) -> str:
+    """The share of ``subset`` whose clock-offset error is within two reported standard
+    deviations (95 % for a calibrated Gaussian)."""
+    inside = sum(abs(r["offset_s"] - r["true_dt_s"]) <= 2.0 * r["offset_std_s"] for r in subset)
+    return _share(inside, len(subset))
+
+
 def summary_table(rows: list[dict]) -> str:
     solvable = [r for r in rows if r["n_common"] >= 3]
     acc_solv = [r for r in solvable if r["accepted"]]
@@ -185,6 +200,8 @@ def summary_table(rows: list[dict]) -> str:
     moving = [r for r in acc_solv if r["moving"]]
     observable = [r for r in acc_solv if r["observable"]]
     ratio = [r["ms_temporal"] / r["ms_single"] for r in rows]
+    obs_correct = [r for r in correct if r["observable"]]
+    unobs_finite = [r for r in correct if not r["observable"] and np.isfinite(r["offset_std_s"])]
 
     def dt_err(subset, key):
         return [abs(r[key] - r["true_dt_s"]) for r in subset]
@@ -213,6 +230,11 @@ def summary_table(rows: list[dict]) -> str:
          _mean_ms(dt_err(moving, "frame_offset_s"))],
         ["mean abs dt ms, sub-frame estimate, flagged observable",
          _mean_ms(dt_err(observable, "offset_s"))],
+        ["clock_offset_std_s covers the error (abs dt <= 2 std), correct, observable",
+         _covered(obs_correct)],
+        ["... correct, not observable, finite std", _covered(unobs_finite)],
+        ["... correct, not observable, infinite std (nothing constrains the offset)",
+         str(sum(not np.isfinite(r["offset_std_s"]) for r in correct if not r["observable"]))],
         ["align_temporal ms median / p95",
          f"{np.median([r['ms_temporal'] for r in rows]):.2f} / "
          f"{np.percentile([r['ms_temporal'] for r in rows], 95):.2f}" if rows else "–"],
@@ -229,6 +251,9 @@ def main(argv: list[str] | None = None) -> None:
     source.add_argument("--preset", help="freealign.sim preset (default opv2v)")
     source.add_argument("--data", type=Path, nargs="?", const=DEFAULT_DATA,
                         help=f"V2X-Sim jsonl folder (default {shown_path(DEFAULT_DATA)})")
+    parser.add_argument("--split", choices=sorted(V2XSIM_SPLITS), default="test",
+                        help="with --data: the V2X-Sim scenes (freealign.evaluation.splits; "
+                             "default test)")
     parser.add_argument("--frames", type=int, default=300, help="frames to simulate")
     parser.add_argument("--stride", type=int, default=1, help="V2X-Sim: every n-th window")
     parser.add_argument("--seed", type=int, default=0, help="seed of the scenes and the lags")
@@ -241,9 +266,12 @@ def main(argv: list[str] | None = None) -> None:
     if args.data is None and args.preset is None:
         args.preset = "opv2v"
     if args.data is not None:
-        windows = data_windows(args.data, args.stride)
-        source_text = f"V2X-Sim scenes in `{shown_path(args.data)}`, every {args.stride}. window"
-        stem = args.name or "temporal_v2xsim"
+        scenes = V2XSIM_SPLITS[args.split]
+        windows = data_windows(args.data, args.stride, scenes)
+        source_text = (f"V2X-Sim `{args.split}` scenes {', '.join(map(str, scenes))} in "
+                       f"`{shown_path(args.data)}`, every {args.stride}. window")
+        stem = args.name or ("temporal_v2xsim" if args.split == "test"
+                             else f"temporal_v2xsim_{args.split}")
     else:
         windows = sim_windows(args.preset, args.frames, args.seed)
         source_text = f"`{args.preset}` preset, {args.frames} frames, seed {args.seed}"

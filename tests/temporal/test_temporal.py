@@ -199,6 +199,35 @@ def test_objects_moving_together_carry_no_timing_information():
     assert res.clock_offset_std_s == np.inf
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_a_weak_motion_constraint_reports_the_buffer_spread(seed):
+    # one object at 1 m/s among twelve parked, 0.1 m noise on every centre: the sub-frame fit
+    # is finite but far wider than a frame, so the lag is a guess; the reported standard
+    # deviation must not shrink to one frame's period (the guess is often a neighbour)
+    rng = np.random.default_rng(seed)
+    world, speed = _world(rng, 12, 1)
+    speed[-1] = 1.0
+    poses = [se2_matrix(-10.0 * k * PERIOD_S, 0.0, 0.0) for k in range(5)]
+
+    def noisy(boxes):
+        out = boxes.copy()
+        out[:, :2] += rng.normal(0.0, 0.1, (len(boxes), 2))
+        return out
+
+    history = [noisy(transform_boxes(se2_inverse(P), _at(world, speed, -k * PERIOD_S)))
+               for k, P in enumerate(poses)]
+    odometry = [se2_inverse(poses[0]) @ P for P in poses]
+    collab_pose = se2_matrix(12.0, 5.0, 0.4)
+    collab = noisy(transform_boxes(se2_inverse(collab_pose), _at(world, speed, -2 * PERIOD_S)))
+    res = align_temporal(history, collab, odometry, period_s=PERIOD_S)
+    assert res.success, res.reason
+    assert not res.lag_observable
+    assert np.isfinite(res.clock_offset_std_s)
+    times = -PERIOD_S * np.arange(5)
+    # two standard deviations reach every buffered frame, the true one (lag 2) included
+    assert 2.0 * res.clock_offset_std_s >= np.abs(times - res.clock_offset_s).max()
+
+
 def test_static_scene_offset_has_infinite_uncertainty():
     history, collab, odometry, _, _ = _scenario(5, lag=3, n_static=14, n_moving=0)
     res = align_temporal(history, collab, odometry, period_s=PERIOD_S)

@@ -25,9 +25,10 @@ odometry: ``T_egoNow_from_collab = T_egoNow_from_egoK @ T_egoK_from_collab``.
 
 A scene whose common objects all stand still (or all move together) carries no timing
 information: every buffered frame then aligns about equally well, and the result says the lag
-is not observable (``lag_observable=False``, ``clock_offset_std_s = inf``, or the finite but
-large standard deviation of a weak motion constraint) instead of guessing; the pose is still
-usable.
+is not observable (``lag_observable=False``, ``clock_offset_std_s = inf``) instead of guessing;
+the pose is still usable. Under a weak motion constraint the lag is not observable either, and
+``clock_offset_std_s`` is the spread of the buffered frames about the estimate: the message
+could be any of them.
 """
 
 from __future__ import annotations
@@ -91,10 +92,11 @@ class TemporalResult:
             frame and refined there; NaN when nothing aligned, or when the objects' motion
             decided the lag without it.
         clock_offset_std_s: one standard deviation of ``clock_offset_s`` (s): from the
-            sub-frame fit (above a quarter period when ``lag_observable`` is False: a weak
-            motion constraint); ``period / sqrt(12)`` (one frame's quantization) when only the
-            frame-level evidence fixes the lag; inf when nothing constrains the offset; NaN
-            when rejected.
+            sub-frame fit when it fixes the lag; ``period / sqrt(12)`` (one frame's
+            quantization) when only the frame-level evidence fixes the lag; when
+            ``lag_observable`` is False and the objects' motion constrains the offset weakly,
+            the spread of the buffered frames about ``clock_offset_s`` (the message could be
+            any of them); inf when nothing constrains the offset; NaN when rejected.
         prior_check: the verdict on a reported pose passed as ``prior`` (None without one).
         matched_frame: the buffered frame the message was aligned with (``matches`` index its
             boxes); the same as ``lag`` unless that frame did not align on its own; -1 when
@@ -273,6 +275,9 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
         # and V2X-Sim the matched frame is then more often right than the fit
         delta, std = _shrunk(fit, buf.period / np.sqrt(12.0))
         T_k, offset = fit.transform, float(times[best]) + delta
+        if not observable:
+            # the shrinkage assumed the matched frame; a weak constraint does not fix it
+            std = _buffer_spread(times, offset, buf.period)
     elif observable and n > 1:
         std = buf.period / np.sqrt(12.0)
     lag = int(np.argmin(np.abs(times - offset)))
@@ -280,6 +285,13 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
                           clock_offset_s=offset, lag_observable=observable,
                           matches=r.matches, score=r.score, reason="ok", evidence=r.evidence,
                           lag_evidence=evidence, clock_offset_std_s=std, matched_frame=best)
+
+
+def _buffer_spread(times: NDArray[np.float64], offset_s: float, period_s: float) -> float:
+    """The standard deviation (s) of a message's capture time that could be any of the
+    buffered frames ``times`` ``(L,)`` (s), each with one period's quantization: the RMS
+    distance of the frames from ``offset_s`` with ``period_s**2 / 12`` added."""
+    return float(np.sqrt(np.mean((times - offset_s) ** 2) + period_s**2 / 12.0))
 
 
 def _shrunk(fit: SubframeFit, within_std_s: float) -> tuple[float, float]:
