@@ -142,10 +142,12 @@ def config_from(sets: Sequence[str]) -> tuple[AlignConfig, dict[str, Any]]:
 # cases
 
 
-def grid_cases(split: str, cells: Sequence[GridCell], pairs_per_cell: int
+def grid_cases(split: str, cells: Sequence[GridCell], pairs_per_cell: int,
+               own_boxes: bool = False
                ) -> tuple[dict[str, list[PairCase]], list[SimScene], float]:
     """The first ``pairs_per_cell`` cases of every cell on the scenes of ``split``, the scenes
-    simulated, and the simulation time (s)."""
+    simulated, and the simulation time (s); ``own_boxes``: each vehicle sends its own box
+    (:func:`freealign.evaluation.splits.cell_cases`)."""
     cases: dict[str, list[PairCase]] = {c.name: [] for c in cells}
     scenes: list[SimScene] = []
     sim_s = 0.0
@@ -162,7 +164,8 @@ def grid_cases(split: str, cells: Sequence[GridCell], pairs_per_cell: int
         for cell in cells:
             need = pairs_per_cell - len(cases[cell.name])
             if need > 0:
-                cases[cell.name] += list(cell_cases(frames, cell, scene=scene))[:need]
+                cases[cell.name] += list(cell_cases(frames, cell, scene=scene,
+                                                    own_boxes=own_boxes))[:need]
         bar.update(1)
         bar.set_postfix(fewest=min(len(v) for v in cases.values()))
     bar.close()
@@ -311,8 +314,11 @@ def main(argv: list[str] | None = None) -> None:
                         help="the V2X-Sim folder (default: $FREEALIGN_DATA, else "
                              f"{DEFAULT_DATA})")
     parser.add_argument("--no-v2xsim", action="store_true", help="leave out the V2X-Sim row")
+    parser.add_argument("--own-boxes", action="store_true",
+                        help="each simulated vehicle sends its own box with its detections "
+                             "(freealign.with_own_box; V2X-Sim's detector reports them already)")
     parser.add_argument("--name", default=None,
-                        help="results file name (default: trust_<split>)")
+                        help="results file name (default: trust_<split>, _own with --own-boxes)")
     args = parser.parse_args(argv)
     if args.pairs_per_cell < 1 or args.jobs < 1:
         parser.error("--pairs-per-cell and --jobs must be >= 1")
@@ -331,7 +337,7 @@ def main(argv: list[str] | None = None) -> None:
     sim_split, v2x_split = f"sim-{args.split}", f"v2xsim-{args.split}"
     info = machine_info()
 
-    cases, scenes, sim_s = grid_cases(sim_split, cells, args.pairs_per_cell)
+    cases, scenes, sim_s = grid_cases(sim_split, cells, args.pairs_per_cell, args.own_boxes)
     if not args.no_v2xsim:
         try:
             cases[V2XSIM_ROW] = list(tqdm(v2xsim_cases(v2x_split, args.data),
@@ -367,6 +373,8 @@ def main(argv: list[str] | None = None) -> None:
           + ("V2X-Sim not run" if args.no_v2xsim
              else f"V2X-Sim `{v2x_split}` (`{shown_path(args.data)}`, every pair)")
           + ". `freealign.align` defaults, labels and scores passed"
+          + ("; each simulated vehicle sends its own box (`--own-boxes`)" if args.own_boxes
+             else "")
           + (f", overrides {applied}" if applied else "")
           + f"; --jobs {args.jobs}. Solvable: n_common >= 3. Recall: solvable pairs accepted "
           "within 3 m / solvable. False accepts: accepted more than 3 m off (or unsolvable) / "
@@ -406,7 +414,7 @@ def main(argv: list[str] | None = None) -> None:
                      "v2xsim_split": None if args.no_v2xsim else v2x_split,
                      "data": None if args.no_v2xsim else shown_path(args.data),
                      "pairs_per_cell": args.pairs_per_cell, "jobs": args.jobs,
-                     "config_overrides": applied,
+                     "config_overrides": applied, "own_boxes": args.own_boxes,
                      "scenes": [dataclasses.asdict(s) for s in scenes],
                      "simulation_time_s": sim_s},
         "cells": {c.name: {"changes": c.changes, "agents": c.agents} for c in cells},
@@ -414,7 +422,8 @@ def main(argv: list[str] | None = None) -> None:
         "worst": worst_cells,
         "calibration": calibration,
     }
-    write_results(args.name or f"trust_{args.split}", data, "".join(md))
+    write_results(args.name or f"trust_{args.split}" + ("_own" if args.own_boxes else ""), data,
+                  "".join(md))
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from freealign.acceptance import AcceptanceConfig, Evidence
 from freealign.align import AlignConfig, AlignResult, align
 from freealign.geometry import SE2, boxes_from_corners, se2_from_4x4, se2_to_4x4
 from freealign.mass import MassConfig
+from freealign.own_box import with_own_box
 from freealign.prior import PriorCheck, PriorCheckConfig
 from freealign.reasons import ReasonCode
 from freealign.temporal import (
@@ -37,4 +38,5 @@ __all__ = [
     "boxes_from_corners",
     "se2_from_4x4",
     "se2_to_4x4",
+    "with_own_box",
 ]

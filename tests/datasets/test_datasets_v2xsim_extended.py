@@ -1,5 +1,5 @@
 """V2X-Sim JSON Lines extended by the simulator (``time_s``, ``timestamp_s``,
-``gnss_T_global_from_agent``, ``gt_ids``): loading, validation, round trip through
+``gnss_T_global_from_agent``, ``gt_ids``, ``own_box``): loading, validation, round trip through
 ``frame_to_record``, and that the old layout and old constructors still work."""
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def agent(**extra):
 LINE = {"scene": 2, "frame": 41, "time_s": 8.2, "agents": {
     "0": agent(timestamp_s=8.2),
     "1": agent(timestamp_s=8.35, gnss_T_global_from_agent=pose(10.4, -0.3, 1.8, 91.5),
-               gt_ids=[17, 3]),
+               gt_ids=[17, 3], own_box=[0, 0, -0.9, *CAR, 0]),
 }}
 
 
@@ -56,6 +56,7 @@ def test_extended_fields_load(tmp_path):
     assert a1.gnss_T_global_from_agent.shape == (4, 4)
     assert np.allclose(a1.gnss_pose, se2_matrix(10.4, -0.3, np.radians(91.5)))
     assert a1.gt_ids.tolist() == [17, 3] and a1.gt_ids.dtype == np.int64
+    assert a0.own_box is None and a1.own_box.tolist() == [0, 0, -0.9, *CAR, 0]
 
 
 def test_round_trip_through_frame_to_record(tmp_path):
@@ -68,7 +69,7 @@ def test_round_trip_through_frame_to_record(tmp_path):
                       "T_global_from_agent"):
             assert np.array_equal(getattr(a, field), getattr(b, field)), field
         assert a.timestamp_s == b.timestamp_s
-        for field in ("gnss_T_global_from_agent", "gt_ids"):
+        for field in ("gnss_T_global_from_agent", "gt_ids", "own_box"):
             x, y = getattr(a, field), getattr(b, field)
             assert (x is None and y is None) or np.array_equal(x, y), field
     # the record of an old-layout frame has no optional keys
@@ -112,6 +113,8 @@ BAD_ROW[3] = [0, 0, 1, 1]
          r"agent 0: gnss_T_global_from_agent: the last row must be \[0, 0, 0, 1\]"),
         ({"gt_ids": [1]}, {}, r"agent 0: gt_ids: expected 2 values \(one per box\), got 1"),
         ({"gt_ids": [1.5, 2]}, {}, r"agent 0: gt_ids: expected integer"),
+        ({"own_box": [0, 0, 0, *CAR]}, {}, r"agent 0: own_box: expected \[x, y, z"),
+        ({"own_box": [0, 0, 0, 4.5, -1.9, 1.6, 0]}, {}, r"agent 0: own_box: expected positive"),
     ],
 )
 def test_bad_extended_fields_name_file_and_line(tmp_path, agent_extra, frame_extra, match):

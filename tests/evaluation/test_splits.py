@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from freealign.datasets.cases import count_common
+from freealign.datasets.labels import CAR
 from freealign.evaluation import splits
 from freealign.evaluation.grid import (
     AGENT_PAIRS,
@@ -268,3 +269,25 @@ def test_cell_cases_share_the_truth(test_scene):
     assert all("(rsu)" not in c.name for c in vehicles)
     noisy = list(splits.cell_cases(frames, grid_cells(["centre-0.4m"])[0], scene=scene))
     assert np.median([c.n_common for c in noisy]) <= np.median([c.n_common for c in base])
+
+
+def test_cell_cases_with_own_boxes_add_each_vehicle_once(test_scene):
+    scene, frames = test_scene
+    base = list(splits.cell_cases(frames, BASE_CELL, scene=scene))
+    own = list(splits.cell_cases(frames, BASE_CELL, scene=scene, own_boxes=True))
+    assert [c.name for c in own] == [c.name for c in base]
+    seen = 0
+    for b, o in zip(base, own, strict=True):
+        for side in ("ego", "collab"):
+            is_rsu = re.search(rf"{side} \S+ \((\w+)\)", b.name).group(1) == "rsu"
+            added = len(getattr(o, f"{side}_boxes")) - len(getattr(b, f"{side}_boxes"))
+            assert added == (0 if is_rsu else 1)
+            if added:
+                assert getattr(o, f"{side}_labels")[-1] == CAR
+                assert getattr(o, f"{side}_scores")[-1] == 1.0
+        # the same detections first; n_common counts the boxes sent
+        assert np.array_equal(o.ego_boxes[:len(b.ego_boxes)], b.ego_boxes)
+        assert o.n_common == count_common(o.ego_boxes[:, :2], o.collab_boxes[:, :2], o.T_true)
+        assert o.n_common >= b.n_common
+        seen += o.n_common > b.n_common
+    assert seen  # some vehicles see each other

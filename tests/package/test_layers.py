@@ -37,6 +37,7 @@ LAYERS = (
     "freealign.prior",
     "freealign.reasons",
     "freealign.align",
+    "freealign.own_box",
     "freealign.datasets",
     "freealign.streams",
     "freealign.gnn",

@@ -323,6 +323,25 @@ def preset_frames():
             for name, (n, seed) in PRESET_RUNS.items()}
 
 
+def _assert_own_box_is_the_vehicle_the_others_see(frame, aid, gt_limits_m):
+    """A vehicle's own box, moved into each other agent's frame, is one of that agent's
+    ground-truth boxes (within 1 m: the agents' captures are up to 30 ms apart)."""
+    own = frame.agents[aid].own_box
+    assert own.shape == (7,) and np.all(own[3:6] > 0)
+    assert np.hypot(own[0], own[1]) < 1e-6  # the simulator's sensor sits above its centre
+    x0, x1, y0, y1 = gt_limits_m
+    for bid, b in frame.agents.items():
+        if bid == aid:
+            continue
+        T = np.linalg.inv(b.T_global_from_agent) @ frame.agents[aid].T_global_from_agent
+        x, y = (T @ np.r_[own[:3], 1.0])[:2]
+        if x0 + 2 < x < x1 - 2 and y0 + 2 < y < y1 - 2:
+            d = np.hypot(b.gt_boxes[:, 0] - x, b.gt_boxes[:, 1] - y)
+            k = int(np.argmin(d))
+            assert d[k] < 1.0
+            np.testing.assert_allclose(b.gt_boxes[k, 3:6], own[3:6], atol=1e-6)
+
+
 @pytest.mark.parametrize("preset", sorted(PRESET_RUNS))
 def test_preset_frames_follow_conventions(preset, preset_frames):
     frames = preset_frames[preset]
@@ -348,6 +367,9 @@ def test_preset_frames_follow_conventions(preset, preset_frames):
             np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
             if sf.truth[aid].kind == "rsu":
                 assert cfg.rsu_height_m[0] - 0.5 <= T[2, 3] <= cfg.rsu_height_m[1] + 0.5
+                assert a.own_box is None
+            else:
+                _assert_own_box_is_the_vehicle_the_others_see(f, aid, cfg.gt_limits_m)
             if cfg.comm_range_m is not None:
                 ego = f.agents["1"].T_global_from_agent
                 assert np.linalg.norm(T[:2, 3] - ego[:2, 3]) <= cfg.comm_range_m + 1e-6
@@ -474,6 +496,7 @@ def test_simulate_cli_writes_files_load_v2xsim_reads(tmp_path, capsys):
     for agent in record["agents"].values():
         assert {"T_global_from_agent", "gt_boxes", "pred_boxes", "pred_scores", "pred_labels",
                 "timestamp_s", "gnss_T_global_from_agent"} <= set(agent)
+        assert ("own_box" in agent) == (agent is not record["agents"].get("0"))
         assert np.asarray(agent["gnss_T_global_from_agent"]).shape == (4, 4)
         assert all(len(row) == 8 for row in agent["gt_boxes"])
     # the files hold what simulate() yields for the same seed
@@ -483,6 +506,10 @@ def test_simulate_cli_writes_files_load_v2xsim_reads(tmp_path, capsys):
             np.testing.assert_allclose(f_file.agents[k].boxes, a.boxes, atol=1e-4)
             np.testing.assert_allclose(f_file.agents[k].T_global_from_agent,
                                        a.T_global_from_agent, atol=1e-8)
+            if a.own_box is None:
+                assert f_file.agents[k].own_box is None
+            else:
+                np.testing.assert_allclose(f_file.agents[k].own_box, a.own_box, atol=1e-4)
     assert "wrote 12 frames" in capsys.readouterr().out
 
 

@@ -41,6 +41,10 @@ class AgentFrame:
             noise and attacks included; None where the data has none.
         gt_ids: ``(G,)`` object ids of the ground truth, the same object having the same id in
             every agent of the scene (OPV2V: CARLA actor ids); None where the data has none.
+        own_box: ``(7,)`` the agent's own vehicle in its own frame, the box it can send with
+            its detections (:func:`freealign.with_own_box`); None for a roadside unit and where
+            the data has none (V2X-Sim's detector reports each vehicle's own box among its
+            detections).
     """
 
     agent_id: str
@@ -53,6 +57,7 @@ class AgentFrame:
     timestamp_s: float | None = None
     gnss_T_global_from_agent: NDArray[np.float64] | None = None
     gt_ids: NDArray[np.int64] | None = None
+    own_box: NDArray[np.float64] | None = None
 
     @property
     def pose(self) -> NDArray[np.float64]:

@@ -12,7 +12,9 @@ Optional fields (written by the simulator; absent or ``null`` in the V2X-Sim exp
   -> :attr:`AgentFrame.timestamp_s`;
 - per agent ``"gnss_T_global_from_agent"``: ``(4, 4)`` pose the agent's GNSS reported (noise or
   attack included; a rigid transform) -> :attr:`AgentFrame.gnss_T_global_from_agent`;
-- per agent ``"gt_ids"``: one integer object id per ground-truth box -> :attr:`AgentFrame.gt_ids`.
+- per agent ``"gt_ids"``: one integer object id per ground-truth box -> :attr:`AgentFrame.gt_ids`;
+- per agent ``"own_box"``: ``[x, y, z, l, w, h, yaw]`` of the agent's own vehicle in its frame
+  -> :attr:`AgentFrame.own_box`.
 """
 
 from __future__ import annotations
@@ -59,6 +61,17 @@ def _optional_ids(record: dict[str, Any], n: int, where: str) -> NDArray[np.int6
     return as_per_box(value, n, f"{where}: gt_ids", int)
 
 
+def _optional_own_box(record: dict[str, Any], where: str) -> NDArray[np.float64] | None:
+    value = record.get("own_box")
+    if value is None:
+        return None
+    row = as_finite_array(value, f"{where}: own_box")
+    if row.shape != (7,):
+        raise ValueError(f"{where}: own_box: expected [x, y, z, l, w, h, yaw], got shape "
+                         f"{row.shape}")
+    return as_boxes(row[None], f"{where}: own_box")[0]
+
+
 def _agent(agent_id: str, record: object, where: str) -> AgentFrame:
     if not isinstance(record, dict):
         # ValueError, not TypeError: a malformed file is bad input (docs/design.md section 2)
@@ -100,6 +113,7 @@ def _agent(agent_id: str, record: object, where: str) -> AgentFrame:
         timestamp_s=_optional_seconds(record, "timestamp_s", where),
         gnss_T_global_from_agent=_optional_gnss(record, where),
         gt_ids=_optional_ids(record, len(gt), where),
+        own_box=_optional_own_box(record, where),
     )
 
 
@@ -170,6 +184,8 @@ def frame_to_record(frame: Frame) -> dict[str, Any]:
             record["gnss_T_global_from_agent"] = _rows(a.gnss_T_global_from_agent)
         if a.gt_ids is not None:
             record["gt_ids"] = _rows(a.gt_ids)
+        if a.own_box is not None:
+            record["own_box"] = _rows(a.own_box)
         agents[agent_id] = record
     out: dict[str, Any] = {"scene": int(frame.scene), "frame": int(frame.frame)}
     if frame.time_s is not None:

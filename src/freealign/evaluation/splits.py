@@ -39,9 +39,11 @@ from pathlib import Path
 import numpy as np
 
 from freealign.datasets.cases import PairCase, count_common, frame_cases
-from freealign.datasets.records import agent_pairs
+from freealign.datasets.labels import CAR
+from freealign.datasets.records import AgentFrame, agent_pairs
 from freealign.datasets.v2xsim import load_v2xsim
 from freealign.evaluation.grid import BASE_CELL, GridCell
+from freealign.own_box import with_own_box
 from freealign.sim.presets import SimConfig, make_config
 from freealign.sim.records import SimFrame
 from freealign.sim.sensor import detect
@@ -161,7 +163,8 @@ def _keeps(kinds: tuple[str, str], agents: str) -> bool:
 
 
 def cell_cases(frames: Iterable[SimFrame], cell: GridCell = BASE_CELL, *,
-               scene: SimScene | None = None, seed: int = 0) -> Iterator[PairCase]:
+               scene: SimScene | None = None, seed: int = 0, own_boxes: bool = False
+               ) -> Iterator[PairCase]:
     """The pair cases of simulated ``frames`` seen by the detector of ``cell``.
 
     Each agent's detections are drawn anew by :func:`freealign.sim.sensor.detect` with
@@ -176,6 +179,9 @@ def cell_cases(frames: Iterable[SimFrame], cell: GridCell = BASE_CELL, *,
         cell: the grid cell.
         scene: the scene the frames come from (names the cases, seeds the detector).
         seed: the detector's seed when ``scene`` is None.
+        own_boxes: each vehicle agent sends its own box with its detections
+            (:func:`freealign.with_own_box`); ``n_common`` counts the boxes sent, so a pair
+            whose agents see each other shares up to two boxes more.
     """
     sensor = cell.sensor
     key = zlib.crc32(cell.name.encode())
@@ -197,13 +203,25 @@ def cell_cases(frames: Iterable[SimFrame], cell: GridCell = BASE_CELL, *,
             kinds = (sim_frame.truth[ego.agent_id].kind, sim_frame.truth[collab.agent_id].kind)
             if not _keeps(kinds, cell.agents):
                 continue
+            if own_boxes:
+                ego, collab = _sending_own_box(ego), _sending_own_box(collab)
+            n_common = count_common(ego.boxes[:, :2], collab.boxes[:, :2], T)
             yield PairCase(
                 ego_boxes=ego.boxes, collab_boxes=collab.boxes,
                 ego_labels=ego.labels, collab_labels=collab.labels,
                 ego_scores=ego.scores, collab_scores=collab.scores, T_true=T,
-                n_common=count_common(ego.boxes[:, :2], collab.boxes[:, :2], T),
+                n_common=n_common,
                 name=f"{cell.name} {where} scene {frame.scene} frame {frame.frame} "
                      f"ego {ego.agent_id} ({kinds[0]}) collab {collab.agent_id} ({kinds[1]})")
+
+
+def _sending_own_box(agent: AgentFrame) -> AgentFrame:
+    """``agent`` with its own box among its detections (unchanged without one)."""
+    if agent.own_box is None:
+        return agent
+    boxes, labels, scores = with_own_box(agent.boxes, agent.own_box, labels=agent.labels,
+                                         scores=agent.scores, own_label=CAR)
+    return dataclasses.replace(agent, boxes=boxes, labels=labels, scores=scores)
 
 
 def v2xsim_cases(split: str, data: str | Path) -> Iterator[PairCase]:

@@ -10,12 +10,13 @@ Each line::
         "pred_boxes": [[x, y, z, l, w, h, yaw], ...], "pred_scores": [...], "pred_labels": [...],
         "timestamp_s": float,                             # capture instant, agent's own clock
         "gnss_T_global_from_agent": 4x4,                  # reported pose (noise / attack)
+        "own_box": [x, y, z, l, w, h, yaw],               # the vehicle itself (no RSU)
         "kind": "vehicle" | "rsu", "capture_time_s": float,   # capture instant, true time
         "latency_s": float, "gnss_spoofed": bool}}}
 
 ``time_s`` is the frame's true time (s); boxes are in the agent's frame (m, rad). The field
-names ``time_s``, ``timestamp_s`` and ``gnss_T_global_from_agent`` are the ones the loaders
-read; ``network``, ``kind``, ``capture_time_s``, ``latency_s`` and ``gnss_spoofed`` are extra
+names ``time_s``, ``timestamp_s``, ``gnss_T_global_from_agent`` and ``own_box`` are the ones
+the loaders read; ``network``, ``kind``, ``capture_time_s``, ``latency_s`` and ``gnss_spoofed`` are extra
 truth for experiments.
 """
 
@@ -61,6 +62,8 @@ def frame_record(sim_frame: SimFrame) -> dict[str, Any]:
             "latency_s": round(float(t.latency_s), 6),
             "gnss_spoofed": bool(t.gnss_spoofed),
         }
+        if a.own_box is not None:
+            agents[aid]["own_box"] = _rows(a.own_box, BOX_DECIMALS)
     return {"scene": int(f.scene), "frame": int(f.frame),
             "time_s": round(float(sim_frame.time_s), 6), "network": sim_frame.network,
             "agents": agents}

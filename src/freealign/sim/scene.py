@@ -186,10 +186,12 @@ def _frame(config: SimConfig, specs: list[AgentSpec], states: ObjectStates, t: f
     ids = [s.agent_id for s in specs]
     capture = capture_offsets_s(ids, reference_id, config.clock, clock_rng)
     latency = latencies_s(ids, config.clock, clock_rng)
-    placed: dict[str, tuple[AgentSpec, NDArray[np.float64], ObjectStates, NDArray[np.bool_]]] = {}
+    placed: dict[str, tuple[AgentSpec, NDArray[np.float64], ObjectStates, NDArray[np.bool_],
+                            NDArray[np.float64] | None]] = {}
     for spec in specs:
         st = states.at(t + capture[spec.agent_id])
         others = np.ones(len(st), dtype=bool)
+        own = None
         if spec.kind == "vehicle":
             row = st.index(spec.vehicle_id or "")
             if row is None:
@@ -198,18 +200,19 @@ def _frame(config: SimConfig, specs: list[AgentSpec], states: ObjectStates, t: f
             z = box[2] + box[5] / 2.0 + spec.mount_height_m
             T = agent_pose_4x4(box[0], box[1], z, box[6])
             others[row] = False
+            own = _local_boxes(T, st.boxes[row:row + 1])[0]
         else:
             assert spec.rsu_pose is not None
             x, y, yaw = spec.rsu_pose
             T = agent_pose_4x4(x, y, ground_z + spec.mount_height_m, yaw)
-        placed[spec.agent_id] = (spec, T, st, others)
+        placed[spec.agent_id] = (spec, T, st, others, own)
     if ego_id not in placed:
         return None
     ego_xy = placed[ego_id][1][:2, 3]
     agents: dict[str, AgentFrame] = {}
     truth: dict[str, AgentTruth] = {}
     reported: dict[str, NDArray[np.float64]] = {}
-    for aid, (spec, T, st, others) in placed.items():
+    for aid, (spec, T, st, others, own) in placed.items():
         if (config.comm_range_m is not None and aid != ego_id
                 and np.linalg.norm(T[:2, 3] - ego_xy) > config.comm_range_m):
             continue
@@ -220,7 +223,7 @@ def _frame(config: SimConfig, specs: list[AgentSpec], states: ObjectStates, t: f
         det = detect(local[sensed], labels[sensed], spec.sensor, sensor_rng)
         agents[aid] = AgentFrame(agent_id=aid, boxes=det.boxes, scores=det.scores,
                                  labels=det.labels, gt_boxes=local[gt], gt_labels=labels[gt],
-                                 T_global_from_agent=T)
+                                 T_global_from_agent=T, own_box=own)
         noisy = spec.kind == "vehicle" or config.gnss.include_rsu
         reported[aid] = noisy_pose(T, config.gnss, gnss_rng) if noisy else T.copy()
     for aid in agents:
