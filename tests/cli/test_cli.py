@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from own_box_pairs import OWN, vehicles_that_see_each_other
 
 from freealign import __version__, kernel
 from freealign.cli.main import main
@@ -77,6 +78,31 @@ def test_align_npy_and_text_output(tmp_path, capsys):
     assert "level:     centre noise 0.1 m, heading 3 deg, miss rate 0.135 (the matches show" in text
     assert "x = 18.000 m, y = -7.500 m, yaw = 35.000 deg" in text
     assert "matches (ego, collab): (" in text
+
+
+def test_align_own_box_options(tmp_path, capsys):
+    # two vehicles that see each other and share two parked cars: too few without their own
+    # boxes, four correspondences with them
+    ego, collab, T_true = vehicles_that_see_each_other(0, n_shared=2)
+    np.save(tmp_path / "ego.npy", ego)
+    np.save(tmp_path / "collab.npy", collab)
+    plain = _align_json(capsys, tmp_path / "ego.npy", tmp_path / "collab.npy")
+    assert plain["success"] is False
+    own = [str(v) for v in OWN]
+    record = _align_json(capsys, tmp_path / "ego.npy", tmp_path / "collab.npy",
+                         "--ego-own-box", *own, "--collab-own-box", *own)
+    assert record["success"] is True
+    assert pose_error(np.array(record["transform"]), T_true)[0] < 0.2
+    assert [len(ego), len(collab) - 1] in record["matches"]
+    assert main(["align", str(tmp_path / "ego.npy"), str(tmp_path / "collab.npy"),
+                 "--ego-own-box", *own]) == 0
+    assert f"own boxes: ego {len(ego)} is its own box" in capsys.readouterr().out
+    assert main(["align", str(tmp_path / "ego.npy"), str(tmp_path / "collab.npy"),
+                 "--ego-own-box", "1", "2"]) == 2
+    assert "--ego-own-box: expected 7 arguments" in capsys.readouterr().err
+    assert main(["align", str(tmp_path / "ego.npy"), str(tmp_path / "collab.npy"),
+                 "--ego-own-box", *own[:3], "-4.5", *own[4:]]) == 2
+    assert "own_box" in capsys.readouterr().err
 
 
 def test_align_rejects_unrelated_layouts(tmp_path, capsys):

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from own_box_pairs import OWN, vehicles_that_see_each_other
 
 from freealign import align, with_own_box
 from freealign.datasets.labels import CAR
-from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
-
-OWN = np.array([-0.9, 0.0, -1.0, 4.5, 1.9, 1.5, 0.0])
+from freealign.geometry import pose_error
 
 
 def _boxes(centres):
@@ -61,38 +60,11 @@ def test_bad_input_names_the_argument():
         with_own_box(np.zeros((2, 6)), OWN)
 
 
-def _pair(seed: int, n_shared: int):
-    """Two vehicles 14 m apart that see each other and ``n_shared`` parked cars, each with
-    a few objects of its own; boxes in each vehicle's frame, with its own box apart."""
-    rng = np.random.default_rng(seed)
-    world = []
-    while len(world) < n_shared + 8:
-        p = rng.uniform(-40.0, 40.0, 2)
-        if np.hypot(*p) > 8.0 and np.hypot(*(p - (14.0, 0.0))) > 8.0 and all(
-                np.hypot(*(p - q)) > 6.0 for q in world):
-            world.append(p)
-    world = _boxes(np.array(world))
-    world[:, 6] = rng.uniform(-np.pi, np.pi, len(world))
-    P_ego, P_collab = se2_matrix(0.0, 0.0, 0.0), se2_matrix(14.0, 0.0, 0.4)
-    # each vehicle's own box, its centre 0.9 m behind its sensor
-    own_world = {"ego": transform_boxes(P_ego, OWN[None])[0],
-                 "collab": transform_boxes(P_collab, OWN[None])[0]}
-    shared, ego_only, collab_only = (world[:n_shared], world[n_shared:n_shared + 4],
-                                     world[n_shared + 4:])
-    ego_view = np.vstack([shared, ego_only, own_world["collab"][None]])
-    collab_view = np.vstack([shared, collab_only, own_world["ego"][None]])
-    ego = transform_boxes(se2_inverse(P_ego), ego_view)
-    collab = transform_boxes(se2_inverse(P_collab), collab_view)
-    for view in (ego, collab):
-        view[:, :2] += rng.normal(0.0, 0.05, (len(view), 2))
-    return ego, collab, se2_inverse(P_ego) @ P_collab
-
-
 @pytest.mark.parametrize("seed", range(4))
 def test_two_vehicles_that_see_each_other_align_on_their_own_boxes(seed):
     # two shared parked cars are too few; each vehicle's detection of the other, matched with
     # the box the other sends of itself, makes four correspondences
-    ego, collab, T_true = _pair(seed, n_shared=2)
+    ego, collab, T_true = vehicles_that_see_each_other(seed, n_shared=2)
     plain = align(ego, collab)
     assert not plain.success
     e, _, _ = with_own_box(ego, OWN)
@@ -108,8 +80,8 @@ def test_two_vehicles_that_see_each_other_align_on_their_own_boxes(seed):
 
 def test_own_boxes_of_unrelated_views_are_not_accepted():
     # views of two different places, each with its own box: nothing to align
-    ego, _, _ = _pair(10, n_shared=2)
-    _, collab, _ = _pair(11, n_shared=2)
+    ego, _, _ = vehicles_that_see_each_other(10, n_shared=2)
+    _, collab, _ = vehicles_that_see_each_other(11, n_shared=2)
     e, _, _ = with_own_box(ego, OWN)
     c, _, _ = with_own_box(collab, OWN)
     assert not align(e, c).success

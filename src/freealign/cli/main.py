@@ -7,8 +7,8 @@ Subcommands:
   truth and the docs/design.md section 5 summary, and draws the pair with the most matches (the
   picture needs matplotlib, ``pip install 'freealign[plot]'``; without it the table is printed
   and a line says the picture was not drawn).
-* ``freealign align EGO COLLAB [--json] [--left-handed]`` aligns two box files (``.json`` or
-  ``.npy``, ``(N, 7)`` boxes or OpenCOOD ``(N, 8, 3)`` corners) and prints
+* ``freealign align EGO COLLAB [--json] [--left-handed] [--ego-own-box ...]`` aligns two box
+  files (``.json`` or ``.npy``, ``(N, 7)`` boxes or OpenCOOD ``(N, 8, 3)`` corners) and prints
   ``T_ego_from_collab`` (``--json``: :meth:`freealign.align.AlignResult.to_dict`). A rejected
   alignment is a result (``success: false``), exit status 0.
 * ``freealign simulate``, ``freealign eval spatial`` / ``eval detection``, ``freealign train``,
@@ -55,9 +55,11 @@ from freealign.cli import train as cli_train
 from freealign.cli import view as cli_view
 from freealign.cli._checks import check_output_file, require_extra
 from freealign.datasets.cases import PairCase, v2xsim_cases
+from freealign.datasets.labels import CAR
 from freealign.evaluation.metrics import PairOutcome, summarize_spatial
 from freealign.geometry import boxes_or_corners, pose_error
 from freealign.kernel import describe as describe_kernel
+from freealign.own_box import with_own_box
 
 __all__ = ["load_boxes_file", "main"]
 
@@ -272,6 +274,14 @@ def _cmd_align(args: argparse.Namespace) -> int:
         collab_labels = as_per_box(args.collab_labels, len(collab), "--collab-labels", int)
     if args.ignore_labels:
         ego_labels = collab_labels = None
+    n_ego, n_collab = len(ego), len(collab)
+    if args.ego_own_box is not None:
+        ego, ego_labels, ego_scores = with_own_box(ego, args.ego_own_box, labels=ego_labels,
+                                                   scores=ego_scores, own_label=CAR)
+    if args.collab_own_box is not None:
+        collab, collab_labels, collab_scores = with_own_box(
+            collab, args.collab_own_box, labels=collab_labels, scores=collab_scores,
+            own_label=CAR)
     if args.timestamp is not None and not math.isfinite(args.timestamp):
         raise ValueError(f"--timestamp: expected a finite number (s), got {args.timestamp}")
     for flag, frame_id in (("--ego-frame-id", args.ego_frame_id),
@@ -314,6 +324,10 @@ def _cmd_align(args: argparse.Namespace) -> int:
               f"yaw {fmt(np.degrees(sd[2]), 3)} deg (from the fit's information matrix)")
     pairs = " ".join(f"({i}, {j})" for i, j in record["matches"])
     print(f"matches (ego, collab): {pairs if pairs else '-'}")
+    added = [f"{side} {n} is its own box" for side, n, total in
+             (("ego", n_ego, len(ego)), ("collab", n_collab, len(collab))) if total > n]
+    if added:
+        print(f"own boxes: {', '.join(added)}")
     return 0
 
 
@@ -363,6 +377,12 @@ def _build_parser() -> argparse.ArgumentParser:
                     help="match boxes regardless of class")
     al.add_argument("--centre-noise-m", type=float, default=AlignConfig().centre_noise_m,
                     help="expected box-centre noise (m); thresholds derive from it")
+    for side in ("ego", "collab"):
+        al.add_argument(f"--{side}-own-box", type=float, nargs=7, default=None,
+                        metavar=("X", "Y", "Z", "L", "W", "H", "YAW"),
+                        help=f"the {side} vehicle's own box in its file's frame, added after "
+                             "its boxes unless one lies within 1 m (freealign.with_own_box; "
+                             "label car)")
     al.set_defaults(run=_cmd_align)
 
     cli_simulate.add_parser(sub)
