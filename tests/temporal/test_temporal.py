@@ -228,6 +228,32 @@ def test_a_weak_motion_constraint_reports_the_buffer_spread(seed):
     assert 2.0 * res.clock_offset_std_s >= np.abs(times - res.clock_offset_s).max()
 
 
+def test_motion_overruled_by_the_frame_evidence_is_not_observable(monkeypatch):
+    # a message 0.3 frames old: the objects' motion names frame 0; when another frame's
+    # evidence beats it by more than LAG_MARGIN_NATS the lag is reported as a guess (the
+    # pose, lag and offset unchanged)
+    from freealign.temporal import search
+
+    history, collab, odometry, _, _ = _scenario(21, 0.3)
+    agreed = align_temporal(history, collab, odometry, period_s=PERIOD_S)
+    assert agreed.success and agreed.lag == 0 and agreed.lag_observable
+    assert agreed.clock_offset_std_s < 0.1 * PERIOD_S  # the motion decided
+    assert agreed.lag_evidence[0] >= agreed.lag_evidence.max() - search.LAG_MARGIN_NATS
+
+    def overruled(self, first):
+        ev = np.zeros(len(self))
+        ev[3] = search.LAG_MARGIN_NATS + 1.0  # frame 3 leads the motion's frame 0
+        return ev
+
+    monkeypatch.setattr(search._Buffer, "evidence", overruled)
+    res = align_temporal(history, collab, odometry, period_s=PERIOD_S)
+    assert res.success and not res.lag_observable
+    assert res.lag == agreed.lag and res.clock_offset_s == agreed.clock_offset_s
+    np.testing.assert_allclose(res.transform, agreed.transform)
+    times = -PERIOD_S * np.arange(5)
+    assert 2.0 * res.clock_offset_std_s >= np.abs(times - res.clock_offset_s).max()
+
+
 def test_static_scene_offset_has_infinite_uncertainty():
     history, collab, odometry, _, _ = _scenario(5, lag=3, n_static=14, n_moving=0)
     res = align_temporal(history, collab, odometry, period_s=PERIOD_S)

@@ -12,9 +12,10 @@ Then the lag. Beyond the paper, the ego's own buffered frames are associated int
 (:mod:`freealign.temporal.tracks`), and the matched frame's objects, moved along their velocities, are
 fitted to the message jointly with the pose (:mod:`freealign.temporal.subframe`). When the objects'
 relative motion constrains that offset (its standard deviation at most a quarter period), the
-frame nearest to it is aligned in its turn and fitted again. Otherwise the pose is moved into every buffered frame with the odometry and refined
-there, and the frame with the most evidence is taken (it must pass the acceptance test
-itself), as in the paper. ``clock_offset_s`` is the matched frame's time plus the fitted
+frame nearest to it is aligned in its turn and fitted again; the lag counts as observable
+unless the frame-level evidence below rules that frame out. Otherwise the pose is moved into
+every buffered frame with the odometry and refined there, and the frame with the most evidence
+is taken (it must pass the acceptance test itself), as in the paper. ``clock_offset_s`` is the matched frame's time plus the fitted
 offset, combined, precision-weighted, with the prior that the message lies within that frame's
 period (zero mean, ``period / sqrt(12)``); ``clock_offset_std_s`` is its standard deviation,
 and ``lag`` the frame nearest to it.
@@ -82,15 +83,15 @@ class TemporalResult:
             where the objects' relative motion constrains it, else the matched frame's time;
             NaN when rejected.
         lag_observable: False when another buffered frame aligns almost as well and the
-            objects' relative motion does not fix the offset either (static common objects):
-            the lag is then a guess, the pose is not.
+            objects' relative motion does not fix the offset either (static common objects),
+            or when the motion names a frame that another frame's evidence beats by
+            ``LAG_MARGIN_NATS``: the lag is then a guess, the pose is not.
         matches: ``(K, 2)`` (index into ``matched_frame``'s boxes, collaborator index).
         score: MASS discrepancy of the chosen subgraph (lower is better).
         reason: ``"ok"``, or why the message was discarded (each frame's reason).
         evidence: the acceptance evidence of the chosen frame.
         lag_evidence: ``(L,)`` evidence (nats) of the alignment moved into each buffered
-            frame and refined there; NaN when nothing aligned, or when the objects' motion
-            decided the lag without it.
+            frame and refined there; NaN when nothing aligned.
         clock_offset_std_s: one standard deviation of ``clock_offset_s`` (s): from the
             sub-frame fit when it fixes the lag; ``period / sqrt(12)`` (one frame's
             quantization) when only the frame-level evidence fixes the lag; when
@@ -254,7 +255,10 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
             refit = buf.subframe(nearest)
             if np.isfinite(refit.std_s):
                 best, fit = nearest, refit
-        observable = True
+        # observable unless the frame-level evidence rules that frame out: where the two
+        # disagree, neither names the right frame reliably
+        evidence = buf.evidence(first)
+        observable = bool(evidence[best] >= evidence.max() - LAG_MARGIN_NATS)
     else:
         evidence = buf.evidence(first)
         best = int(np.argmax(evidence))
