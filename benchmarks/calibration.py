@@ -208,12 +208,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--no-v2xsim", action="store_true", help="leave out the V2X-Sim row")
     parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                         help="an AlignConfig field, nested with dots (repeatable)")
-    parser.add_argument("--own-boxes", action="store_true",
+    parser.add_argument("--send-own-box", action="store_true",
                         help="each simulated vehicle sends its own box with its detections "
                              "(freealign.with_own_box), as in trust.py")
     parser.add_argument("--name", default=None,
                         help="results file name (default: calibration_<split>, _own with "
-                             "--own-boxes)")
+                             "--send-own-box)")
     args = parser.parse_args(argv)
     if args.pairs_per_cell < 1:
         parser.error("--pairs-per-cell must be >= 1")
@@ -230,7 +230,7 @@ def main(argv: list[str] | None = None) -> None:
     info = machine_info()
 
     # twice the pairs: enough scenes that every ego view has a collaborator view of another
-    sources, scenes, _ = grid_cases(sim_split, cells, 2 * args.pairs_per_cell, args.own_boxes)
+    sources, scenes, _ = grid_cases(sim_split, cells, 2 * args.pairs_per_cell, args.send_own_box)
     if not args.no_v2xsim:
         try:
             sources[V2XSIM_ROW] = list(v2xsim_cases(v2x_split, args.data))
@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> None:
           f"another scene, {args.pairs_per_cell} per cell at most; simulator `{sim_split}` "
           f"({len(scenes)} scenes), {where}. Labels and scores passed"
           + (f"; `AlignConfig` overrides {applied}" if applied else "")
-          + ("; each simulated vehicle sends its own box (`--own-boxes`)" if args.own_boxes
+          + ("; each simulated vehicle sends its own box (`--send-own-box`)" if args.send_own_box
              else "")
           + ". Each entry: null pairs "
           "that pass (share in brackets); calibrated means at most the stated level. Pooled "
@@ -307,7 +307,7 @@ def main(argv: list[str] | None = None) -> None:
           (f"\nWorst cell: **{worst['accepted']}** "
           f"({over(results[worst['accepted']], 'accepted'):.2f}x the stated level at its worst "
           "level).\n")]
-    name = args.name or f"calibration_{args.split}" + ("_own" if args.own_boxes else "")
+    name = args.name or f"calibration_{args.split}" + ("_own" if args.send_own_box else "")
     png = RESULTS_DIR / f"{name}.png"
     RESULTS_DIR.mkdir(parents=True, exist_ok=True)
     calibration_plot(levels, {n: (r["observed"], r["accepted"]) for n, r in results.items()},
@@ -317,7 +317,7 @@ def main(argv: list[str] | None = None) -> None:
     data = {"machine": info,
             "settings": {"split": args.split, "pairs_per_cell": args.pairs_per_cell,
                          "levels": levels, "config_overrides": applied,
-                         "own_boxes": args.own_boxes,
+                         "send_own_box": args.send_own_box,
                          "data": None if args.no_v2xsim else shown_path(args.data),
                          "scenes": [dataclasses.asdict(s) for s in scenes]},
             "results": results, "pooled_grid": pooled, "worst": worst}

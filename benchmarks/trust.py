@@ -143,10 +143,10 @@ def config_from(sets: Sequence[str]) -> tuple[AlignConfig, dict[str, Any]]:
 
 
 def grid_cases(split: str, cells: Sequence[GridCell], pairs_per_cell: int,
-               own_boxes: bool = False
+               send_own_box: bool = False
                ) -> tuple[dict[str, list[PairCase]], list[SimScene], float]:
     """The first ``pairs_per_cell`` cases of every cell on the scenes of ``split``, the scenes
-    simulated, and the simulation time (s); ``own_boxes``: each vehicle sends its own box
+    simulated, and the simulation time (s); ``send_own_box``: each vehicle sends its own box
     (:func:`freealign.evaluation.splits.cell_cases`)."""
     cases: dict[str, list[PairCase]] = {c.name: [] for c in cells}
     scenes: list[SimScene] = []
@@ -165,7 +165,7 @@ def grid_cases(split: str, cells: Sequence[GridCell], pairs_per_cell: int,
             need = pairs_per_cell - len(cases[cell.name])
             if need > 0:
                 cases[cell.name] += list(cell_cases(frames, cell, scene=scene,
-                                                    own_boxes=own_boxes))[:need]
+                                                    send_own_box=send_own_box))[:need]
         bar.update(1)
         bar.set_postfix(fewest=min(len(v) for v in cases.values()))
     bar.close()
@@ -314,11 +314,11 @@ def main(argv: list[str] | None = None) -> None:
                         help="the V2X-Sim folder (default: $FREEALIGN_DATA, else "
                              f"{DEFAULT_DATA})")
     parser.add_argument("--no-v2xsim", action="store_true", help="leave out the V2X-Sim row")
-    parser.add_argument("--own-boxes", action="store_true",
+    parser.add_argument("--send-own-box", action="store_true",
                         help="each simulated vehicle sends its own box with its detections "
                              "(freealign.with_own_box; V2X-Sim's detector reports them already)")
     parser.add_argument("--name", default=None,
-                        help="results file name (default: trust_<split>, _own with --own-boxes)")
+                        help="results file name (default: trust_<split>, _own with --send-own-box)")
     args = parser.parse_args(argv)
     if args.pairs_per_cell < 1 or args.jobs < 1:
         parser.error("--pairs-per-cell and --jobs must be >= 1")
@@ -337,7 +337,7 @@ def main(argv: list[str] | None = None) -> None:
     sim_split, v2x_split = f"sim-{args.split}", f"v2xsim-{args.split}"
     info = machine_info()
 
-    cases, scenes, sim_s = grid_cases(sim_split, cells, args.pairs_per_cell, args.own_boxes)
+    cases, scenes, sim_s = grid_cases(sim_split, cells, args.pairs_per_cell, args.send_own_box)
     if not args.no_v2xsim:
         try:
             cases[V2XSIM_ROW] = list(tqdm(v2xsim_cases(v2x_split, args.data),
@@ -373,7 +373,7 @@ def main(argv: list[str] | None = None) -> None:
           + ("V2X-Sim not run" if args.no_v2xsim
              else f"V2X-Sim `{v2x_split}` (`{shown_path(args.data)}`, every pair)")
           + ". `freealign.align` defaults, labels and scores passed"
-          + ("; each simulated vehicle sends its own box (`--own-boxes`)" if args.own_boxes
+          + ("; each simulated vehicle sends its own box (`--send-own-box`)" if args.send_own_box
              else "")
           + (f", overrides {applied}" if applied else "")
           + f"; --jobs {args.jobs}. Solvable: n_common >= 3. Recall: solvable pairs accepted "
@@ -414,7 +414,7 @@ def main(argv: list[str] | None = None) -> None:
                      "v2xsim_split": None if args.no_v2xsim else v2x_split,
                      "data": None if args.no_v2xsim else shown_path(args.data),
                      "pairs_per_cell": args.pairs_per_cell, "jobs": args.jobs,
-                     "config_overrides": applied, "own_boxes": args.own_boxes,
+                     "config_overrides": applied, "send_own_box": args.send_own_box,
                      "scenes": [dataclasses.asdict(s) for s in scenes],
                      "simulation_time_s": sim_s},
         "cells": {c.name: {"changes": c.changes, "agents": c.agents} for c in cells},
@@ -422,7 +422,7 @@ def main(argv: list[str] | None = None) -> None:
         "worst": worst_cells,
         "calibration": calibration,
     }
-    write_results(args.name or f"trust_{args.split}" + ("_own" if args.own_boxes else ""), data,
+    write_results(args.name or f"trust_{args.split}" + ("_own" if args.send_own_box else ""), data,
                   "".join(md))
 
 

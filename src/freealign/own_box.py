@@ -17,7 +17,13 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from freealign._validation import as_boxes, as_finite_array, as_per_box, check_positive
+from freealign._validation import (
+    as_boxes,
+    as_finite_array,
+    as_per_box,
+    check_positive,
+    finite_float,
+)
 
 __all__ = ["OWN_BOX_OVERLAP_M", "with_own_box"]
 
@@ -40,23 +46,26 @@ def with_own_box(
 
     Args:
         boxes: ``(N, 7)`` ``[x, y, z, l, w, h, yaw]`` detections in the agent's frame (m, rad).
-        own_box: ``(7,)`` the agent's own vehicle in the same frame (for a lidar mounted
-            ``d`` m ahead of the vehicle's centre, ``[-d, 0, z, l, w, h, 0]``).
+        own_box: ``(7,)`` the agent's own vehicle in the same frame, centred where the vehicle's
+            centre is (for a lidar mounted ``d`` m ahead of it, ``[-d, 0, z, l, w, h, 0]``; the
+            sensor's own position is not the box's centre).
         labels: optional ``(N,)`` class ids of ``boxes``; ``own_label`` is then required.
         scores: optional ``(N,)`` confidences of ``boxes``.
-        own_label: the own vehicle's class id (``freealign.datasets.labels.CAR``).
-        own_score: its confidence (1.0: the agent knows its own vehicle).
+        own_label: the own vehicle's class id (``freealign.datasets.labels.CAR``); with labels,
+            only a box of this class counts as the detector's own report of it.
+        own_score: its confidence in [0, 1] (1.0: the agent knows its own vehicle).
         overlap_m: when a box's centre lies within this distance (m) of the own box's, the
             detector already reports the own vehicle and nothing is added.
 
     Returns:
-        ``(boxes, labels, scores)``: ``(N + 1, 7)`` with the own box last (or the inputs,
-        validated, when a detection already covers it); labels and scores extended likewise,
-        None where they were None.
+        ``(boxes, labels, scores)``, new arrays: ``(N + 1, 7)`` with the own box last (or
+        copies of the inputs, validated, when a detection already covers it); labels and
+        scores extended likewise, None where they were None.
 
     Raises:
         ValueError: malformed boxes, own box, labels or scores; labels without ``own_label``;
-            a non-positive ``overlap_m``.
+            a non-integer ``own_label``; ``own_score`` outside [0, 1]; a non-positive
+            ``overlap_m``.
     """
     B = as_boxes(boxes, "boxes")
     own_row = as_finite_array(own_box, "own_box")
@@ -69,10 +78,17 @@ def with_own_box(
     if L is not None and own_label is None:
         raise ValueError("own_label: expected the own box's class id when labels are given, "
                          "got None")
-    if not (np.isfinite(own_score) and 0.0 <= own_score <= 1.0):
+    if own_label is not None and (isinstance(own_label, bool)
+                                  or not isinstance(own_label, (int, np.integer))):
+        raise ValueError(f"own_label: expected an integer class id, got {own_label!r}")
+    score = finite_float(own_score, "own_score")
+    if not 0.0 <= score <= 1.0:
         raise ValueError(f"own_score: expected a number in [0, 1], got {own_score!r}")
-    if len(B) and (np.hypot(*(B[:, :2] - own[0, :2]).T) <= overlap_m).any():
-        return B, L, S
+    near = np.hypot(*(B[:, :2] - own[0, :2]).T) <= overlap_m
+    if L is not None:
+        near &= L == own_label
+    if near.any():
+        return B.copy(), None if L is None else L.copy(), None if S is None else S.copy()
     out_labels = None if L is None else np.append(L, np.int64(own_label))
-    out_scores = None if S is None else np.append(S, float(own_score))
+    out_scores = None if S is None else np.append(S, score)
     return np.vstack([B, own]), out_labels, out_scores

@@ -36,8 +36,14 @@ def test_a_detector_that_reports_its_own_vehicle_gets_nothing_added():
     boxes = _boxes([[10.0, 3.0], [-0.95, 0.05]])
     out, labels, _ = with_own_box(boxes, OWN, labels=[CAR, CAR], own_label=CAR)
     assert out.shape == (2, 7) and labels.tolist() == [CAR, CAR]
+    assert out is not boxes  # new arrays either way: the caller's are never handed back
     out, _, _ = with_own_box(boxes, OWN, overlap_m=0.01)
     assert out.shape == (3, 7)
+    # a box of another class there (a false positive, a cyclist) is not the own vehicle
+    out, labels, _ = with_own_box(boxes, OWN, labels=[CAR, 2], own_label=CAR)
+    assert out.shape == (3, 7) and labels.tolist() == [CAR, 2, CAR]
+    out, _, _ = with_own_box(np.zeros((0, 7)), OWN)
+    np.testing.assert_array_equal(out, OWN[None])
 
 
 def test_bad_input_names_the_argument():
@@ -52,8 +58,12 @@ def test_bad_input_names_the_argument():
         with_own_box(boxes, OWN, labels=[CAR])
     with pytest.raises(ValueError, match="labels"):
         with_own_box(boxes, OWN, labels=[CAR, CAR], own_label=CAR)
+    with pytest.raises(ValueError, match="own_label"):
+        with_own_box(boxes, OWN, labels=[CAR], own_label=2.7)
     with pytest.raises(ValueError, match="own_score"):
         with_own_box(boxes, OWN, own_score=2.0)
+    with pytest.raises(ValueError, match="own_score"):
+        with_own_box(boxes, OWN, own_score=None)
     with pytest.raises(ValueError, match="overlap_m"):
         with_own_box(boxes, OWN, overlap_m=0.0)
     with pytest.raises(ValueError, match="boxes"):

@@ -271,10 +271,10 @@ def test_cell_cases_share_the_truth(test_scene):
     assert np.median([c.n_common for c in noisy]) <= np.median([c.n_common for c in base])
 
 
-def test_cell_cases_with_own_boxes_add_each_vehicle_once(test_scene):
+def test_cell_cases_sending_own_boxes_add_each_vehicle_once(test_scene):
     scene, frames = test_scene
     base = list(splits.cell_cases(frames, BASE_CELL, scene=scene))
-    own = list(splits.cell_cases(frames, BASE_CELL, scene=scene, own_boxes=True))
+    own = list(splits.cell_cases(frames, BASE_CELL, scene=scene, send_own_box=True))
     assert [c.name for c in own] == [c.name for c in base]
     seen = 0
     for b, o in zip(base, own, strict=True):

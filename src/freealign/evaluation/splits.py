@@ -163,7 +163,7 @@ def _keeps(kinds: tuple[str, str], agents: str) -> bool:
 
 
 def cell_cases(frames: Iterable[SimFrame], cell: GridCell = BASE_CELL, *,
-               scene: SimScene | None = None, seed: int = 0, own_boxes: bool = False
+               scene: SimScene | None = None, seed: int = 0, send_own_box: bool = False
                ) -> Iterator[PairCase]:
     """The pair cases of simulated ``frames`` seen by the detector of ``cell``.
 
@@ -179,7 +179,7 @@ def cell_cases(frames: Iterable[SimFrame], cell: GridCell = BASE_CELL, *,
         cell: the grid cell.
         scene: the scene the frames come from (names the cases, seeds the detector).
         seed: the detector's seed when ``scene`` is None.
-        own_boxes: each vehicle agent sends its own box with its detections
+        send_own_box: each vehicle agent sends its own box with its detections
             (:func:`freealign.with_own_box`); ``n_common`` counts the boxes sent, so a pair
             whose agents see each other shares up to two boxes more.
     """
@@ -203,7 +203,7 @@ def cell_cases(frames: Iterable[SimFrame], cell: GridCell = BASE_CELL, *,
             kinds = (sim_frame.truth[ego.agent_id].kind, sim_frame.truth[collab.agent_id].kind)
             if not _keeps(kinds, cell.agents):
                 continue
-            if own_boxes:
+            if send_own_box:
                 ego, collab = _sending_own_box(ego), _sending_own_box(collab)
             n_common = count_common(ego.boxes[:, :2], collab.boxes[:, :2], T)
             yield PairCase(
