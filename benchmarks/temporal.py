@@ -263,6 +263,14 @@ def main(argv: list[str] | None = None) -> None:
                              "(e.g. max_miss_rate=None); repeatable")
     args = parser.parse_args(argv)
     config, applied = config_from(args.sets)
+    if args.data is None and args.split != "test":
+        parser.error("--split: only with --data (the presets have no split)")
+    if args.data is not None:
+        missing = [s for s in V2XSIM_SPLITS[args.split]
+                   if not (args.data / f"scene_{s:03d}.jsonl").is_file()]
+        if missing:
+            parser.error(f"--data: {shown_path(args.data)} lacks the {args.split} scenes "
+                         f"{missing}")
     if args.data is None and args.preset is None:
         args.preset = "opv2v"
     if args.data is not None:

@@ -93,10 +93,21 @@ def test_align_own_box_options(tmp_path, capsys):
                          "--ego-own-box", *own, "--collab-own-box", *own)
     assert record["success"] is True
     assert pose_error(np.array(record["transform"]), T_true)[0] < 0.2
-    assert [len(ego), len(collab) - 1] in record["matches"]
+    assert [len(ego), len(collab) - 1] in record["matches"]  # collab's detection of the ego
+    assert [len(ego) - 1, len(collab)] in record["matches"]  # the ego's detection of collab
+    assert record["ego_own_box_index"] == len(ego)
+    assert record["collab_own_box_index"] == len(collab)
+    # a file whose last box is the vehicle itself: nothing added, the index says so
+    np.save(tmp_path / "reported.npy", np.vstack([ego, OWN]))
+    covered = _align_json(capsys, tmp_path / "reported.npy", tmp_path / "collab.npy",
+                          "--ego-own-box", *own)
+    assert covered["ego_own_box_index"] is None and "collab_own_box_index" not in covered
     assert main(["align", str(tmp_path / "ego.npy"), str(tmp_path / "collab.npy"),
                  "--ego-own-box", *own]) == 0
     assert f"own boxes: ego {len(ego)} is its own box" in capsys.readouterr().out
+    assert main(["align", str(tmp_path / "reported.npy"), str(tmp_path / "collab.npy"),
+                 "--ego-own-box", *own]) == 0
+    assert "ego: a detection already covers its own box (not added)" in capsys.readouterr().out
     assert main(["align", str(tmp_path / "ego.npy"), str(tmp_path / "collab.npy"),
                  "--ego-own-box", "1", "2"]) == 2
     assert "--ego-own-box: expected 7 arguments" in capsys.readouterr().err

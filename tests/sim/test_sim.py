@@ -496,7 +496,7 @@ def test_simulate_cli_writes_files_load_v2xsim_reads(tmp_path, capsys):
     for agent in record["agents"].values():
         assert {"T_global_from_agent", "gt_boxes", "pred_boxes", "pred_scores", "pred_labels",
                 "timestamp_s", "gnss_T_global_from_agent"} <= set(agent)
-        assert ("own_box" in agent) == (agent is not record["agents"].get("0"))
+        assert ("own_box" in agent) == (agent["kind"] == "vehicle")
         assert np.asarray(agent["gnss_T_global_from_agent"]).shape == (4, 4)
         assert all(len(row) == 8 for row in agent["gt_boxes"])
     # the files hold what simulate() yields for the same seed

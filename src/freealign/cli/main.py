@@ -294,6 +294,13 @@ def _cmd_align(args: argparse.Namespace) -> int:
                    left_handed=args.left_handed)
     record = result.to_dict(ego_frame_id=args.ego_frame_id,
                             collab_frame_id=args.collab_frame_id, timestamp=args.timestamp)
+    # where each own box sits among the boxes matched: the index after the file's boxes, or
+    # None where a detection of the file already covers it
+    own = {side: (n if total > n else None)
+           for side, given, n, total in (("ego", args.ego_own_box, n_ego, len(ego)),
+                                         ("collab", args.collab_own_box, n_collab, len(collab)))
+           if given is not None}
+    record.update({f"{side}_own_box_index": k for side, k in own.items()})
     if args.json:
         print(json.dumps(record))
         return 0
@@ -324,10 +331,11 @@ def _cmd_align(args: argparse.Namespace) -> int:
               f"yaw {fmt(np.degrees(sd[2]), 3)} deg (from the fit's information matrix)")
     pairs = " ".join(f"({i}, {j})" for i, j in record["matches"])
     print(f"matches (ego, collab): {pairs if pairs else '-'}")
-    added = [f"{side} {n} is its own box" for side, n, total in
-             (("ego", n_ego, len(ego)), ("collab", n_collab, len(collab))) if total > n]
-    if added:
-        print(f"own boxes: {', '.join(added)}")
+    if own:
+        print("own boxes: " + ", ".join(
+            f"{side} {k} is its own box" if k is not None
+            else f"{side}: a detection already covers its own box (not added)"
+            for side, k in own.items()))
     return 0
 
 
@@ -380,9 +388,9 @@ def _build_parser() -> argparse.ArgumentParser:
     for side in ("ego", "collab"):
         al.add_argument(f"--{side}-own-box", type=float, nargs=7, default=None,
                         metavar=("X", "Y", "Z", "L", "W", "H", "YAW"),
-                        help=f"the {side} vehicle's own box in its file's frame, added after "
-                             "its boxes unless one lies within 1 m (freealign.with_own_box; "
-                             "label car)")
+                        help=f"the {side} vehicle's own box in its file's frame, centred on "
+                             "the vehicle, added after its boxes unless one of class 1 (car) "
+                             "lies within 1 m (freealign.with_own_box; label 1)")
     al.set_defaults(run=_cmd_align)
 
     cli_simulate.add_parser(sub)

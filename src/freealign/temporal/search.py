@@ -27,9 +27,9 @@ odometry: ``T_egoNow_from_collab = T_egoNow_from_egoK @ T_egoK_from_collab``.
 A scene whose common objects all stand still (or all move together) carries no timing
 information: every buffered frame then aligns about equally well, and the result says the lag
 is not observable (``lag_observable=False``, ``clock_offset_std_s = inf``) instead of guessing;
-the pose is still usable. Under a weak motion constraint the lag is not observable either, and
-``clock_offset_std_s`` is the spread of the buffered frames about the estimate: the message
-could be any of them.
+the pose is still usable. Under a weak motion constraint, or a strong one that another
+frame's evidence overrules, the lag is not observable either, and ``clock_offset_std_s`` is
+the spread of the buffered frames about the estimate: the message could be any of them.
 """
 
 from __future__ import annotations
@@ -95,9 +95,10 @@ class TemporalResult:
         clock_offset_std_s: one standard deviation of ``clock_offset_s`` (s): from the
             sub-frame fit when it fixes the lag; ``period / sqrt(12)`` (one frame's
             quantization) when only the frame-level evidence fixes the lag; when
-            ``lag_observable`` is False and the objects' motion constrains the offset weakly,
-            the spread of the buffered frames about ``clock_offset_s`` (the message could be
-            any of them); inf when nothing constrains the offset; NaN when rejected.
+            ``lag_observable`` is False and the objects' motion constrains the offset (weakly,
+            or overruled by another frame's evidence), the spread of the buffered frames about
+            ``clock_offset_s`` (the message could be any of them); inf when nothing constrains
+            the offset; NaN when rejected.
         prior_check: the verdict on a reported pose passed as ``prior`` (None without one).
         matched_frame: the buffered frame the message was aligned with (``matches`` index its
             boxes); the same as ``lag`` unless that frame did not align on its own; -1 when
@@ -280,7 +281,8 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
         delta, std = _shrunk(fit, buf.period / np.sqrt(12.0))
         T_k, offset = fit.transform, float(times[best]) + delta
         if not observable:
-            # the shrinkage assumed the matched frame; a weak constraint does not fix it
+            # the shrinkage assumed the matched frame; a weak or overruled constraint does not
+            # fix it
             std = _buffer_spread(times, offset, buf.period)
     elif observable and n > 1:
         std = buf.period / np.sqrt(12.0)
