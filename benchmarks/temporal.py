@@ -25,6 +25,7 @@ with the sub-frame estimate, false accepts <= 0.5 % of all cases.
     python benchmarks/temporal.py --data ../shared/data/v2xsim --stride 3
     python benchmarks/temporal.py --data ../shared/data/v2xsim --stride 3 --split tune
     python benchmarks/temporal.py --preset opv2v --set max_miss_rate=None --name temporal_opv2v_off
+    python benchmarks/temporal.py --preset opv2v --send-own-box   # results/temporal_opv2v_own.*
 
 ``--set KEY=VALUE`` changes an :class:`freealign.AlignConfig` field for both searches, as in
 ``trust.py``.
@@ -58,7 +59,7 @@ from trust import config_from
 from freealign import AlignConfig, align, align_temporal
 from freealign.datasets import AgentFrame
 from freealign.datasets.cases import common_correspondences, count_common
-from freealign.evaluation.splits import V2XSIM_TEST_SCENES, V2XSIM_TUNE_SCENES
+from freealign.evaluation.splits import V2XSIM_TEST_SCENES, V2XSIM_TUNE_SCENES, sending_own_box
 from freealign.geometry import pose_error, se2_from_4x4, se2_inverse
 from freealign.temporal.tracks import associate_frames
 
@@ -78,7 +79,11 @@ class Window:
     name: str
 
 
-def sim_windows(preset: str, n_frames: int, seed: int) -> Iterator[Window]:
+def sim_windows(preset: str, n_frames: int, seed: int, send_own_box: bool = False
+                ) -> Iterator[Window]:
+    """The windows of a simulated preset; ``send_own_box``: every vehicle agent's boxes
+    (the ego's buffered frames and the messages) carry its own box
+    (:func:`freealign.evaluation.splits.sending_own_box`)."""
     from freealign.sim import simulate
 
     frames = list(simulate(preset, n_frames=n_frames, rng=seed))
@@ -86,7 +91,10 @@ def sim_windows(preset: str, n_frames: int, seed: int) -> Iterator[Window]:
         w = frames[t - BUFFER + 1:t + 1][::-1]
         if len({f.frame.scene for f in w}) != 1:
             continue
-        yield Window([f.frame.agents for f in w],
+        agents = [f.frame.agents for f in w]
+        if send_own_box:
+            agents = [{a: sending_own_box(v) for a, v in frame.items()} for frame in agents]
+        yield Window(agents,
                      [{a: tr.capture_time_s for a, tr in f.truth.items()} for f in w],
                      period_s=round(w[0].time_s - w[1].time_s, 6),
                      name=f"{preset} scene {w[0].frame.scene} frame {w[0].frame.frame}")
@@ -254,6 +262,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--split", choices=sorted(V2XSIM_SPLITS), default="test",
                         help="with --data: the V2X-Sim scenes (freealign.evaluation.splits; "
                              "default test)")
+    parser.add_argument("--send-own-box", action="store_true",
+                        help="with --preset: each vehicle agent's boxes carry its own box "
+                             "(freealign.with_own_box), as in trust.py")
     parser.add_argument("--frames", type=int, default=300, help="frames to simulate")
     parser.add_argument("--stride", type=int, default=1, help="V2X-Sim: every n-th window")
     parser.add_argument("--seed", type=int, default=0, help="seed of the scenes and the lags")
@@ -265,6 +276,9 @@ def main(argv: list[str] | None = None) -> None:
     config, applied = config_from(args.sets)
     if args.data is None and args.split != "test":
         parser.error("--split: only with --data (the presets have no split)")
+    if args.data is not None and args.send_own_box:
+        parser.error("--send-own-box: only with --preset (V2X-Sim's detector reports its "
+                     "vehicles' own boxes already)")
     if args.data is not None:
         missing = [s for s in V2XSIM_SPLITS[args.split]
                    if not (args.data / f"scene_{s:03d}.jsonl").is_file()]
@@ -281,9 +295,10 @@ def main(argv: list[str] | None = None) -> None:
         stem = args.name or ("temporal_v2xsim" if args.split == "test"
                              else f"temporal_v2xsim_{args.split}")
     else:
-        windows = sim_windows(args.preset, args.frames, args.seed)
-        source_text = f"`{args.preset}` preset, {args.frames} frames, seed {args.seed}"
-        stem = args.name or f"temporal_{args.preset}"
+        windows = sim_windows(args.preset, args.frames, args.seed, args.send_own_box)
+        source_text = (f"`{args.preset}` preset, {args.frames} frames, seed {args.seed}"
+                       + (", each vehicle sending its own box" if args.send_own_box else ""))
+        stem = args.name or f"temporal_{args.preset}" + ("_own" if args.send_own_box else "")
     rng = np.random.default_rng(args.seed)
     rows: list[dict] = []
     for w in tqdm(list(windows), desc="windows", unit="window"):

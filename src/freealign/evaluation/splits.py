@@ -62,6 +62,7 @@ __all__ = [
     "V2XSIM_VALIDATION_SCENES",
     "SimScene",
     "cell_cases",
+    "sending_own_box",
     "sim_scenes",
     "simulate_truth",
     "split_cases",
@@ -204,7 +205,7 @@ def cell_cases(frames: Iterable[SimFrame], cell: GridCell = BASE_CELL, *,
             if not _keeps(kinds, cell.agents):
                 continue
             if send_own_box:
-                ego, collab = _sending_own_box(ego), _sending_own_box(collab)
+                ego, collab = sending_own_box(ego), sending_own_box(collab)
             n_common = count_common(ego.boxes[:, :2], collab.boxes[:, :2], T)
             yield PairCase(
                 ego_boxes=ego.boxes, collab_boxes=collab.boxes,
@@ -215,8 +216,9 @@ def cell_cases(frames: Iterable[SimFrame], cell: GridCell = BASE_CELL, *,
                      f"ego {ego.agent_id} ({kinds[0]}) collab {collab.agent_id} ({kinds[1]})")
 
 
-def _sending_own_box(agent: AgentFrame) -> AgentFrame:
-    """``agent`` with its own box among its detections (unchanged without one)."""
+def sending_own_box(agent: AgentFrame) -> AgentFrame:
+    """``agent`` with its own box among its detections, label car, score 1
+    (:func:`freealign.with_own_box`; unchanged without an ``own_box``)."""
     if agent.own_box is None:
         return agent
     boxes, labels, scores = with_own_box(agent.boxes, agent.own_box, labels=agent.labels,
