@@ -139,6 +139,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--stale-keep-nats", type=float, default=LinkConfig.stale_keep_nats,
                         help="the motion test's bar for an accepted pose that what moves once "
                              "agreed with (LinkConfig.stale_keep_nats)")
+    parser.add_argument("--send-own-box", action="store_true",
+                        help="every vehicle sends its own box with its detections "
+                             "(ExperimentConfig.send_own_box; results name _own)")
     args = parser.parse_args(argv)
     from freealign.sim import make_config, simulate
 
@@ -156,7 +159,8 @@ def main(argv: list[str] | None = None) -> None:
 
     def run(label: str, **kw) -> SystemsReport:
         start = time.perf_counter()
-        rep = run_systems(frames, ExperimentConfig(align=align_cfg, link=link_cfg, **kw),
+        rep = run_systems(frames, ExperimentConfig(align=align_cfg, link=link_cfg,
+                                                   send_own_box=args.send_own_box, **kw),
                           period_s=period,
                           limits_m=limits,
                           rng=args.seed, progress=True)
@@ -178,7 +182,8 @@ def main(argv: list[str] | None = None) -> None:
                "frame_attack_offset": _target(attack["offset"], "late_freealign_frame"),
                "tracked_noise_sigma_8": _target(noise[8.0], "late_freealign_tracked"),
                "tracked_attack_offset": _target(attack["offset"], "late_freealign_tracked")}
-    name = args.name or ("detection" if args.preset == "opv2v" else f"detection_{args.preset}")
+    name = args.name or (("detection" if args.preset == "opv2v" else f"detection_{args.preset}")
+                         + ("_own" if args.send_own_box else ""))
     png = RESULTS_DIR / f"{name}.png"
     RESULTS_DIR.mkdir(parents=True, exist_ok=True)
     _plot(png, noise, clock, stale, f"{args.preset}: {args.frames} frames, seed {args.seed}")

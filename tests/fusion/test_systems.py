@@ -49,6 +49,29 @@ def test_cases_carry_the_truth(frames) -> None:
             np.testing.assert_allclose(c.T_reported, c.T_true, atol=0.5)  # sim noise 0
 
 
+def test_own_boxes_are_sent_and_aligned_but_not_fused_as_the_egos(frames) -> None:
+    plain = list(build_cases(frames, ExperimentConfig(), period_s=0.1, rng=0))
+    own = list(build_cases(frames, ExperimentConfig(send_own_box=True), period_s=0.1, rng=0))
+    assert [c.name for c in own] == [c.name for c in plain] and own
+    for p, o in zip(plain[:12], own[:12], strict=True):
+        vehicle = frames[0].truth[o.ego_id].kind == "vehicle"
+        # the ego fuses its detections alone; it aligns (now and in its buffer) with its box
+        np.testing.assert_array_equal(o.ego.boxes, p.ego.boxes)
+        assert p.sent is None and p.sending is p.ego
+        assert len(o.sending.boxes) == len(p.ego.boxes) + vehicle
+        assert [len(h) for h in o.ego_history] == [len(h) + vehicle for h in p.ego_history]
+        for cp, co in zip(p.collabs, o.collabs, strict=True):
+            added = frames[0].truth[co.agent_id].kind == "vehicle"
+            assert len(co.detections.boxes) == len(cp.detections.boxes) + added
+            assert co.velocities_mps is None or len(co.velocities_mps) == len(
+                co.detections.boxes)
+    # the ego's own box lies where the others see it, so a collaborator's message about it
+    # is a true correspondence: the aligned boxes' last row is the ego's own box
+    ego_agent = frames[-1].frame.agents[own[-1].ego_id]
+    if ego_agent.own_box is not None:
+        np.testing.assert_allclose(own[-1].sending.boxes[-1], ego_agent.own_box)
+
+
 def test_noise_and_attack_hurt_gnss_not_freealign(frames) -> None:
     clean = _run(frames)
     noisy = _run(frames, noise_std=8.0)

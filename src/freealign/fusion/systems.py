@@ -55,6 +55,7 @@ from freealign.baselines.coalign import CoAlignConfig, coalign_refine
 from freealign.datasets import AgentFrame, Frame
 from freealign.evaluation.detection import IOU_THRESHOLDS, APAccumulator, APResult
 from freealign.evaluation.metrics import CORRECT_TRANSLATION_M
+from freealign.evaluation.splits import sending_own_box
 from freealign.fusion.late import (
     CollabMessage,
     Detections,
@@ -123,6 +124,11 @@ class ExperimentConfig:
         coalign: the CoAlign-style baseline's configuration.
         only: run just these systems (names of :data:`SYSTEMS` or
             ``late_freealign_timestamp``); None runs them all.
+        send_own_box: every vehicle agent sends its own box with its detections
+            (:func:`freealign.with_own_box`): the collaborators' messages carry it (fused, by
+            every system, as the detection of that vehicle it is), and the ego aligns with its
+            own box among its boxes (:attr:`EgoCase.sent`); the ego's fused detections stay
+            without it (it is not in its own ground truth).
     """
 
     noise_std: float = 0.0
@@ -138,6 +144,7 @@ class ExperimentConfig:
     link: LinkConfig | None = None
     coalign: CoAlignConfig = field(default_factory=CoAlignConfig)
     only: tuple[str, ...] | None = None
+    send_own_box: bool = False
 
     def __post_init__(self) -> None:
         known = (*SYSTEMS, "late_freealign_timestamp")
@@ -226,6 +233,9 @@ class EgoCase:
         time_s: the frame's time (s).
         odometry_pose: ``(3, 3)`` the ego's own odometry pose now, ``T_origin_from_egoNow``
             (see :attr:`CollabInput.odometry_pose`).
+        sent: the boxes the ego aligns with, where they differ from ``ego`` (its detections
+            and its own box, :attr:`ExperimentConfig.send_own_box`); None: ``ego``. The
+            buffer ``ego_history`` holds the same kind of boxes.
     """
 
     name: str
@@ -240,6 +250,12 @@ class EgoCase:
     scene: int = 0
     time_s: float = 0.0
     odometry_pose: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
+    sent: Detections | None = None
+
+    @property
+    def sending(self) -> Detections:
+        """The boxes the ego aligns with now (:attr:`sent`, else :attr:`ego`)."""
+        return self.ego if self.sent is None else self.sent
 
 
 @dataclass(frozen=True)
@@ -384,6 +400,7 @@ def _case(run: list[SimFrame], t: int, ego_id: str, buffer: list[AgentFrame],
     """The case of ``ego_id`` at frame ``t`` of one scene, None without collaborators."""
     k_lat = config.latency_frames
     ego = buffer[0]
+    sent_buffer = [sending_own_box(b) for b in buffer] if config.send_own_box else buffer
     ego_poses = [se2_from_4x4(b.T_global_from_agent) for b in buffer]
     odometry = [se2_inverse(ego_poses[0]) @ P for P in ego_poses]
     ego_rep_4x4 = report(t, ego_id)
@@ -397,7 +414,7 @@ def _case(run: list[SimFrame], t: int, ego_id: str, buffer: list[AgentFrame],
             agent = run[t - k_lat - j].frame.agents.get(aid)
             if agent is None:
                 break
-            track.append(agent)
+            track.append(sending_own_box(agent) if config.send_own_box else agent)
         if not track:
             continue
         msg = track[0]
@@ -429,10 +446,13 @@ def _case(run: list[SimFrame], t: int, ego_id: str, buffer: list[AgentFrame],
     return EgoCase(
         name=f"scene {f.scene} frame {f.frame} ego {ego_id}", ego_id=ego_id,
         ego=Detections.create(ego.boxes, ego.scores, ego.labels), gt_boxes=ego.gt_boxes,
-        ego_history=[b.boxes for b in buffer], ego_labels_history=[b.labels for b in buffer],
+        ego_history=[b.boxes for b in sent_buffer],
+        ego_labels_history=[b.labels for b in sent_buffer],
         ego_odometry=odometry, period_s=period_s, collabs=collabs, scene=f.scene,
         time_s=float(t * period_s if run[t].time_s is None else run[t].time_s),
-        odometry_pose=ego_poses[0])
+        odometry_pose=ego_poses[0],
+        sent=(Detections.create(sent_buffer[0].boxes, sent_buffer[0].scores,
+                                sent_buffer[0].labels) if config.send_own_box else None))
 
 
 def _message(c: CollabInput, T: NDArray[np.float64] | None, latency_s: float) -> CollabMessage:
@@ -455,7 +475,7 @@ def _freealign(case: EgoCase, config: ExperimentConfig, tracker: PoseTracker | N
             fa_T.append(res.transform if res.success else None)
             fa_latency.append(-res.clock_offset_s if res.success else float("nan"))
         else:
-            res = align(case.ego.boxes, c.detections.boxes, ego_labels=case.ego.labels,
+            res = align(case.sending.boxes, c.detections.boxes, ego_labels=case.sending.labels,
                         collab_labels=c.detections.labels, config=config.align,
                         prior=c.T_reported)
             fa_T.append(res.transform if res.success else None)
@@ -504,9 +524,9 @@ def link_results(case: EgoCase, links: LinkStreams, *, late: bool = False
             timestamp_s=case.time_s - c.reported_latency_s,
             ego_labels_history=case.ego_labels_history, collab_labels=c.detections.labels)
             for c in case.collabs]
-    return [links.update(link_key(case, c), case.ego.boxes, c.detections.boxes,
+    return [links.update(link_key(case, c), case.sending.boxes, c.detections.boxes,
                          ego_pose=case.odometry_pose, collab_pose=c.odometry_pose,
-                         timestamp_s=case.time_s, ego_labels=case.ego.labels,
+                         timestamp_s=case.time_s, ego_labels=case.sending.labels,
                          collab_labels=c.detections.labels)
             for c in case.collabs]
 
