@@ -59,12 +59,11 @@ from trust import config_from
 from freealign import AlignConfig, align, align_temporal
 from freealign.datasets import AgentFrame
 from freealign.datasets.cases import common_correspondences, count_common
-from freealign.evaluation.splits import V2XSIM_TEST_SCENES, V2XSIM_TUNE_SCENES, sending_own_box
+from freealign.evaluation.splits import sending_own_box, v2xsim_files
 from freealign.geometry import pose_error, se2_from_4x4, se2_inverse
 from freealign.temporal.tracks import associate_frames
 
 BUFFER = 5
-V2XSIM_SPLITS = {"test": V2XSIM_TEST_SCENES, "tune": V2XSIM_TUNE_SCENES}
 MOVING_MPS = 1.0
 V2XSIM_PERIOD_S = 0.2
 
@@ -100,12 +99,11 @@ def sim_windows(preset: str, n_frames: int, seed: int, send_own_box: bool = Fals
                      name=f"{preset} scene {w[0].frame.scene} frame {w[0].frame.frame}")
 
 
-def data_windows(path: Path, stride: int, scenes: Sequence[int]) -> Iterator[Window]:
-    """The windows of the V2X-Sim scenes ``scenes`` in the folder ``path``, every
-    ``stride``-th."""
+def data_windows(files: Sequence[Path], stride: int) -> Iterator[Window]:
+    """The windows of the V2X-Sim scene ``files``, every ``stride``-th."""
     from freealign.datasets import load_v2xsim
 
-    frames = [f for s in scenes for f in load_v2xsim(path / f"scene_{s:03d}.jsonl")]
+    frames = [f for path in files for f in load_v2xsim(path)]
     for _, group in groupby(frames, key=lambda f: f.scene):
         scene = sorted(group, key=lambda f: f.frame)
         for t in range(BUFFER - 1, len(scene), stride):
@@ -259,7 +257,7 @@ def main(argv: list[str] | None = None) -> None:
     source.add_argument("--preset", help="freealign.sim preset (default opv2v)")
     source.add_argument("--data", type=Path, nargs="?", const=DEFAULT_DATA,
                         help=f"V2X-Sim jsonl folder (default {shown_path(DEFAULT_DATA)})")
-    parser.add_argument("--split", choices=sorted(V2XSIM_SPLITS), default="test",
+    parser.add_argument("--split", choices=("test", "tune"), default="test",
                         help="with --data: the V2X-Sim scenes (freealign.evaluation.splits; "
                              "default test)")
     parser.add_argument("--send-own-box", action="store_true",
@@ -280,17 +278,16 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--send-own-box: only with --preset (V2X-Sim's detector reports its "
                      "vehicles' own boxes already)")
     if args.data is not None:
-        missing = [s for s in V2XSIM_SPLITS[args.split]
-                   if not (args.data / f"scene_{s:03d}.jsonl").is_file()]
-        if missing:
-            parser.error(f"--data: {shown_path(args.data)} lacks the {args.split} scenes "
-                         f"{missing}")
+        try:
+            files = v2xsim_files(f"v2xsim-{args.split}", args.data)
+        except ValueError as exc:
+            parser.error(str(exc))
     if args.data is None and args.preset is None:
         args.preset = "opv2v"
     if args.data is not None:
-        scenes = V2XSIM_SPLITS[args.split]
-        windows = data_windows(args.data, args.stride, scenes)
-        source_text = (f"V2X-Sim `{args.split}` scenes {', '.join(map(str, scenes))} in "
+        windows = data_windows(files, args.stride)
+        source_text = (f"V2X-Sim `{args.split}` scenes "
+                       f"{', '.join(str(int(f.stem.split('_')[1])) for f in files)} in "
                        f"`{shown_path(args.data)}`, every {args.stride}. window")
         stem = args.name or ("temporal_v2xsim" if args.split == "test"
                              else f"temporal_v2xsim_{args.split}")

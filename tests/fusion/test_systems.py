@@ -57,19 +57,19 @@ def test_own_boxes_are_sent_and_aligned_but_not_fused_as_the_egos(frames) -> Non
         vehicle = frames[0].truth[o.ego_id].kind == "vehicle"
         # the ego fuses its detections alone; it aligns (now and in its buffer) with its box
         np.testing.assert_array_equal(o.ego.boxes, p.ego.boxes)
-        assert p.sent is None and p.sending is p.ego
-        assert len(o.sending.boxes) == len(p.ego.boxes) + vehicle
+        np.testing.assert_array_equal(p.ego_history[0], p.ego.boxes)
         assert [len(h) for h in o.ego_history] == [len(h) + vehicle for h in p.ego_history]
+        assert [len(h) for h in o.ego_labels_history] == [len(h) for h in o.ego_history]
         for cp, co in zip(p.collabs, o.collabs, strict=True):
             added = frames[0].truth[co.agent_id].kind == "vehicle"
             assert len(co.detections.boxes) == len(cp.detections.boxes) + added
             assert co.velocities_mps is None or len(co.velocities_mps) == len(
                 co.detections.boxes)
-    # the ego's own box lies where the others see it, so a collaborator's message about it
-    # is a true correspondence: the aligned boxes' last row is the ego's own box
-    ego_agent = frames[-1].frame.agents[own[-1].ego_id]
-    if ego_agent.own_box is not None:
-        np.testing.assert_allclose(own[-1].sending.boxes[-1], ego_agent.own_box)
+    # the aligned boxes' last row is the ego's own box (the last case: the scene's last frame)
+    last = own[-1]
+    ego_agent = frames[-1].frame.agents[last.ego_id]
+    assert frames[-1].truth[last.ego_id].kind == "vehicle" and ego_agent.own_box is not None
+    np.testing.assert_allclose(last.ego_history[0][-1], ego_agent.own_box)
 
 
 def test_noise_and_attack_hurt_gnss_not_freealign(frames) -> None:

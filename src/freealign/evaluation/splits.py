@@ -67,6 +67,7 @@ __all__ = [
     "simulate_truth",
     "split_cases",
     "v2xsim_cases",
+    "v2xsim_files",
 ]
 
 V2XSIM_SCENES: tuple[int, ...] = (1, 3, 4, 5, 8, 19, 27, 28)
@@ -226,12 +227,12 @@ def sending_own_box(agent: AgentFrame) -> AgentFrame:
     return dataclasses.replace(agent, boxes=boxes, labels=labels, scores=scores)
 
 
-def v2xsim_cases(split: str, data: str | Path) -> Iterator[PairCase]:
-    """Every ordered agent pair of every frame of the V2X-Sim scenes of ``split``
-    (``"v2xsim-tune"`` or ``"v2xsim-test"``) in the folder ``data`` (``scene_*.jsonl``).
+def v2xsim_files(split: str, data: str | Path) -> list[Path]:
+    """The files (``scene_NNN.jsonl``) of the V2X-Sim scenes of ``split`` (``"v2xsim-tune"``
+    or ``"v2xsim-test"``) in the folder ``data``, in scene order.
 
     Raises:
-        ValueError: unknown split, or a split scene missing from ``data`` (at the call).
+        ValueError: unknown split, or a split scene missing from ``data``.
     """
     part = _part(split, "v2xsim")
     scenes = V2XSIM_TUNE_SCENES if part == "tune" else V2XSIM_TEST_SCENES
@@ -240,6 +241,17 @@ def v2xsim_cases(split: str, data: str | Path) -> Iterator[PairCase]:
     missing = [s for s, f in zip(scenes, files, strict=True) if not f.is_file()]
     if missing:
         raise ValueError(f"data: {folder} lacks the {split} scenes {missing}")
+    return files
+
+
+def v2xsim_cases(split: str, data: str | Path) -> Iterator[PairCase]:
+    """Every ordered agent pair of every frame of the V2X-Sim scenes of ``split``
+    (``"v2xsim-tune"`` or ``"v2xsim-test"``) in the folder ``data`` (``scene_*.jsonl``).
+
+    Raises:
+        ValueError: unknown split, or a split scene missing from ``data`` (at the call).
+    """
+    files = v2xsim_files(split, data)
     return (case for f in files for case in frame_cases(load_v2xsim(f)))
 
 

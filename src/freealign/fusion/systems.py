@@ -127,8 +127,8 @@ class ExperimentConfig:
         send_own_box: every vehicle agent sends its own box with its detections
             (:func:`freealign.with_own_box`): the collaborators' messages carry it (fused, by
             every system, as the detection of that vehicle it is), and the ego aligns with its
-            own box among its boxes (:attr:`EgoCase.sent`); the ego's fused detections stay
-            without it (it is not in its own ground truth).
+            own box among its boxes (:attr:`EgoCase.ego_history`); the ego's fused detections
+            (:attr:`EgoCase.ego`) stay without it (it is not in its own ground truth).
     """
 
     noise_std: float = 0.0
@@ -222,9 +222,11 @@ class EgoCase:
     Attributes:
         name: scene / frame / ego, for messages.
         ego_id: the ego agent.
-        ego: its current detections.
+        ego: its current detections (what it fuses).
         gt_boxes: ``(G, 7)`` its ground truth (the preset's range).
-        ego_history: its last ``buffer_size`` box arrays, newest first.
+        ego_history: the boxes it aligns with in its last ``buffer_size`` frames, newest
+            first: its detections, and its own box with
+            :attr:`ExperimentConfig.send_own_box`.
         ego_labels_history: their labels.
         ego_odometry: ``(3, 3)`` ``T_egoNow_from_egoK`` per buffered frame.
         period_s: frame period (s).
@@ -233,9 +235,6 @@ class EgoCase:
         time_s: the frame's time (s).
         odometry_pose: ``(3, 3)`` the ego's own odometry pose now, ``T_origin_from_egoNow``
             (see :attr:`CollabInput.odometry_pose`).
-        sent: the boxes the ego aligns with, where they differ from ``ego`` (its detections
-            and its own box, :attr:`ExperimentConfig.send_own_box`); None: ``ego``. The
-            buffer ``ego_history`` holds the same kind of boxes.
     """
 
     name: str
@@ -250,12 +249,6 @@ class EgoCase:
     scene: int = 0
     time_s: float = 0.0
     odometry_pose: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
-    sent: Detections | None = None
-
-    @property
-    def sending(self) -> Detections:
-        """The boxes the ego aligns with now (:attr:`sent`, else :attr:`ego`)."""
-        return self.ego if self.sent is None else self.sent
 
 
 @dataclass(frozen=True)
@@ -450,9 +443,7 @@ def _case(run: list[SimFrame], t: int, ego_id: str, buffer: list[AgentFrame],
         ego_labels_history=[b.labels for b in sent_buffer],
         ego_odometry=odometry, period_s=period_s, collabs=collabs, scene=f.scene,
         time_s=float(t * period_s if run[t].time_s is None else run[t].time_s),
-        odometry_pose=ego_poses[0],
-        sent=(Detections.create(sent_buffer[0].boxes, sent_buffer[0].scores,
-                                sent_buffer[0].labels) if config.send_own_box else None))
+        odometry_pose=ego_poses[0])
 
 
 def _message(c: CollabInput, T: NDArray[np.float64] | None, latency_s: float) -> CollabMessage:
@@ -475,7 +466,8 @@ def _freealign(case: EgoCase, config: ExperimentConfig, tracker: PoseTracker | N
             fa_T.append(res.transform if res.success else None)
             fa_latency.append(-res.clock_offset_s if res.success else float("nan"))
         else:
-            res = align(case.sending.boxes, c.detections.boxes, ego_labels=case.sending.labels,
+            res = align(case.ego_history[0], c.detections.boxes,
+                        ego_labels=case.ego_labels_history[0],
                         collab_labels=c.detections.labels, config=config.align,
                         prior=c.T_reported)
             fa_T.append(res.transform if res.success else None)
@@ -524,9 +516,9 @@ def link_results(case: EgoCase, links: LinkStreams, *, late: bool = False
             timestamp_s=case.time_s - c.reported_latency_s,
             ego_labels_history=case.ego_labels_history, collab_labels=c.detections.labels)
             for c in case.collabs]
-    return [links.update(link_key(case, c), case.sending.boxes, c.detections.boxes,
+    return [links.update(link_key(case, c), case.ego_history[0], c.detections.boxes,
                          ego_pose=case.odometry_pose, collab_pose=c.odometry_pose,
-                         timestamp_s=case.time_s, ego_labels=case.sending.labels,
+                         timestamp_s=case.time_s, ego_labels=case.ego_labels_history[0],
                          collab_labels=c.detections.labels)
             for c in case.collabs]
 

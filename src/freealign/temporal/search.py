@@ -15,10 +15,10 @@ relative motion constrains that offset (its standard deviation at most a quarter
 frame nearest to it is aligned in its turn and fitted again; the lag counts as observable
 unless the frame-level evidence below rules that frame out. Otherwise the pose is moved into
 every buffered frame with the odometry and refined there, and the frame with the most evidence
-is taken (it must pass the acceptance test itself), as in the paper. ``clock_offset_s`` is the matched frame's time plus the fitted
-offset, combined, precision-weighted, with the prior that the message lies within that frame's
-period (zero mean, ``period / sqrt(12)``); ``clock_offset_std_s`` is its standard deviation,
-and ``lag`` the frame nearest to it.
+is taken (it must pass the acceptance test itself), as in the paper. ``clock_offset_s`` is
+the matched frame's time plus the fitted offset, combined, precision-weighted, with the prior
+that the message lies within that frame's period (zero mean, ``period / sqrt(12)``);
+``clock_offset_std_s`` is its standard deviation, and ``lag`` the frame nearest to it.
 
 Each buffered frame is aligned in its own frame (the salient-object graph is SE(2)-invariant, so
 it is built once per frame) and the result is moved into the current ego frame with the
@@ -247,7 +247,7 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
                               reason=f"no_frame_aligns: {reasons}",
                               lag_evidence=np.full(n, np.nan))
     fit = buf.subframe(first)
-    evidence = np.full(n, np.nan)
+    evidence = buf.evidence(first)
     best = first
     if buf.constrains(fit):
         # the objects' relative motion fixes the offset: align with the nearest frame
@@ -258,10 +258,8 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
                 best, fit = nearest, refit
         # observable unless the frame-level evidence rules that frame out: where the two
         # disagree, neither names the right frame reliably
-        evidence = buf.evidence(first)
         observable = bool(evidence[best] >= evidence.max() - LAG_MARGIN_NATS)
     else:
-        evidence = buf.evidence(first)
         best = int(np.argmax(evidence))
         if not buf.aligned(best).success:
             best = first
