@@ -166,8 +166,8 @@ def run_window(w: Window, ego_id: str, rng: np.random.Generator,
                              collab_labels=message.labels, config=config)
         ms_temporal = (time.perf_counter() - start) * 1e3
         start = time.perf_counter()
-        align(history[k], message.boxes, ego_labels=ego[k].labels, collab_labels=message.labels,
-              config=config)
+        single = align(history[k], message.boxes, ego_labels=ego[k].labels,
+                       collab_labels=message.labels, config=config)
         ms_single = (time.perf_counter() - start) * 1e3
         error_m = pose_error(res.transform, T_true)[0] if res.success else float("inf")
         rows.append({
@@ -177,6 +177,7 @@ def run_window(w: Window, ego_id: str, rng: np.random.Generator,
             "observable": res.lag_observable, "offset_s": res.clock_offset_s,
             "offset_std_s": res.clock_offset_std_s,
             "frame_offset_s": float(ego_times[res.matched_frame] - ego_times[0]) if res.success else None,
+            "single_correct": bool(single.success and pose_error(single.transform, T_k)[0] <= 3.0),
             "error_m": error_m, "ms_temporal": ms_temporal, "ms_single": ms_single})
     return rows
 
@@ -200,6 +201,7 @@ def summary_table(rows: list[dict]) -> str:
     solvable = [r for r in rows if r["n_common"] >= 3]
     acc_solv = [r for r in solvable if r["accepted"]]
     correct = [r for r in acc_solv if r["error_m"] <= 3.0]
+    right = {id(r) for r in correct}
     false_accepts = [r for r in rows if r["accepted"] and not (r["error_m"] <= 3.0
                                                                and r["n_common"] >= 3)]
     wrong = [r for r in rows if r["accepted"] and r["error_m"] > 3.0]
@@ -218,6 +220,13 @@ def summary_table(rows: list[dict]) -> str:
         ["... carrying timing information (a moving common object)",
          _share(sum(r["moving"] for r in solvable), len(solvable))],
         ["recall (correct / solvable)", _share(len(correct), len(solvable))],
+        ["... single-frame `align` with the message's own frame (told the lag)",
+         _share(sum(r["single_correct"] for r in solvable), len(solvable))],
+        ["... solvable cases only the temporal search / only `align` / neither gets right",
+         " / ".join(str(sum(test(r) for r in solvable)) for test in (
+             lambda r: id(r) in right and not r["single_correct"],
+             lambda r: r["single_correct"] and id(r) not in right,
+             lambda r: id(r) not in right and not r["single_correct"]))],
         ["false accepts (all cases: wrong, or accepted unsolvable)",
          _share(len(false_accepts), len(rows))],
         ["... of which the pose is more than 3 m wrong", str(len(wrong))],

@@ -46,6 +46,7 @@ __all__ = [
     "AlignConfig",
     "AlignResult",
     "Ranked",
+    "accepting_level",
     "align",
     "align_graphs",
     "check_config",
@@ -55,6 +56,7 @@ __all__ = [
     "mirrored",
     "prior_gate",
     "rank_hypotheses",
+    "refined_alignment",
     "transforms_differ",
 ]
 
@@ -802,6 +804,59 @@ def evidence_under(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: A
         fit, matches = _refine(tables, matches, cfg)
         T = fit.transform
     return T, matches, _llr(tables, T, matches)
+
+
+def accepting_level(cfg: AlignConfig, result: AlignResult) -> AlignConfig:
+    """The configuration among ``cfg``'s levels (:meth:`AlignConfig.levels`, and the miss-rate
+    levels they made) whose search gave ``result``: the one with its centre noise, heading
+    noise and miss rate; ``cfg`` itself when none matches (a result of another
+    configuration)."""
+    for level in cfg.levels():
+        for candidate in (level, *level._miss_levels.values()):
+            if (candidate.centre_noise_m == result.noise_m
+                    and candidate.acceptance.heading_sigma_deg == result.heading_noise_deg
+                    and candidate.acceptance.miss_rate_true == result.miss_rate):
+                return candidate
+    return cfg
+
+
+def refined_alignment(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: AlignConfig,
+                      accepted: AlignResult) -> AlignResult:
+    """An accepted alignment of ``gb`` with another view of the same scene (``accepted``: an
+    ego frame of the same buffer), moved to ``T_init`` (``(3, 3)`` ``T_ego_from_collab`` in
+    ``ga``'s frame) and refined there by re-association (no search), then judged.
+
+    The refined pose's own matches, residuals, headings and evidence face every absolute test
+    of ``cfg.acceptance``; the tests that compare it with rivals keep ``accepted``'s margin
+    and decoy evidence (a refinement searches no rivals, and the pose is the one ``accepted``
+    chose, moved). ``estimate`` is the refined pose, also when it is rejected."""
+    if accepted.evidence is None or not accepted.success:
+        raise ValueError("accepted: expected an accepted alignment with its evidence")
+    node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
+    tables = _tables(ga, gb, node_ok, cfg)
+    T = np.asarray(T_init, dtype=np.float64)
+    matches = matches_from_partner(tables.associate(T[None])[0])
+    if len(matches) < 2:
+        return _rejected(f"too_few_matches: {len(matches)} < {cfg.acceptance.min_matches}",
+                         matches=matches, estimate=T, noise_m=cfg.centre_noise_m)
+    fit, matches = _refine(tables, matches, cfg)
+    T = fit.transform
+    llr = _llr(tables, T, matches)
+    prior = accepted.evidence
+    evidence = replace(_evidence(tables, T, matches, fit.rmse_m, llr=llr, margin=prior.margin),
+                       decoy_log_likelihood_ratio=prior.decoy_log_likelihood_ratio,
+                       decoy_scale_nats=prior.decoy_scale_nats)
+    reason = judge(evidence, cfg.acceptance)
+    centres = tables.gb.centres[matches[:, 1]]
+    moved = centres @ T[:2, :2].T + T[:2, 2]
+    residuals = np.linalg.norm(moved - tables.ga.centres[matches[:, 0]], axis=1)
+    noise = noise_from_residuals(residuals, prior_m=cfg.centre_noise_m, cap_m=cfg.gate_m)
+    return AlignResult(success=reason == "ok", transform=T if reason == "ok" else np.eye(3),
+                       matches=matches, score=accepted.score, reason=reason,
+                       evidence=evidence, estimate=T, noise_m=cfg.centre_noise_m,
+                       heading_noise_deg=cfg.acceptance.heading_sigma_deg,
+                       noise_estimate_m=noise, miss_rate=cfg.acceptance.miss_rate_true,
+                       miss_rate_estimate=accepted.miss_rate_estimate, collab_centres=centres)
 
 
 def _decide(tables: PairTables, ranked: Ranked, cfg: AlignConfig,

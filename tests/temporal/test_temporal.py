@@ -240,7 +240,10 @@ def test_motion_overruled_by_the_frame_evidence_is_not_observable(monkeypatch):
     assert agreed.clock_offset_std_s < 0.1 * PERIOD_S  # the motion decided
     assert agreed.lag_evidence[0] >= agreed.lag_evidence.max() - search.LAG_MARGIN_NATS
 
+    measured = search._Buffer.evidence
+
     def overruled(self, first):
+        measured(self, first)  # keeps the moved poses the frames are judged on
         ev = np.zeros(len(self))
         ev[3] = search.LAG_MARGIN_NATS + 1.0  # frame 3 leads the motion's frame 0
         return ev
@@ -307,3 +310,25 @@ def test_each_buffered_frame_raises_the_evidence_thresholds_by_ln_l():
     assert five.min_margin == pytest.approx(cfg.acceptance.min_margin + np.log(5))
     assert five.min_log_likelihood_ratio == pytest.approx(
         cfg.acceptance.min_log_likelihood_ratio + np.log(5))
+
+
+def test_the_frame_the_lag_names_is_refined_not_searched_again(monkeypatch):
+    # frame 0 aligns on the static objects; the moving ones name frame 4: the pose is moved
+    # there and refined, without a second search
+    from freealign.temporal import search
+
+    calls = []
+    original = search.align_graphs
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(search, "align_graphs", counting)
+    history, collab, odometry, T_true, _ = _scenario(0, lag=4)
+    res = align_temporal(history, collab, odometry, period_s=PERIOD_S)
+    assert res.success, res.reason
+    assert res.lag == 4 and res.matched_frame == 4
+    assert len(calls) == 1
+    dt, dr = pose_error(res.transform, T_true)
+    assert dt < 0.05 and dr < 0.1

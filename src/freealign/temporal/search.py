@@ -10,12 +10,15 @@ a message risks a wrong accept no more than one :func:`freealign.align` does.
 
 Then the lag. Beyond the paper, the ego's own buffered frames are associated into short tracks
 (:mod:`freealign.temporal.tracks`), and the matched frame's objects, moved along their velocities, are
-fitted to the message jointly with the pose (:mod:`freealign.temporal.subframe`). When the objects'
-relative motion constrains that offset (its standard deviation at most a quarter period), the
-frame nearest to it is aligned in its turn and fitted again; the lag counts as observable
-unless the frame-level evidence below rules that frame out. Otherwise the pose is moved into
-every buffered frame with the odometry and refined there, and the frame with the most evidence
-is taken (it must pass the acceptance test itself), as in the paper. ``clock_offset_s`` is
+fitted to the message jointly with the pose (:mod:`freealign.temporal.subframe`). The accepted
+pose is moved into every other buffered frame with the odometry and refined there, without a
+search (:func:`freealign.align.refined_alignment`: the absolute tests on the refined pose, the
+margin and decoy evidence of the search that accepted it); its evidence there is the
+frame-level evidence. When the objects' relative motion constrains the offset (its standard
+deviation at most a quarter period), the frame nearest to it is taken if its refined pose
+passes, and fitted again; the lag counts as observable unless the frame-level evidence rules
+that frame out. Otherwise the frame with the most evidence is taken (its refined pose must
+pass), as in the paper. ``clock_offset_s`` is
 the matched frame's time plus the fitted offset, combined, precision-weighted, with the prior
 that the message lies within that frame's period (zero mean, ``period / sqrt(12)``);
 ``clock_offset_std_s`` is its standard deviation, and ``lag`` the frame nearest to it.
@@ -43,12 +46,20 @@ from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import as_finite_array, check_sequence, finite_float
 from freealign.acceptance import Evidence
-from freealign.align import AlignConfig, AlignResult, align_graphs, check_config, evidence_under
+from freealign.align import (
+    AlignConfig,
+    AlignResult,
+    accepting_level,
+    align_graphs,
+    check_config,
+    evidence_under,
+    refined_alignment,
+)
 from freealign.geometry import SE2
 from freealign.graph import SalientGraph, build_graph
 from freealign.prior import PriorCheck, as_prior, check_prior
 from freealign.temporal.subframe import SubframeFit, refine_subframe
-from freealign.temporal.tracks import Motion, estimate_motion, frame_times
+from freealign.temporal.tracks import Motion, frame_times, motion_checked
 
 __all__ = ["TemporalAligner", "TemporalResult", "align_temporal"]
 
@@ -156,7 +167,7 @@ def per_frame(values: Sequence[ArrayLike | None] | None, n: int, name: str) -> l
 
 
 class _Buffer:
-    """The buffered frames, the message, and each frame's full alignment, computed once."""
+    """The buffered frames, the message, and each frame's alignment, computed once."""
 
     def __init__(self, ego_graphs: list[SalientGraph], gb: SalientGraph,
                  odometry: list[NDArray], times: NDArray[np.float64], cfg: AlignConfig,
@@ -166,6 +177,11 @@ class _Buffer:
         self.prior = prior
         self.period = float(np.abs(np.diff(times)).mean()) if len(times) > 1 else 0.0
         self.results: dict[int, AlignResult] = {}
+        # after evidence(first): the accepted frame, its pose moved into each frame, and the
+        # frames judged on it
+        self.first = -1
+        self.moved: list[NDArray[np.float64]] = []
+        self.refined: dict[int, AlignResult] = {}
         # the ego's own tracks depend on the buffer only: a streaming aligner keeps them for
         # every message until the next frame is pushed
         self.motions: dict[int, Motion] = {} if motions is None else motions
@@ -174,10 +190,10 @@ class _Buffer:
         """The short tracks of frame ``k``'s boxes over the buffer."""
         if k not in self.motions:
             step = float(np.abs(np.diff(self.times)).max())
-            self.motions[k] = estimate_motion(
-                [g.boxes for g in self.graphs], self.odometry, times_s=self.times,
-                gate_m=max(2.0, MAX_SPEED_MPS * step),
-                labels_history=[g.labels for g in self.graphs], frame=k)
+            # the buffer's boxes, labels, odometry and times were checked when it was built
+            self.motions[k] = motion_checked(
+                [g.boxes for g in self.graphs], self.odometry, [g.labels for g in self.graphs],
+                self.times, max(2.0, MAX_SPEED_MPS * step), k)
         return self.motions[k]
 
     def __len__(self) -> int:
@@ -190,13 +206,26 @@ class _Buffer:
             self.results[k] = align_graphs(self.graphs[k], self.gb, self.cfg, prior=prior_k)
         return self.results[k]
 
+    def judged(self, k: int) -> AlignResult:
+        """After :meth:`evidence`: the accepted frame's alignment for that frame, and for any
+        other the accepted pose moved there and refined, judged at the level that accepted it
+        with its margin and decoy evidence (:func:`freealign.align.refined_alignment`)."""
+        if k == self.first:
+            return self.results[k]
+        if k not in self.refined:
+            accepted = self.results[self.first]
+            self.refined[k] = refined_alignment(
+                self.graphs[k], self.gb, self.moved[k], accepting_level(self.cfg, accepted),
+                accepted)
+        return self.refined[k]
+
     def subframe(self, k: int) -> SubframeFit | None:
         """The joint pose / sub-frame offset fit against frame ``k`` (which aligned); None for
         a buffer of one frame."""
         if len(self) < 2:
             return None
         motion = self.motion(k)
-        result = self.results[k]
+        result = self.judged(k) if self.first >= 0 else self.results[k]
         trusted = (motion.track_length >= 3) & (motion.track_rmse_m <= MAX_TRACK_RMSE_M)
         velocities = np.where(trusted[:, None], motion.velocities, np.nan)
         return refine_subframe(motion.positions, velocities, self.gb.centres,
@@ -208,11 +237,14 @@ class _Buffer:
         return fit is not None and fit.std_s <= OBSERVABLE_STD_PERIODS * self.period
 
     def evidence(self, first: int) -> NDArray[np.float64]:
-        """``(L,)`` evidence (nats) of frame ``first``'s pose moved into every frame with the
-        odometry and refined there (no search)."""
+        """``(L,)`` evidence (nats) of frame ``first``'s accepted pose moved into every frame
+        with the odometry and refined there (no search), at the buffer's first level; the
+        moved poses are kept for :meth:`judged`."""
+        self.first = first
         T_now = self.odometry[first] @ self.results[first].transform
-        return np.array([evidence_under(g, self.gb, np.linalg.inv(odo) @ T_now, self.cfg)[2]
-                         for g, odo in zip(self.graphs, self.odometry)])
+        self.moved = [np.linalg.inv(odo) @ T_now for odo in self.odometry]
+        return np.array([evidence_under(g, self.gb, T, self.cfg)[2]
+                         for g, T in zip(self.graphs, self.moved)])
 
 
 def _corrected(cfg: AlignConfig, n_frames: int) -> AlignConfig:
@@ -231,9 +263,10 @@ def _corrected(cfg: AlignConfig, n_frames: int) -> AlignConfig:
 def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDArray],
             times: NDArray[np.float64], cfg: AlignConfig, prior: NDArray | None,
             motions: dict[int, Motion] | None = None) -> TemporalResult:
-    """Full alignment on the newest frame that accepts; then the lag: from the objects' motion
-    when it constrains the offset (the nearest frame is aligned in its turn), else from the
-    frame-level evidence of that pose moved into every frame; then the sub-frame offset.
+    """Full alignment on the newest frame that accepts, its pose moved into every other frame
+    and refined there; then the lag: from the objects' motion when it constrains the offset
+    (the nearest frame, if its refined pose passes), else from the frame-level evidence; then
+    the sub-frame offset.
     ``motions``: the buffer's :class:`~freealign.temporal.tracks.Motion` per frame, filled
     as they are computed (kept by a streaming caller while its buffer stays the same)."""
     buf = _Buffer(ego_graphs, gb, odometry, times, cfg, prior, motions)
@@ -250,9 +283,9 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
     evidence = buf.evidence(first)
     best = first
     if buf.constrains(fit):
-        # the objects' relative motion fixes the offset: align with the nearest frame
+        # the objects' relative motion fixes the offset: the nearest frame's refined pose
         nearest = int(np.argmin(np.abs(times - times[first] - fit.delta_s)))
-        if nearest != first and buf.aligned(nearest).success:
+        if nearest != first and buf.judged(nearest).success:
             refit = buf.subframe(nearest)
             if np.isfinite(refit.std_s):
                 best, fit = nearest, refit
@@ -261,7 +294,7 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
         observable = bool(evidence[best] >= evidence.max() - LAG_MARGIN_NATS)
     else:
         best = int(np.argmax(evidence))
-        if not buf.aligned(best).success:
+        if not buf.judged(best).success:
             best = first
         others = np.delete(evidence, best)
         observable = bool(len(others) == 0 or evidence[best] - others.max() >= LAG_MARGIN_NATS)
@@ -271,7 +304,7 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
             # a weak motion constraint: the evidence lead may come from common motion that
             # the refined pose absorbed, so the motion decides
             observable = buf.constrains(fit)
-    r = buf.results[best]
+    r = buf.judged(best)
     T_k, offset, std = r.transform, float(times[best]), float("inf")
     if fit is not None and np.isfinite(fit.std_s):
         # also when the fit points at a neighbouring frame that did not align: on the presets

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from freealign.geometry import se2_matrix
-from freealign.temporal.tracks import associate_frames
+from freealign.temporal.tracks import associate_checked
 
 __all__ = ["SubframeFit", "fit_subframe", "refine_subframe"]
 
@@ -113,7 +113,8 @@ def refine_subframe(
     collab_labels: NDArray[np.int64] | None = None,
     max_rounds: int = 4,
 ) -> tuple[SubframeFit, NDArray[np.int64]]:
-    """:func:`fit_subframe`, alternated with re-association under the fitted motion.
+    """:func:`fit_subframe`, alternated with re-association under the fitted motion (the
+    arrays are not checked: the temporal search passes its own, checked when built).
 
     The matches of a frame-level alignment favour the objects that moved least since the
     matched frame (the others fell outside the association gate), which biases ``delta``
@@ -146,8 +147,7 @@ def refine_subframe(
         predicted = ego_positions + moving * fit.delta_s
         T = fit.transform
         mapped = collab_centres @ T[:2, :2].T + T[:2, 2]
-        new = associate_frames(predicted, mapped, gate_m=gate_m, labels_a=ego_labels,
-                               labels_b=collab_labels)
+        new = associate_checked(predicted, mapped, gate_m, ego_labels, collab_labels)
         if len(new) < 3 or np.array_equal(new, matches):
             break
         refit = fit_subframe(ego_positions[new[:, 0]], ego_velocities[new[:, 0]],

@@ -50,14 +50,24 @@ def associate_frames(
     check_positive("gate_m", gate_m)
     a = as_finite_array(centres_a, "centres_a").reshape(-1, 2)
     b = as_finite_array(centres_b, "centres_b").reshape(-1, 2)
+    both = labels_a is not None and labels_b is not None
+    la = as_per_box(labels_a, len(a), "labels_a", int) if both else None
+    lb = as_per_box(labels_b, len(b), "labels_b", int) if both else None
+    return associate_checked(a, b, gate_m, la, lb)
+
+
+def associate_checked(a: NDArray[np.float64], b: NDArray[np.float64], gate_m: float,
+                      labels_a: NDArray[np.int64] | None, labels_b: NDArray[np.int64] | None
+                      ) -> NDArray[np.int64]:
+    """:func:`associate_frames` on inputs already checked (``(N, 2)`` / ``(M, 2)`` float
+    centres, ``gate_m > 0``, labels ``(N,)`` / ``(M,)`` int or None): the hot loops of the
+    temporal search call it on their own arrays."""
     if len(a) == 0 or len(b) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
     allowed = cost <= gate_m
     if labels_a is not None and labels_b is not None:
-        la = as_per_box(labels_a, len(a), "labels_a", int)
-        lb = as_per_box(labels_b, len(b), "labels_b", int)
-        allowed &= la[:, None] == lb[None, :]
+        allowed &= labels_a[:, None] == labels_b[None, :]
     if not allowed.any():
         return np.zeros((0, 2), dtype=np.int64)
     # imported here: scipy.optimize alone took 0.34 s of `import freealign`
@@ -141,8 +151,7 @@ def _tracks(boxes: list[NDArray], poses: list[NDArray], labels: list, times: NDA
             last = centres[previous][index[alive, previous]]
             predicted = last + np.nan_to_num(velocity[alive]) * (times[k] - times[previous])
             lab_a = None if labels[ref] is None else labels[ref][alive]
-            pairs = associate_frames(predicted, centres[k], gate_m=gate_m, labels_a=lab_a,
-                                     labels_b=labels[k])
+            pairs = associate_checked(predicted, centres[k], gate_m, lab_a, labels[k])
             index[alive[pairs[:, 0]], k] = pairs[:, 1]
             linked = alive[pairs[:, 0]]
             velocity[linked] = _slopes(index[linked], centres, times)
@@ -219,7 +228,16 @@ def estimate_motion(
     check_positive("gate_m", gate_m)
     boxes, poses, labels = _check_history(history, odometry, labels_history)
     times = frame_times(len(boxes), period_s, times_s)
-    ref = _check_frame(frame, len(boxes))
+    return motion_checked(boxes, poses, labels, times, gate_m, _check_frame(frame, len(boxes)))
+
+
+def motion_checked(boxes: list[NDArray[np.float64]], poses: list[NDArray[np.float64]],
+                   labels: list[NDArray[np.int64] | None], times: NDArray[np.float64],
+                   gate_m: float, ref: int) -> Motion:
+    """:func:`estimate_motion` on inputs already checked (``(N_k, 7)`` boxes, ``(3, 3)`` SE(2)
+    odometry, ``(N_k,)`` int labels or None, ``(L,)`` strictly decreasing times in s,
+    ``gate_m > 0``, ``ref`` a frame index): for the temporal search, whose buffer was checked
+    when it was built."""
     index, centres = _tracks(boxes, poses, labels, times, gate_m, ref)
     velocity, position, rmse = _lines(index, centres, times, times[ref])
     T_frame_from_common = np.linalg.inv(poses[ref])
