@@ -47,6 +47,8 @@ __all__ = [
     "score_transforms",
     "side_object_evidence",
     "side_tracks",
+    "subframe_gauss_newton",
+    "track_lines",
     "transforms_differ",
     "transforms_differ_all",
     "velocity_evidence",
@@ -992,6 +994,38 @@ def track_lines(index, centres, offsets, times, at):
                 tmp[i] = dx * dx + dy * dy
             rmse[row] = np.sqrt(_pairwise_sum(tmp, K) / K)
     return velocity, position, rmse
+
+
+@numba.njit(cache=True, nogil=True)
+def subframe_gauss_newton(params, P, V, C, iterations):
+    """The Gauss-Newton steps of :func:`freealign.temporal.subframe._gauss_newton` on
+    ``params = (theta, tx, ty, delta)``: matched ego centres ``P`` ``(r, 2)`` (m), their
+    velocities ``V`` ``(r, 2)`` (m/s) and the collaborator's centres ``C`` ``(r, 2)`` (m); each
+    step the least-squares solution (LAPACK ``gelsd``, numpy's cutoff) of the stacked
+    residual's linearisation, until a step is below 1e-10 or ``iterations`` steps."""
+    p = params.copy()
+    r = C.shape[0]
+    A = np.zeros((2 * r, 4))
+    b = np.empty(2 * r)
+    rcond = np.finfo(np.float64).eps * max(2 * r, 4)
+    for _ in range(iterations):
+        c, s = np.cos(p[0]), np.sin(p[0])
+        for i in range(r):
+            x = C[i, 0] * c + C[i, 1] * -s + p[1]
+            y = C[i, 0] * s + C[i, 1] * c + p[2]
+            b[2 * i] = -((x - P[i, 0]) - V[i, 0] * p[3])
+            b[2 * i + 1] = -((y - P[i, 1]) - V[i, 1] * p[3])
+            A[2 * i, 0] = -s * C[i, 0] - c * C[i, 1]
+            A[2 * i + 1, 0] = c * C[i, 0] - s * C[i, 1]
+            A[2 * i, 1] = 1.0
+            A[2 * i + 1, 2] = 1.0
+            A[2 * i, 3] = -V[i, 0]
+            A[2 * i + 1, 3] = -V[i, 1]
+        step = np.linalg.lstsq(A, b, rcond)[0]
+        p += step
+        if np.abs(step).max() < 1e-10:
+            break
+    return p
 
 
 @numba.njit(cache=True, nogil=True)

@@ -8,8 +8,10 @@ Two paths compute the same thing:
   expansion of the first anchors (:func:`freealign.mass.search`), the consistency pass of the
   finished subgraphs, the batched scoring (:class:`freealign.scoring.PairTables`: fit,
   association and evidence of every candidate in one call), the fit / re-association loop of
-  the decision, the test of whether two transforms differ, and the track lines of the
-  temporal search (:func:`freealign.temporal.tracks.estimate_motion`). The learned-feature
+  the decision, the test of whether two transforms differ, and the track lines and the
+  sub-frame fit's Gauss-Newton steps of the temporal search
+  (:func:`freealign.temporal.tracks.estimate_motion`,
+  :func:`freealign.temporal.subframe.fit_subframe`). The learned-feature
   test (``MassConfig.feature_test``) always runs on numpy.
 
 The kernels repeat the reference's arithmetic (same floating-point types and order, numpy's

@@ -303,3 +303,28 @@ def test_the_link_tracker_agrees_on_both_paths():
     ids = [_on(p, _leaders, points, 1.0) for p in kernel.KERNELS]  # 1 m radius
     np.testing.assert_array_equal(ids[0][0], ids[1][0])
     assert ids[0][1] == ids[1][1] < len(points)
+
+
+@needs_numba
+def test_the_sub_frame_fit_agrees_on_both_paths():
+    from freealign.temporal.subframe import fit_subframe
+
+    gen = np.random.default_rng(11)
+    for _ in range(50):
+        r = int(gen.integers(3, 16))
+        collab = gen.uniform(-40.0, 40.0, (r, 2))
+        velocities = gen.normal(0.0, 8.0, (r, 2))
+        velocities[gen.random(r) < 0.3] = 0.0  # parked cars
+        velocities[gen.random(r) < 0.1] = np.nan  # no track
+        T = se2_matrix(*gen.uniform(-50.0, 50.0, 2), gen.uniform(-np.pi, np.pi))
+        delta = gen.uniform(-0.2, 0.2)
+        ego = collab @ T[:2, :2].T + T[:2, 2] - np.nan_to_num(velocities) * delta
+        ego += gen.normal(0.0, 0.1, ego.shape)
+        ego[0] += 3.0  # one outlier to drop
+        fits = [_on(p, fit_subframe, ego, velocities, collab, T @ se2_matrix(0.2, -0.1, 0.01),
+                    sigma_floor_m=0.1) for p in kernel.KERNELS]
+        a, b = fits
+        assert a.n_used == b.n_used
+        np.testing.assert_allclose([a.delta_s, a.std_s], [b.delta_s, b.std_s], rtol=0,
+                                   atol=1e-9)
+        np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)

@@ -21,6 +21,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from freealign.geometry import se2_matrix
+from freealign.kernel import active as active_kernel
+from freealign.kernel import compiled as compiled_kernels
 from freealign.temporal.tracks import associate_checked
 
 __all__ = ["SubframeFit", "fit_subframe", "refine_subframe"]
@@ -190,6 +192,10 @@ def _jacobian(params: NDArray, V: NDArray, C: NDArray) -> NDArray[np.float64]:
 
 def _gauss_newton(params: NDArray, P: NDArray, V: NDArray, C: NDArray, iterations: int
                   ) -> NDArray[np.float64]:
+    if active_kernel() == "numba":
+        return compiled_kernels().subframe_gauss_newton(
+            np.asarray(params, dtype=np.float64), *(np.ascontiguousarray(a, dtype=np.float64)
+                                                   for a in (P, V, C)), iterations)
     params = params.copy()
     for _ in range(iterations):
         res = _residual(params, P, V, C).reshape(-1)

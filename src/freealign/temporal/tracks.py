@@ -137,6 +137,7 @@ def _centres_in_reference(boxes: list[NDArray], poses: list[NDArray]) -> list[ND
 def _tracks(boxes: list[NDArray], poses: list[NDArray], labels: list, times: NDArray,
             gate_m: float, ref: int) -> tuple[NDArray[np.int64], list[NDArray]]:
     centres = _centres_in_reference(boxes, poses)
+    stacked = _stacked(centres) if active_kernel() == "numba" else None
     n_ref, n_frames = len(boxes[ref]), len(boxes)
     index = np.full((n_ref, n_frames), -1, dtype=np.int64)
     index[:, ref] = np.arange(n_ref)
@@ -154,7 +155,7 @@ def _tracks(boxes: list[NDArray], poses: list[NDArray], labels: list, times: NDA
             pairs = associate_checked(predicted, centres[k], gate_m, lab_a, labels[k])
             index[alive[pairs[:, 0]], k] = pairs[:, 1]
             linked = alive[pairs[:, 0]]
-            velocity[linked] = _slopes(index[linked], centres, times)
+            velocity[linked] = _slopes(index[linked], centres, times, stacked)
             previous = k
     return index, centres
 
@@ -172,11 +173,13 @@ def _line(track: NDArray[np.int64], centres: list[NDArray], times: NDArray
     return t, p, (tc[:, None] * (p - p.mean(axis=0))).sum(axis=0) / (tc**2).sum()
 
 
-def _slopes(index: NDArray[np.int64], centres: list[NDArray], times: NDArray
+def _slopes(index: NDArray[np.int64], centres: list[NDArray], times: NDArray,
+            stacked: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
             ) -> NDArray[np.float64]:
-    """Least-squares velocities ``(T, 2)`` (m/s) of tracks ``(T, L)``, NaN for one box."""
+    """Least-squares velocities ``(T, 2)`` (m/s) of tracks ``(T, L)``, NaN for one box;
+    ``stacked``: :func:`_stacked` of ``centres``, when known."""
     if active_kernel() == "numba":
-        return _compiled_lines(index, centres, times, 0.0)[0]
+        return _compiled_lines(index, centres, times, 0.0, stacked)[0]
     out = np.full((len(index), 2), np.nan)
     for row, track in enumerate(index):
         line = _line(track, centres, times)
@@ -271,12 +274,21 @@ def _lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at:
     return velocity, position, rmse
 
 
-def _compiled_lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at: float
-                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """:func:`_lines` on the compiled kernel (:func:`freealign._numba.track_lines`)."""
+def _stacked(centres: list[NDArray]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """The frames' centres stacked ``(sum N_k, 2)`` and each frame's first row ``(L,)``, as
+    :func:`freealign._numba.track_lines` takes them."""
     offsets = np.cumsum([0] + [len(c) for c in centres[:-1]]).astype(np.int64)
     stacked = np.concatenate([np.asarray(c, dtype=np.float64).reshape(-1, 2) for c in centres])
-    return compiled_kernels().track_lines(np.ascontiguousarray(index, dtype=np.int64), stacked,
+    return stacked, offsets
+
+
+def _compiled_lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at: float,
+                    stacked: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`_lines` on the compiled kernel (:func:`freealign._numba.track_lines`);
+    ``stacked``: :func:`_stacked` of ``centres``, when known."""
+    rows, offsets = _stacked(centres) if stacked is None else stacked
+    return compiled_kernels().track_lines(np.ascontiguousarray(index, dtype=np.int64), rows,
                                           offsets, np.asarray(times, dtype=np.float64),
                                           float(at))
 
