@@ -112,8 +112,9 @@ class TemporalResult:
             the offset; NaN when rejected.
         prior_check: the verdict on a reported pose passed as ``prior`` (None without one).
         matched_frame: the buffered frame the message was aligned with (``matches`` index its
-            boxes); the same as ``lag`` unless that frame did not align on its own; -1 when
-            rejected.
+            boxes): the frame whose search accepted, or another frame where that pose, moved
+            and refined, passed; the same as ``lag`` unless the frame ``lag`` names did not
+            pass, or the sub-frame offset points past it; -1 when rejected.
     """
 
     success: bool
