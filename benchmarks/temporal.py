@@ -220,7 +220,8 @@ def summary_table(rows: list[dict]) -> str:
         ["... carrying timing information (a moving common object)",
          _share(sum(r["moving"] for r in solvable), len(solvable))],
         ["recall (correct / solvable)", _share(len(correct), len(solvable))],
-        ["... single-frame `align` with the message's own frame (told the lag)",
+        [("... single-frame `align` with the message's own frame (told the lag; thresholds "
+          "not raised by ln L)"),
          _share(sum(r["single_correct"] for r in solvable), len(solvable))],
         ["... solvable cases only the temporal search / only `align` / neither gets right",
          " / ".join(str(sum(test(r) for r in solvable)) for test in (

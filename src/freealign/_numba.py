@@ -27,7 +27,11 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
 * :func:`window_refit`, :func:`window_transforms`, :func:`window_associate`,
   :func:`window_terms`, :func:`link_tracks`, :func:`side_tracks`, :func:`velocity_evidence`,
   :func:`side_object_evidence`: the link tracker's re-association, joint refit, evidence
-  terms, object tracks, velocity and object evidence over its window, in one call each.
+  terms, object tracks, velocity and object evidence over its window, in one call each;
+* :func:`track_lines`: the least-squares lines of the temporal search's short tracks
+  (:func:`freealign.temporal.tracks.estimate_motion`);
+* :func:`subframe_gauss_newton`: the Gauss-Newton steps of the sub-frame fit
+  (:func:`freealign.temporal.subframe.fit_subframe`), with LAPACK's least squares as numpy's.
 """
 
 from __future__ import annotations

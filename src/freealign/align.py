@@ -809,54 +809,88 @@ def evidence_under(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: A
 def accepting_level(cfg: AlignConfig, result: AlignResult) -> AlignConfig:
     """The configuration among ``cfg``'s levels (:meth:`AlignConfig.levels`, and the miss-rate
     levels they made) whose search gave ``result``: the one with its centre noise, heading
-    noise and miss rate; ``cfg`` itself when none matches (a result of another
-    configuration)."""
+    noise and miss rate. ``cfg`` must be the configuration object the search ran with (the
+    miss-rate levels are the ones it made, :meth:`AlignConfig.at_miss_rate`).
+
+    Raises:
+        ValueError: no level of ``cfg`` gives ``result``'s noise, heading noise and miss rate.
+    """
     for level in cfg.levels():
         for candidate in (level, *level._miss_levels.values()):
             if (candidate.centre_noise_m == result.noise_m
                     and candidate.acceptance.heading_sigma_deg == result.heading_noise_deg
                     and candidate.acceptance.miss_rate_true == result.miss_rate):
                 return candidate
-    return cfg
+    raise ValueError(
+        f"result: no level of cfg searched at noise {result.noise_m} m, heading noise "
+        f"{result.heading_noise_deg} deg and miss rate {result.miss_rate} (is cfg the "
+        f"configuration object the search ran with?)")
 
 
 def refined_alignment(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: AlignConfig,
                       accepted: AlignResult) -> AlignResult:
-    """An accepted alignment of ``gb`` with another view of the same scene (``accepted``: an
-    ego frame of the same buffer), moved to ``T_init`` (``(3, 3)`` ``T_ego_from_collab`` in
-    ``ga``'s frame) and refined there by re-association (no search), then judged.
+    """``accepted`` (an accepted alignment of ``gb`` with another view of the same scene, e.g.
+    another ego frame of a buffer) moved to ``T_init`` (``(3, 3)`` ``T_ego_from_collab`` in
+    ``ga``'s frame), refined there by re-association (no search), and judged at ``cfg``
+    (the level that accepted it, :func:`accepting_level`).
 
     The refined pose's own matches, residuals, headings and evidence face every absolute test
     of ``cfg.acceptance``; the tests that compare it with rivals keep ``accepted``'s margin
-    and decoy evidence (a refinement searches no rivals, and the pose is the one ``accepted``
-    chose, moved). ``estimate`` is the refined pose, also when it is rejected."""
+    and decoy evidence, because a refinement searches no rivals: the pose is the one
+    ``accepted`` chose, moved. A refinement that ends on a different transform (beyond
+    ``different_translation_m`` / ``different_rotation_deg`` of ``T_init`` at the matched
+    objects) is another hypothesis, and is rejected as ``ambiguous``. ``score`` is
+    ``accepted``'s; ``estimate`` the refined pose, also when rejected; the noise and
+    miss-rate estimates are this view's."""
     if accepted.evidence is None or not accepted.success:
         raise ValueError("accepted: expected an accepted alignment with its evidence")
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
     tables = _tables(ga, gb, node_ok, cfg)
-    T = np.asarray(T_init, dtype=np.float64)
-    matches = matches_from_partner(tables.associate(T[None])[0])
+    T_start = np.asarray(T_init, dtype=np.float64)
+    matches = matches_from_partner(tables.associate(T_start[None])[0])
+    levels = {"noise_m": cfg.centre_noise_m,
+              "heading_noise_deg": cfg.acceptance.heading_sigma_deg,
+              "miss_rate": cfg.acceptance.miss_rate_true}
+    if len(matches) >= 2:
+        fit, matches = _refine(tables, matches, cfg)
     if len(matches) < 2:
         return _rejected(f"too_few_matches: {len(matches)} < {cfg.acceptance.min_matches}",
-                         matches=matches, estimate=T, noise_m=cfg.centre_noise_m)
-    fit, matches = _refine(tables, matches, cfg)
+                         matches=matches, score=accepted.score, estimate=T_start, **levels)
     T = fit.transform
-    llr = _llr(tables, T, matches)
-    prior = accepted.evidence
-    evidence = replace(_evidence(tables, T, matches, fit.rmse_m, llr=llr, margin=prior.margin),
-                       decoy_log_likelihood_ratio=prior.decoy_log_likelihood_ratio,
-                       decoy_scale_nats=prior.decoy_scale_nats)
-    reason = judge(evidence, cfg.acceptance)
     centres = tables.gb.centres[matches[:, 1]]
+    accepted_evidence = accepted.evidence
+    evidence = replace(
+        _evidence(tables, T, matches, fit.rmse_m, llr=_llr(tables, T, matches),
+                  margin=accepted_evidence.margin),
+        decoy_log_likelihood_ratio=accepted_evidence.decoy_log_likelihood_ratio,
+        decoy_scale_nats=accepted_evidence.decoy_scale_nats)
+    reason = judge(evidence, cfg.acceptance)
+    if reason == "ok" and transforms_differ(T[None], T_start, centres.mean(axis=0),
+                                            cfg.acceptance)[0]:
+        shift, turn = _pose_change(T_start, T, centres.mean(axis=0))
+        reason = (f"ambiguous: the refinement moved {shift:.1f} m / {turn:.1f} deg from the "
+                  "accepted pose, a different transform")
     moved = centres @ T[:2, :2].T + T[:2, 2]
     residuals = np.linalg.norm(moved - tables.ga.centres[matches[:, 0]], axis=1)
     noise = noise_from_residuals(residuals, prior_m=cfg.centre_noise_m, cap_m=cfg.gate_m)
-    return AlignResult(success=reason == "ok", transform=T if reason == "ok" else np.eye(3),
-                       matches=matches, score=accepted.score, reason=reason,
-                       evidence=evidence, estimate=T, noise_m=cfg.centre_noise_m,
-                       heading_noise_deg=cfg.acceptance.heading_sigma_deg,
-                       noise_estimate_m=noise, miss_rate=cfg.acceptance.miss_rate_true,
-                       miss_rate_estimate=accepted.miss_rate_estimate, collab_centres=centres)
+    ego_visible, collab_visible = tables.visible(T[None])
+    misses = MissRateEstimate(prior_rate=cfg.acceptance.miss_rate_true)
+    misses.add(int(ego_visible.sum() + collab_visible.sum()), evidence.n_unexplained)
+    if reason != "ok":
+        return _rejected(reason, matches=matches, score=accepted.score, evidence=evidence,
+                         estimate=T, noise_estimate_m=noise, collab_centres=centres,
+                         miss_rate_estimate=misses.rate, **levels)
+    return AlignResult(success=True, transform=T, matches=matches, score=accepted.score,
+                       reason="ok", evidence=evidence, estimate=T, noise_estimate_m=noise,
+                       miss_rate_estimate=misses.rate, collab_centres=centres, **levels)
+
+
+def _pose_change(T_a: NDArray, T_b: NDArray, centroid: NDArray) -> tuple[float, float]:
+    """How far (m) ``T_b`` moves ``centroid`` from where ``T_a`` puts it, and the rotation
+    between them (deg)."""
+    shift = (T_b[:2, :2] - T_a[:2, :2]) @ centroid + T_b[:2, 2] - T_a[:2, 2]
+    turn = np.arctan2(T_b[1, 0], T_b[0, 0]) - np.arctan2(T_a[1, 0], T_a[0, 0])
+    return float(np.hypot(*shift)), float(np.degrees(abs(np.angle(np.exp(1j * turn)))))
 
 
 def _decide(tables: PairTables, ranked: Ranked, cfg: AlignConfig,

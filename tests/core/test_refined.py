@@ -68,6 +68,25 @@ def test_only_an_accepted_alignment_can_be_moved():
                               AlignConfig(), bad)
 
 
+def test_a_refinement_that_ends_on_another_transform_is_rejected():
+    # started 2.5 m off with a 3 m association gate, the refinement ends 2.5 m from where it
+    # started (here on the truth): another transform than the one the accepted search chose,
+    # which its margin does not cover
+    pair, frame_b, T_b = _two_frames(7)
+    accepted = align(pair.ego_boxes, pair.collab_boxes)
+    assert accepted.success, accepted.reason
+    wide_gate = AlignConfig(association_gate_m=3.0)
+    start = se2_matrix(2.5, 0.0, 0.0) @ T_b
+    res = refined_alignment(build_graph(frame_b), build_graph(pair.collab_boxes), start,
+                            wide_gate, accepted)
+    assert not res.success
+    assert res.reason_code == "ambiguous" and "moved 2.5 m" in res.reason
+    assert pose_error(res.estimate, T_b)[0] < 0.1
+    near = se2_matrix(0.5, 0.0, 0.0) @ T_b
+    assert refined_alignment(build_graph(frame_b), build_graph(pair.collab_boxes), near,
+                             wide_gate, accepted).success
+
+
 def test_accepting_level_names_the_level_whose_search_answered():
     pair, _, _ = _two_frames(6)
     cfg = AlignConfig()
@@ -79,6 +98,11 @@ def test_accepting_level_names_the_level_whose_search_answered():
     at_wide = align_graphs(ga, gb, wide)
     assert at_wide.success and at_wide.noise_m == cfg.max_centre_noise_m
     assert accepting_level(cfg, at_wide) is wide
-    # a result of a configuration that is not among the levels: the configuration itself
+    missing = cfg.at_miss_rate(0.3)  # a miss-rate level cfg made
+    at_missing = align_graphs(ga, gb, missing)
+    assert at_missing.success and at_missing.miss_rate == missing.acceptance.miss_rate_true
+    assert accepting_level(cfg, at_missing) is missing
+    # a result of a configuration that is not among the levels
     other = align_graphs(ga, gb, AlignConfig(centre_noise_m=0.2, max_centre_noise_m=None))
-    assert accepting_level(cfg, other) is cfg
+    with pytest.raises(ValueError, match="configuration object the search ran with"):
+        accepting_level(cfg, other)

@@ -332,3 +332,24 @@ def test_the_frame_the_lag_names_is_refined_not_searched_again(monkeypatch):
     assert len(calls) == 1
     dt, dr = pose_error(res.transform, T_true)
     assert dt < 0.05 and dr < 0.1
+
+
+def test_the_named_frame_is_judged_at_the_level_that_accepted(monkeypatch):
+    # 0.25 m of centre noise on the message against a first level of 0.05 m: only the 0.4 m
+    # level accepts, and the frame the lag names must be judged at that level too (at the
+    # first level its residuals fail)
+    from freealign.temporal import search
+
+    history, collab, odometry, T_true, _ = _scenario(3, lag=4)
+    noisy = collab.copy()
+    noisy[:, :2] += np.random.default_rng(3).normal(0.0, 0.25, (len(collab), 2))
+    cfg = AlignConfig(centre_noise_m=0.05)
+    res = align_temporal(history, noisy, odometry, period_s=PERIOD_S, config=cfg)
+    assert res.success, res.reason
+    assert res.evidence.noise_m == cfg.max_centre_noise_m
+    assert res.matched_frame == 4 and res.lag == 4
+    dt, _ = pose_error(res.transform, T_true)
+    assert dt < 0.5
+    monkeypatch.setattr(search, "accepting_level", lambda cfg, result: cfg)
+    at_first = align_temporal(history, noisy, odometry, period_s=PERIOD_S, config=cfg)
+    assert at_first.matched_frame != 4  # judged at the first level, frame 4 does not pass

@@ -8,19 +8,20 @@ Each of the ``L`` frames is one more chance for a coincidental alignment, so eve
 evidence thresholds (``min_log_likelihood_ratio``, ``min_margin``) are raised by ``ln L`` nats:
 a message risks a wrong accept no more than one :func:`freealign.align` does.
 
-Then the lag. Beyond the paper, the ego's own buffered frames are associated into short tracks
-(:mod:`freealign.temporal.tracks`), and the matched frame's objects, moved along their velocities, are
-fitted to the message jointly with the pose (:mod:`freealign.temporal.subframe`). The accepted
-pose is moved into every other buffered frame with the odometry and refined there, without a
-search (:func:`freealign.align.refined_alignment`: the absolute tests on the refined pose, the
-margin and decoy evidence of the search that accepted it); its evidence there is the
-frame-level evidence. When the objects' relative motion constrains the offset (its standard
-deviation at most a quarter period), the frame nearest to it is taken if its refined pose
-passes, and fitted again; the lag counts as observable unless the frame-level evidence rules
-that frame out. Otherwise the frame with the most evidence is taken (its refined pose must
-pass), as in the paper. ``clock_offset_s`` is
-the matched frame's time plus the fitted offset, combined, precision-weighted, with the prior
-that the message lies within that frame's period (zero mean, ``period / sqrt(12)``);
+Then the lag. Beyond the paper, the ego's own buffered frames are associated into short
+tracks (:mod:`freealign.temporal.tracks`), and the matched frame's objects, moved along their
+velocities, are fitted to the message jointly with the pose (:mod:`freealign.temporal.subframe`).
+The accepted pose is moved into every other buffered frame with the odometry and refined there,
+without a search: its evidence there, at the first level, is the frame-level evidence, and a
+frame is taken only if its refinement passes at the level that accepted the pose
+(:func:`freealign.align.refined_alignment`: the absolute tests on the refined pose, the margin
+and decoy evidence of the search that accepted it). When the objects' relative motion
+constrains the offset (its standard deviation at most a quarter period), the frame nearest to
+it is taken and fitted again; the lag counts as observable unless the frame-level evidence
+rules that frame out. Otherwise the frame with the most evidence is taken, as in the paper.
+``clock_offset_s`` is the matched frame's time plus the fitted offset, combined,
+precision-weighted, with the prior that the message lies within that frame's period (zero
+mean, ``period / sqrt(12)``);
 ``clock_offset_std_s`` is its standard deviation, and ``lag`` the frame nearest to it.
 
 Each buffered frame is aligned in its own frame (the salient-object graph is SE(2)-invariant, so
@@ -211,6 +212,8 @@ class _Buffer:
         """After :meth:`evidence`: the accepted frame's alignment for that frame, and for any
         other the accepted pose moved there and refined, judged at the level that accepted it
         with its margin and decoy evidence (:func:`freealign.align.refined_alignment`)."""
+        if self.first < 0:
+            raise RuntimeError("_Buffer.judged: call evidence(first) first")
         if k == self.first:
             return self.results[k]
         if k not in self.refined:
@@ -241,7 +244,7 @@ class _Buffer:
         """``(L,)`` evidence (nats) of frame ``first``'s accepted pose moved into every frame
         with the odometry and refined there (no search), at the buffer's first level; the
         moved poses are kept for :meth:`judged`."""
-        self.first = first
+        self.first, self.refined = first, {}
         T_now = self.odometry[first] @ self.results[first].transform
         self.moved = [np.linalg.inv(odo) @ T_now for odo in self.odometry]
         return np.array([evidence_under(g, self.gb, T, self.cfg)[2]

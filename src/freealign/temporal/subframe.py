@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from freealign._validation import as_per_box
 from freealign.geometry import se2_matrix
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
@@ -116,7 +117,8 @@ def refine_subframe(
     max_rounds: int = 4,
 ) -> tuple[SubframeFit, NDArray[np.int64]]:
     """:func:`fit_subframe`, alternated with re-association under the fitted motion (the
-    arrays are not checked: the temporal search passes its own, checked when built).
+    labels are checked, the float arrays are not: the temporal search passes its own, checked
+    when built).
 
     The matches of a frame-level alignment favour the objects that moved least since the
     matched frame (the others fell outside the association gate), which biases ``delta``
@@ -139,6 +141,10 @@ def refine_subframe(
     Returns:
         The last :class:`SubframeFit` and the matches it used.
     """
+    if ego_labels is not None:
+        ego_labels = as_per_box(ego_labels, len(ego_positions), "ego_labels", int)
+    if collab_labels is not None:
+        collab_labels = as_per_box(collab_labels, len(collab_centres), "collab_labels", int)
     fit = fit_subframe(ego_positions[matches[:, 0]], ego_velocities[matches[:, 0]],
                        collab_centres[matches[:, 1]], T_init, sigma_floor_m=sigma_floor_m,
                        outlier_m=gate_m)

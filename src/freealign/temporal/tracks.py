@@ -135,7 +135,12 @@ def _centres_in_reference(boxes: list[NDArray], poses: list[NDArray]) -> list[ND
 
 
 def _tracks(boxes: list[NDArray], poses: list[NDArray], labels: list, times: NDArray,
-            gate_m: float, ref: int) -> tuple[NDArray[np.int64], list[NDArray]]:
+            gate_m: float, ref: int
+            ) -> tuple[NDArray[np.int64], list[NDArray],
+                       tuple[NDArray[np.float64], NDArray[np.int64]] | None]:
+    """Each box of frame ``ref``'s track ``(N, L)`` (index into each frame, -1 where none),
+    the frames' centres in the common frame, and their :func:`_stacked` form on the compiled
+    path (None on numpy's)."""
     centres = _centres_in_reference(boxes, poses)
     stacked = _stacked(centres) if active_kernel() == "numba" else None
     n_ref, n_frames = len(boxes[ref]), len(boxes)
@@ -157,7 +162,7 @@ def _tracks(boxes: list[NDArray], poses: list[NDArray], labels: list, times: NDA
             linked = alive[pairs[:, 0]]
             velocity[linked] = _slopes(index[linked], centres, times, stacked)
             previous = k
-    return index, centres
+    return index, centres, stacked
 
 
 def _line(track: NDArray[np.int64], centres: list[NDArray], times: NDArray
@@ -241,21 +246,23 @@ def motion_checked(boxes: list[NDArray[np.float64]], poses: list[NDArray[np.floa
     odometry, ``(N_k,)`` int labels or None, ``(L,)`` strictly decreasing times in s,
     ``gate_m > 0``, ``ref`` a frame index): for the temporal search, whose buffer was checked
     when it was built."""
-    index, centres = _tracks(boxes, poses, labels, times, gate_m, ref)
-    velocity, position, rmse = _lines(index, centres, times, times[ref])
+    index, centres, stacked = _tracks(boxes, poses, labels, times, gate_m, ref)
+    velocity, position, rmse = _lines(index, centres, times, times[ref], stacked)
     T_frame_from_common = np.linalg.inv(poses[ref])
     R = T_frame_from_common[:2, :2]
     return Motion(positions=position @ R.T + T_frame_from_common[:2, 2],
                   velocities=velocity @ R.T, track_index=index, track_rmse_m=rmse)
 
 
-def _lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at: float
+def _lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at: float,
+           stacked: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
            ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Least-squares lines of tracks ``(T, L)``: velocities ``(T, 2)`` (m/s, NaN for a track of
     one box), positions ``(T, 2)`` at time ``at`` (the box itself for a track of one) and the
-    RMS distance of the track's centres from the line ``(T,)`` (NaN below 3 boxes)."""
+    RMS distance of the track's centres from the line ``(T,)`` (NaN below 3 boxes);
+    ``stacked``: :func:`_stacked` of ``centres``, when known."""
     if active_kernel() == "numba":
-        return _compiled_lines(index, centres, times, at)
+        return _compiled_lines(index, centres, times, at, stacked)
     velocity = np.full((len(index), 2), np.nan)
     position = np.zeros((len(index), 2))
     rmse = np.full(len(index), np.nan)
