@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 from _common import (
     DEFAULT_DATA,
+    RESULTS_DIR,
     machine_info,
     machine_markdown,
     markdown_table,
@@ -261,6 +262,48 @@ def summary_table(rows: list[dict]) -> str:
     ])
 
 
+def timing_plot(rows: list[dict], path: Path, title: str) -> None:
+    """Two panels over the accepted solvable cases whose common objects move: the clock-offset
+    error (ms) of the estimate, observable and not, beside the matched frame's time alone; and
+    the sync accuracy per true lag, with the share flagged observable."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    moving = [r for r in rows if r["accepted"] and r["n_common"] >= 3 and r["moving"]]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
+    bins = np.linspace(-450.0, 450.0, 91)
+    for subset, label in (([r for r in moving if r["observable"]], "estimate, observable"),
+                          ([r for r in moving if not r["observable"]],
+                           "estimate, not observable")):
+        left.hist(np.clip([(r["offset_s"] - r["true_dt_s"]) * 1e3 for r in subset], -450, 450),
+                  bins=bins, alpha=0.6, label=f"{label} ({len(subset)})")
+    left.hist(np.clip([(r["frame_offset_s"] - r["true_dt_s"]) * 1e3 for r in moving], -450,
+                      450), bins=bins, histtype="step", color="k",
+              label="matched frame's time alone")
+    left.set_xlabel("clock offset error, ms (clipped at +-450)")
+    left.set_ylabel("accepted solvable cases, a common object moving")
+    left.legend(fontsize=7)
+    lags = sorted({r["k"] for r in rows})
+    right_share = [np.mean([r["lag"] == k for r in moving if r["k"] == k] or [np.nan])
+                   for k in lags]
+    flagged = [np.mean([r["observable"] for r in moving if r["k"] == k] or [np.nan])
+               for k in lags]
+    x = np.arange(len(lags))
+    right.bar(x - 0.2, right_share, 0.4, label="lag right")
+    right.bar(x + 0.2, flagged, 0.4, label="flagged observable")
+    right.axhline(0.95, color="k", ls=":", lw=1, label="target 95 %")
+    right.set_xticks(x, [str(k) for k in lags])
+    right.set_xlabel("true lag (frames)")
+    right.set_ylim(0, 1.05)
+    right.legend(fontsize=7, loc="lower left")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     source = parser.add_mutually_exclusive_group()
@@ -318,9 +361,11 @@ def main(argv: list[str] | None = None) -> None:
             f"Buffer {BUFFER} frames; message lag k uniform in 0..{BUFFER - 1}; "
             f"`AlignConfig` overrides {applied or 'none'}.\n\n"
             f"{summary_table(rows)}\n")
+    text += f"\n![timing]({stem}.png)\n"
     write_results(stem, {"machine": info, "settings": {
         k: shown_path(v) if isinstance(v, Path) else str(v) for k, v in vars(args).items()},
                          "rows": rows}, text)
+    timing_plot(rows, RESULTS_DIR / f"{stem}.png", f"Temporal alignment: {source_text}")
 
 
 if __name__ == "__main__":
