@@ -198,11 +198,33 @@ def _covered(subset: list[dict]) -> str:
     return _share(inside, len(subset))
 
 
+def _worst_scene(rows: list[dict]) -> str:
+    """The scene of lowest recall and the scene of lowest sync accuracy on moving cases, each
+    with its rate (scenes with solvable cases; "–" for a run of one scene)."""
+    scenes = sorted({r["case"].split(" frame ")[0] for r in rows})
+    if len(scenes) < 2:
+        return "– (one scene)"
+    recall, sync = {}, {}
+    for scene in scenes:
+        solvable = [r for r in rows if r["case"].startswith(scene + " ") and r["n_common"] >= 3]
+        right = [r for r in solvable if r["accepted"] and r["error_m"] <= 3.0]
+        moving = [r for r in right if r["moving"]]
+        if solvable:
+            recall[scene] = (len(right) / len(solvable), len(right), len(solvable))
+        if moving:
+            sync[scene] = (np.mean([r["lag"] == r["k"] for r in moving]),
+                           sum(r["lag"] == r["k"] for r in moving), len(moving))
+    parts = []
+    for rates in (recall, sync):
+        scene = min(rates, key=lambda name: rates[name][0])
+        parts.append(f"{scene.split()[-1]}: {_share(*rates[scene][1:])}")
+    return " / ".join(parts)
+
+
 def summary_table(rows: list[dict]) -> str:
     solvable = [r for r in rows if r["n_common"] >= 3]
     acc_solv = [r for r in solvable if r["accepted"]]
     correct = [r for r in acc_solv if r["error_m"] <= 3.0]
-    right = {id(r) for r in correct}
     false_accepts = [r for r in rows if r["accepted"] and not (r["error_m"] <= 3.0
                                                                and r["n_common"] >= 3)]
     wrong = [r for r in rows if r["accepted"] and r["error_m"] > 3.0]
@@ -211,6 +233,8 @@ def summary_table(rows: list[dict]) -> str:
     ratio = [r["ms_temporal"] / r["ms_single"] for r in rows]
     obs_correct = [r for r in correct if r["observable"]]
     unobs_finite = [r for r in correct if not r["observable"] and np.isfinite(r["offset_std_s"])]
+
+    both = [(r["accepted"] and r["error_m"] <= 3.0, r["single_correct"]) for r in solvable]
 
     def dt_err(subset, key):
         return [abs(r[key] - r["true_dt_s"]) for r in subset]
@@ -225,10 +249,9 @@ def summary_table(rows: list[dict]) -> str:
           "not raised by ln L)"),
          _share(sum(r["single_correct"] for r in solvable), len(solvable))],
         ["... solvable cases only the temporal search / only `align` / neither gets right",
-         " / ".join(str(sum(test(r) for r in solvable)) for test in (
-             lambda r: id(r) in right and not r["single_correct"],
-             lambda r: r["single_correct"] and id(r) not in right,
-             lambda r: id(r) not in right and not r["single_correct"]))],
+         " / ".join(str(sum(pair == want for pair in both))
+                    for want in ((True, False), (False, True), (False, False)))],
+        ["worst scene: recall / sync accuracy, moving", _worst_scene(rows)],
         ["false accepts (all cases: wrong, or accepted unsolvable)",
          _share(len(false_accepts), len(rows))],
         ["... of which the pose is more than 3 m wrong", str(len(wrong))],

@@ -17,6 +17,7 @@ from freealign.geometry import (
     mirror_boxes,
     mirror_transform,
     se2_to_4x4,
+    wrap_angle,
 )
 from freealign.graph import (
     SalientGraph,
@@ -848,49 +849,35 @@ def refined_alignment(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg
     tables = _tables(ga, gb, node_ok, cfg)
     T_start = np.asarray(T_init, dtype=np.float64)
     matches = matches_from_partner(tables.associate(T_start[None])[0])
-    levels = {"noise_m": cfg.centre_noise_m,
-              "heading_noise_deg": cfg.acceptance.heading_sigma_deg,
-              "miss_rate": cfg.acceptance.miss_rate_true}
     if len(matches) >= 2:
         fit, matches = _refine(tables, matches, cfg)
     if len(matches) < 2:
         return _rejected(f"too_few_matches: {len(matches)} < {cfg.acceptance.min_matches}",
-                         matches=matches, score=accepted.score, estimate=T_start, **levels)
+                         matches=matches, score=accepted.score, estimate=T_start,
+                         noise_m=cfg.centre_noise_m,
+                         heading_noise_deg=cfg.acceptance.heading_sigma_deg,
+                         miss_rate=cfg.acceptance.miss_rate_true)
     T = fit.transform
-    centres = tables.gb.centres[matches[:, 1]]
-    accepted_evidence = accepted.evidence
     evidence = replace(
         _evidence(tables, T, matches, fit.rmse_m, llr=_llr(tables, T, matches),
-                  margin=accepted_evidence.margin),
-        decoy_log_likelihood_ratio=accepted_evidence.decoy_log_likelihood_ratio,
-        decoy_scale_nats=accepted_evidence.decoy_scale_nats)
+                  margin=accepted.evidence.margin),
+        decoy_log_likelihood_ratio=accepted.evidence.decoy_log_likelihood_ratio,
+        decoy_scale_nats=accepted.evidence.decoy_scale_nats)
     reason = judge(evidence, cfg.acceptance)
-    if reason == "ok" and transforms_differ(T[None], T_start, centres.mean(axis=0),
-                                            cfg.acceptance)[0]:
-        shift, turn = _pose_change(T_start, T, centres.mean(axis=0))
+    centroid = tables.gb.centres[matches[:, 1]].mean(axis=0)
+    if reason == "ok" and transforms_differ(T[None], T_start, centroid, cfg.acceptance)[0]:
+        shift, turn = _pose_change(T_start, T, centroid)
         reason = (f"ambiguous: the refinement moved {shift:.1f} m / {turn:.1f} deg from the "
                   "accepted pose, a different transform")
-    moved = centres @ T[:2, :2].T + T[:2, 2]
-    residuals = np.linalg.norm(moved - tables.ga.centres[matches[:, 0]], axis=1)
-    noise = noise_from_residuals(residuals, prior_m=cfg.centre_noise_m, cap_m=cfg.gate_m)
-    ego_visible, collab_visible = tables.visible(T[None])
-    misses = MissRateEstimate(prior_rate=cfg.acceptance.miss_rate_true)
-    misses.add(int(ego_visible.sum() + collab_visible.sum()), evidence.n_unexplained)
-    if reason != "ok":
-        return _rejected(reason, matches=matches, score=accepted.score, evidence=evidence,
-                         estimate=T, noise_estimate_m=noise, collab_centres=centres,
-                         miss_rate_estimate=misses.rate, **levels)
-    return AlignResult(success=True, transform=T, matches=matches, score=accepted.score,
-                       reason="ok", evidence=evidence, estimate=T, noise_estimate_m=noise,
-                       miss_rate_estimate=misses.rate, collab_centres=centres, **levels)
+    return _judged(tables, T, matches, evidence, reason, accepted.score, cfg)
 
 
 def _pose_change(T_a: NDArray, T_b: NDArray, centroid: NDArray) -> tuple[float, float]:
     """How far (m) ``T_b`` moves ``centroid`` from where ``T_a`` puts it, and the rotation
     between them (deg)."""
     shift = (T_b[:2, :2] - T_a[:2, :2]) @ centroid + T_b[:2, 2] - T_a[:2, 2]
-    turn = np.arctan2(T_b[1, 0], T_b[0, 0]) - np.arctan2(T_a[1, 0], T_a[0, 0])
-    return float(np.hypot(*shift)), float(np.degrees(abs(np.angle(np.exp(1j * turn)))))
+    turn = wrap_angle(np.arctan2(T_b[1, 0], T_b[0, 0]) - np.arctan2(T_a[1, 0], T_a[0, 0]))
+    return float(np.hypot(*shift)), float(np.degrees(abs(turn)))
 
 
 def _decide(tables: PairTables, ranked: Ranked, cfg: AlignConfig,
@@ -911,23 +898,26 @@ def _decide(tables: PairTables, ranked: Ranked, cfg: AlignConfig,
          for s in others] + [[0.0]])
     evidence = _evidence(tables, T, matches, fit.rmse_m, llr=best_llr,
                          margin=best_llr - float(rival_llr.max()))
-    moved = tables.gb.centres[matches[:, 1]] @ T[:2, :2].T + T[:2, 2]  # T is a fitted SE(2)
+    return _judged(tables, T, matches, evidence, judge(evidence, cfg.acceptance), best.score,
+                   cfg)
+
+
+def _judged(tables: PairTables, T: NDArray, matches: NDArray[np.int64], evidence: Evidence,
+            reason: str, score: float, cfg: AlignConfig) -> AlignResult:
+    """The result of a judged fit ``T`` (``(3, 3)``, fitted SE(2)) with its matches ``(r, 2)``,
+    ``r >= 2``: accepted when ``reason`` is ``"ok"``, with the noise and miss rate its
+    residuals and unexplained boxes show."""
+    centres = tables.gb.centres[matches[:, 1]]
+    moved = centres @ T[:2, :2].T + T[:2, 2]
     residuals = np.linalg.norm(moved - tables.ga.centres[matches[:, 0]], axis=1)
     noise = noise_from_residuals(residuals, prior_m=cfg.centre_noise_m, cap_m=cfg.gate_m)
     ego_visible, collab_visible = tables.visible(T[None])
     misses = MissRateEstimate(prior_rate=cfg.acceptance.miss_rate_true)
     misses.add(int(ego_visible.sum() + collab_visible.sum()), evidence.n_unexplained)
-    reason = judge(evidence, cfg.acceptance)
-    centres = tables.gb.centres[matches[:, 1]]
+    fields = {"matches": matches, "score": score, "evidence": evidence, "estimate": T,
+              "noise_m": cfg.centre_noise_m, "noise_estimate_m": noise,
+              "collab_centres": centres, "heading_noise_deg": cfg.acceptance.heading_sigma_deg,
+              "miss_rate": cfg.acceptance.miss_rate_true, "miss_rate_estimate": misses.rate}
     if reason != "ok":
-        return _rejected(reason, matches=matches, score=best.score, evidence=evidence,
-                         estimate=T, noise_m=cfg.centre_noise_m, noise_estimate_m=noise,
-                         collab_centres=centres,
-                         heading_noise_deg=cfg.acceptance.heading_sigma_deg,
-                         miss_rate=cfg.acceptance.miss_rate_true,
-                         miss_rate_estimate=misses.rate)
-    return AlignResult(success=True, transform=T, matches=matches, score=best.score,
-                       reason="ok", evidence=evidence, estimate=T, noise_m=cfg.centre_noise_m,
-                       heading_noise_deg=cfg.acceptance.heading_sigma_deg,
-                       noise_estimate_m=noise, miss_rate=cfg.acceptance.miss_rate_true,
-                       miss_rate_estimate=misses.rate, collab_centres=centres)
+        return _rejected(reason, **fields)
+    return AlignResult(success=True, transform=T, reason="ok", **fields)

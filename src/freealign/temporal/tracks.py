@@ -285,8 +285,8 @@ def _stacked(centres: list[NDArray]) -> tuple[NDArray[np.float64], NDArray[np.in
     """The frames' centres stacked ``(sum N_k, 2)`` and each frame's first row ``(L,)``, as
     :func:`freealign._numba.track_lines` takes them."""
     offsets = np.cumsum([0] + [len(c) for c in centres[:-1]]).astype(np.int64)
-    stacked = np.concatenate([np.asarray(c, dtype=np.float64).reshape(-1, 2) for c in centres])
-    return stacked, offsets
+    rows = np.concatenate([np.asarray(c, dtype=np.float64).reshape(-1, 2) for c in centres])
+    return rows, offsets
 
 
 def _compiled_lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at: float,
