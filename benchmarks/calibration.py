@@ -146,8 +146,9 @@ def null_record(ego: PairCase, collab: PairCase, config: AlignConfig) -> NullRec
         return result
 
     first = None
+    full = config.acceptance.decoy_level
     for level in config.levels():
-        result = verdicts(level)
+        result = verdicts(level, 1.0 if full is None else level.acceptance.decoy_level / full)
         first = result if first is None else first
         # as align_graphs does: a miss-rate level after a rejection by a comparative test
         # (with the decoy set aside, a pass here is "ok" or "like_decoy" there)

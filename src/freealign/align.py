@@ -72,12 +72,23 @@ class AlignConfig:
             difference of two noisy distances has about twice one centre's noise; three
             standard deviations of it); the acceptance test's distances scale with it too.
         max_centre_noise_m: self-calibration of the centre noise: an alignment rejected at
-            ``centre_noise_m`` (and at the heading level) is searched again once at this noise
-            level (m), every tolerance and threshold that derives from the noise following it,
-            and the headings widened as at the heading level; the result reports the level
-            that answered (``AlignResult.noise_m``, ``AlignResult.heading_noise_deg``) and the
-            noise its residuals show (``AlignResult.noise_estimate_m``). None, or a value not
-            above ``centre_noise_m``: no such level.
+            ``centre_noise_m`` (and at the heading level) is searched again at the noise
+            ladder's levels (``noise_step``), the last at this noise (m), every tolerance and
+            threshold that derives from the noise following it, and the headings widened as
+            at the heading level; the result reports the level that answered
+            (``AlignResult.noise_m``, ``AlignResult.heading_noise_deg``) and the noise its
+            residuals show (``AlignResult.noise_estimate_m``). None, or a value not above
+            ``centre_noise_m``: no such level.
+        noise_step: the noise ladder: between ``centre_noise_m`` and ``max_centre_noise_m``,
+            a level every ``noise_step`` times the noise of the one before (2: 0.1, 0.2 and
+            0.4 m), tried in order. A detector between two levels is weighed too loosely at
+            the upper one (each match's evidence diluted) and loses true matches at the lower
+            one. None: ``max_centre_noise_m`` alone (the ladder's default was chosen on the
+            tuning split, docs/trust.md).
+        noise_step_decoy_share: a level of the ladder below ``max_centre_noise_m`` runs its
+            decoy test at this share of ``acceptance.decoy_level``: it is one more look at a
+            pair that shares nothing, weighed as the miss-rate level's
+            (``miss_rate_decoy_share``).
         calibrate_heading: self-calibration of the heading noise (opt-in): an alignment
             rejected at the first level is searched again at the same centre noise with the
             headings widened, before the ``max_centre_noise_m`` level (a detector whose yaws
@@ -141,6 +152,8 @@ class AlignConfig:
 
     centre_noise_m: float = 0.1
     max_centre_noise_m: float | None = 0.4
+    noise_step: float | None = 2.0
+    noise_step_decoy_share: float = 1.0 / 3.0
     calibrate_heading: bool = False
     heading_noise_factor: float = 2.0
     max_miss_rate: float | None = 0.5
@@ -163,6 +176,13 @@ class AlignConfig:
         check_positive("centre_noise_m", self.centre_noise_m)
         check_positive("max_centre_noise_m", self.max_centre_noise_m, optional=True)
         check_positive("heading_noise_factor", self.heading_noise_factor)
+        check_positive("noise_step", self.noise_step, optional=True)
+        check_positive("noise_step_decoy_share", self.noise_step_decoy_share)
+        if self.noise_step_decoy_share > 1.0:
+            raise ValueError(f"noise_step_decoy_share: expected a share in (0, 1], got "
+                             f"{self.noise_step_decoy_share!r}")
+        if self.noise_step is not None and self.noise_step <= 1.0:
+            raise ValueError(f"noise_step: expected None or > 1, got {self.noise_step}")
         if not isinstance(self.calibrate_heading, bool):
             got = self.calibrate_heading
             raise ValueError(f"calibrate_heading: expected a bool, got {got!r}")  # noqa: TRY004 (docs/design.md: bad input is ValueError)
@@ -225,14 +245,34 @@ class AlignConfig:
                                                    45.0))
         heading = (None if self.heading_tolerance_deg is None
                    else min(self.heading_tolerance_deg * f, 45.0))
-        wide = replace(self, max_centre_noise_m=None, calibrate_heading=False,
+        wide = replace(self, max_centre_noise_m=None, noise_step=None, calibrate_heading=False,
                        heading_tolerance_deg=heading, acceptance=acc)
         levels = [self]
         if self.calibrate_heading and self.heading_tolerance_deg is not None and f > 1.0:
             levels.append(wide)
-        if self.max_centre_noise_m is not None and self.max_centre_noise_m > self.centre_noise_m:
-            levels.append(replace(wide, centre_noise_m=self.max_centre_noise_m))
+        *steps, top = self._noise_ladder() or [None]
+        if steps and acc.decoy_level is not None:
+            # a step below the top is one more look at a pair that shares nothing
+            step = replace(wide, acceptance=replace(
+                acc, decoy_level=acc.decoy_level * self.noise_step_decoy_share))
+            levels += [replace(step, centre_noise_m=noise) for noise in steps]
+        if top is not None:
+            levels.append(replace(wide, centre_noise_m=top))
         return tuple(levels)
+
+    def _noise_ladder(self) -> list[float]:
+        # the noise levels (m) after the first: max_centre_noise_m, preceded by the steps of
+        # noise_step below it
+        top = self.max_centre_noise_m
+        if top is None or top <= self.centre_noise_m:
+            return []
+        ladder = []
+        if self.noise_step is not None:
+            noise = self.centre_noise_m * self.noise_step
+            while noise < top * (1.0 - 1e-9):
+                ladder.append(round(noise, 6))
+                noise *= self.noise_step
+        return [*ladder, top]
 
     def at_miss_rate(self, rate: float) -> AlignConfig | None:
         """This configuration weighing unexplained boxes at the miss rate an estimated

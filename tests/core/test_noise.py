@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from freealign import AcceptanceConfig, AlignConfig, align
+from freealign.align import accepting_level
 from freealign.evaluation.planted import make_pair
 from freealign.geometry import pose_error, transform_points
 from freealign.noise import (
@@ -101,37 +102,93 @@ def test_a_clean_pair_answers_at_the_first_level(planted_pair):
 
 
 def test_noise_levels_follow_the_config():
-    assert [c.centre_noise_m for c in AlignConfig().levels()] == [0.1, 0.4]
+    assert [c.centre_noise_m for c in AlignConfig().levels()] == [0.1, 0.2, 0.4]
+    assert [c.centre_noise_m for c in AlignConfig(noise_step=None).levels()] == [0.1, 0.4]
     assert [c.centre_noise_m for c in AlignConfig(calibrate_heading=True).levels()] == [
-        0.1, 0.1, 0.4]
+        0.1, 0.1, 0.2, 0.4]
     assert [c.centre_noise_m for c in AlignConfig(max_centre_noise_m=None).levels()] == [0.1]
     assert [c.centre_noise_m for c in AlignConfig(centre_noise_m=0.5).levels()] == [0.5]
     plain = AlignConfig(max_centre_noise_m=None)
     assert plain.levels() == (plain,)
-    assert len(AlignConfig(calibrate_heading=True, heading_noise_factor=1.0).levels()) == 2
+    assert len(AlignConfig(calibrate_heading=True, heading_noise_factor=1.0).levels()) == 3
     with pytest.raises(ValueError, match="max_centre_noise_m"):
         AlignConfig(max_centre_noise_m=-1.0)
     with pytest.raises(ValueError, match="calibrate_heading"):
         AlignConfig(calibrate_heading=1)
 
 
+def test_the_noise_ladder_steps_up_to_the_top_level():
+    ladder = AlignConfig(noise_step=2.0).levels()
+    assert [c.centre_noise_m for c in ladder] == pytest.approx([0.1, 0.2, 0.4])
+    assert [c.centre_noise_m for c in AlignConfig(noise_step=3.0).levels()] == pytest.approx(
+        [0.1, 0.3, 0.4])
+    assert [c.centre_noise_m for c in AlignConfig(noise_step=4.0).levels()] == pytest.approx(
+        [0.1, 0.4])  # the step lands on the top: no level below it
+    assert AlignConfig(noise_step=2.0, max_centre_noise_m=None).levels() == (
+        AlignConfig(noise_step=2.0, max_centre_noise_m=None),)
+    # the steps below the top widen the headings and share the decoy test's level; the top
+    # level is the one without a ladder
+    step, top = ladder[1], ladder[2]
+    assert top == AlignConfig(noise_step=None).levels()[1]
+    assert step.heading_tolerance_deg == top.heading_tolerance_deg
+    assert step.acceptance.heading_sigma_deg == top.acceptance.heading_sigma_deg
+    assert step.acceptance.decoy_level == pytest.approx(
+        AlignConfig().acceptance.decoy_level * AlignConfig().noise_step_decoy_share)
+    assert step.levels() == (step,)
+    shared = AlignConfig(noise_step=2.0, noise_step_decoy_share=1.0).levels()[1]
+    assert shared.acceptance.decoy_level == AlignConfig().acceptance.decoy_level
+    no_decoy = AlignConfig(noise_step=2.0, acceptance=AcceptanceConfig(decoy_level=None))
+    assert no_decoy.levels()[1].acceptance.decoy_level is None
+    for bad in (1.0, 0.5, -2.0, float("nan")):
+        with pytest.raises(ValueError, match="noise_step"):
+            AlignConfig(noise_step=bad)
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="noise_step_decoy_share"):
+            AlignConfig(noise_step_decoy_share=bad)
+
+
+def test_a_detector_between_the_levels_is_aligned_at_the_step():
+    """0.25 m of per-axis noise on both sides of 5 common objects among 8 more per side: the
+    ladder's 0.2 m step answers pairs that the 0.1 m level rejects and that the 0.4 m level
+    weighs too loosely; its residuals say about the noise, and the level that accepted is
+    found again (the temporal search judges other frames at it)."""
+    cfg, without = AlignConfig(noise_step=2.0), AlignConfig(noise_step=None)
+    plain_ok = ladder_ok = at_step = 0
+    for seed in range(12):
+        pair = make_pair(5, 8, 8, 0.25, np.random.default_rng(300 + seed), ego_noise_m=0.25)
+        plain = align(pair.ego_boxes, pair.collab_boxes, config=without)
+        res = align(pair.ego_boxes, pair.collab_boxes, config=cfg)
+        plain_ok += plain.success and pose_error(plain.transform, pair.T_ego_from_collab)[0] < 1
+        ok = res.success and pose_error(res.transform, pair.T_ego_from_collab)[0] < 1
+        ladder_ok += ok
+        if ok and res.noise_m == pytest.approx(0.2):
+            at_step += 1
+            assert 0.1 < res.noise_estimate_m < 0.4
+            level = accepting_level(cfg, res)
+            assert level.centre_noise_m == pytest.approx(0.2)
+            assert level.acceptance.decoy_level < cfg.acceptance.decoy_level
+    assert at_step >= 3 and ladder_ok > plain_ok
+
+
 def test_the_later_levels_widen_the_heading_model():
-    first, noise = AlignConfig().levels()
-    _, heading, noise_h = AlignConfig(calibrate_heading=True).levels()
-    assert first == AlignConfig() and noise_h == noise
+    plain = AlignConfig(noise_step=None)
+    first, noise = plain.levels()
+    _, heading, noise_h = AlignConfig(noise_step=None, calibrate_heading=True).levels()
+    assert first == plain and noise_h == noise
     for level in (heading, noise):
         assert level.heading_tolerance_deg == pytest.approx(24.0)
         assert level.acceptance.heading_sigma_deg == pytest.approx(6.0)
         assert level.acceptance.max_heading_residual_deg == pytest.approx(20.0)
         assert level.levels() == (level,)  # a derived level has no levels of its own
-    wide = AlignConfig(heading_noise_factor=3.0).levels()[1]
+    wide = AlignConfig(heading_noise_factor=3.0).levels()[-1]
     assert wide.heading_tolerance_deg == pytest.approx(36.0)
     assert wide.acceptance.heading_sigma_deg == pytest.approx(9.0)
     assert wide.acceptance.max_heading_residual_deg == pytest.approx(30.0)
-    assert AlignConfig(heading_noise_factor=5.0).levels()[1].heading_tolerance_deg == 45.0
+    assert AlignConfig(heading_noise_factor=5.0).levels()[-1].heading_tolerance_deg == 45.0
     assert heading.centre_noise_m == pytest.approx(0.1)
     assert noise.centre_noise_m == pytest.approx(0.4)
-    distance_only = AlignConfig(heading_tolerance_deg=None, calibrate_heading=True).levels()
+    distance_only = AlignConfig(heading_tolerance_deg=None, calibrate_heading=True,
+                                noise_step=None).levels()
     assert len(distance_only) == 2 and distance_only[1].heading_tolerance_deg is None
     with pytest.raises(ValueError, match="heading_noise_factor"):
         AlignConfig(heading_noise_factor=0.5)

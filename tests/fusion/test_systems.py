@@ -131,9 +131,10 @@ def test_freealign_latency_ignores_timestamps(frames) -> None:
 
 def test_late_messages_go_to_the_buffered_link_trackers(frames) -> None:
     """With latency the link trackers pair each message with a buffered ego frame: they fuse
-    messages, none of them more than 3 m wrong, and more than the per-frame temporal search."""
+    messages, none of them more than 3 m wrong, and at least as many as the per-frame temporal
+    search."""
     rep = _run(frames, latency_frames=2, only=("late_freealign", "late_freealign_frame"))
-    assert rep.n_link_accepted > rep.n_freealign_accepted > 0
+    assert rep.n_link_accepted >= rep.n_freealign_accepted > 0
     assert rep.n_link_wrong == 0
     assert 0.0 <= rep.link_latency_correct <= 1.0
 

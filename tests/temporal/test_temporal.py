@@ -335,9 +335,9 @@ def test_the_frame_the_lag_names_is_refined_not_searched_again(monkeypatch):
 
 
 def test_the_named_frame_is_judged_at_the_level_that_accepted(monkeypatch):
-    # 0.25 m of centre noise on the message against a first level of 0.05 m: only the 0.4 m
-    # level accepts, and the frame the lag names must be judged at that level too (at the
-    # first level its residuals fail)
+    # 0.25 m of centre noise on the message against a first level of 0.05 m: only a later
+    # level of the noise ladder accepts, and the frame the lag names must be judged at that
+    # level too (at the first level its residuals fail)
     from freealign.temporal import search
 
     history, collab, odometry, T_true, _ = _scenario(3, lag=4)
@@ -346,7 +346,7 @@ def test_the_named_frame_is_judged_at_the_level_that_accepted(monkeypatch):
     cfg = AlignConfig(centre_noise_m=0.05)
     res = align_temporal(history, noisy, odometry, period_s=PERIOD_S, config=cfg)
     assert res.success, res.reason
-    assert res.evidence.noise_m == cfg.max_centre_noise_m
+    assert res.evidence.noise_m > cfg.centre_noise_m
     assert res.matched_frame == 4 and res.lag == 4
     dt, _ = pose_error(res.transform, T_true)
     assert dt < 0.5
