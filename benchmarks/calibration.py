@@ -102,8 +102,9 @@ class NullRecord:
     others_pass: tuple[bool, ...]
     """Whether every other acceptance test passes per search."""
     shares: tuple[float, ...]
-    """The share of the stated level each search's decoy test runs at (1, or
-    ``AlignConfig.miss_rate_decoy_share`` at a miss-rate level)."""
+    """The share of the stated level each search's decoy test runs at (1; a step of the noise
+    ladder runs at ``AlignConfig.noise_step_decoy_share``, a miss-rate level at
+    ``AlignConfig.miss_rate_decoy_share`` of its level's)."""
     default_accepted: bool
     """Whether the default ``align`` accepts the pair (a cross-check of :meth:`accepted`)."""
 
@@ -147,15 +148,21 @@ def null_record(ego: PairCase, collab: PairCase, config: AlignConfig) -> NullRec
 
     first = None
     full = config.acceptance.decoy_level
+
+    def share(level: AlignConfig) -> float:
+        # the share of the stated level a search's decoy test runs at: a step of the noise
+        # ladder and a miss-rate level run at a share of the configuration's
+        return 1.0 if full is None else level.acceptance.decoy_level / full
+
     for level in config.levels():
-        result = verdicts(level, 1.0 if full is None else level.acceptance.decoy_level / full)
+        result = verdicts(level, share(level))
         first = result if first is None else first
         # as align_graphs does: a miss-rate level after a rejection by a comparative test
         # (with the decoy set aside, a pass here is "ok" or "like_decoy" there)
         if result.success or result.reason_code == ReasonCode.AMBIGUOUS:
             missing = level.at_miss_rate(first.miss_rate_estimate)
             if missing is not None:
-                verdicts(missing, config.miss_rate_decoy_share)
+                verdicts(missing, share(missing))
     return NullRecord(tuple(p_values), tuple(others), tuple(shares), accepted)
 
 

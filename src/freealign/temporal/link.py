@@ -863,9 +863,11 @@ class LinkTracker:
         self._working: dict[tuple[float, float], AlignConfig] = {
             (cfg.align.centre_noise_m, cfg.align.acceptance.miss_rate_true): cfg.align}
         # the lag vote's temporal search weighs misses at the prior, without align's
-        # miss-rate level: the link learns its own rate (calibrate_miss_rate), and the extra
-        # searches of every buffered frame cost a live node its real time
-        self._vote_align = replace(cfg.align, max_miss_rate=None)
+        # miss-rate level, and does not climb the noise ladder's steps (its first level and
+        # max_centre_noise_m only): the link learns its own rate and noise
+        # (calibrate_miss_rate, calibrate_noise), and the extra searches of every buffered
+        # frame cost a live node its real time
+        self._vote_align = replace(cfg.align, max_miss_rate=None, noise_step=None)
         self._hypotheses: list[_Hypothesis] = []
         self._accepted: _Hypothesis | None = None
         self._last_time_s: float | None = None
