@@ -62,6 +62,11 @@ __all__ = [
 ]
 
 
+MAX_NOISE_STEPS = 8
+"""The noise ladder (``AlignConfig.noise_step``) may have at most this many levels above the
+first."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class AlignConfig:
     """Configuration of :func:`align`. Thresholds in metres derive from ``centre_noise_m``.
@@ -81,7 +86,9 @@ class AlignConfig:
             ``centre_noise_m``: no such level.
         noise_step: the noise ladder: between ``centre_noise_m`` and ``max_centre_noise_m``,
             a level every ``noise_step`` times the noise of the one before (2: 0.1, 0.2 and
-            0.4 m), tried in order. A detector between two levels is weighed too loosely at
+            0.4 m), tried in order; a step less than ``sqrt(noise_step)`` below
+            ``max_centre_noise_m`` merges into it (3: 0.1 and 0.4 m), and at most
+            :data:`MAX_NOISE_STEPS` levels follow the first. A detector between two levels is weighed too loosely at
             the upper one (each match's evidence diluted) and loses true matches at the lower
             one. None: ``max_centre_noise_m`` alone (the ladder's default was chosen on the
             tuning split, docs/trust.md).
@@ -91,16 +98,17 @@ class AlignConfig:
             (``miss_rate_decoy_share``).
         calibrate_heading: self-calibration of the heading noise (opt-in): an alignment
             rejected at the first level is searched again at the same centre noise with the
-            headings widened, before the ``max_centre_noise_m`` level (a detector whose yaws
+            headings widened, before the noise ladder (a detector whose yaws
             are several degrees off loses true matches to the first level's heading
             tolerance). It adds recall on such detectors and lets more pairs that share
             nothing pass (``docs/trust.md``, "Noise self-calibration"). Skipped when
             ``heading_tolerance_deg`` is None or ``heading_noise_factor`` is 1.
-        heading_noise_factor: at the heading level and at the ``max_centre_noise_m`` level,
-            the heading tolerance of the search and the heading spread and largest heading
+        heading_noise_factor: at the heading level and at the noise ladder's levels, the
+            heading tolerance of the search and the heading spread and largest heading
             residual of the acceptance test are this many times wider (at most 45 deg). 3
-            suits a detector whose yaws are several degrees off (more recall there, as many
-            null pairs pass; less on clean yaws that need the second level: docs/trust.md).
+            suited a detector whose yaws are several degrees off before the ladder's steps
+            (more recall there, as many null pairs pass; less on clean yaws that need a later
+            level: docs/trust.md).
         max_miss_rate: self-calibration of the miss rate: an alignment that a level rejects
             as ``ambiguous`` or ``like_decoy`` (the tests that compare hypotheses) is searched
             again at the miss rate that the first level's estimate shows (its
@@ -183,6 +191,14 @@ class AlignConfig:
                              f"{self.noise_step_decoy_share!r}")
         if self.noise_step is not None and self.noise_step <= 1.0:
             raise ValueError(f"noise_step: expected None or > 1, got {self.noise_step}")
+        if (self.noise_step is not None and self.max_centre_noise_m is not None
+                and self.max_centre_noise_m > self.centre_noise_m
+                and math.log(self.max_centre_noise_m / self.centre_noise_m)
+                > MAX_NOISE_STEPS * math.log(self.noise_step)):
+            raise ValueError(
+                f"noise_step: {self.noise_step} from {self.centre_noise_m} m to "
+                f"max_centre_noise_m = {self.max_centre_noise_m} m makes more than "
+                f"{MAX_NOISE_STEPS} levels (each a full search of a rejected pair)")
         if not isinstance(self.calibrate_heading, bool):
             got = self.calibrate_heading
             raise ValueError(f"calibrate_heading: expected a bool, got {got!r}")  # noqa: TRY004 (docs/design.md: bad input is ValueError)
@@ -231,8 +247,10 @@ class AlignConfig:
         """The configurations the self-calibration tries, in order, until one accepts: this
         one; the heading level (``calibrate_heading``: the same centre noise, the heading
         tolerance of the search and the heading noise of the evidence widened
-        ``heading_noise_factor`` times); the noise level (``max_centre_noise_m``: that centre
-        noise, the headings widened the same). Each derived level has no levels of its own."""
+        ``heading_noise_factor`` times); the noise ladder's steps (``noise_step``, the headings
+        widened the same, the decoy test at ``noise_step_decoy_share`` of its level); the top
+        level (``max_centre_noise_m``, the headings widened the same). Each derived level has
+        no levels of its own."""
         return self._levels
 
     @cached_property
@@ -251,26 +269,25 @@ class AlignConfig:
         if self.calibrate_heading and self.heading_tolerance_deg is not None and f > 1.0:
             levels.append(wide)
         *steps, top = self._noise_ladder() or [None]
-        if steps and acc.decoy_level is not None:
-            # a step below the top is one more look at a pair that shares nothing
-            step = replace(wide, acceptance=replace(
-                acc, decoy_level=acc.decoy_level * self.noise_step_decoy_share))
-            levels += [replace(step, centre_noise_m=noise) for noise in steps]
+        # a step below the top is one more look at a pair that shares nothing
+        step = wide if acc.decoy_level is None else replace(wide, acceptance=replace(
+            acc, decoy_level=acc.decoy_level * self.noise_step_decoy_share))
+        levels += [replace(step, centre_noise_m=noise) for noise in steps]
         if top is not None:
             levels.append(replace(wide, centre_noise_m=top))
         return tuple(levels)
 
     def _noise_ladder(self) -> list[float]:
-        # the noise levels (m) after the first: max_centre_noise_m, preceded by the steps of
-        # noise_step below it
+        # the noise levels (m) after the first: the steps of noise_step, each at least
+        # sqrt(noise_step) below max_centre_noise_m (one closer merges into it), then that
         top = self.max_centre_noise_m
         if top is None or top <= self.centre_noise_m:
             return []
-        ladder = []
+        ladder: list[float] = []
         if self.noise_step is not None:
             noise = self.centre_noise_m * self.noise_step
-            while noise < top * (1.0 - 1e-9):
-                ladder.append(round(noise, 6))
+            while noise * math.sqrt(self.noise_step) <= top:
+                ladder.append(noise)
                 noise *= self.noise_step
         return [*ladder, top]
 

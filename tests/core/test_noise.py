@@ -120,10 +120,16 @@ def test_noise_levels_follow_the_config():
 def test_the_noise_ladder_steps_up_to_the_top_level():
     ladder = AlignConfig(noise_step=2.0).levels()
     assert [c.centre_noise_m for c in ladder] == pytest.approx([0.1, 0.2, 0.4])
+    # a step less than sqrt(noise_step) below the top merges into it
     assert [c.centre_noise_m for c in AlignConfig(noise_step=3.0).levels()] == pytest.approx(
-        [0.1, 0.3, 0.4])
+        [0.1, 0.4])
     assert [c.centre_noise_m for c in AlignConfig(noise_step=4.0).levels()] == pytest.approx(
-        [0.1, 0.4])  # the step lands on the top: no level below it
+        [0.1, 0.4])
+    near = AlignConfig(noise_step=1.999999).levels()  # its second step lands on the top
+    assert [c.centre_noise_m for c in near] == pytest.approx([0.1, 0.2, 0.4])
+    assert near[2].acceptance.decoy_level == AlignConfig().acceptance.decoy_level
+    assert [c.centre_noise_m for c in AlignConfig(centre_noise_m=0.05).levels()] == (
+        pytest.approx([0.05, 0.1, 0.2, 0.4]))
     assert AlignConfig(noise_step=2.0, max_centre_noise_m=None).levels() == (
         AlignConfig(noise_step=2.0, max_centre_noise_m=None),)
     # the steps below the top widen the headings and share the decoy test's level; the top
@@ -135,13 +141,20 @@ def test_the_noise_ladder_steps_up_to_the_top_level():
     assert step.acceptance.decoy_level == pytest.approx(
         AlignConfig().acceptance.decoy_level * AlignConfig().noise_step_decoy_share)
     assert step.levels() == (step,)
+    # the step's miss-rate level runs its decoy test at a share of the step's
+    missing = step.at_miss_rate(0.4)
+    assert missing.acceptance.decoy_level == pytest.approx(
+        step.acceptance.decoy_level * step.miss_rate_decoy_share)
     shared = AlignConfig(noise_step=2.0, noise_step_decoy_share=1.0).levels()[1]
     assert shared.acceptance.decoy_level == AlignConfig().acceptance.decoy_level
     no_decoy = AlignConfig(noise_step=2.0, acceptance=AcceptanceConfig(decoy_level=None))
-    assert no_decoy.levels()[1].acceptance.decoy_level is None
+    assert [c.centre_noise_m for c in no_decoy.levels()] == pytest.approx([0.1, 0.2, 0.4])
+    assert all(c.acceptance.decoy_level is None for c in no_decoy.levels())
     for bad in (1.0, 0.5, -2.0, float("nan")):
         with pytest.raises(ValueError, match="noise_step"):
             AlignConfig(noise_step=bad)
+    with pytest.raises(ValueError, match="more than 8 levels"):
+        AlignConfig(noise_step=1.001)  # 1,388 levels, each a full search of a rejected pair
     for bad in (0.0, 1.5):
         with pytest.raises(ValueError, match="noise_step_decoy_share"):
             AlignConfig(noise_step_decoy_share=bad)

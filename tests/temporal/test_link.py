@@ -643,8 +643,8 @@ def test_motion_test_settings_are_checked(field, value):
 
 def test_the_lag_vote_searches_at_the_prior_miss_rate(monkeypatch):
     """The lag vote's temporal search weighs misses at ``miss_rate_true``, without ``align``'s
-    miss-rate level (the link learns its own rate); everything else is the link's
-    configuration."""
+    miss-rate level, and skips the noise ladder's steps (the link learns its own rate and
+    noise); everything else is the link's configuration."""
     import freealign.temporal.link as link_module
     from freealign import AcceptanceConfig, AlignConfig
 
@@ -663,4 +663,6 @@ def test_the_lag_vote_searches_at_the_prior_miss_rate(monkeypatch):
                             collab_motion=None)
     assert len(seen) == 1 and seen[0].max_miss_rate is None
     assert seen[0].centre_noise_m == 0.12 and seen[0].acceptance.min_margin == 10.0
+    assert [c.centre_noise_m for c in seen[0].levels()] == [0.12, 0.4]
     assert align_cfg.max_miss_rate == 0.5  # the single-frame default keeps its level
+    assert [c.centre_noise_m for c in align_cfg.levels()] == pytest.approx([0.12, 0.24, 0.4])

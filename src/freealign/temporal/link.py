@@ -923,7 +923,9 @@ class LinkTracker:
         timestamp_s: float | None = None,
     ) -> LinkResult:
         """:meth:`update` for a message that may be late: pair it with the ego's buffered frame
-        of its capture time (module docstring, *Lag*).
+        of its capture time (module docstring, *Lag*). The temporal search that votes for the
+        lag runs at ``config.align`` without its miss-rate level and noise ladder steps
+        (``max_miss_rate=None``, ``noise_step=None``): the link learns its own rate and noise.
 
         Args:
             ego_history: ``L`` arrays ``(N_k, 7)``, the ego's recent frames, newest first (as
