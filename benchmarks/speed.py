@@ -338,6 +338,7 @@ def run_v2xsim_pairs(data: Path, n_pairs: int) -> dict:
     cpu = {p: [] for p in PATHS}
     counts = {p: {"accepted": 0, "correct": 0, "false_accepts": 0} for p in PATHS}
     n_differ = 0
+    first_results: list[AlignResult] = []
     for i, c in enumerate(tqdm(cases, desc="v2xsim pairs", unit="pair")):
         got = {}
         for path in PATHS if i % 2 == 0 else PATHS[::-1]:
@@ -352,10 +353,28 @@ def run_v2xsim_pairs(data: Path, n_pairs: int) -> dict:
             counts[path]["correct"] += right
             counts[path]["false_accepts"] += r.success and not right
         n_differ += len(PATHS) > 1 and not same_result(*got.values())
+        first_results.append(got[PATHS[0]])
+    alone = None
+    if len(PATHS) > 1:
+        # the first path again over the same pairs, with no call of the other between: the
+        # interleaved calls evict its caches with the other path's working set
+        alone_wall: list[float] = []
+        alone_cpu: list[float] = []
+        n_same = 0
+        with kernel.use(PATHS[0]):
+            for c in tqdm(cases, desc=f"v2xsim pairs, {PATHS[0]} alone", unit="pair"):
+                with clocks(alone_wall, alone_cpu):
+                    r = align(c.ego_boxes, c.collab_boxes, ego_labels=c.ego_labels,
+                              collab_labels=c.collab_labels, ego_scores=c.ego_scores,
+                              collab_scores=c.collab_scores)
+                n_same += same_result(r, first_results[len(alone_wall) - 1])
+        alone = {"path": PATHS[0], "wall": stats_ms(alone_wall), "cpu": stats_ms(alone_cpu),
+                 "n_same": n_same}
     return {"n_pairs": len(cases), "n_solvable": sum(c.n_common >= 3 for c in cases),
             "n_paths_differ": n_differ,
             "paths": {p: {"wall": stats_ms(wall[p]), "cpu": stats_ms(cpu[p]), **counts[p]}
-                      for p in PATHS}}
+                      for p in PATHS},
+            "alone": alone}
 
 
 def test_frames(data: Path) -> list[list[Frame]]:
@@ -559,7 +578,17 @@ def report_v2xsim(v: dict, targets: list[dict]) -> list[str]:
                "correct", "false accepts"],
               [[p, fmt(r["wall"]["median_ms"]), fmt(r["wall"]["p95_ms"]),
                 fmt(r["cpu"]["median_ms"]), fmt(r["cpu"]["p95_ms"]), r["accepted"],
-                r["correct"], r["false_accepts"]] for p, r in pairs["paths"].items()])]
+                r["correct"], r["false_accepts"]] for p, r in pairs["paths"].items()]
+              + ([[f"{a['path']}, alone", fmt(a["wall"]["median_ms"]), fmt(a["wall"]["p95_ms"]),
+                   fmt(a["cpu"]["median_ms"]), fmt(a["cpu"]["p95_ms"]),
+                   f"the same results on {a['n_same']} of {pairs['n_pairs']} pairs", "", ""]]
+                 if (a := pairs.get("alone")) else []))]
+    if pairs.get("alone"):
+        md.append(f"\nThe paths alternate call by call, so that the machine's drift falls on both; "
+                  f"`{pairs['alone']['path']}, alone` is a second pass over the same pairs with "
+                  "no call of the other path between (what a program that runs one path sees: "
+                  "the other path's working set no longer evicts its caches). The targets are "
+                  "judged on the alternating row.\n")
     best = pairs["paths"][PATHS[0]]["wall"]
     targets.append({"target": f"V2X-Sim pairs median <= {V2XSIM_TARGET_MEDIAN_MS:g} ms",
                     "measured": best["median_ms"],
