@@ -75,6 +75,7 @@ from tqdm import tqdm
 
 from freealign import AlignResult, LinkTracker, TemporalAligner, align, kernel
 from freealign.baselines.classic import greedy_align
+from freealign.datasets.cases import PairCase
 from freealign.datasets.records import Frame
 from freealign.datasets.v2xsim import load_v2xsim
 from freealign.evaluation.metrics import CORRECT_TRANSLATION_M
@@ -327,6 +328,13 @@ def clocks(wall: list[float], cpu: list[float]) -> Iterator[None]:
     wall.append(time.perf_counter() - w)
 
 
+def align_case(c: PairCase) -> AlignResult:
+    """``align`` on one pair case, its labels and scores passed."""
+    return align(c.ego_boxes, c.collab_boxes, ego_labels=c.ego_labels,
+                 collab_labels=c.collab_labels, ego_scores=c.ego_scores,
+                 collab_scores=c.collab_scores)
+
+
 def run_v2xsim_pairs(data: Path, n_pairs: int) -> dict:
     """One ``align`` per path on every S-th ordered agent pair of the test split."""
     cases = list(split_cases("v2xsim-test", data))
@@ -343,9 +351,7 @@ def run_v2xsim_pairs(data: Path, n_pairs: int) -> dict:
         got = {}
         for path in PATHS if i % 2 == 0 else PATHS[::-1]:
             with kernel.use(path), clocks(wall[path], cpu[path]):
-                got[path] = align(c.ego_boxes, c.collab_boxes, ego_labels=c.ego_labels,
-                                  collab_labels=c.collab_labels, ego_scores=c.ego_scores,
-                                  collab_scores=c.collab_scores)
+                got[path] = align_case(c)
             r = got[path]
             right = (r.success and c.n_common >= 3
                      and pose_error(r.transform, c.T_true)[0] <= CORRECT_TRANSLATION_M)
@@ -362,12 +368,11 @@ def run_v2xsim_pairs(data: Path, n_pairs: int) -> dict:
         alone_cpu: list[float] = []
         n_same = 0
         with kernel.use(PATHS[0]):
-            for c in tqdm(cases, desc=f"v2xsim pairs, {PATHS[0]} alone", unit="pair"):
+            for c, before in tqdm(zip(cases, first_results, strict=True), total=len(cases),
+                                  desc=f"v2xsim pairs, {PATHS[0]} alone", unit="pair"):
                 with clocks(alone_wall, alone_cpu):
-                    r = align(c.ego_boxes, c.collab_boxes, ego_labels=c.ego_labels,
-                              collab_labels=c.collab_labels, ego_scores=c.ego_scores,
-                              collab_scores=c.collab_scores)
-                n_same += same_result(r, first_results[len(alone_wall) - 1])
+                    r = align_case(c)
+                n_same += same_result(r, before)
         alone = {"path": PATHS[0], "wall": stats_ms(alone_wall), "cpu": stats_ms(alone_cpu),
                  "n_same": n_same}
     return {"n_pairs": len(cases), "n_solvable": sum(c.n_common >= 3 for c in cases),
@@ -567,6 +572,7 @@ GROWTH_MIN_LARGEST_N = 80
 def report_v2xsim(v: dict, targets: list[dict]) -> list[str]:
     """The V2X-Sim sections of the Markdown; appends their targets."""
     pairs, temporal, link = v["pairs"], v["temporal"], v["link_tracker"]
+    a = pairs.get("alone")  # the first path alone, after the alternating pass
     scenes = ", ".join(map(str, V2XSIM_TEST_SCENES))
     md = [f"\n## V2X-Sim, held-out test split (scenes {scenes}; `{v['data']}`)\n\n",
           (f"Real pairs: {pairs['n_pairs']} ordered agent pairs (every S-th), "
@@ -580,15 +586,15 @@ def report_v2xsim(v: dict, targets: list[dict]) -> list[str]:
                 fmt(r["cpu"]["median_ms"]), fmt(r["cpu"]["p95_ms"]), r["accepted"],
                 r["correct"], r["false_accepts"]] for p, r in pairs["paths"].items()]
               + ([[f"{a['path']}, alone", fmt(a["wall"]["median_ms"]), fmt(a["wall"]["p95_ms"]),
-                   fmt(a["cpu"]["median_ms"]), fmt(a["cpu"]["p95_ms"]),
-                   f"the same results on {a['n_same']} of {pairs['n_pairs']} pairs", "", ""]]
-                 if (a := pairs.get("alone")) else []))]
-    if pairs.get("alone"):
+                   fmt(a["cpu"]["median_ms"]), fmt(a["cpu"]["p95_ms"]), "–", "–", "–"]]
+                 if a else []))]
+    if a:
         md.append(f"\nThe paths alternate call by call, so that the machine's drift falls on both; "
-                  f"`{pairs['alone']['path']}, alone` is a second pass over the same pairs with "
-                  "no call of the other path between (what a program that runs one path sees: "
-                  "the other path's working set no longer evicts its caches). The targets are "
-                  "judged on the alternating row.\n")
+                  f"`{a['path']}, alone` is a second pass over the same pairs with no call of "
+                  "the other path between (what a program that runs one path sees: the other "
+                  "path's working set no longer evicts its caches); its results are those of "
+                  f"the alternating pass on {a['n_same']} of {pairs['n_pairs']} pairs. The "
+                  "targets are judged on the alternating row.\n")
     best = pairs["paths"][PATHS[0]]["wall"]
     targets.append({"target": f"V2X-Sim pairs median <= {V2XSIM_TARGET_MEDIAN_MS:g} ms",
                     "measured": best["median_ms"],

@@ -88,9 +88,9 @@ class AlignConfig:
             a level every ``noise_step`` times the noise of the one before (2: 0.1, 0.2 and
             0.4 m), tried in order; a step less than ``sqrt(noise_step)`` below
             ``max_centre_noise_m`` merges into it (3: 0.1 and 0.4 m), and at most
-            :data:`MAX_NOISE_STEPS` levels follow the first. A detector between two levels is weighed too loosely at
-            the upper one (each match's evidence diluted) and loses true matches at the lower
-            one. None: ``max_centre_noise_m`` alone (the ladder's default was chosen on the
+            :data:`MAX_NOISE_STEPS` levels follow the first. A detector between two levels is
+            weighed too loosely at the upper one (each match's evidence diluted) and loses
+            true matches at the lower one. None: ``max_centre_noise_m`` alone (the ladder's default was chosen on the
             tuning split, docs/trust.md).
         noise_step_decoy_share: a level of the ladder below ``max_centre_noise_m`` runs its
             decoy test at this share of ``acceptance.decoy_level``: it is one more look at a
@@ -268,12 +268,13 @@ class AlignConfig:
         levels = [self]
         if self.calibrate_heading and self.heading_tolerance_deg is not None and f > 1.0:
             levels.append(wide)
-        *steps, top = self._noise_ladder() or [None]
-        # a step below the top is one more look at a pair that shares nothing
-        step = wide if acc.decoy_level is None else replace(wide, acceptance=replace(
-            acc, decoy_level=acc.decoy_level * self.noise_step_decoy_share))
-        levels += [replace(step, centre_noise_m=noise) for noise in steps]
-        if top is not None:
+        ladder = self._noise_ladder()
+        if ladder:
+            *steps, top = ladder
+            # a step below the top is one more look at a pair that shares nothing
+            step = wide if acc.decoy_level is None else replace(wide, acceptance=replace(
+                acc, decoy_level=acc.decoy_level * self.noise_step_decoy_share))
+            levels += [replace(step, centre_noise_m=noise) for noise in steps]
             levels.append(replace(wide, centre_noise_m=top))
         return tuple(levels)
 
