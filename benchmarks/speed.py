@@ -362,8 +362,8 @@ def run_v2xsim_pairs(data: Path, n_pairs: int) -> dict:
         first_results.append(got[PATHS[0]])
     alone = None
     if len(PATHS) > 1:
-        # the first path again over the same pairs, with no call of the other between: the
-        # interleaved calls evict its caches with the other path's working set
+        # the first path again over the same pairs, with no call of the other between (the
+        # other path's calls may evict its caches; a later pass, so the drift is not cancelled)
         alone_wall: list[float] = []
         alone_cpu: list[float] = []
         n_same = 0
@@ -590,11 +590,12 @@ def report_v2xsim(v: dict, targets: list[dict]) -> list[str]:
                  if a else []))]
     if a:
         md.append(f"\nThe paths alternate call by call, so that the machine's drift falls on both; "
-                  f"`{a['path']}, alone` is a second pass over the same pairs with no call of "
-                  "the other path between (what a program that runs one path sees: the other "
-                  "path's working set no longer evicts its caches); its results are those of "
-                  f"the alternating pass on {a['n_same']} of {pairs['n_pairs']} pairs. The "
-                  "targets are judged on the alternating row.\n")
+                  f"`{a['path']}, alone` is a later pass over the same pairs with no call of "
+                  "the other path between (what a program that runs one path sees), whose "
+                  "results are those of the alternating pass on "
+                  f"{a['n_same']} of {pairs['n_pairs']} pairs. Being later, it does not cancel "
+                  "the drift: it tells whether the alternation slows the path only over "
+                  "several runs. The targets are judged on the alternating row.\n")
     best = pairs["paths"][PATHS[0]]["wall"]
     targets.append({"target": f"V2X-Sim pairs median <= {V2XSIM_TARGET_MEDIAN_MS:g} ms",
                     "measured": best["median_ms"],
