@@ -312,6 +312,26 @@ def test_each_buffered_frame_raises_the_evidence_thresholds_by_ln_l():
         cfg.acceptance.min_log_likelihood_ratio + np.log(5))
 
 
+def test_the_corrected_configuration_is_made_once_per_configuration_and_buffer():
+    """Every message of a stream gets the same corrected configuration object, so its levels
+    are derived once; an equal but distinct configuration, or another buffer length, gets its
+    own, and a configuration kept in the cache keeps its object alive (no reused id)."""
+    from freealign.temporal.search import _MAX_CORRECTED, _corrected
+
+    cfg = AlignConfig(centre_noise_m=0.11)
+    five = _corrected(cfg, 5)
+    assert _corrected(cfg, 5) is five
+    assert _corrected(cfg, 4) is not five
+    assert _corrected(cfg, 4).acceptance.min_margin == pytest.approx(
+        cfg.acceptance.min_margin + np.log(4))
+    twin = AlignConfig(centre_noise_m=0.11)
+    assert _corrected(twin, 5) is not five and _corrected(twin, 5) == five
+    for k in range(_MAX_CORRECTED + 1):  # the cache is bounded: it starts over when full
+        _corrected(AlignConfig(centre_noise_m=0.1 + 0.001 * k), 5)
+    again = _corrected(cfg, 5)
+    assert again == five and _corrected(cfg, 5) is again
+
+
 def test_the_frame_the_lag_names_is_refined_not_searched_again(monkeypatch):
     # frame 0 aligns on the static objects; the moving ones name frame 4: the pose is moved
     # there and refined, without a second search

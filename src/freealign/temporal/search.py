@@ -251,17 +251,33 @@ class _Buffer:
                          for g, T in zip(self.graphs, self.moved)])
 
 
+_CORRECTED: dict[tuple[int, int], tuple[AlignConfig, AlignConfig]] = {}
+""":func:`_corrected`'s configurations by (``id(cfg)``, frames), each kept with its ``cfg``."""
+_MAX_CORRECTED = 32
+
+
 def _corrected(cfg: AlignConfig, n_frames: int) -> AlignConfig:
     """``cfg`` with its evidence thresholds raised by ``ln(n_frames)`` nats: each buffered
     frame is one more chance for a coincidental alignment, and the correction (Bonferroni on
-    likelihood ratios) keeps a message's risk of one at that of a single :func:`align`."""
+    likelihood ratios) keeps a message's risk of one at that of a single :func:`align`.
+    The same configuration object for the same ``cfg`` object and ``n_frames`` (configurations
+    are frozen), so that its levels and search configurations are derived once, not once per
+    message."""
     if n_frames < 2:
         return cfg
+    key = (id(cfg), n_frames)
+    known = _CORRECTED.get(key)
+    if known is not None and known[0] is cfg:
+        return known[1]
     extra = float(np.log(n_frames))
     acc = cfg.acceptance
-    return replace(cfg, acceptance=replace(
+    corrected = replace(cfg, acceptance=replace(
         acc, min_log_likelihood_ratio=acc.min_log_likelihood_ratio + extra,
         min_margin=acc.min_margin + extra))
+    if len(_CORRECTED) >= _MAX_CORRECTED:
+        _CORRECTED.clear()
+    _CORRECTED[key] = (cfg, corrected)
+    return corrected
 
 
 def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDArray],
