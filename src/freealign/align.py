@@ -22,7 +22,6 @@ from freealign.geometry import (
 from freealign.graph import (
     SalientGraph,
     build_graph,
-    graph_of_checked,
     half_turn_distance,
     wrap_half_turn,
 )
@@ -814,9 +813,8 @@ def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg:
 
 def mirrored(graph: SalientGraph) -> SalientGraph:
     """The graph of ``graph``'s boxes mirrored (``y -> -y``, ``yaw -> -yaw``): the same
-    distances, the opposite handedness."""
-    return graph_of_checked(mirror_boxes(graph.boxes), scores=graph.scores,
-                            labels=graph.labels)
+    distances, the opposite handedness; built once per graph (:attr:`SalientGraph.mirror`)."""
+    return graph.mirror
 
 
 def decoy_evidence(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,

@@ -13,11 +13,13 @@ is also invariant to flipping a box's yaw by pi (detectors cannot always tell fr
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import as_boxes, as_per_box
+from freealign.geometry import mirror_boxes
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
 
@@ -65,6 +67,15 @@ class SalientGraph:
     @property
     def n_nodes(self) -> int:
         return int(self.boxes.shape[0])
+
+    @cached_property
+    def mirror(self) -> SalientGraph:
+        """The graph of these boxes mirrored (``y -> -y``, ``yaw -> -yaw``): the same
+        distances, the opposite handedness (the decoy of the acceptance test). Built once per
+        graph: every noise level, and every buffered frame a message is searched against,
+        uses the same one."""
+        return graph_of_checked(mirror_boxes(self.boxes), scores=self.scores,
+                                labels=self.labels)
 
 
 def build_graph(

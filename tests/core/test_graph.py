@@ -97,6 +97,21 @@ def test_mirror_flips_direction_sign(seed, n):
     assert np.abs(wrap_half_turn(h.direction - g.direction.astype(np.float64)))[off].max() > 0.05
 
 
+def test_the_mirror_graph_is_the_graph_of_the_mirrored_boxes_built_once():
+    boxes = layout(7, 9)
+    labels, scores = np.arange(9) % 2, np.linspace(0.5, 0.9, 9)
+    g = build_graph(boxes, labels=labels, scores=scores)
+    mirrored = boxes.copy()
+    mirrored[:, 1] *= -1
+    mirrored[:, 6] *= -1
+    h = build_graph(mirrored, labels=labels, scores=scores)
+    m = g.mirror
+    assert g.mirror is m  # every level and buffered frame reuses it
+    for name in ("boxes", "centres", "labels", "scores", "heading_reliable", "distance",
+                 "direction", "relative_yaw"):
+        assert np.array_equal(getattr(m, name), getattr(h, name)), name
+
+
 def test_attributes_by_hand():
     boxes = np.array([
         [0.0, 0.0, 0.8, 4.5, 1.8, 1.5, 0.0],          # heading +x
