@@ -73,9 +73,26 @@ class SalientGraph:
         """The graph of these boxes mirrored (``y -> -y``, ``yaw -> -yaw``): the same
         distances, the opposite handedness (the decoy of the acceptance test). Built once per
         graph: every noise level, and every buffered frame a message is searched against,
-        uses the same one."""
-        return graph_of_checked(mirror_boxes(self.boxes), scores=self.scores,
-                                labels=self.labels)
+        uses the same one. Derived from this graph, not rebuilt: the distances and which
+        headings are reliable are the same, the angles change sign (wrapped back into
+        ``[-pi/2, pi/2)``)."""
+        boxes = mirror_boxes(self.boxes)
+        return SalientGraph(boxes=boxes, centres=boxes[:, :2].copy(), labels=self.labels,
+                            scores=self.scores, heading_reliable=self.heading_reliable,
+                            distance=self.distance, direction=_negated(self.direction),
+                            relative_yaw=_negated(self.relative_yaw))
+
+
+_HALF_PI32 = np.float32(np.pi / 2)
+_PI32 = np.float32(np.pi)
+
+
+def _negated(angle: NDArray[np.float32]) -> NDArray[np.float32]:
+    """``-angle`` modulo pi, for float32 angles in ``[-pi/2, pi/2]``: back in
+    ``[-pi/2, pi/2)``."""
+    out = -angle
+    out[out >= _HALF_PI32] -= _PI32
+    return out
 
 
 def build_graph(
