@@ -354,6 +354,39 @@ def test_the_frame_the_lag_names_is_refined_not_searched_again(monkeypatch):
     assert dt < 0.05 and dr < 0.1
 
 
+@pytest.mark.parametrize("std_s, matched", [(0.04, 2), (0.06, 0)])
+def test_a_weak_motion_constraint_names_the_frame_over_the_evidence(monkeypatch, std_s,
+                                                                     matched):
+    """Every frame of a static scene aligns. The frame-level evidence favours frame 0 by 5
+    nats; the sub-frame fit puts the message at frame 2 with a standard deviation above a
+    quarter period (not observable). Up to MOTION_DECIDES_STD_S (50 ms) the fit names the
+    matched frame, beyond it the evidence does; either way the lag stays a guess."""
+    from freealign.temporal import search
+    from freealign.temporal.subframe import SubframeFit
+
+    assert search.OBSERVABLE_STD_PERIODS * PERIOD_S < 0.04 <= search.MOTION_DECIDES_STD_S < 0.06
+    history, collab, odometry, _, _ = _scenario(5, lag=2, n_static=14, n_moving=0)
+    times = -PERIOD_S * np.arange(len(history))
+
+    def fit_at_frame_2(buf, k):
+        pose = (buf.judged(k) if buf.first >= 0 else buf.results[k]).transform
+        return SubframeFit(delta_s=float(times[2] - times[k]), std_s=std_s, transform=pose,
+                           n_used=6)
+
+    original = search._Buffer.evidence
+
+    def evidence_favouring_frame_0(buf, first):
+        evidence = original(buf, first)
+        return np.where(np.arange(len(evidence)) == 0, evidence.max() + 5.0, evidence)
+
+    monkeypatch.setattr(search._Buffer, "subframe", fit_at_frame_2)
+    monkeypatch.setattr(search._Buffer, "evidence", evidence_favouring_frame_0)
+    res = align_temporal(history, collab, odometry, period_s=PERIOD_S)
+    assert res.success, res.reason
+    assert res.matched_frame == matched
+    assert not res.lag_observable
+
+
 def test_the_named_frame_is_judged_at_the_level_that_accepted(monkeypatch):
     # 0.25 m of centre noise on the message against a first level of 0.05 m: only a later
     # level of the noise ladder accepts, and the frame the lag names must be judged at that

@@ -72,6 +72,16 @@ OBSERVABLE_STD_PERIODS = 0.25
 """A sub-frame offset whose standard deviation is at most this fraction of the frame period
 makes the lag observable (it names one frame at about 2 sigma)."""
 
+MOTION_DECIDES_STD_S = 0.05
+"""Where the sub-frame offset does not make the lag observable but its standard deviation is
+at most this (s), the frame nearest to it is the matched frame, not the frame with the most
+evidence (the lag stays unobservable). The frame-level evidence follows which ego frame
+detected more of the common objects; a weak motion constraint names the frame better. Chosen
+on tuning data only (``benchmarks/temporal.py``, the 10 Hz presets at seed 1 and V2X-Sim's
+tuning scenes at 5 Hz, where it equals the quarter period): moving cases' sync accuracy dair
+67.3 -> 72.5 %, opv2v 76.3 -> 81.0 %, V2X-Sim 86.0 % either way; at 0.1 s (V2X-Sim's half
+period) V2X-Sim fell to 84.6 %."""
+
 MAX_SPEED_MPS = 20.0
 """Tracks of the ego's own frames allow objects up to this speed (m/s) at their first step."""
 
@@ -314,6 +324,9 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
         observable = bool(evidence[best] >= evidence.max() - LAG_MARGIN_NATS)
     else:
         best = int(np.argmax(evidence))
+        if fit is not None and fit.std_s <= MOTION_DECIDES_STD_S:
+            # a weak motion constraint names the frame better than the frame-level evidence
+            best = int(np.argmin(np.abs(times - times[first] - fit.delta_s)))
         if not buf.judged(best).success:
             best = first
         others = np.delete(evidence, best)
