@@ -295,8 +295,9 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
             motions: dict[int, Motion] | None = None) -> TemporalResult:
     """Full alignment on the newest frame that accepts, its pose moved into every other frame
     and refined there; then the lag: from the objects' motion when it constrains the offset
-    (the nearest frame, if its refined pose passes), else from the frame-level evidence; then
-    the sub-frame offset.
+    (the nearest frame, if its refined pose passes; also when it constrains it only weakly,
+    within ``MOTION_DECIDES_STD_S``), else from the frame-level evidence; then the sub-frame
+    offset.
     ``motions``: the buffer's :class:`~freealign.temporal.tracks.Motion` per frame, filled
     as they are computed (kept by a streaming caller while its buffer stays the same)."""
     buf = _Buffer(ego_graphs, gb, odometry, times, cfg, prior, motions)
