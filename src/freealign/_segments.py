@@ -12,18 +12,19 @@ def first_per_group(group: NDArray[np.int64], key: NDArray, tie: NDArray[np.int6
     first) of each distinct ``group`` value, in increasing group order: the first element of
     each group after ``np.lexsort((tie, key, group))``.
 
-    One stable sort by ``group`` and two grouped minimums instead of the three-key sort (the
-    numpy path's association runs it on every (transform, node, node) triple within the gate:
-    about 10x faster at 250,000 elements); a key with NaN takes the sort."""
+    One stable sort by ``group`` (none when it is sorted already) and two grouped minimums
+    instead of the three-key sort, which the numpy path's association and MASS run on every
+    (transform, node, node) triple within the gate: at 250,000 elements about 8x faster for
+    sorted groups, 2x for unsorted ones. A ``key`` or ``tie`` with NaN takes the sort."""
     group, key, tie = np.asarray(group), np.asarray(key), np.asarray(tie)
     if len(group) == 0:
         return np.zeros(0, dtype=np.int64)
-    if key.dtype.kind == "f" and not np.isfinite(key).all():
+    if any(a.dtype.kind == "f" and not np.isfinite(a).all() for a in (key, tie)):
         order = np.lexsort((tie, key, group))
         g = group[order]
         first = np.ones(len(order), dtype=bool)
         first[1:] = g[1:] != g[:-1]
-        return order[first]
+        return order[first].astype(np.int64)
     if (group[1:] >= group[:-1]).all():
         order = np.arange(len(group))
         g = group

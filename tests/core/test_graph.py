@@ -112,6 +112,28 @@ def test_the_mirror_graph_is_the_graph_of_the_mirrored_boxes_built_once():
         assert np.array_equal(getattr(m, name), getattr(h, name)), name
 
 
+def test_the_mirror_graph_keeps_its_angles_in_range_on_the_axes():
+    """Yaws of exactly 0 and +-pi/2 and edges along the axes put angles on the wrap boundary:
+    the mirror's stay in [-pi/2, pi/2) and equal the rebuilt mirror's modulo pi; its reliable
+    headings are the graph's own (here built with a larger aspect ratio than the default)."""
+    boxes = np.array([[0.0, 0.0, 0.8, 4.5, 1.9, 1.6, 0.0],
+                      [10.0, 0.0, 0.8, 4.5, 1.9, 1.6, np.pi / 2],
+                      [0.0, 10.0, 0.8, 4.5, 1.9, 1.6, -np.pi / 2],
+                      [10.0, 10.0, 0.8, 2.5, 1.9, 1.6, np.pi]])
+    g = build_graph(boxes, min_aspect_ratio=2.0)
+    mirrored = boxes.copy()
+    mirrored[:, 1] *= -1
+    mirrored[:, 6] *= -1
+    h = build_graph(mirrored, min_aspect_ratio=2.0)
+    half = np.float32(np.pi / 2)
+    for name in ("direction", "relative_yaw"):
+        angle = getattr(g.mirror, name)
+        assert angle.dtype == np.float32 and (angle >= -half).all() and (angle < half).all()
+        assert np.abs(wrap_half_turn(angle.astype(np.float64) - getattr(h, name))).max() < 1e-6
+    assert g.heading_reliable.tolist() == [True, True, True, False]
+    np.testing.assert_array_equal(g.mirror.heading_reliable, g.heading_reliable)
+
+
 def test_attributes_by_hand():
     boxes = np.array([
         [0.0, 0.0, 0.8, 4.5, 1.8, 1.5, 0.0],          # heading +x

@@ -35,6 +35,9 @@ def test_first_per_group_is_the_first_after_the_three_key_sort(seed, size, n_gro
     if kind == "nan" and size:
         key[rng.random(size) < 0.3] = np.nan
     tie = rng.integers(0, 3, size)
+    if kind == "nan" and size and seed % 2:  # a float tie with NaN
+        tie = tie.astype(np.float64)
+        tie[rng.random(size) < 0.3] = np.nan
     got = first_per_group(group, key, tie)
     assert got.dtype == np.int64
     np.testing.assert_array_equal(got, by_lexsort(group, key, tie))

@@ -326,8 +326,12 @@ def test_the_corrected_configuration_is_made_once_per_configuration_and_buffer()
         cfg.acceptance.min_margin + np.log(4))
     twin = AlignConfig(centre_noise_m=0.11)
     assert _corrected(twin, 5) is not five and _corrected(twin, 5) == five
-    for k in range(_MAX_CORRECTED + 1):  # the cache is bounded: it starts over when full
-        _corrected(AlignConfig(centre_noise_m=0.1 + 0.001 * k), 5)
+    from freealign.temporal import search
+
+    for k in range(3 * _MAX_CORRECTED):  # short-lived configurations, ids reused
+        other = AlignConfig(centre_noise_m=0.1 + 0.001 * k)
+        assert _corrected(other, 5).centre_noise_m == other.centre_noise_m
+        assert len(search._CORRECTED) <= _MAX_CORRECTED  # bounded: it starts over when full
     again = _corrected(cfg, 5)
     assert again == five and _corrected(cfg, 5) is again
 
@@ -354,37 +358,48 @@ def test_the_frame_the_lag_names_is_refined_not_searched_again(monkeypatch):
     assert dt < 0.05 and dr < 0.1
 
 
-@pytest.mark.parametrize("std_s, matched", [(0.04, 2), (0.06, 0)])
-def test_a_weak_motion_constraint_names_the_frame_over_the_evidence(monkeypatch, std_s,
-                                                                     matched):
-    """Every frame of a static scene aligns. The frame-level evidence favours frame 0 by 5
-    nats; the sub-frame fit puts the message at frame 2 with a standard deviation above a
-    quarter period (not observable). Up to MOTION_DECIDES_STD_S (50 ms) the fit names the
-    matched frame, beyond it the evidence does; either way the lag stays a guess."""
+@pytest.mark.parametrize("std_s, refit_std_s, lead, matched, observable", [
+    (0.04, 0.04, 5.0, 2, False),  # a weak constraint names frame 2; the lag is a guess
+    (0.06, 0.06, 5.0, 0, False),  # beyond MOTION_DECIDES_STD_S the evidence names frame 0
+    (0.04, 0.01, 5.0, 2, False),  # tight at frame 2, but frame 0's evidence rules it out
+    (0.04, 0.01, 2.0, 2, True),   # tight at frame 2 and not ruled out: observable
+])
+def test_a_weak_motion_constraint_names_the_frame_over_the_evidence(
+        monkeypatch, std_s, refit_std_s, lead, matched, observable):
+    """Every frame of a static scene aligns. The frame-level evidence favours frame 0 by
+    ``lead`` nats; the sub-frame fit against frame 0 puts the message at frame 2 with a
+    standard deviation above a quarter period, and the fit against frame 2 has
+    ``refit_std_s``. Up to MOTION_DECIDES_STD_S (50 ms) the fit names the matched frame,
+    beyond it the evidence does; the lag is observable only as when the motion constrains the
+    offset: a tight fit at the frame it names, which the evidence does not rule out
+    (LAG_MARGIN_NATS)."""
     from freealign.temporal import search
     from freealign.temporal.subframe import SubframeFit
 
     assert search.OBSERVABLE_STD_PERIODS * PERIOD_S < 0.04 <= search.MOTION_DECIDES_STD_S < 0.06
+    assert 0.01 <= search.OBSERVABLE_STD_PERIODS * PERIOD_S
+    assert 2.0 < search.LAG_MARGIN_NATS < 5.0
     history, collab, odometry, _, _ = _scenario(5, lag=2, n_static=14, n_moving=0)
     times = -PERIOD_S * np.arange(len(history))
 
     def fit_at_frame_2(buf, k):
         pose = (buf.judged(k) if buf.first >= 0 else buf.results[k]).transform
-        return SubframeFit(delta_s=float(times[2] - times[k]), std_s=std_s, transform=pose,
-                           n_used=6)
+        return SubframeFit(delta_s=float(times[2] - times[k]),
+                           std_s=std_s if k == 0 else refit_std_s, transform=pose, n_used=6)
 
     original = search._Buffer.evidence
 
     def evidence_favouring_frame_0(buf, first):
         evidence = original(buf, first)
-        return np.where(np.arange(len(evidence)) == 0, evidence.max() + 5.0, evidence)
+        assert np.ptp(evidence) < 0.5  # the static scene's frames are alike
+        return np.where(np.arange(len(evidence)) == 0, evidence.max() + lead, evidence)
 
     monkeypatch.setattr(search._Buffer, "subframe", fit_at_frame_2)
     monkeypatch.setattr(search._Buffer, "evidence", evidence_favouring_frame_0)
     res = align_temporal(history, collab, odometry, period_s=PERIOD_S)
     assert res.success, res.reason
     assert res.matched_frame == matched
-    assert not res.lag_observable
+    assert res.lag_observable == observable
 
 
 def test_the_named_frame_is_judged_at_the_level_that_accepted(monkeypatch):

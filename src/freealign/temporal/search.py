@@ -18,7 +18,10 @@ frame is taken only if its refinement passes at the level that accepted the pose
 and decoy evidence of the search that accepted it). When the objects' relative motion
 constrains the offset (its standard deviation at most a quarter period), the frame nearest to
 it is taken and fitted again; the lag counts as observable unless the frame-level evidence
-rules that frame out. Otherwise the frame with the most evidence is taken, as in the paper.
+rules that frame out. When it constrains the offset only weakly (at most
+``MOTION_DECIDES_STD_S``), the frame nearest to it is taken too, and the lag is not called
+observable on that alone. Otherwise the frame with the most evidence is taken, as in the
+paper.
 ``clock_offset_s`` is the matched frame's time plus the fitted offset, combined,
 precision-weighted, with the prior that the message lies within that frame's period (zero
 mean, ``period / sqrt(12)``);
@@ -75,12 +78,15 @@ makes the lag observable (it names one frame at about 2 sigma)."""
 MOTION_DECIDES_STD_S = 0.05
 """Where the sub-frame offset does not make the lag observable but its standard deviation is
 at most this (s), the frame nearest to it is the matched frame, not the frame with the most
-evidence (the lag stays unobservable). The frame-level evidence follows which ego frame
-detected more of the common objects; a weak motion constraint names the frame better. Chosen
-on tuning data only (``benchmarks/temporal.py``, the 10 Hz presets at seed 1 and V2X-Sim's
-tuning scenes at 5 Hz, where it equals the quarter period): moving cases' sync accuracy dair
-67.3 -> 72.5 %, opv2v 76.3 -> 81.0 %, V2X-Sim 86.0 % either way; at 0.1 s (V2X-Sim's half
-period) V2X-Sim fell to 84.6 %."""
+evidence; the lag is observable only if the fit there is tight and the frame-level evidence
+does not rule that frame out (as when the motion constrains it). The frame-level evidence
+follows which ego frame detected more of the common objects; a weak motion constraint names
+the frame better. Chosen on tuning data only (``benchmarks/temporal.py``, the 10 Hz presets
+at seed 1 and V2X-Sim's tuning scenes): moving cases' sync accuracy dair 67.3 -> 72.5 %,
+opv2v 76.3 -> 81.0 %; at 1 or 2 periods instead of 50 ms V2X-Sim's fell 86.0 -> 81.5 / 78.9
+%, at 0.1 s to 84.6 %. An absolute time, so its reach depends on the frame rate: at 5 Hz and
+slower (V2X-Sim) a quarter period is 50 ms or more and the rule never applies; at 10 Hz it
+reaches half a period; at 20 Hz and faster (not measured) a period or more."""
 
 MAX_SPEED_MPS = 20.0
 """Tracks of the ego's own frames allow objects up to this speed (m/s) at their first step."""
@@ -325,19 +331,22 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
         observable = bool(evidence[best] >= evidence.max() - LAG_MARGIN_NATS)
     else:
         best = int(np.argmax(evidence))
-        if fit is not None and fit.std_s <= MOTION_DECIDES_STD_S:
+        by_motion = fit is not None and fit.std_s <= MOTION_DECIDES_STD_S
+        if by_motion:
             # a weak motion constraint names the frame better than the frame-level evidence
             best = int(np.argmin(np.abs(times - times[first] - fit.delta_s)))
         if not buf.judged(best).success:
-            best = first
+            best, by_motion = first, False
         others = np.delete(evidence, best)
         observable = bool(len(others) == 0 or evidence[best] - others.max() >= LAG_MARGIN_NATS)
         if best != first:
             fit = buf.subframe(best)
         if fit is not None and np.isfinite(fit.std_s):
             # a weak motion constraint: the evidence lead may come from common motion that
-            # the refined pose absorbed, so the motion decides
-            observable = buf.constrains(fit)
+            # the refined pose absorbed, so the motion decides; a frame the motion chose is
+            # judged as in the strong case (the frame-level evidence may rule it out)
+            observable = buf.constrains(fit) and not (
+                by_motion and evidence[best] < evidence.max() - LAG_MARGIN_NATS)
     r = buf.judged(best)
     T_k, offset, std = r.transform, float(times[best]), float("inf")
     if fit is not None and np.isfinite(fit.std_s):
