@@ -21,10 +21,7 @@ def first_per_group(group: NDArray[np.int64], key: NDArray, tie: NDArray[np.int6
         return np.zeros(0, dtype=np.int64)
     if any(a.dtype.kind == "f" and not np.isfinite(a).all() for a in (key, tie)):
         order = np.lexsort((tie, key, group))
-        g = group[order]
-        first = np.ones(len(order), dtype=bool)
-        first[1:] = g[1:] != g[:-1]
-        return order[first].astype(np.int64)
+        return order[_run_starts(group[order])].astype(np.int64)
     if (group[1:] >= group[:-1]).all():
         order = np.arange(len(group))
         g = group
@@ -32,13 +29,17 @@ def first_per_group(group: NDArray[np.int64], key: NDArray, tie: NDArray[np.int6
         order = np.argsort(group, kind="stable")
         g = group[order]
     k, t = key[order], tie[order]
-    new = np.ones(len(g), dtype=bool)
-    new[1:] = g[1:] != g[:-1]
+    new = _run_starts(g)
     starts = np.flatnonzero(new)
     member = np.cumsum(new) - 1  # each element's group, 0-based, in increasing group order
     at_min = k == np.minimum.reduceat(k, starts)[member]
     at_min &= t == np.minimum.reduceat(np.where(at_min, t, t.max()), starts)[member]
     picked = np.flatnonzero(at_min)
-    first = np.ones(len(picked), dtype=bool)
-    first[1:] = member[picked[1:]] != member[picked[:-1]]
-    return order[picked[first]].astype(np.int64)
+    return order[picked[_run_starts(member[picked])]].astype(np.int64)
+
+
+def _run_starts(values: NDArray) -> NDArray[np.bool_]:
+    """``(N,)`` True where ``values`` differs from the element before it (always at 0)."""
+    starts = np.ones(len(values), dtype=bool)
+    starts[1:] = values[1:] != values[:-1]
+    return starts

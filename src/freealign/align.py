@@ -317,6 +317,25 @@ class AlignConfig:
         # the configurations at_miss_rate made, one per rate: each keeps its derived levels
         return {}
 
+    def raised_by(self, nats: float) -> AlignConfig:
+        """This configuration with its evidence thresholds (``acceptance.min_log_likelihood_ratio``
+        and ``acceptance.min_margin``) raised by ``nats``: the temporal search's correction for
+        the buffered frames. The same object for the same ``nats`` (configurations are frozen),
+        so that its levels and search configurations are derived once."""
+        level = self._raised.get(nats)
+        if level is None:
+            acc = self.acceptance
+            level = replace(self, acceptance=replace(
+                acc, min_log_likelihood_ratio=acc.min_log_likelihood_ratio + nats,
+                min_margin=acc.min_margin + nats))
+            self._raised[nats] = level
+        return level
+
+    @cached_property
+    def _raised(self) -> dict[float, AlignConfig]:
+        # the configurations raised_by made, one per raise
+        return {}
+
     def mass_config(self) -> MassConfig:
         """The search configuration with this config's tolerances."""
         return self._mass_config

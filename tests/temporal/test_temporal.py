@@ -315,8 +315,9 @@ def test_each_buffered_frame_raises_the_evidence_thresholds_by_ln_l():
 def test_the_corrected_configuration_is_made_once_per_configuration_and_buffer():
     """Every message of a stream gets the same corrected configuration object, so its levels
     are derived once; an equal but distinct configuration, or another buffer length, gets its
-    own, and a configuration kept in the cache keeps its object alive (no reused id)."""
-    from freealign.temporal.search import _MAX_CORRECTED, _corrected
+    own, and short-lived configurations each get theirs (the raise is kept on the
+    configuration, AlignConfig.raised_by)."""
+    from freealign.temporal.search import _corrected
 
     cfg = AlignConfig(centre_noise_m=0.11)
     five = _corrected(cfg, 5)
@@ -326,12 +327,9 @@ def test_the_corrected_configuration_is_made_once_per_configuration_and_buffer()
         cfg.acceptance.min_margin + np.log(4))
     twin = AlignConfig(centre_noise_m=0.11)
     assert _corrected(twin, 5) is not five and _corrected(twin, 5) == five
-    from freealign.temporal import search
-
-    for k in range(3 * _MAX_CORRECTED):  # short-lived configurations, ids reused
+    for k in range(100):  # short-lived configurations, ids reused
         other = AlignConfig(centre_noise_m=0.1 + 0.001 * k)
         assert _corrected(other, 5).centre_noise_m == other.centre_noise_m
-        assert len(search._CORRECTED) <= _MAX_CORRECTED  # bounded: it starts over when full
     again = _corrected(cfg, 5)
     assert again == five and _corrected(cfg, 5) is again
 

@@ -267,33 +267,13 @@ class _Buffer:
                          for g, T in zip(self.graphs, self.moved)])
 
 
-_CORRECTED: dict[tuple[int, int], tuple[AlignConfig, AlignConfig]] = {}
-""":func:`_corrected`'s configurations by (``id(cfg)``, frames), each kept with its ``cfg``."""
-_MAX_CORRECTED = 32
-
-
 def _corrected(cfg: AlignConfig, n_frames: int) -> AlignConfig:
     """``cfg`` with its evidence thresholds raised by ``ln(n_frames)`` nats: each buffered
     frame is one more chance for a coincidental alignment, and the correction (Bonferroni on
     likelihood ratios) keeps a message's risk of one at that of a single :func:`align`.
-    The same configuration object for the same ``cfg`` object and ``n_frames`` (configurations
-    are frozen), so that its levels and search configurations are derived once, not once per
-    message."""
-    if n_frames < 2:
-        return cfg
-    key = (id(cfg), n_frames)
-    known = _CORRECTED.get(key)
-    if known is not None and known[0] is cfg:
-        return known[1]
-    extra = float(np.log(n_frames))
-    acc = cfg.acceptance
-    corrected = replace(cfg, acceptance=replace(
-        acc, min_log_likelihood_ratio=acc.min_log_likelihood_ratio + extra,
-        min_margin=acc.min_margin + extra))
-    if len(_CORRECTED) >= _MAX_CORRECTED:
-        _CORRECTED.clear()
-    _CORRECTED[key] = (cfg, corrected)
-    return corrected
+    The same configuration object for the same ``cfg`` and ``n_frames``
+    (:meth:`AlignConfig.raised_by`), so that its levels are derived once, not per message."""
+    return cfg if n_frames < 2 else cfg.raised_by(float(np.log(n_frames)))
 
 
 def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDArray],
@@ -318,23 +298,28 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
                               lag_evidence=np.full(n, np.nan))
     fit = buf.subframe(first)
     evidence = buf.evidence(first)
+
+    def ruled_out(k: int) -> bool:
+        # another frame's evidence beats frame k's by LAG_MARGIN_NATS: where the motion and
+        # the evidence disagree, neither names the right frame reliably
+        return bool(evidence[k] < evidence.max() - LAG_MARGIN_NATS)
+
     best = first
     if buf.constrains(fit):
         # the objects' relative motion fixes the offset: the nearest frame's refined pose
-        nearest = int(np.argmin(np.abs(times - times[first] - fit.delta_s)))
+        nearest = _named_frame(times, first, fit)
         if nearest != first and buf.judged(nearest).success:
             refit = buf.subframe(nearest)
             if np.isfinite(refit.std_s):
                 best, fit = nearest, refit
-        # observable unless the frame-level evidence rules that frame out: where the two
-        # disagree, neither names the right frame reliably
-        observable = bool(evidence[best] >= evidence.max() - LAG_MARGIN_NATS)
+        # observable unless the frame-level evidence rules that frame out
+        observable = not ruled_out(best)
     else:
         best = int(np.argmax(evidence))
         by_motion = fit is not None and fit.std_s <= MOTION_DECIDES_STD_S
         if by_motion:
             # a weak motion constraint names the frame better than the frame-level evidence
-            best = int(np.argmin(np.abs(times - times[first] - fit.delta_s)))
+            best = _named_frame(times, first, fit)
         if not buf.judged(best).success:
             best, by_motion = first, False
         others = np.delete(evidence, best)
@@ -345,8 +330,7 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
             # a weak motion constraint: the evidence lead may come from common motion that
             # the refined pose absorbed, so the motion decides; a frame the motion chose is
             # judged as in the strong case (the frame-level evidence may rule it out)
-            observable = buf.constrains(fit) and not (
-                by_motion and evidence[best] < evidence.max() - LAG_MARGIN_NATS)
+            observable = buf.constrains(fit) and not (by_motion and ruled_out(best))
     r = buf.judged(best)
     T_k, offset, std = r.transform, float(times[best]), float("inf")
     if fit is not None and np.isfinite(fit.std_s):
@@ -365,6 +349,12 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
                           clock_offset_s=offset, lag_observable=observable,
                           matches=r.matches, score=r.score, reason="ok", evidence=r.evidence,
                           lag_evidence=evidence, clock_offset_std_s=std, matched_frame=best)
+
+
+def _named_frame(times: NDArray[np.float64], first: int, fit: SubframeFit) -> int:
+    """The buffered frame (index into ``times``, s) nearest the capture time that ``fit``, the
+    sub-frame fit against frame ``first``, gives."""
+    return int(np.argmin(np.abs(times - times[first] - fit.delta_s)))
 
 
 def _buffer_spread(times: NDArray[np.float64], offset_s: float, period_s: float) -> float:
