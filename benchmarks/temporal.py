@@ -26,9 +26,12 @@ with the sub-frame estimate, false accepts <= 0.5 % of all cases.
     python benchmarks/temporal.py --data ../shared/data/v2xsim --stride 3 --split tune
     python benchmarks/temporal.py --preset opv2v --set max_miss_rate=None --name temporal_opv2v_off
     python benchmarks/temporal.py --preset opv2v --send-own-box   # results/temporal_opv2v_own.*
+    python benchmarks/temporal.py --preset dair --frames 600 --seed 1 --motion-decides-std-s 0 \
+        --name temporal_dair_seed1_off   # the tuning record of MOTION_DECIDES_STD_S
 
 ``--set KEY=VALUE`` changes an :class:`freealign.AlignConfig` field for both searches, as in
-``trust.py``.
+``trust.py``; ``--motion-decides-std-s S`` the temporal search's ``MOTION_DECIDES_STD_S`` (0:
+the frame with the most evidence wherever the motion does not make the lag observable).
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ from freealign.datasets import AgentFrame
 from freealign.datasets.cases import common_correspondences, count_common
 from freealign.evaluation.splits import sending_own_box, v2xsim_files
 from freealign.geometry import pose_error, se2_from_4x4, se2_inverse
+from freealign.temporal import search as temporal_search
 from freealign.temporal.tracks import associate_frames
 
 BUFFER = 5
@@ -346,8 +350,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                         help="an AlignConfig field for both searches, as in trust.py "
                              "(e.g. max_miss_rate=None); repeatable")
+    parser.add_argument("--motion-decides-std-s", type=float, default=None, metavar="S",
+                        help="the temporal search's MOTION_DECIDES_STD_S (default "
+                             f"{temporal_search.MOTION_DECIDES_STD_S:g} s; 0: the frame with the most "
+                             "evidence wherever the motion does not make the lag observable, "
+                             "the rule before it)")
     args = parser.parse_args(argv)
     config, applied = config_from(args.sets)
+    if args.motion_decides_std_s is not None:
+        temporal_search.MOTION_DECIDES_STD_S = args.motion_decides_std_s
     if args.data is None and args.split != "test":
         parser.error("--split: only with --data (the presets have no split)")
     if args.data is not None and args.send_own_box:
@@ -382,7 +393,8 @@ def main(argv: list[str] | None = None) -> None:
     info = machine_info()
     text = (f"# Temporal alignment: {source_text}\n{machine_markdown(info)}\n"
             f"Buffer {BUFFER} frames; message lag k uniform in 0..{BUFFER - 1}; "
-            f"`AlignConfig` overrides {applied or 'none'}.\n\n"
+            f"`AlignConfig` overrides {applied or 'none'}; the temporal search's "
+            f"`MOTION_DECIDES_STD_S` {temporal_search.MOTION_DECIDES_STD_S:g} s.\n\n"
             f"{summary_table(rows)}\n")
     text += f"\n![timing]({stem}.png)\n"
     write_results(stem, {"machine": info, "settings": {
