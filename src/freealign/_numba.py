@@ -10,12 +10,16 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
 
 * :func:`anchor_scores`: :func:`freealign.mass.anchor_ranking` (the edge histograms and their
   products; integer counts, so exact);
-* :func:`grow`: the expansion of :func:`freealign.mass.search` (edge tests against the first
-  anchor, the next anchors, the mutual best pairs), one first anchor at a time in O(n m)
-  memory instead of the reference's ``(K, n, m)`` batch;
+* :func:`grow`: the expansion of :func:`freealign.mass.search` (its first anchors,
+  :func:`best_ranked`; edge tests against the first anchor, the next anchors, the mutual
+  best pairs), one first anchor at a time in O(n m) memory instead of the reference's
+  ``(K, n, m)`` batch;
 * :func:`first_of_each_row`: the repeats :meth:`freealign.mass.Candidates.unique` drops;
 * :func:`finish_candidates`: the consistency pass and score of the chosen candidates
   (:meth:`freealign.mass.MassResult.finish`), all in one call;
+* :func:`rank_grown`: everything :func:`freealign.align.rank_hypotheses` does after the
+  expansion (the repeats and the largest, the candidates' scores, the hypotheses chosen,
+  finished and scored again), in one call;
 * :func:`associate`: :meth:`freealign.scoring.PairTables.associate` (mutual nearest neighbours
   within the gate under each of K transforms);
 * :func:`score_partners` / :func:`score_transforms`: :meth:`freealign.scoring.PairTables.score`
@@ -42,10 +46,12 @@ import numpy as np
 __all__ = [
     "anchor_scores",
     "associate",
+    "best_ranked",
     "finish_candidates",
     "first_of_each_row",
     "grow",
     "link_tracks",
+    "rank_grown",
     "refine",
     "score_partners",
     "score_transforms",
@@ -165,13 +171,33 @@ def _directions_agree(anchor_reliable, pair_reliable, out_a, out_b, back_a, back
 
 
 @numba.njit(cache=True, nogil=True)
-def grow(Da, Db, dirA, dirB, angle_tol, pair_reliable, node_ok, ranking, ia, ib, tol, sep,
+def best_ranked(ranking, node_ok, k):
+    """The flat indices of the ``k`` best of ``ranking`` ``(n, m)`` where ``node_ok`` (-1
+    elsewhere), best first, ties in index order: the head of the stable descending argsort
+    of :func:`freealign.mass.search`'s first anchors, by a partition instead of a full sort."""
+    n, m = ranking.shape
+    flat = np.empty(n * m, np.float32)
+    for i in range(n):
+        for j in range(m):
+            flat[i * m + j] = -ranking[i, j] if node_ok[i, j] else np.float32(1.0)
+    if k < flat.size:
+        within = np.flatnonzero(flat <= np.partition(flat, k - 1)[k - 1])
+    else:
+        within = np.arange(flat.size)
+    return within[np.argsort(flat[within], kind="mergesort")[:k]]
+
+
+@numba.njit(cache=True, nogil=True)
+def grow(Da, Db, dirA, dirB, angle_tol, pair_reliable, node_ok, ranking, max_first, tol, sep,
          use_heading, max_anchors, max_entries):
-    """The expansion of :func:`freealign.mass.search` for first anchors ``(ia[k], ib[k])``,
-    best ranked first: returns ``partner (K', n)``, ``discrepancy (K', n)`` float32, the
+    """The expansion of :func:`freealign.mass.search` from its first anchors, the
+    ``max_first`` best ranked allowed node pairs (:func:`best_ranked`; fewer when fewer are
+    allowed), best first: returns ``partner (K', n)``, ``discrepancy (K', n)`` float32, the
     anchors ``A, B (K', W)`` (-1 past each one's count) and ``n_anchor (K',)``, with ``K'``
     the first anchors kept under ``max_entries`` and ``W`` the most anchors any one got."""
     n, m = Da.shape[0], Db.shape[0]
+    flat = best_ranked(ranking, node_ok, min(max_first, np.count_nonzero(node_ok)))
+    ia, ib = flat // m, flat % m
     K = ia.shape[0]
     partner = np.full((K, n), -1, np.int64)
     discrepancy = np.full((K, n), np.inf, np.float32)
@@ -1223,6 +1249,92 @@ def finish_candidates(Da, Db, dirA, dirB, angle_tol, pair_reliable, partner, anc
                 e += 1
         offsets[i + 1] = e
     return pairs[:e], offsets, totals
+
+
+@numba.njit(cache=True, nogil=True)
+def rank_grown(partner, anchors_a, anchors_b, n_anchor, discrepancy, weights, max_candidates,
+               max_hypotheses, Da, Db, dirA, dirB, angle_tol, edge_reliable, tol,
+               edge_heading, ca, cb, node_ok, pair_reliable, yaw_diff, gate2, heading_limit,
+               use_heading, size_diff, consts, heading_outlier_rate, min_match_llr, radius2,
+               unexplained_nats):
+    """:func:`freealign.align.rank_hypotheses` after the expansion, in one call, for the grown
+    candidates ``partner`` ``(K, n)`` (with their anchors, counts and discrepancies): the
+    repeats dropped (:func:`first_of_each_row`), the ``max_candidates`` largest kept (stable),
+    their :func:`score_partners` (evidence ``-inf`` below two pairs), the ``max_hypotheses``
+    distinct ones of two or more pairs by descending evidence (stable) finished
+    (:func:`finish_candidates`), and those that keep two or more pairs scored again.
+
+    Returns the candidates' transforms ``(C, 3, 3)``, partners ``(C, n)`` and evidence
+    ``(C,)``; the finished hypotheses' kept pairs stacked ``(R, 2)``, their row offsets
+    ``(H + 1,)``, float32 discrepancy sums ``(H,)`` and anchor counts ``(H,)``; and their
+    transforms ``(H, 3, 3)``, partners ``(H, n)`` and evidence ``(H,)``, in finishing order."""
+    n = partner.shape[1]
+    keep = first_of_each_row(partner, weights)
+    size = np.zeros(keep.shape[0], np.int64)
+    for i in range(keep.shape[0]):
+        for u in range(n):
+            size[i] += partner[keep[i], u] >= 0
+    if keep.shape[0] > max_candidates:
+        largest = np.sort(np.argsort(-size, kind="mergesort")[:max_candidates])
+        keep, size = keep[largest], size[largest]
+    T, assoc, llr = score_partners(ca, cb, partner[keep], node_ok, pair_reliable, yaw_diff,
+                                   gate2, heading_limit, use_heading, size_diff, consts,
+                                   heading_outlier_rate, min_match_llr, radius2,
+                                   unexplained_nats)
+    for i in range(keep.shape[0]):
+        if size[i] < 2:
+            llr[i] = -np.inf
+    chosen = np.empty(min(max_hypotheses, keep.shape[0]), np.int64)
+    n_chosen = 0
+    for i in np.argsort(-llr, kind="mergesort"):
+        if n_chosen >= max_hypotheses:
+            break
+        if size[i] < 2:
+            continue
+        repeat = False
+        for j in range(n_chosen):
+            same = True
+            for u in range(n):
+                if partner[keep[i], u] != partner[chosen[j], u]:
+                    same = False
+                    break
+            if same:
+                repeat = True
+                break
+        if not repeat:
+            chosen[n_chosen] = keep[i]
+            n_chosen += 1
+    chosen = chosen[:n_chosen]
+    pairs, offsets, totals = finish_candidates(Da, Db, dirA, dirB, angle_tol, edge_reliable,
+                                               partner, anchors_a, anchors_b, n_anchor,
+                                               discrepancy, chosen, tol, edge_heading)
+    n_kept = 0
+    for i in range(n_chosen):
+        n_kept += offsets[i + 1] - offsets[i] >= 2
+    h_partner = np.full((n_kept, n), -1, np.int64)
+    h_offsets = np.zeros(n_kept + 1, np.int64)
+    h_totals = np.empty(n_kept, np.float32)
+    h_anchors = np.empty(n_kept, np.int64)
+    h_pairs = np.empty((pairs.shape[0], 2), np.int64)
+    h = 0
+    e = 0
+    for i in range(n_chosen):
+        lo, hi = offsets[i], offsets[i + 1]
+        if hi - lo < 2:
+            continue
+        for r in range(lo, hi):
+            h_partner[h, pairs[r, 0]] = pairs[r, 1]
+            h_pairs[e, 0], h_pairs[e, 1] = pairs[r, 0], pairs[r, 1]
+            e += 1
+        h_offsets[h + 1] = e
+        h_totals[h] = totals[i]
+        h_anchors[h] = n_anchor[chosen[i]]
+        h += 1
+    h_T, h_assoc, h_llr = score_partners(ca, cb, h_partner, node_ok, pair_reliable, yaw_diff,
+                                         gate2, heading_limit, use_heading, size_diff, consts,
+                                         heading_outlier_rate, min_match_llr, radius2,
+                                         unexplained_nats)
+    return (T, assoc, llr, h_pairs[:e], h_offsets, h_totals, h_anchors, h_T, h_assoc, h_llr)
 
 
 @numba.njit(cache=True, nogil=True)

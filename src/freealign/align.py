@@ -34,6 +34,7 @@ from freealign.mass import (
     MassResult,
     anchor_ranking,
     node_compatibility,
+    row_hash_weights,
 )
 from freealign.mass import search as mass_search
 from freealign.noise import MissRateEstimate, miss_rate_level, noise_from_residuals
@@ -609,7 +610,12 @@ def rank_hypotheses(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool
     :func:`align`). None when no two node pairs agree or no subgraph survives the
     consistency pass. ``ranking``: MASS's :func:`~freealign.mass.anchor_ranking`, when known."""
     grown = mass_search(ga, gb, node_ok, cfg.mass_config(), ranking)
-    if grown is None or not (grown.candidates.size >= 2).any():
+    if grown is None:
+        return None
+    if grown.edges.features is None and active_kernel() == "numba":
+        return _rank_compiled(grown, _tables(ga, gb, node_ok, cfg) if tables is None else tables,
+                              cfg)
+    if not (grown.candidates.size >= 2).any():
         return None
     tables = _tables(ga, gb, node_ok, cfg) if tables is None else tables
     candidates = grown.candidates.unique().largest(cfg.max_candidates)
@@ -624,6 +630,28 @@ def rank_hypotheses(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool
     return Ranked([hypotheses[k] for k in order],
                   Scored(h_scored.transforms[order], h_scored.partner[order],
                          h_scored.log_likelihood_ratio[order]), scored)
+
+
+def _rank_compiled(grown: MassResult, tables: PairTables, cfg: AlignConfig) -> Ranked | None:
+    """:func:`rank_hypotheses` after the expansion on the compiled kernel
+    (:func:`freealign._numba.rank_grown`): the same ranking as the numpy code."""
+    c = grown.candidates
+    finish = grown.finish_arguments
+    (T, partner, llr, pairs, offsets, totals, n_anchors, h_T, h_partner,
+     h_llr) = compiled_kernels().rank_grown(
+        c.partner, c.anchors_a, c.anchors_b, c.n_anchor, c.discrepancy,
+        row_hash_weights(c.partner.shape[1]), cfg.max_candidates, cfg.mass.max_hypotheses,
+        *finish, *tables.score_arguments)
+    if not len(h_llr):
+        return None
+    exponent = grown.edges.cfg.size_exponent
+    hypotheses = [Hypothesis(matches=pairs[lo:hi], n_anchors=int(na),
+                             score=float(total) / 2.0 / (hi - lo)**exponent)
+                  for lo, hi, total, na in zip(offsets[:-1].tolist(), offsets[1:].tolist(),
+                                               totals.tolist(), n_anchors.tolist())]
+    order = np.lexsort((np.array([h.score for h in hypotheses]), -h_llr))
+    return Ranked([hypotheses[k] for k in order], Scored(h_T[order], h_partner[order],
+                                                         h_llr[order]), Scored(T, partner, llr))
 
 
 def _scored_candidates(tables: PairTables, candidates: Candidates) -> Scored:

@@ -53,6 +53,7 @@ __all__ = [
     "MassResult",
     "anchor_ranking",
     "node_compatibility",
+    "row_hash_weights",
     "search",
 ]
 
@@ -397,6 +398,11 @@ def _hash_weights(n: int) -> NDArray[np.uint64]:
 _HASH_WEIGHTS = _hash_weights(1024)
 
 
+def row_hash_weights(n: int) -> NDArray[np.uint64]:
+    """``(n,)`` the weights :meth:`Candidates.unique` hashes rows of ``n`` partners with."""
+    return _HASH_WEIGHTS[:n] if n <= len(_HASH_WEIGHTS) else _hash_weights(n)
+
+
 @dataclass(frozen=True)
 class Candidates:
     """The K subgraphs MASS grew from its first anchors, before the consistency pass.
@@ -436,8 +442,7 @@ class Candidates:
         """The same candidates without repeats of one match set (the first one kept)."""
         # rows hashed to one uint64 each (random weights, wrapping sums); two different rows
         # collide with probability about 2^-64, which would only drop a candidate
-        n = self.partner.shape[1]
-        weights = _HASH_WEIGHTS[:n] if n <= len(_HASH_WEIGHTS) else _hash_weights(n)
+        weights = row_hash_weights(self.partner.shape[1])
         if active_kernel() == "numba":
             return self._subset(compiled_kernels().first_of_each_row(self.partner, weights))
         keys = ((self.partner + 1).astype(np.uint64) * weights[None]).sum(axis=1)
@@ -490,16 +495,24 @@ class MassResult:
             finished = [self.finish(k) for k in chosen]
         return [h for h in finished if h.size >= 2]
 
+    @property
+    def finish_arguments(self) -> tuple:
+        """The table and scalar arguments of the compiled consistency pass
+        (:func:`freealign._numba.finish_candidates` before and after the candidates): both
+        graphs' distances and directions, the heading tolerances and reliable pairs, the
+        distance tolerance and whether headings are tested."""
+        edges = self.edges
+        angle_tol, reliable = _edge_tolerances(edges)
+        return (edges.ga.distance, edges.gb.distance, edges.ga.direction, edges.gb.direction,
+                angle_tol, reliable, edges.tol, edges.use_heading)
+
     def _finish_compiled(self, chosen: NDArray[np.int64]) -> list[Hypothesis]:
         """:meth:`finish` of each candidate ``chosen`` in one call of the compiled kernel
         (:func:`freealign._numba.finish_candidates`)."""
         edges, c = self.edges, self.candidates
-        ga, gb = edges.ga, edges.gb
-        angle_tol, reliable = _edge_tolerances(edges)
         pairs, offsets, totals = compiled_kernels().finish_candidates(
-            ga.distance, gb.distance, ga.direction, gb.direction, angle_tol, reliable,
-            c.partner, c.anchors_a, c.anchors_b, c.n_anchor, c.discrepancy, chosen, edges.tol,
-            edges.use_heading)
+            *self.finish_arguments[:6], c.partner, c.anchors_a, c.anchors_b, c.n_anchor,
+            c.discrepancy, chosen, *self.finish_arguments[6:])
         out = []
         for i, k in enumerate(chosen.tolist()):
             rows = pairs[offsets[i]:offsets[i + 1]]
@@ -528,17 +541,15 @@ def search(
         return None
     if ranking is None:
         ranking = anchor_ranking(ga, gb, cfg)
-    ranking = np.where(node_ok, ranking, -1.0).astype(np.float32)
-    n_first = int(min(node_ok.sum(), max(cfg.min_first_anchors, cfg.expansion_budget // (n * m))))
-    if active_kernel() == "numba":
-        flat = _best_ranked(ranking, n_first)
-    else:
-        flat = np.argsort(-ranking, axis=None, kind="stable")[:n_first]
-    ia, ib = np.unravel_index(flat, (n, m))
-    ia, ib = ia.astype(np.int64), ib.astype(np.int64)
+    max_first = max(cfg.min_first_anchors, cfg.expansion_budget // (n * m))
     edges = EdgeTests(ga, gb, node_ok, cfg)
     if cfg.feature_test is None and active_kernel() == "numba":
-        return MassResult(_grow_compiled(edges, ranking, ia, ib), edges)
+        return MassResult(_grow_compiled(edges, ranking, max_first), edges)
+    ranking = np.where(node_ok, ranking, -1.0).astype(np.float32)
+    n_first = int(min(node_ok.sum(), max_first))
+    flat = np.argsort(-ranking, axis=None, kind="stable")[:n_first]
+    ia, ib = np.unravel_index(flat, (n, m))
+    ia, ib = ia.astype(np.int64), ib.astype(np.int64)
 
     cand, disc = edges.compat(ia, ib)
     per_anchor = cand.reshape(len(ia), -1).sum(axis=1)
@@ -597,27 +608,16 @@ def search(
     return MassResult(Candidates(partner, A, B, n_anchor, discrepancy), edges)
 
 
-def _best_ranked(ranking: NDArray[np.float32], k: int) -> NDArray[np.int64]:
-    """The flat indices of the ``k`` highest of ``ranking``, highest first, ties in index
-    order: the first ``k`` of its stable descending argsort, by a partition instead of a full
-    sort (the compiled path's first anchors)."""
-    flat = -ranking.ravel()
-    if k < flat.size:
-        threshold = np.partition(flat, k - 1)[k - 1]
-        within = np.flatnonzero(flat <= threshold)
-    else:
-        within = np.arange(flat.size)
-    return within[np.argsort(flat[within], kind="stable")[:k]]
-
-
-def _grow_compiled(edges: EdgeTests, ranking: NDArray[np.float32], ia: NDArray[np.int64],
-                   ib: NDArray[np.int64]) -> Candidates:
-    """Steps 2-3 of :func:`search` (from the first anchors on) on the compiled kernel
-    (:func:`freealign._numba.grow`): the same candidates as the numpy code above."""
+def _grow_compiled(edges: EdgeTests, ranking: NDArray[np.float32], max_first: int
+                   ) -> Candidates:
+    """Steps 1-3 of :func:`search` (the ``max_first`` best ranked allowed first anchors on) on
+    the compiled kernel (:func:`freealign._numba.grow`): the same candidates as the numpy code
+    of :func:`search`."""
     ga, gb, cfg = edges.ga, edges.gb, edges.cfg
     angle_tol, reliable = _edge_tolerances(edges)
     partner, discrepancy, A, B, n_anchor = compiled_kernels().grow(
         ga.distance, gb.distance, ga.direction, gb.direction, angle_tol, reliable,
-        edges.node_ok, ranking, ia, ib, edges.tol, np.float32(cfg.min_anchor_separation_m),
-        edges.use_heading, cfg.max_anchors, cfg.max_entries)
+        edges.node_ok, ranking, max_first, edges.tol,
+        np.float32(cfg.min_anchor_separation_m), edges.use_heading, cfg.max_anchors,
+        cfg.max_entries)
     return Candidates(partner, A, B, n_anchor, discrepancy)

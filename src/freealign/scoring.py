@@ -109,6 +109,14 @@ class PairTables:
         return Scored(T, partner, self.log_likelihood_ratio(T, partner))
 
     @cached_property
+    def score_arguments(self) -> tuple:
+        """The arguments of the compiled :meth:`score` but the partners (after the centres):
+        the centres, :attr:`association_arguments`, the size differences and the evidence
+        constants."""
+        return (self.ga.centres, self.gb.centres, *self.association_arguments, self.size_diff,
+                *self._evidence_constants)
+
+    @cached_property
     def association_arguments(self) -> tuple:
         """The table and scalar arguments of the compiled :meth:`associate` after ``theta``."""
         use_heading = self.heading_tol is not None

@@ -12,13 +12,13 @@ import pytest
 
 from freealign import AlignConfig, LinkTracker, align, align_temporal, kernel
 from freealign._extras import MissingExtraError
-from freealign.align import _refine, mirrored, transforms_differ
+from freealign.align import _refine, mirrored, rank_hypotheses, transforms_differ
 from freealign.datasets import demo_path
 from freealign.datasets.cases import v2xsim_cases
 from freealign.evaluation.planted import make_pair
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
 from freealign.graph import build_graph
-from freealign.mass import _best_ranked, anchor_ranking, node_compatibility, search
+from freealign.mass import anchor_ranking, node_compatibility, search
 from freealign.scoring import PairTables
 from freealign.temporal.link import _leaders
 from freealign.temporal.tracks import estimate_motion
@@ -156,8 +156,27 @@ def test_each_stage_gives_the_same_arrays_on_both_paths():
                 np.testing.assert_array_equal(*(_on(p, tables.associate, T)
                                                 for p in kernel.KERNELS))
                 _same_scoring(tables, grown[0], level)
+                _same_ranking(*(_on(p, rank_hypotheses, ga, gb, node_ok, level, ranks[0])
+                                for p in kernel.KERNELS))
                 n_checked += 1
     assert n_checked >= 40
+
+
+def _same_ranking(a, b) -> None:
+    """The search's ranking (hypotheses, their scores and the candidates') agrees on both
+    paths: the numba path ranks in one kernel call (``freealign._numba.rank_grown``)."""
+    assert (a is None) == (b is None)
+    if a is None:
+        return
+    assert len(a.hypotheses) == len(b.hypotheses)
+    for h, g in zip(a.hypotheses, b.hypotheses, strict=True):
+        np.testing.assert_array_equal(h.matches, g.matches)
+        assert h.n_anchors == g.n_anchors and h.score == pytest.approx(g.score, rel=1e-12)
+    for x, y in ((a.scored, b.scored), (a.candidates, b.candidates)):
+        np.testing.assert_allclose(x.transforms, y.transforms, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(x.partner, y.partner)
+        np.testing.assert_allclose(x.log_likelihood_ratio, y.log_likelihood_ratio, rtol=0,
+                                   atol=1e-9)
 
 
 def _same_scoring(tables: PairTables, grown, cfg: AlignConfig) -> None:
@@ -265,13 +284,19 @@ def test_tracks_and_the_temporal_search_agree_on_both_paths(seed):
     np.testing.assert_allclose(a.clock_offset_s, b.clock_offset_s, rtol=0, atol=1e-9)
 
 
+@needs_numba
 def test_best_ranked_is_the_head_of_the_stable_descending_argsort():
+    """The compiled path's first anchors: the allowed pairs (the others ranked -1, as the
+    reference masks them), by a partition, are the head of the reference's argsort."""
+    best_ranked = kernel.compiled().best_ranked
     gen = np.random.default_rng(7)
     for _ in range(200):
-        ranking = gen.integers(-1, 6, size=gen.integers(1, 30, size=2)).astype(np.float32)
+        ranking = gen.integers(0, 6, size=gen.integers(1, 30, size=2)).astype(np.float32)
+        node_ok = gen.random(ranking.shape) < 0.8
         k = int(gen.integers(1, ranking.size + 3))
-        np.testing.assert_array_equal(_best_ranked(ranking, k),
-                                      np.argsort(-ranking, axis=None, kind="stable")[:k])
+        masked = np.where(node_ok, ranking, np.float32(-1.0))
+        np.testing.assert_array_equal(best_ranked(ranking, node_ok, k),
+                                      np.argsort(-masked, axis=None, kind="stable")[:k])
 
 
 @needs_numba
