@@ -47,6 +47,7 @@ __all__ = [
     "AlignConfig",
     "AlignResult",
     "Ranked",
+    "SearchMemo",
     "accepting_level",
     "align",
     "align_graphs",
@@ -522,10 +523,68 @@ def _rejected(reason: str, matches: NDArray | None = None, score: float = float(
     )
 
 
-def _tables(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: AlignConfig
-            ) -> PairTables:
+def _tables(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: AlignConfig,
+            like: PairTables | None = None) -> PairTables:
     return PairTables(ga, gb, node_ok, gate_m=cfg.gate_m, noise_m=cfg.centre_noise_m,
-                      heading_tolerance_deg=cfg.heading_tolerance_deg, acceptance=cfg.acceptance)
+                      heading_tolerance_deg=cfg.heading_tolerance_deg, acceptance=cfg.acceptance,
+                      like=like)
+
+
+class SearchMemo:
+    """What one alignment's searches share, computed once: the anchor rankings and expansions
+    by graph pair, allowed node pairs and search configuration (equal configurations share
+    them: a miss-rate level re-judges its own level's search, and its decoy's), and the per
+    node-pair tables of each graph pair (:class:`~freealign.scoring.PairTables`' ``like``).
+    Kept for one alignment only: it holds the graphs and masks it was given (so that their
+    ids, its keys, stay theirs); a search configuration that cannot be hashed (a feature test
+    without a hash) is searched every time."""
+
+    def __init__(self) -> None:
+        self._rankings: dict[tuple, tuple] = {}
+        self._grown: dict[tuple, tuple] = {}
+        self._tables: dict[tuple, PairTables] = {}
+
+    def ranking(self, ga: SalientGraph, gb: SalientGraph, cfg: MassConfig
+                ) -> NDArray[np.float32]:
+        """:func:`~freealign.mass.anchor_ranking` of ``ga`` and ``gb`` under ``cfg``."""
+        key = self._key(ga, gb, cfg)
+        if key is None:
+            return anchor_ranking(ga, gb, cfg)
+        if key not in self._rankings:
+            self._rankings[key] = (ga, gb, anchor_ranking(ga, gb, cfg))
+        return self._rankings[key][-1]
+
+    def search(self, ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_],
+               cfg: MassConfig) -> MassResult | None:
+        """:func:`~freealign.mass.search` over ``node_ok`` with :meth:`ranking`."""
+        key = self._key(ga, gb, cfg, node_ok)
+        if key is None:
+            return mass_search(ga, gb, node_ok, cfg, self.ranking(ga, gb, cfg))
+        if key not in self._grown:
+            self._grown[key] = (ga, gb, node_ok,
+                                mass_search(ga, gb, node_ok, cfg, self.ranking(ga, gb, cfg)))
+        return self._grown[key][-1]
+
+    def tables(self, ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_],
+               cfg: AlignConfig) -> PairTables:
+        """The :class:`~freealign.scoring.PairTables` of ``cfg``'s level, their per node-pair
+        arrays shared with the graph pair's first tables."""
+        first = self._tables.get((id(ga), id(gb)))
+        tables = _tables(ga, gb, node_ok, cfg, like=first)
+        if first is None:
+            self._tables[id(ga), id(gb)] = tables
+        return tables
+
+    @staticmethod
+    def _key(ga: SalientGraph, gb: SalientGraph, cfg: MassConfig,
+             node_ok: NDArray[np.bool_] | None = None) -> tuple | None:
+        try:
+            hash(cfg)
+        except TypeError:
+            return None
+        return id(ga), id(gb), None if node_ok is None else id(node_ok), cfg
+
+
 
 
 def _fit(tables: PairTables, matches: NDArray[np.int64], cfg: AlignConfig) -> RigidFit:
@@ -604,20 +663,25 @@ class Ranked:
 
 def rank_hypotheses(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_],
                     cfg: AlignConfig, ranking: NDArray[np.float32] | None = None,
-                    tables: PairTables | None = None) -> Ranked | None:
+                    tables: PairTables | None = None, memo: SearchMemo | None = None
+                    ) -> Ranked | None:
     """MASS over the node pairs ``node_ok`` ``(n, m)`` allows, its candidates ranked by their
     evidence and the best ``cfg.mass.max_hypotheses`` finished and ranked again (the search of
     :func:`align`). None when no two node pairs agree or no subgraph survives the
-    consistency pass. ``ranking``: MASS's :func:`~freealign.mass.anchor_ranking`, when known."""
-    grown = mass_search(ga, gb, node_ok, cfg.mass_config(), ranking)
+    consistency pass. ``ranking``: MASS's :func:`~freealign.mass.anchor_ranking`, when known;
+    ``memo``: the alignment's searches so far (the expansion and the tables are taken from
+    it, or made and kept there; ``ranking`` is then not used)."""
+    grown = (mass_search(ga, gb, node_ok, cfg.mass_config(), ranking) if memo is None
+             else memo.search(ga, gb, node_ok, cfg.mass_config()))
     if grown is None:
         return None
+    if tables is None:
+        tables = (_tables(ga, gb, node_ok, cfg) if memo is None
+                  else memo.tables(ga, gb, node_ok, cfg))
     if grown.edges.features is None and active_kernel() == "numba":
-        return _rank_compiled(grown, _tables(ga, gb, node_ok, cfg) if tables is None else tables,
-                              cfg)
+        return _rank_compiled(grown, tables, cfg)
     if not (grown.candidates.size >= 2).any():
         return None
-    tables = _tables(ga, gb, node_ok, cfg) if tables is None else tables
     candidates = grown.candidates.unique().largest(cfg.max_candidates)
     scored = _scored_candidates(tables, candidates)
     hypotheses = MassResult(candidates, grown.edges).hypotheses(scored.log_likelihood_ratio,
@@ -784,9 +848,11 @@ def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
         return _rejected(f"too_few_boxes: ego has {ga.n_nodes}, collaborator {gb.n_nodes}; "
                          "need at least 3 each")
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
+    # a miss-rate level's search and its decoy's are its level's: each is made once
+    memo = SearchMemo()
     first = None
     for level in cfg.levels():
-        result = _align_level(ga, gb, node_ok, level, prior)
+        result = _align_level(ga, gb, node_ok, level, prior, memo)
         if result.success:
             return result
         first = result if first is None else first
@@ -797,25 +863,24 @@ def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
         missing = (level.at_miss_rate(first.miss_rate_estimate)
                    if result.reason_code in _COMPARATIVE else None)
         if missing is not None:
-            result = _align_level(ga, gb, node_ok, missing, prior)
+            result = _align_level(ga, gb, node_ok, missing, prior, memo)
             if result.success:
                 return result
     return first
 
 
 def _align_level(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_],
-                 cfg: AlignConfig, prior: NDArray[np.float64] | None) -> AlignResult:
+                 cfg: AlignConfig, prior: NDArray[np.float64] | None, memo: SearchMemo
+                 ) -> AlignResult:
     """One noise level: the prior-gated search when asked for, else (or after it) the full
-    search."""
-    mass_cfg = cfg.mass_config()
-    # one anchor ranking serves every search below (it does not depend on the allowed pairs)
-    ranking = anchor_ranking(ga, gb, mass_cfg)
+    search (their expansions taken from ``memo`` or kept there; one anchor ranking serves
+    both, it does not depend on the allowed pairs)."""
     if prior is not None and cfg.prior_gate_m is not None:
         gated = node_ok & prior_gate(ga, gb, prior, cfg.prior_gate_m)
-        result = _search(ga, gb, gated, cfg, ranking, compatible=node_ok)
+        result = _search(ga, gb, gated, cfg, memo, compatible=node_ok)
         if result.success or not cfg.prior_fallback:
             return replace(result, prior_gated=True)
-    return _search(ga, gb, node_ok, cfg, ranking)
+    return _search(ga, gb, node_ok, cfg, memo)
 
 
 def prior_gate(ga: SalientGraph, gb: SalientGraph, T_prior: NDArray, gate_m: float
@@ -828,13 +893,12 @@ def prior_gate(ga: SalientGraph, gb: SalientGraph, T_prior: NDArray, gate_m: flo
 
 
 def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg: AlignConfig,
-            ranking: NDArray[np.float32], compatible: NDArray[np.bool_] | None = None
-            ) -> AlignResult:
+            memo: SearchMemo, compatible: NDArray[np.bool_] | None = None) -> AlignResult:
     """The search (:func:`rank_hypotheses`) over the node pairs ``node_ok`` allows, then
     :func:`_decide`; ``compatible``: the pair's :func:`~freealign.mass.node_compatibility`
     when ``node_ok`` is narrower (the decoy's search is never gated)."""
-    tables = _tables(ga, gb, node_ok, cfg)
-    ranked = rank_hypotheses(ga, gb, node_ok, cfg, ranking, tables)
+    tables = memo.tables(ga, gb, node_ok, cfg)
+    ranked = rank_hypotheses(ga, gb, node_ok, cfg, tables=tables, memo=memo)
     if ranked is None:
         return _rejected("no_common_subgraph: no subgraph of two or more agreeing node pairs")
     rivals = None
@@ -842,14 +906,16 @@ def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg:
     if mass_cfg.feature_test is not None:
         # the learned-feature test prunes candidates: the margin is measured against the
         # candidates grown without it too, so that pruning cannot hide a rival
-        plain = mass_search(ga, gb, node_ok, replace(mass_cfg, feature_test=None), ranking)
+        plain = mass_search(ga, gb, node_ok, replace(mass_cfg, feature_test=None),
+                            memo.ranking(ga, gb, mass_cfg))
         if plain is not None:
             rivals = _scored_candidates(tables, plain.candidates.unique().largest(
                 cfg.max_candidates))
     result = _decide(tables, ranked, cfg, rivals)
     if not result.success or cfg.acceptance.decoy_level is None:
         return result
-    best, scale = decoy_evidence(ga, gb, cfg, node_ok if compatible is None else compatible)
+    best, scale = decoy_evidence(ga, gb, cfg, node_ok if compatible is None else compatible,
+                                 memo)
     evidence = replace(result.evidence, decoy_log_likelihood_ratio=best, decoy_scale_nats=scale)
     reason = judge(evidence, cfg.acceptance)
     if reason != "ok":
@@ -865,16 +931,18 @@ def mirrored(graph: SalientGraph) -> SalientGraph:
 
 
 def decoy_evidence(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
-                   node_ok: NDArray[np.bool_] | None = None) -> tuple[float, float]:
+                   node_ok: NDArray[np.bool_] | None = None, memo: SearchMemo | None = None
+                   ) -> tuple[float, float]:
     """The best evidence (nats, 0 when nothing is found) the search finds between ``ga`` and
     the mirrored ``gb``, and the scale of the tail it comes from (nats; nan with fewer than
     three distinct decoy candidates): the decoy of the acceptance test
     (:mod:`freealign.acceptance`). ``node_ok``: :func:`~freealign.mass.node_compatibility` of
-    ``ga`` and ``gb``, when known (mirroring changes no label or size, so it is the decoy's)."""
+    ``ga`` and ``gb``, when known (mirroring changes no label or size, so it is the decoy's);
+    ``memo``: the alignment's searches (:func:`rank_hypotheses`)."""
     decoy = mirrored(gb)
     if node_ok is None:
         node_ok = node_compatibility(ga, decoy, max_size_ratio=cfg.max_size_ratio)
-    ranked = rank_hypotheses(ga, decoy, node_ok, cfg)
+    ranked = rank_hypotheses(ga, decoy, node_ok, cfg, memo=memo)
     if ranked is None:
         return 0.0, float("nan")
     T = np.concatenate([ranked.scored.transforms, ranked.candidates.transforms])

@@ -69,17 +69,28 @@ class PairTables:
         heading_tolerance_deg: association heading tolerance (deg, modulo 180) for reliable
             headings, or None.
         acceptance: noise models of the evidence.
+        like: tables of the same two graphs (at other settings) whose per node-pair arrays
+            (reliable pairs, yaw and size differences) are taken instead of computed again.
+
+    Raises:
+        ValueError: ``like`` is the tables of other graphs.
     """
 
     def __init__(self, ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], *,
                  gate_m: float, noise_m: float, heading_tolerance_deg: float | None,
-                 acceptance: AcceptanceConfig):
+                 acceptance: AcceptanceConfig, like: PairTables | None = None):
         self.ga, self.gb, self.node_ok = ga, gb, node_ok
         self.gate_m = gate_m
         self.noise_m = noise_m
         self.heading_tol = (None if heading_tolerance_deg is None
                             else np.radians(heading_tolerance_deg))
         self.acceptance = acceptance
+        if like is not None:
+            if like.ga is not ga or like.gb is not gb:
+                raise ValueError("like: expected the tables of the same two graphs")
+            self.pair_reliable, self.yaw_diff = like.pair_reliable, like.yaw_diff
+            self.size_diff = like.size_diff
+            return
         self.pair_reliable = ga.heading_reliable[:, None] & gb.heading_reliable[None, :]
         if active_kernel() == "numba":
             self.yaw_diff = compiled_kernels().yaw_differences(

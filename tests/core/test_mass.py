@@ -3,6 +3,8 @@ graphs, plus label constraints, degenerate inputs and SE(2) / permutation invari
 
 from __future__ import annotations
 
+import sys
+
 import networkx as nx
 import numpy as np
 import pytest
@@ -10,10 +12,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from searching import every_finished, hypotheses_of
 
+import freealign
+from freealign.align import SearchMemo
 from freealign.evaluation.planted import make_layout, make_pair, random_se2
 from freealign.geometry import transform_boxes
 from freealign.graph import build_graph
 from freealign.mass import MassConfig, node_compatibility, search
+from freealign.scoring import PairTables
 
 TOLERANCE_M = 0.5
 DISTANCE_ONLY = MassConfig(heading_tolerance_deg=None, distance_tolerance_m=TOLERANCE_M)
@@ -237,3 +242,69 @@ def test_max_entries_keeps_the_best_ranked_first_anchors():
     np.testing.assert_array_equal(one.partner[0], full.partner[0])
     with pytest.raises(ValueError, match="max_entries"):
         MassConfig(max_entries=0)
+
+
+def test_search_memo_searches_each_pair_and_configuration_once(monkeypatch):
+    """Within one alignment every (graph pair, allowed pairs, search configuration) is
+    expanded once: a miss-rate level re-judges its level's search and its decoy's, which
+    are taken from the memo, not searched again."""
+    align_module = sys.modules["freealign.align"]
+    expanded: list[tuple] = []
+    ranked: list[tuple] = []
+    mass_search, rank = align_module.mass_search, align_module.rank_hypotheses
+
+    def counting_search(ga, gb, node_ok, cfg, ranking=None):
+        expanded.append((id(ga), id(gb), id(node_ok), cfg))
+        return mass_search(ga, gb, node_ok, cfg, ranking)
+
+    def counting_rank(ga, gb, node_ok, cfg, *args, **kwargs):
+        ranked.append((id(ga), id(gb), id(node_ok), cfg.mass_config()))
+        return rank(ga, gb, node_ok, cfg, *args, **kwargs)
+
+    monkeypatch.setattr(align_module, "mass_search", counting_search)
+    monkeypatch.setattr(align_module, "rank_hypotheses", counting_rank)
+    n_reused = 0
+    for seed in range(12):
+        pair = make_pair(5, 7, 7, 0.1, np.random.default_rng(300 + seed), extent_m=40.0,
+                         max_translation_m=15.0, ego_noise_m=0.1)
+        expanded.clear()
+        ranked.clear()
+        freealign.align(pair.ego_boxes, pair.collab_boxes)
+        assert len(set(expanded)) == len(expanded)  # nothing expanded twice
+        assert set(ranked) == set(expanded)  # every ranking had its expansion
+        n_reused += len(ranked) - len(expanded)
+    assert n_reused > 0  # the miss-rate levels ran, on their levels' expansions
+
+
+def test_search_memo_tells_allowed_pairs_and_configurations_apart():
+    pair = make_pair(8, 3, 3, 0.05, np.random.default_rng(5))
+    ga, gb = build_graph(pair.ego_boxes), build_graph(pair.collab_boxes)
+    node_ok = node_compatibility(ga, gb)
+    memo = SearchMemo()
+    cfg = MassConfig()
+    first = memo.search(ga, gb, node_ok, cfg)
+    assert memo.search(ga, gb, node_ok, MassConfig()) is first  # equal configurations share
+    assert memo.ranking(ga, gb, cfg) is memo.ranking(ga, gb, MassConfig())
+    narrower = node_ok.copy()
+    narrower[0] = False
+    other = memo.search(ga, gb, narrower, cfg)
+    assert other is not first and not (other.candidates.partner[:, 0] >= 0).any()
+    wider = memo.search(ga, gb, node_ok, MassConfig(distance_tolerance_m=1.0))
+    assert wider is not first
+    np.testing.assert_array_equal(first.candidates.partner,
+                                  search(ga, gb, node_ok, cfg).candidates.partner)
+    # the per node-pair tables are the graph pair's, whatever the level
+    level, other_level = freealign.AlignConfig(), freealign.AlignConfig(centre_noise_m=0.3)
+    tables = memo.tables(ga, gb, node_ok, level)
+    shared = memo.tables(ga, gb, node_ok, other_level)
+    assert shared.noise_m == 0.3 and shared.size_diff is tables.size_diff
+    fresh = PairTables(ga, gb, node_ok, gate_m=other_level.gate_m, noise_m=0.3,
+                       heading_tolerance_deg=other_level.heading_tolerance_deg,
+                       acceptance=other_level.acceptance)
+    for name in ("pair_reliable", "yaw_diff", "size_diff"):
+        np.testing.assert_array_equal(getattr(shared, name), getattr(fresh, name))
+    decoy = memo.tables(ga, gb.mirror, node_ok, level)
+    assert decoy.yaw_diff is not tables.yaw_diff
+    with pytest.raises(ValueError, match="like"):
+        PairTables(ga, gb.mirror, node_ok, gate_m=1.0, noise_m=0.1, heading_tolerance_deg=None,
+                   acceptance=level.acceptance, like=tables)

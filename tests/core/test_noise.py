@@ -286,8 +286,8 @@ def test_only_a_comparative_rejection_is_searched_at_the_miss_rate(monkeypatch):
     searched = []
     level_search = align_module._align_level
 
-    def counting(ga, gb, node_ok, cfg, prior):
-        result = level_search(ga, gb, node_ok, cfg, prior)
+    def counting(ga, gb, node_ok, cfg, prior, memo):
+        result = level_search(ga, gb, node_ok, cfg, prior, memo)
         searched.append((cfg.acceptance.miss_rate_true, result))
         return result
 
