@@ -21,7 +21,8 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
   expansion (the repeats and the largest, the candidates' scores, the hypotheses chosen,
   finished and scored again), in one call;
 * :func:`associate`: :meth:`freealign.scoring.PairTables.associate` (mutual nearest neighbours
-  within the gate under each of K transforms);
+  within the gate under each of K transforms; every pair tested on small inputs, the pairs
+  of neighbouring cells of a grid on large ones);
 * :func:`score_partners` / :func:`score_transforms`: :meth:`freealign.scoring.PairTables.score`
   and ``score_transforms`` in one call each (the Kabsch fits, the association and the
   evidence of every candidate);
@@ -46,6 +47,8 @@ import numpy as np
 __all__ = [
     "anchor_scores",
     "associate",
+    "associate_in_cells",
+    "associate_pairwise",
     "best_ranked",
     "finish_candidates",
     "first_of_each_row",
@@ -292,13 +295,32 @@ def grow(Da, Db, dirA, dirB, angle_tol, pair_reliable, node_ok, ranking, max_fir
             B[:kept, :width].copy(), n_anchor[:kept])
 
 
+GRID_MIN_PAIRS = 4096
+"""From this many node pairs (n m) on, :func:`associate` looks up the ego's boxes near each
+moved collaborator box in a grid of cells (:func:`associate_in_cells`), in O(K (n + m)) for
+spread-out boxes, instead of testing every pair (:func:`associate_pairwise`)."""
+
+
 @numba.njit(cache=True, nogil=True)
 def associate(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2, heading_limit,
               use_heading):
     """``(K, n)`` partners of :meth:`freealign.scoring.PairTables.associate`: under each
     ``T[k]`` ``(3, 3)`` (rotation angle ``theta[k]``, modulo pi), mutual nearest neighbours
     (squared distance, ties to the lower index) among the pairs within the gate whose nodes
-    are compatible and whose headings agree (where both are reliable)."""
+    are compatible and whose headings agree (where both are reliable). Every pair tested
+    below :data:`GRID_MIN_PAIRS` node pairs, the pairs that share or neighbour a cell from
+    there on (the same partners)."""
+    if ca.shape[0] * cb.shape[0] >= GRID_MIN_PAIRS:
+        return associate_in_cells(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2,
+                                  heading_limit, use_heading)
+    return associate_pairwise(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2,
+                              heading_limit, use_heading)
+
+
+@numba.njit(cache=True, nogil=True)
+def associate_pairwise(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2,
+                       heading_limit, use_heading):
+    """:func:`associate` by testing every pair."""
     n, m, K = ca.shape[0], cb.shape[0], T.shape[0]
     partner = np.full((K, n), -1, np.int64)
     mx = np.empty(m, np.float64)
@@ -329,6 +351,82 @@ def associate(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2, heading
                     best_for_u[u], dist_u[u] = v, d2
                 if best_for_v[v] < 0 or d2 < dist_v[v]:
                     best_for_v[v], dist_v[v] = u, d2
+        for u in range(n):
+            v = best_for_u[u]
+            if v >= 0 and best_for_v[v] == u:
+                partner[k, u] = v
+    return partner
+
+
+@numba.njit(cache=True, nogil=True)
+def associate_in_cells(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2,
+                       heading_limit, use_heading):
+    """:func:`associate` through a grid of square cells over the ego's boxes, a little wider
+    than the gate (so that two boxes within the gate lie in the same or neighbouring cells
+    whatever the rounding), widened while the grid has more than ``4 n + 64`` cells: each
+    moved collaborator box is tested against the ego boxes of the 3 x 3 cells around it
+    only. Ties go to the lower index, as in :func:`associate_pairwise` (the collaborator's
+    boxes come in ascending order, the ego's by cell: their ties are broken by index)."""
+    n, m, K = ca.shape[0], cb.shape[0], T.shape[0]
+    partner = np.full((K, n), -1, np.int64)
+    x0, y0 = ca[:, 0].min(), ca[:, 1].min()
+    span_x, span_y = ca[:, 0].max() - x0, ca[:, 1].max() - y0
+    cell = 1.01 * np.sqrt(gate2) + 1e-9
+    nx = np.int64(span_x / cell) + 1
+    ny = np.int64(span_y / cell) + 1
+    while nx * ny > 4 * n + 64:
+        cell *= 2.0
+        nx = np.int64(span_x / cell) + 1
+        ny = np.int64(span_y / cell) + 1
+    # the ego's boxes by cell (a counting sort): cell q holds order[start[q]:start[q + 1]]
+    cell_of = np.empty(n, np.int64)
+    start = np.zeros(nx * ny + 1, np.int64)
+    for u in range(n):
+        q = min(np.int64((ca[u, 0] - x0) / cell), nx - 1) * ny + min(
+            np.int64((ca[u, 1] - y0) / cell), ny - 1)
+        cell_of[u] = q
+        start[q + 1] += 1
+    for q in range(nx * ny):
+        start[q + 1] += start[q]
+    order = np.empty(n, np.int64)
+    fill = start[:-1].copy()
+    for u in range(n):
+        order[fill[cell_of[u]]] = u
+        fill[cell_of[u]] += 1
+    best_for_u = np.empty(n, np.int64)
+    dist_u = np.empty(n, np.float64)
+    best_for_v = np.empty(m, np.int64)
+    dist_v = np.empty(m, np.float64)
+    for k in range(K):
+        c, s = T[k, 0, 0], T[k, 1, 0]
+        best_for_u[:] = -1
+        best_for_v[:] = -1
+        for v in range(m):
+            mx = c * cb[v, 0] - s * cb[v, 1] + T[k, 0, 2]
+            my = s * cb[v, 0] + c * cb[v, 1] + T[k, 1, 2]
+            fx, fy = np.floor((mx - x0) / cell), np.floor((my - y0) / cell)
+            if not (-1.0 <= fx <= nx and -1.0 <= fy <= ny):
+                continue
+            cx, cy = np.int64(fx), np.int64(fy)
+            for ix in range(max(cx - 1, 0), min(cx + 2, nx)):
+                for iy in range(max(cy - 1, 0), min(cy + 2, ny)):
+                    q = ix * ny + iy
+                    for e in range(start[q], start[q + 1]):
+                        u = order[e]
+                        dx = ca[u, 0] - mx
+                        dy = ca[u, 1] - my
+                        d2 = dx * dx + dy * dy
+                        if not d2 <= gate2 or not node_ok[u, v]:
+                            continue
+                        if use_heading and pair_reliable[u, v]:
+                            d = abs(yaw_diff[u, v] - theta[k])
+                            if not min(d, _PI32_AS_64 - d) <= heading_limit:
+                                continue
+                        if best_for_u[u] < 0 or d2 < dist_u[u]:
+                            best_for_u[u], dist_u[u] = v, d2
+                        b = best_for_v[v]
+                        if b < 0 or d2 < dist_v[v] or (d2 == dist_v[v] and u < b):
+                            best_for_v[v], dist_v[v] = u, d2
         for u in range(n):
             v = best_for_u[u]
             if v >= 0 and best_for_v[v] == u:

@@ -353,3 +353,38 @@ def test_the_sub_frame_fit_agrees_on_both_paths():
         np.testing.assert_allclose([a.delta_s, a.std_s], [b.delta_s, b.std_s], rtol=0,
                                    atol=1e-9)
         np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
+
+
+@needs_numba
+def test_association_in_cells_gives_the_pairwise_partners():
+    """The grid of cells large inputs are associated through finds the partners every pair's
+    test finds: ties (boxes seen twice), pairs exactly at the gate, boxes far outside the
+    others' extent, headings on and off."""
+    compiled = kernel.compiled()
+    gen = np.random.default_rng(11)
+    n_partnered = 0
+    for trial in range(60):
+        n, m = (int(x) for x in gen.integers(1, 90, size=2))
+        gate = float(gen.choice([0.5, 1.0, 2.0]))
+        half_extent = float(gen.choice([3.0, 30.0])) * gate  # a grid of fine cells, or coarse
+        ca = gen.uniform(-half_extent, half_extent, size=(n, 2))
+        if trial % 3 == 0:  # a lattice: many distances equal, many pairs at the gate exactly
+            ca = np.round(ca / gate) * gate
+        T = np.stack([se2_matrix(float(gen.uniform(-3, 3)), float(gen.uniform(-3, 3)),
+                                 float(gen.uniform(-np.pi, np.pi))) for _ in range(4)])
+        T[0] = np.eye(3)
+        take = gen.integers(0, n, size=m)
+        cb = ca[take] + gen.normal(0.0, 0.3 * gate, size=(m, 2)) * (gen.random((m, 1)) < 0.7)
+        if trial % 5 == 0:
+            cb[0] = [5e3, -7e3]  # far outside
+        theta = np.array([np.arctan2(t[1, 0], t[0, 0]) for t in T])
+        theta = (theta + np.pi / 2) % np.pi - np.pi / 2
+        node_ok = gen.random((n, m)) < 0.9
+        reliable = gen.random((n, m)) < 0.5
+        yaw_diff = gen.uniform(-np.pi / 2, np.pi / 2, size=(n, m)).astype(np.float32)
+        for use_heading in (False, True):
+            args = (ca, cb, T, theta, node_ok, reliable, yaw_diff, gate**2, 0.6, use_heading)
+            pairwise = compiled.associate_pairwise(*args)
+            np.testing.assert_array_equal(compiled.associate_in_cells(*args), pairwise)
+            n_partnered += int((pairwise >= 0).sum())
+    assert n_partnered > 1000
