@@ -5,7 +5,8 @@ Two paths compute the same thing:
 * ``"numpy"``: the reference, vectorized numpy (always available);
 * ``"numba"``: loops compiled by numba (the ``fast`` extra, ``pip install 'freealign[fast]'``,
   :mod:`freealign._numba`) for the anchor ranking (:func:`freealign.mass.anchor_ranking`), the
-  expansion of the first anchors (:func:`freealign.mass.search`), the consistency pass of the
+  expansion of the first anchors (:func:`freealign.mass.search`), the ranking of what it grew
+  (:func:`freealign.align.rank_hypotheses`, one call), the consistency pass of the
   finished subgraphs, the batched scoring (:class:`freealign.scoring.PairTables`: fit,
   association and evidence of every candidate in one call), the fit / re-association loop of
   the decision, the test of whether two transforms differ, and the track lines and the
@@ -21,7 +22,7 @@ in the last bit on a few percent of inputs), and the rigid fit of a match list, 
 a loop where numpy calls BLAS. Both paths give the same matches and verdicts, and transforms
 within 1e-9 (``tests/core/test_kernel.py``). numba is imported on the first call that needs
 it, never by ``import freealign``; its compiled code is cached on disk, so only the first
-process on a machine pays the compilation (about 25 s here; a later process loads it in
+process on a machine pays the compilation (about 35 s here; a later process loads it in
 about 0.3 s).
 
 The choice, in order: :func:`use` (in-process), else the environment variable
