@@ -75,6 +75,13 @@ _PI32 = np.float32(np.pi)
 _HALF_PI32 = np.float32(np.pi / 2)
 _PI32_AS_64 = float(np.float32(np.pi))
 
+GRID_MIN_PAIRS = 4096
+"""From this many node pairs (n m) on, :func:`associate` looks up the ego's boxes near each
+moved collaborator box in a grid of cells (:func:`associate_in_cells`), in O(K (n + m)) for
+spread-out boxes, instead of testing every pair (:func:`associate_pairwise`), and :func:`grow`
+finds a first anchor's agreeing edges by bisection among the collaborator's edges sorted by
+length, instead of testing every pair (the same results)."""
+
 
 @numba.njit(cache=True, nogil=True)
 def _edge_bins(D, direction, bin_m, max_d, n_dist_bins, bin_rad32, n_dir_bins, use_heading):
@@ -98,19 +105,19 @@ def _edge_bins(D, direction, bin_m, max_d, n_dist_bins, bin_rad32, n_dir_bins, u
 
 @numba.njit(cache=True, nogil=True)
 def anchor_scores(Da, dirA, Db, dirB, both_reliable, bin_m, max_d, n_dist_bins, bin_rad32,
-                  n_dir_bins, use_heading):
+                  n_dir_bins, use_heading, hist_d, hist_da):
     """``(n, m)`` float32 first-anchor scores of :func:`freealign.mass.anchor_ranking`: per
     node pair, the product of the ego node's edge histogram with the collaborator node's
     dilated one, over (distance, direction) where both headings are reliable, over distance
-    elsewhere."""
+    elsewhere. ``hist_d`` ``(n_dist_bins, m)`` and ``hist_da`` ``(n_dist_bins * n_dir_bins,
+    m)`` (``(1, m)`` without headings) are zeros to count the collaborator's edges in, of an
+    integer type that holds ``m - 1`` (a count is at most that): int16 while it can, so that
+    the products, which read a row of them per ego edge, stream half the memory of int32."""
     n, m = Da.shape[0], Db.shape[0]
     da, aa = _edge_bins(Da, dirA, bin_m, max_d, n_dist_bins, bin_rad32, n_dir_bins,
                         use_heading)
     db, ab = _edge_bins(Db, dirB, bin_m, max_d, n_dist_bins, bin_rad32, n_dir_bins,
                         use_heading)
-    width = n_dist_bins * n_dir_bins
-    hist_d = np.zeros((n_dist_bins, m), np.int32)
-    hist_da = np.zeros((width if use_heading else 1, m), np.int32)
     for j in range(m):
         for v in range(m):
             b0 = db[j, v]
@@ -191,6 +198,34 @@ def best_ranked(ranking, node_ok, k):
 
 
 @numba.njit(cache=True, nogil=True)
+def _first_not_below(lengths, x, tol):
+    """The first index of ascending float32 ``lengths`` whose ``x - lengths[i]`` is not above
+    ``tol`` (float32 arithmetic, as the edge test's)."""
+    lo, hi = 0, lengths.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if x - lengths[mid] > tol:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@numba.njit(cache=True, nogil=True)
+def _first_above(lengths, x, tol):
+    """The first index of ascending float32 ``lengths`` whose ``lengths[i] - x`` is above
+    ``tol``."""
+    lo, hi = 0, lengths.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if lengths[mid] - x > tol:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+@numba.njit(cache=True, nogil=True)
 def grow(Da, Db, dirA, dirB, angle_tol, pair_reliable, node_ok, ranking, max_first, tol, sep,
          use_heading, max_anchors, max_entries):
     """The expansion of :func:`freealign.mass.search` from its first anchors, the
@@ -217,14 +252,30 @@ def grow(Da, Db, dirA, dirB, angle_tol, pair_reliable, node_ok, ranking, max_fir
     total = 0
     kept = 0
     width = 1
+    by_length = n * m >= GRID_MIN_PAIRS
+    lengths = np.empty(m, np.float32)
+    by = np.arange(m)
     for k in range(K):
         a, b = ia[k], ib[k]
         anchor_reliable = use_heading and pair_reliable[a, b]
         count = 0
+        if by_length:
+            # the collaborator's edges from b by length: those within tol of an ego edge are
+            # one run of them (float32 differences are monotone), found by bisection
+            by = np.argsort(Db[b])
+            for j in range(m):
+                lengths[j] = Db[b, by[j]]
         for u in range(n):
             if u == a:
                 continue
-            for v in range(m):
+            lo, hi = 0, m
+            if by_length:
+                x = Da[a, u]
+                lo = _first_not_below(lengths, x, tol)
+                hi = _first_above(lengths, x, tol)
+            start = count
+            for j in range(lo, hi):
+                v = by[j]
                 if v == b or not node_ok[u, v]:
                     continue
                 diff = abs(Da[a, u] - Db[b, v])
@@ -237,6 +288,14 @@ def grow(Da, Db, dirA, dirB, angle_tol, pair_reliable, node_ok, ranking, max_fir
                 edd[count] = diff
                 emd[count] = Da[a, u]
                 count += 1
+            if by_length:  # back in ascending v, the pairwise order (insertion: runs are short)
+                for e in range(start + 1, count):
+                    v, d = ev[e], edd[e]
+                    f = e
+                    while f > start and ev[f - 1] > v:
+                        ev[f], edd[f] = ev[f - 1], edd[f - 1]
+                        f -= 1
+                    ev[f], edd[f] = v, d
         total += count
         if k > 0 and total > max_entries:
             break
@@ -293,12 +352,6 @@ def grow(Da, Db, dirA, dirB, angle_tol, pair_reliable, node_ok, ranking, max_fir
             discrepancy[k, A[k, j]] = 0.0
     return (partner[:kept], discrepancy[:kept], A[:kept, :width].copy(),
             B[:kept, :width].copy(), n_anchor[:kept])
-
-
-GRID_MIN_PAIRS = 4096
-"""From this many node pairs (n m) on, :func:`associate` looks up the ego's boxes near each
-moved collaborator box in a grid of cells (:func:`associate_in_cells`), in O(K (n + m)) for
-spread-out boxes, instead of testing every pair (:func:`associate_pairwise`)."""
 
 
 @numba.njit(cache=True, nogil=True)

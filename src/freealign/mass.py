@@ -218,10 +218,13 @@ def anchor_ranking(ga: SalientGraph, gb: SalientGraph, cfg: MassConfig) -> NDArr
     if active_kernel() == "numba":
         both = (ga.heading_reliable[:, None] & gb.heading_reliable[None, :] if use_heading
                 else np.zeros((ga.n_nodes, gb.n_nodes), dtype=bool))
+        m = gb.n_nodes
+        counts = np.int16 if m <= np.iinfo(np.int16).max else np.int32  # a count is < m
         return compiled_kernels().anchor_scores(
             ga.distance, ga.direction, gb.distance, gb.direction, both, float(tol),
             float(max_d), n_dist_bins, np.float32(bin_rad if use_heading else 1.0), n_dir_bins,
-            use_heading)
+            use_heading, np.zeros((n_dist_bins, m), counts),
+            np.zeros((n_dist_bins * n_dir_bins if use_heading else 1, m), counts))
     ha_d, ha_da = _descriptors(ga, tol, bin_rad, max_d, n_dist_bins, n_dir_bins, dilate=False)
     hb_d, hb_da = _descriptors(gb, tol, bin_rad, max_d, n_dist_bins, n_dir_bins, dilate=True)
     score = ha_d @ hb_d.T

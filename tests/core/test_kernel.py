@@ -80,6 +80,16 @@ def _pairs():
         pair = make_pair(n_common, n_extra, n_extra, noise, gen, ego_noise_m=noise)
         yield f"planted {n_common}+{n_extra} at {noise} m", pair.ego_boxes, pair.collab_boxes, \
             None, None
+    # a parking lot of 9 x 8 cars, nose in or out, seen from two poses without noise: equal
+    # edge lengths and exact ties everywhere, and enough boxes (72 x 72 node pairs) for the
+    # compiled path's grid of cells and its bisection of edge lengths
+    ij = np.stack(np.meshgrid(np.arange(9.0), np.arange(8.0)), axis=-1).reshape(-1, 2)
+    lot = np.zeros((len(ij), 7))
+    lot[:, :2] = ij * [2.6, 5.5]
+    lot[:, 3:6] = [4.5, 1.9, 1.6]
+    lot[:, 6] = np.where(gen.random(len(lot)) < 0.5, np.pi / 2, -np.pi / 2)
+    T = se2_matrix(3.0, -2.0, 0.4)
+    yield "parking lot 72", lot, transform_boxes(se2_inverse(T), lot), None, None
     for case in v2xsim_cases(demo_path()):
         yield case.name, case.ego_boxes, case.collab_boxes, case.ego_labels, case.collab_labels
 
@@ -388,3 +398,49 @@ def test_association_in_cells_gives_the_pairwise_partners():
             np.testing.assert_array_equal(compiled.associate_in_cells(*args), pairwise)
             n_partnered += int((pairwise >= 0).sum())
     assert n_partnered > 1000
+
+
+@needs_numba
+def test_anchor_scores_count_alike_in_int16_and_int32():
+    """The compiled anchor ranking counts in int16 while a count fits (fewer than 2^15
+    collaborator boxes) and in int32 beyond: both give the reference's scores."""
+    pair = make_pair(30, 10, 10, 0.1, np.random.default_rng(4))
+    ego, collab = pair.ego_boxes.copy(), pair.collab_boxes.copy()
+    ego[:6, 4] = ego[:6, 3]  # square footprints: headings not reliable
+    collab[-6:, 4] = collab[-6:, 3]
+    ga, gb = build_graph(ego), build_graph(collab)
+    cfg = AlignConfig().mass_config()
+    reference = _on("numpy", anchor_ranking, ga, gb, cfg)
+    n_dist_bins = int(np.ceil(cfg.max_descriptor_distance_m / cfg.distance_tolerance_m)) + 1
+    n_dir_bins = int(np.ceil(180.0 / cfg.heading_tolerance_deg))
+    both = ga.heading_reliable[:, None] & gb.heading_reliable[None, :]
+    assert both.any() and not both.all()  # both histograms are read
+    for counts in (np.int16, np.int32):
+        got = kernel.compiled().anchor_scores(
+            ga.distance, ga.direction, gb.distance, gb.direction, both,
+            float(cfg.distance_tolerance_m), float(cfg.max_descriptor_distance_m), n_dist_bins,
+            np.float32(np.pi / n_dir_bins), n_dir_bins, True,
+            np.zeros((n_dist_bins, gb.n_nodes), counts),
+            np.zeros((n_dist_bins * n_dir_bins, gb.n_nodes), counts))
+        np.testing.assert_array_equal(got, reference)
+
+
+@needs_numba
+def test_edges_exactly_at_the_tolerance_agree_on_both_paths():
+    """Edge lengths that differ by exactly the distance tolerance agree (``<=``): the compiled
+    expansion's bisection among sorted lengths keeps them, as every pair's test does. Boxes
+    on a line at whole and half metres, 0.5 m tolerance, 70 x 70 node pairs."""
+    ego = np.zeros((70, 7))
+    ego[:, 0] = np.arange(70.0)
+    ego[:, 3:6] = [4.5, 1.9, 1.6]
+    collab = ego.copy()
+    collab[:, 0] += 0.5 * (np.arange(70) % 2)  # every other box half a metre on
+    ga, gb = build_graph(ego), build_graph(collab)
+    cfg = dataclasses.replace(AlignConfig().mass, distance_tolerance_m=0.5,
+                              heading_tolerance_deg=None)
+    node_ok = node_compatibility(ga, gb)
+    grown = [_on(p, search, ga, gb, node_ok, cfg) for p in kernel.KERNELS]
+    for field in ("partner", "anchors_a", "anchors_b", "n_anchor", "discrepancy"):
+        np.testing.assert_array_equal(*(getattr(g.candidates, field) for g in grown),
+                                      err_msg=field)
+    assert (grown[0].candidates.discrepancy == 0.5).any()  # pairs at the tolerance were kept
