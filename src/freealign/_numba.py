@@ -111,8 +111,10 @@ def anchor_scores(Da, dirA, Db, dirB, both_reliable, bin_m, max_d, n_dist_bins, 
     dilated one, over (distance, direction) where both headings are reliable, over distance
     elsewhere. ``hist_d`` ``(n_dist_bins, m)`` and ``hist_da`` ``(n_dist_bins * n_dir_bins,
     m)`` (``(1, m)`` without headings) are zeros to count the collaborator's edges in, of an
-    integer type that holds ``m - 1`` (a count is at most that): int16 while it can, so that
-    the products, which read a row of them per ego edge, stream half the memory of int32."""
+    integer type that holds ``m - 1`` (a count is at most that with ``n_dir_bins >= 3``: an
+    edge adds one to each of up to 3 x 3 distinct cells of its column): int16 while it can, so
+    that the products, which read a row of them per ego edge, stream half the memory of
+    int32."""
     n, m = Da.shape[0], Db.shape[0]
     da, aa = _edge_bins(Da, dirA, bin_m, max_d, n_dist_bins, bin_rad32, n_dir_bins,
                         use_heading)
@@ -253,7 +255,7 @@ def grow(Da, Db, dirA, dirB, angle_tol, pair_reliable, node_ok, ranking, max_fir
     kept = 0
     width = 1
     by_length = n * m >= GRID_MIN_PAIRS
-    lengths = np.empty(m, np.float32)
+    lengths = np.empty(m, Db.dtype)
     by = np.arange(m)
     for k in range(K):
         a, b = ia[k], ib[k]
@@ -262,7 +264,7 @@ def grow(Da, Db, dirA, dirB, angle_tol, pair_reliable, node_ok, ranking, max_fir
         if by_length:
             # the collaborator's edges from b by length: those within tol of an ego edge are
             # one run of them (float32 differences are monotone), found by bisection
-            by = np.argsort(Db[b])
+            by = np.argsort(Db[b], kind="mergesort")  # equal lengths in ascending v
             for j in range(m):
                 lengths[j] = Db[b, by[j]]
         for u in range(n):
@@ -425,12 +427,10 @@ def associate_in_cells(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2
     x0, y0 = ca[:, 0].min(), ca[:, 1].min()
     span_x, span_y = ca[:, 0].max() - x0, ca[:, 1].max() - y0
     cell = 1.01 * np.sqrt(gate2) + 1e-9
+    while (span_x / cell + 1.0) * (span_y / cell + 1.0) > 4 * n + 64:  # in float: no overflow
+        cell *= 2.0
     nx = np.int64(span_x / cell) + 1
     ny = np.int64(span_y / cell) + 1
-    while nx * ny > 4 * n + 64:
-        cell *= 2.0
-        nx = np.int64(span_x / cell) + 1
-        ny = np.int64(span_y / cell) + 1
     # the ego's boxes by cell (a counting sort): cell q holds order[start[q]:start[q + 1]]
     cell_of = np.empty(n, np.int64)
     start = np.zeros(nx * ny + 1, np.int64)

@@ -531,10 +531,11 @@ def _tables(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg:
 
 
 class SearchMemo:
-    """What one alignment's searches share, computed once: the anchor rankings and expansions
-    by graph pair, allowed node pairs and search configuration (equal configurations share
-    them: a miss-rate level re-judges its own level's search, and its decoy's), and the per
-    node-pair tables of each graph pair (:class:`~freealign.scoring.PairTables`' ``like``).
+    """What one alignment's searches share, computed once: the anchor rankings by graph pair
+    and the parameters they read, the expansions by graph pair, allowed node pairs and search
+    configuration (equal configurations share them: a miss-rate level re-judges its own
+    level's search, and its decoy's), and the per node-pair tables of each graph pair
+    (:class:`~freealign.scoring.PairTables`' ``like``).
     Kept for one alignment only: it holds the graphs and masks it was given (so that their
     ids, its keys, stay theirs); a search configuration that cannot be hashed (a feature test
     without a hash) is searched every time."""
@@ -546,10 +547,10 @@ class SearchMemo:
 
     def ranking(self, ga: SalientGraph, gb: SalientGraph, cfg: MassConfig
                 ) -> NDArray[np.float32]:
-        """:func:`~freealign.mass.anchor_ranking` of ``ga`` and ``gb`` under ``cfg``."""
-        key = self._key(ga, gb, cfg)
-        if key is None:
-            return anchor_ranking(ga, gb, cfg)
+        """:func:`~freealign.mass.anchor_ranking` of ``ga`` and ``gb`` under ``cfg`` (it reads
+        the distance and heading tolerances and the descriptor's reach only)."""
+        key = (id(ga), id(gb), cfg.distance_tolerance_m, cfg.heading_tolerance_deg,
+               cfg.max_descriptor_distance_m)
         if key not in self._rankings:
             self._rankings[key] = (ga, gb, anchor_ranking(ga, gb, cfg))
         return self._rankings[key][-1]
@@ -576,13 +577,13 @@ class SearchMemo:
         return tables
 
     @staticmethod
-    def _key(ga: SalientGraph, gb: SalientGraph, cfg: MassConfig,
-             node_ok: NDArray[np.bool_] | None = None) -> tuple | None:
+    def _key(ga: SalientGraph, gb: SalientGraph, cfg: MassConfig, node_ok: NDArray[np.bool_]
+             ) -> tuple | None:
         try:
             hash(cfg)
         except TypeError:
             return None
-        return id(ga), id(gb), None if node_ok is None else id(node_ok), cfg
+        return id(ga), id(gb), id(node_ok), cfg
 
 
 
@@ -906,8 +907,7 @@ def _search(ga: SalientGraph, gb: SalientGraph, node_ok: NDArray[np.bool_], cfg:
     if mass_cfg.feature_test is not None:
         # the learned-feature test prunes candidates: the margin is measured against the
         # candidates grown without it too, so that pruning cannot hide a rival
-        plain = mass_search(ga, gb, node_ok, replace(mass_cfg, feature_test=None),
-                            memo.ranking(ga, gb, mass_cfg))
+        plain = memo.search(ga, gb, node_ok, replace(mass_cfg, feature_test=None))
         if plain is not None:
             rivals = _scored_candidates(tables, plain.candidates.unique().largest(
                 cfg.max_candidates))

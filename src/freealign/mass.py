@@ -219,7 +219,9 @@ def anchor_ranking(ga: SalientGraph, gb: SalientGraph, cfg: MassConfig) -> NDArr
         both = (ga.heading_reliable[:, None] & gb.heading_reliable[None, :] if use_heading
                 else np.zeros((ga.n_nodes, gb.n_nodes), dtype=bool))
         m = gb.n_nodes
-        counts = np.int16 if m <= np.iinfo(np.int16).max else np.int32  # a count is < m
+        # a count is below m when the dilation's direction bins are distinct (3 or more)
+        small = m <= np.iinfo(np.int16).max and (not use_heading or n_dir_bins >= 3)
+        counts = np.int16 if small else np.int32
         return compiled_kernels().anchor_scores(
             ga.distance, ga.direction, gb.distance, gb.direction, both, float(tol),
             float(max_d), n_dist_bins, np.float32(bin_rad if use_heading else 1.0), n_dir_bins,

@@ -444,3 +444,31 @@ def test_edges_exactly_at_the_tolerance_agree_on_both_paths():
         np.testing.assert_array_equal(*(getattr(g.candidates, field) for g in grown),
                                       err_msg=field)
     assert (grown[0].candidates.discrepancy == 0.5).any()  # pairs at the tolerance were kept
+
+
+@needs_numba
+def test_the_ranking_agrees_at_its_limits_and_when_nothing_grows():
+    """The compiled ranking (one kernel call) at few candidates and one hypothesis, where its
+    cuts bind, and on graphs whose edges agree nowhere (every candidate a lone anchor: no
+    ranking on either path)."""
+    tight = AlignConfig(max_candidates=4, mass=dataclasses.replace(AlignConfig().mass,
+                                                                    max_hypotheses=1))
+    n_ranked = 0
+    for _, ego, collab, ego_labels, collab_labels in _pairs():
+        ga, gb = build_graph(ego, labels=ego_labels), build_graph(collab, labels=collab_labels)
+        node_ok = node_compatibility(ga, gb, max_size_ratio=tight.max_size_ratio)
+        ranked = [_on(p, rank_hypotheses, ga, gb, node_ok, tight) for p in kernel.KERNELS]
+        _same_ranking(*ranked)
+        if ranked[0] is not None:
+            assert len(ranked[0].hypotheses) <= 1 and len(ranked[0].candidates.partner) <= 4
+            n_ranked += 1
+    assert n_ranked >= 10
+    boxes = np.zeros((3, 7))
+    boxes[:, 3:6] = [4.5, 1.9, 1.6]
+    far, near = boxes.copy(), boxes.copy()
+    far[:, :2] = [[0.0, 0.0], [10.0, 0.0], [0.0, 30.0]]
+    near[:, :2] = [[0.0, 0.0], [3.0, 0.0], [0.0, 7.0]]
+    ga, gb = build_graph(far), build_graph(near)
+    node_ok = node_compatibility(ga, gb)
+    assert [_on(p, rank_hypotheses, ga, gb, node_ok, AlignConfig())
+            for p in kernel.KERNELS] == [None, None]

@@ -285,6 +285,10 @@ def test_search_memo_tells_allowed_pairs_and_configurations_apart():
     first = memo.search(ga, gb, node_ok, cfg)
     assert memo.search(ga, gb, node_ok, MassConfig()) is first  # equal configurations share
     assert memo.ranking(ga, gb, cfg) is memo.ranking(ga, gb, MassConfig())
+    # the ranking reads the tolerances and the descriptor's reach only
+    assert memo.ranking(ga, gb, MassConfig(max_anchors=2)) is memo.ranking(ga, gb, cfg)
+    assert memo.ranking(ga, gb, MassConfig(heading_tolerance_deg=None)) is not (
+        memo.ranking(ga, gb, cfg))
     narrower = node_ok.copy()
     narrower[0] = False
     other = memo.search(ga, gb, narrower, cfg)
