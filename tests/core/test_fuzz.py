@@ -48,7 +48,7 @@ FUZZ = settings(max_examples=40, deadline=None,
 @pytest.fixture(scope="module", autouse=True)
 def _compiled_kernels():
     """The bounds time the search, not numba compiling it: a machine's first run compiles the
-    kernels (about 25 s) into the on-disk cache that the timed calls, and their child
+    kernels (about 35 s) into the on-disk cache that the timed calls, and their child
     processes, then load."""
     pair = make_pair(12, 6, 6, 0.05, 0)
     align(pair.ego_boxes, pair.collab_boxes)
