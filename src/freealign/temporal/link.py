@@ -105,7 +105,7 @@ from freealign.align import (
     transforms_differ,
 )
 from freealign.geometry import rigid_se2
-from freealign.graph import build_graph, half_turn_distance, wrap_half_turn
+from freealign.graph import graph_of_checked, half_turn_distance, wrap_half_turn
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
 from freealign.mass import anchor_ranking, node_compatibility
@@ -1049,11 +1049,13 @@ class LinkTracker:
         acfg = cfg.align
         B_ego = as_boxes(ego_boxes, "ego_boxes", max_boxes=acfg.max_boxes)
         B_col = as_boxes(collab_boxes, "collab_boxes", max_boxes=acfg.max_boxes)
-        ga = build_graph(B_ego, labels=as_per_box(ego_labels, len(B_ego), "ego_labels", int),
-                         scores=as_per_box(ego_scores, len(B_ego), "ego_scores", float))
-        gb = build_graph(B_col, labels=as_per_box(collab_labels, len(B_col), "collab_labels",
-                                                  int),
-                         scores=as_per_box(collab_scores, len(B_col), "collab_scores", float))
+        # checked above and here: the graphs are built without checking them again
+        ga = graph_of_checked(
+            B_ego, labels=as_per_box(ego_labels, len(B_ego), "ego_labels", int),
+            scores=as_per_box(ego_scores, len(B_ego), "ego_scores", float))
+        gb = graph_of_checked(
+            B_col, labels=as_per_box(collab_labels, len(B_col), "collab_labels", int),
+            scores=as_per_box(collab_scores, len(B_col), "collab_scores", float))
         M_ego = _motion(ego_motion, "ego_motion")
         M_col = _motion(collab_motion, "collab_motion")
         time_s = None if timestamp_s is None else finite_float(timestamp_s, "timestamp_s")
