@@ -243,6 +243,30 @@ def test_a_layout_against_itself_accepts_only_a_rigid_map(layout, variant, T):
         assert np.mean(residual_m <= 1.0) > 0.5, residual_m
 
 
+_TRIPLED = [(25.93597517, -22.86049376), (3.66725907, -3.28796624), (22.42707916, -19.52063424),
+            (14.20546165, 11.80911682), (9.72653586, 25.47789254), (15.4779124, 9.1877625),
+            (29.3475223, -21.4123552), (-22.87886037, 17.3450114), (-12.88713154, 13.74022953),
+            (-12.21606375, -23.90931533)]
+
+
+@pytest.mark.xfail(strict=True, reason="known false accept (issue 11): a layout of boxes seen "
+                   "three times each, against its mirror image, is accepted at the 0.4 m level "
+                   "with 4 matches, 2 of them 1.8 m off (within that level's 2 m gate); found by "
+                   "the fuzz test above, the same before the compiled ranking")
+def test_a_tripled_layout_against_its_mirror_accepts_no_reflection():
+    centres = np.array([c for c in _TRIPLED for _ in range(3)] + [(26.2208797, 29.67296201)])
+    layout = np.tile([0.0, 0.0, 0.75, 4.5, 1.9, 1.5, 0.0], (len(centres), 1))
+    layout[:, :2] = centres
+    other = layout.copy()
+    other[:, 1] *= -1.0
+    res = align(layout, other)
+    if res.success:
+        R, t = res.transform[:2, :2], res.transform[:2, 2]
+        u, v = res.matches[:, 0], res.matches[:, 1]
+        residual_m = np.linalg.norm(layout[u, :2] - (other[v, :2] @ R.T + t), axis=1)
+        assert np.mean(residual_m <= 1.0) > 0.5, residual_m
+
+
 def test_far_or_huge_boxes_are_rejected_with_a_message():
     box = np.array([[0.0, 0.0, 0.0, 4.5, 1.9, 1.5, 0.0]] * 3)
     far = box.copy()
