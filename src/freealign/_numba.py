@@ -373,6 +373,27 @@ def associate(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2, heading
 
 
 @numba.njit(cache=True, nogil=True)
+def _headings_agree(test, yaw_diff, theta, limit):
+    """Whether a pair's yaw difference (rad, modulo pi) agrees with a transform's rotation
+    ``theta`` within ``limit``, where ``test`` (both headings reliable, headings in use);
+    scalars only, so that the call in the association's inner loop costs nothing."""
+    if not test:
+        return True
+    d = abs(yaw_diff - theta)
+    return min(d, _PI32_AS_64 - d) <= limit
+
+
+@numba.njit(cache=True, nogil=True)
+def _mutual(best_for_u, best_for_v, partner):
+    """Write into ``partner`` ``(n,)`` each ego box's partner where the two are each other's
+    best."""
+    for u in range(best_for_u.shape[0]):
+        v = best_for_u[u]
+        if v >= 0 and best_for_v[v] == u:
+            partner[u] = v
+
+
+@numba.njit(cache=True, nogil=True)
 def associate_pairwise(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2,
                        heading_limit, use_heading):
     """:func:`associate` by testing every pair."""
@@ -396,20 +417,15 @@ def associate_pairwise(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2
                 dx = ca[u, 0] - mx[v]
                 dy = ca[u, 1] - my[v]
                 d2 = dx * dx + dy * dy
-                if not d2 <= gate2 or not node_ok[u, v]:
+                if not (d2 <= gate2 and node_ok[u, v] and _headings_agree(
+                        use_heading and pair_reliable[u, v], yaw_diff[u, v], theta[k],
+                        heading_limit)):
                     continue
-                if use_heading and pair_reliable[u, v]:
-                    d = abs(yaw_diff[u, v] - theta[k])
-                    if not min(d, _PI32_AS_64 - d) <= heading_limit:
-                        continue
                 if best_for_u[u] < 0 or d2 < dist_u[u]:
                     best_for_u[u], dist_u[u] = v, d2
                 if best_for_v[v] < 0 or d2 < dist_v[v]:
                     best_for_v[v], dist_v[v] = u, d2
-        for u in range(n):
-            v = best_for_u[u]
-            if v >= 0 and best_for_v[v] == u:
-                partner[k, u] = v
+        _mutual(best_for_u, best_for_v, partner[k])
     return partner
 
 
@@ -469,21 +485,16 @@ def associate_in_cells(ca, cb, T, theta, node_ok, pair_reliable, yaw_diff, gate2
                         dx = ca[u, 0] - mx
                         dy = ca[u, 1] - my
                         d2 = dx * dx + dy * dy
-                        if not d2 <= gate2 or not node_ok[u, v]:
+                        if not (d2 <= gate2 and node_ok[u, v] and _headings_agree(
+                                use_heading and pair_reliable[u, v], yaw_diff[u, v], theta[k],
+                                heading_limit)):
                             continue
-                        if use_heading and pair_reliable[u, v]:
-                            d = abs(yaw_diff[u, v] - theta[k])
-                            if not min(d, _PI32_AS_64 - d) <= heading_limit:
-                                continue
                         if best_for_u[u] < 0 or d2 < dist_u[u]:
                             best_for_u[u], dist_u[u] = v, d2
                         b = best_for_v[v]
                         if b < 0 or d2 < dist_v[v] or (d2 == dist_v[v] and u < b):
                             best_for_v[v], dist_v[v] = u, d2
-        for u in range(n):
-            v = best_for_u[u]
-            if v >= 0 and best_for_v[v] == u:
-                partner[k, u] = v
+        _mutual(best_for_u, best_for_v, partner[k])
     return partner
 
 

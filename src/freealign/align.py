@@ -706,7 +706,7 @@ def _rank_compiled(grown: MassResult, tables: PairTables, cfg: AlignConfig) -> R
      h_llr) = compiled_kernels().rank_grown(
         c.partner, c.anchors_a, c.anchors_b, c.n_anchor, c.discrepancy,
         row_hash_weights(c.partner.shape[1]), cfg.max_candidates, cfg.mass.max_hypotheses,
-        *finish, *tables.score_arguments)
+        *finish, tables.ga.centres, tables.gb.centres, *tables.score_arguments)
     if not len(h_llr):
         return None
     exponent = grown.edges.cfg.size_exponent

@@ -515,9 +515,10 @@ class MassResult:
         """:meth:`finish` of each candidate ``chosen`` in one call of the compiled kernel
         (:func:`freealign._numba.finish_candidates`)."""
         edges, c = self.edges, self.candidates
+        *tables, tol, use_heading = self.finish_arguments
         pairs, offsets, totals = compiled_kernels().finish_candidates(
-            *self.finish_arguments[:6], c.partner, c.anchors_a, c.anchors_b, c.n_anchor,
-            c.discrepancy, chosen, *self.finish_arguments[6:])
+            *tables, c.partner, c.anchors_a, c.anchors_b, c.n_anchor, c.discrepancy, chosen, tol,
+            use_heading)
         out = []
         for i, k in enumerate(chosen.tolist()):
             rows = pairs[offsets[i]:offsets[i + 1]]

@@ -106,7 +106,7 @@ class PairTables:
         if active_kernel() == "numba" and self.ga.n_nodes and self.gb.n_nodes:
             return Scored(*compiled_kernels().score_partners(
                 self.ga.centres, self.gb.centres, np.ascontiguousarray(partner, dtype=np.int64),
-                *self.association_arguments, self.size_diff, *self._evidence_constants))
+                *self.score_arguments))
         return self.score_transforms(self.transforms(partner))
 
     def score_transforms(self, T: NDArray[np.float64]) -> Scored:
@@ -114,18 +114,16 @@ class PairTables:
         if active_kernel() == "numba" and self.ga.n_nodes and self.gb.n_nodes:
             T = np.ascontiguousarray(T, dtype=np.float64)
             return Scored(T, *compiled_kernels().score_transforms(
-                self.ga.centres, self.gb.centres, T, *self.association_arguments,
-                self.size_diff, *self._evidence_constants))
+                self.ga.centres, self.gb.centres, T, *self.score_arguments))
         partner = self.associate(T)
         return Scored(T, partner, self.log_likelihood_ratio(T, partner))
 
     @cached_property
     def score_arguments(self) -> tuple:
-        """The arguments of the compiled :meth:`score` but the partners (after the centres):
-        the centres, :attr:`association_arguments`, the size differences and the evidence
-        constants."""
-        return (self.ga.centres, self.gb.centres, *self.association_arguments, self.size_diff,
-                *self._evidence_constants)
+        """The arguments of the compiled :meth:`score` and :meth:`score_transforms` after the
+        centres and the partners or transforms: :attr:`association_arguments`, the size
+        differences and the evidence constants."""
+        return (*self.association_arguments, self.size_diff, *self._evidence_constants)
 
     @cached_property
     def association_arguments(self) -> tuple:
