@@ -25,7 +25,8 @@ Usage::
 
     python benchmarks/trust.py [--split test|tune] [--cells NAME ...] [--pairs-per-cell N]
                                [--jobs J] [--set KEY=VALUE ...] [--sweep KEY=V1,V2,...]
-                               [--data PATH] [--no-v2xsim] [--name NAME]
+                               [--data PATH] [--no-v2xsim] [--seen-twice SHARE:JITTER_M]
+                               [--name NAME]
 
 Writes ``results/trust_<split>.json`` and ``results/trust_<split>.md`` (``--name``: under that
 name instead).
@@ -71,6 +72,7 @@ from freealign.evaluation.metrics import (
     SpatialSummary,
     summarize_spatial,
 )
+from freealign.evaluation.planted import seen_twice
 from freealign.evaluation.spatial import evaluate
 from freealign.evaluation.splits import (
     SimScene,
@@ -126,6 +128,14 @@ def split_assignment(text: str) -> tuple[str, str]:
     if not sep or not key:
         raise ValueError(f"expected KEY=VALUE, got {text!r}")
     return key.strip(), value.strip()
+
+
+def split_pair(text: str) -> tuple[str, str]:
+    """``"A:B"`` as ``("A", "B")``; ``ValueError`` otherwise."""
+    parts = text.split(":")
+    if len(parts) != 2:
+        raise ValueError(f"expected SHARE:JITTER_M, got {text!r}")
+    return parts[0], parts[1]
 
 
 def config_from(sets: Sequence[str]) -> tuple[AlignConfig, dict[str, Any]]:
@@ -317,6 +327,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--send-own-box", action="store_true",
                         help="each simulated vehicle sends its own box with its detections "
                              "(freealign.with_own_box; V2X-Sim's detector reports them already)")
+    parser.add_argument("--seen-twice", default=None, metavar="SHARE:JITTER_M",
+                        help="a detector that reports objects twice: every case gets a copy "
+                             "of each box with probability SHARE, JITTER_M (m) off "
+                             "(freealign.evaluation.planted.seen_twice, seeded by the case)")
     parser.add_argument("--name", default=None,
                         help="results file name (default: trust_<split>, _own with --send-own-box)")
     args = parser.parse_args(argv)
@@ -332,6 +346,11 @@ def main(argv: list[str] | None = None) -> None:
             if not sweep_values:
                 raise ValueError(f"--sweep: no values in {args.sweep!r}")
             sweep_configs = [with_override(config, sweep_key, v) for v in sweep_values]
+        twice = None if args.seen_twice is None else tuple(
+            float(v) for v in split_pair(args.seen_twice))
+        if twice is not None and not (0.0 <= twice[0] <= 1.0 and twice[1] >= 0.0):
+            raise ValueError(f"--seen-twice: expected a share in [0, 1] and a jitter >= 0 m, "
+                             f"got {args.seen_twice!r}")
     except ValueError as exc:
         parser.error(str(exc))
     sim_split, v2x_split = f"sim-{args.split}", f"v2xsim-{args.split}"
@@ -344,6 +363,9 @@ def main(argv: list[str] | None = None) -> None:
                                           desc=f"loading {v2x_split}", unit="pair"))
         except ValueError as exc:
             parser.error(str(exc))
+    if twice is not None:
+        cases = {name: [seen_twice(c, *twice, k) for k, c in enumerate(group)]
+                 for name, group in cases.items()}
     split_of = {name: (v2x_split if name == V2XSIM_ROW else sim_split) for name in cases}
 
     outcomes = run(cases, config, args.jobs, "align")
@@ -375,6 +397,8 @@ def main(argv: list[str] | None = None) -> None:
           + ". `freealign.align` defaults, labels and scores passed"
           + ("; each simulated vehicle sends its own box (`--send-own-box`)" if args.send_own_box
              else "")
+          + (f"; a copy of each box with probability {twice[0]:g}, {twice[1]:g} m off, on "
+             "both sides (`--seen-twice`)" if twice is not None else "")
           + (f", overrides {applied}" if applied else "")
           + f"; --jobs {args.jobs}. Solvable: n_common >= 3. Recall: solvable pairs accepted "
           "within 3 m / solvable. False accepts: accepted more than 3 m off (or unsolvable) / "

@@ -23,6 +23,7 @@ from freealign.graph import (
     SalientGraph,
     build_graph,
     half_turn_distance,
+    in_rows,
     wrap_half_turn,
 )
 from freealign.kernel import active as active_kernel
@@ -138,6 +139,11 @@ class AlignConfig:
         max_candidates: at most this many of the subgraphs MASS grew, the largest first, are
             scored by their evidence (bounds the batched scoring's time and memory).
         max_boxes: more boxes than this per agent raise ``ValueError`` (bounds time and memory).
+        duplicate_fraction: an agent's boxes whose BEV centres lie closer than this fraction
+            of the narrower one's width are one object detected twice (two real objects
+            cannot overlap that much): the most confident is kept, the others are left out
+            of the search (:meth:`freealign.graph.SalientGraph.distinct`); ``matches`` index
+            the boxes given. In (0, 1); None keeps every box.
         mass: search parameters; its ``distance_tolerance_m`` and ``heading_tolerance_deg`` are
             replaced by the values above.
         acceptance: the safety thresholds.
@@ -175,6 +181,7 @@ class AlignConfig:
     max_refinements: int = 3
     max_candidates: int = 128
     max_boxes: int = 512
+    duplicate_fraction: float | None = 0.5
     mass: MassConfig = field(default_factory=MassConfig)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
     prior_check: PriorCheckConfig = field(default_factory=PriorCheckConfig)
@@ -206,6 +213,7 @@ class AlignConfig:
         if self.heading_noise_factor < 1.0:
             raise ValueError(f"heading_noise_factor: expected >= 1, got {self.heading_noise_factor}")
         check_positive("prior_gate_m", self.prior_gate_m, optional=True)
+        check_positive("duplicate_fraction", self.duplicate_fraction, optional=True, upper=1.0)
         check_positive("max_miss_rate", self.max_miss_rate, optional=True,
                        upper=self.acceptance.miss_rate_chance)
         check_positive("miss_rate_decoy_share", self.miss_rate_decoy_share)
@@ -810,10 +818,10 @@ def align(
         ego, collab = mirror_boxes(ego, "ego_boxes"), mirror_boxes(collab, "collab_boxes")
         reported = None if reported is None else mirror_transform(reported, "prior")
     ga = build_graph(ego, scores=ego_scores, labels=ego_labels, max_boxes=cfg.max_boxes,
-                     name="ego_boxes")
+                     name="ego_boxes").distinct(cfg.duplicate_fraction)
     gb = build_graph(collab, scores=collab_scores, labels=collab_labels,
-                     max_boxes=cfg.max_boxes, name="collab_boxes")
-    result = align_graphs(ga, gb, cfg, prior=reported)
+                     max_boxes=cfg.max_boxes, name="collab_boxes").distinct(cfg.duplicate_fraction)
+    result = in_rows(align_graphs(ga, gb, cfg, prior=reported), ga, gb)
     if reported is not None:
         result = replace(result, prior_check=check_prior(result.success, result.transform,
                                                          reported, cfg.prior_check))

@@ -8,12 +8,19 @@ is also invariant to flipping a box's yaw by pi (detectors cannot always tell fr
   in ``[-pi/2, pi/2)`` (rad). A mirror image changes its sign, so it tells a layout from its
   reflection; it is only meaningful where ``heading_reliable[i]`` (elongated boxes);
 * ``relative_yaw[i, u]``: heading of u minus heading of i, modulo pi, in ``[-pi/2, pi/2)`` (rad).
+
+One object is one node: boxes whose footprints overlap so much that they cannot be two objects
+(centres closer than a fraction of the narrower box's width) are one object detected twice,
+as a detector's class-wise suppression leaves them (:meth:`SalientGraph.distinct`). A search
+over both would weigh the second copy as a box the other agent should have seen and did not,
+against the right alignment, and would let the copies pair up with a coincidence.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -23,8 +30,10 @@ from freealign.geometry import mirror_boxes
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
 
-__all__ = ["SalientGraph", "build_graph", "graph_of_checked", "half_turn_distance",
+__all__ = ["SalientGraph", "build_graph", "graph_of_checked", "half_turn_distance", "in_rows",
            "wrap_half_turn"]
+
+Result = TypeVar("Result")
 
 
 def wrap_half_turn(angle: NDArray) -> NDArray:
@@ -53,6 +62,8 @@ class SalientGraph:
         direction: ``(N, N)`` edge direction in the source box's heading frame, modulo pi (rad),
             float32.
         relative_yaw: ``(N, N)`` yaw difference modulo pi (rad), float32.
+        index: ``(N,)`` the row of the boxes given that each node is, when the graph keeps a
+            subset of them (:meth:`distinct`); None when node i is row i.
     """
 
     boxes: NDArray[np.float64]
@@ -63,10 +74,55 @@ class SalientGraph:
     distance: NDArray[np.float32]
     direction: NDArray[np.float32]
     relative_yaw: NDArray[np.float32]
+    index: NDArray[np.int64] | None = None
 
     @property
     def n_nodes(self) -> int:
         return int(self.boxes.shape[0])
+
+    def rows(self, nodes: NDArray[np.int64]) -> NDArray[np.int64]:
+        """The rows of the boxes given (to :func:`build_graph`) that ``nodes`` are."""
+        nodes = np.asarray(nodes, dtype=np.int64)
+        return nodes.copy() if self.index is None else self.index[nodes]
+
+    def distinct(self, fraction: float | None) -> SalientGraph:
+        """This graph with each object once: of boxes whose BEV centres lie closer than
+        ``fraction`` times the narrower one's width (m / m), the most confident is kept (the
+        first without scores), greedily as non-maximum suppression does; the others are
+        dropped. Two real objects cannot stand that close (cars side by side are a width
+        apart). Returns this graph when no boxes are that close or ``fraction`` is None; the
+        kept graph's :attr:`index` names the rows kept."""
+        if fraction is None or self.n_nodes < 2:
+            return self
+        width = self.boxes[:, 4]
+        # one comparison with the widest box's bound rules most graphs out (the diagonal's
+        # zero distances are the n hits it always has)
+        if np.count_nonzero(self.distance < fraction * float(width.max())) == self.n_nodes:
+            return self
+        bound = fraction * np.minimum(width[:, None], width[None, :])
+        close = self.distance < bound
+        np.fill_diagonal(close, False)
+        if not close.any():
+            return self
+        order = (np.arange(self.n_nodes) if self.scores is None
+                 else np.argsort(-self.scores, kind="stable"))
+        dropped = np.zeros(self.n_nodes, dtype=bool)
+        for i in order[close.any(axis=1)[order]]:
+            if not dropped[i]:
+                dropped |= close[i]
+        return self.subset(np.flatnonzero(~dropped))
+
+    def subset(self, nodes: NDArray[np.int64]) -> SalientGraph:
+        """The graph of the boxes ``nodes`` (``(K,)`` ascending node indices): its tables are
+        this graph's rows and columns, its :attr:`index` the rows given that they are."""
+        pick = np.ix_(nodes, nodes)
+        return SalientGraph(
+            boxes=self.boxes[nodes], centres=self.centres[nodes],
+            labels=None if self.labels is None else self.labels[nodes],
+            scores=None if self.scores is None else self.scores[nodes],
+            heading_reliable=self.heading_reliable[nodes], distance=self.distance[pick],
+            direction=self.direction[pick], relative_yaw=self.relative_yaw[pick],
+            index=self.rows(nodes))
 
     @cached_property
     def mirror(self) -> SalientGraph:
@@ -80,7 +136,7 @@ class SalientGraph:
         return SalientGraph(boxes=boxes, centres=boxes[:, :2].copy(), labels=self.labels,
                             scores=self.scores, heading_reliable=self.heading_reliable,
                             distance=self.distance, direction=_negated(self.direction),
-                            relative_yaw=_negated(self.relative_yaw))
+                            relative_yaw=_negated(self.relative_yaw), index=self.index)
 
 
 _HALF_PI32 = np.float32(np.pi / 2)
@@ -145,3 +201,14 @@ def graph_of_checked(B: NDArray[np.float64], *, scores: NDArray[np.float64] | No
         direction=direction,
         relative_yaw=relative_yaw,
     )
+
+
+def in_rows(result: Result, ga: SalientGraph, gb: SalientGraph) -> Result:
+    """``result`` (a result dataclass with ``(K, 2)`` ``matches`` of ``ga``'s and ``gb``'s
+    nodes) with its matches naming the rows of the boxes given instead: they differ where a
+    graph left a box seen twice out (:meth:`SalientGraph.distinct`)."""
+    if ga.index is None and gb.index is None:
+        return result
+    matches = result.matches  # type: ignore[attr-defined]
+    rows = np.column_stack([ga.rows(matches[:, 0]), gb.rows(matches[:, 1])]).reshape(-1, 2)
+    return replace(result, matches=rows)  # type: ignore[type-var]

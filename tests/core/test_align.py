@@ -131,6 +131,53 @@ def test_recovers_planted_transform_and_correspondences(seed):
     assert_recovers(result, pair, label=f"seed {seed}")
 
 
+def seen_twice(boxes: np.ndarray, rng: np.random.Generator, share: float, jitter_m: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``boxes`` (scored 0.9) with a copy of a ``share`` of them appended, each ``jitter_m``
+    (per axis, m) off and less confident (0.5): a detector that reports those objects twice.
+    Returns the boxes, their scores and the rows copied."""
+    copied = np.flatnonzero(rng.random(len(boxes)) < share)
+    copies = boxes[copied].copy()
+    copies[:, :2] += rng.normal(0.0, jitter_m, (len(copied), 2))
+    scores = np.r_[np.full(len(boxes), 0.9), np.full(len(copied), 0.5)]
+    return np.vstack([boxes, copies]), scores, copied
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_boxes_seen_twice_count_once(seed):
+    """Copies of half the boxes on both sides, 0.1 m off: the copies are left out, so the
+    alignment is the one without them (same matches, transform and evidence), its matches name
+    the rows given; searched with every copy, the copies count as boxes the other agent should
+    have seen, against the right alignment."""
+    pair = planted_pair(2000 + seed)
+    rng = np.random.default_rng(seed)
+    ego, ego_scores, _ = seen_twice(pair.ego_boxes, rng, 0.5, 0.1)
+    collab, collab_scores, _ = seen_twice(pair.collab_boxes, rng, 0.5, 0.1)
+    plain = align(pair.ego_boxes, pair.collab_boxes, ego_scores=np.full(len(pair.ego_boxes), 0.9),
+                  collab_scores=np.full(len(pair.collab_boxes), 0.9))
+    twice = align(ego, collab, ego_scores=ego_scores, collab_scores=collab_scores)
+    assert_recovers(twice, pair, label=f"seed {2000 + seed}")
+    assert as_set(twice.matches) == as_set(plain.matches)
+    assert np.array_equal(twice.transform, plain.transform)
+    assert twice.evidence == plain.evidence
+    every = align(ego, collab, ego_scores=ego_scores, collab_scores=collab_scores,
+                  config=AlignConfig(duplicate_fraction=None))
+    assert every.evidence.n_unexplained > twice.evidence.n_unexplained
+    assert every.evidence.log_likelihood_ratio < twice.evidence.log_likelihood_ratio
+
+
+def test_the_more_confident_copy_is_kept_and_matched():
+    """The copy is the more confident box: it is matched, named by its row."""
+    pair = planted_pair(2100, noise_m=0.0)
+    n = len(pair.collab_boxes)
+    collab = np.vstack([pair.collab_boxes, pair.collab_boxes[:1]])
+    collab[-1, 0] += 0.05
+    res = align(pair.ego_boxes, collab, collab_scores=np.r_[np.full(n, 0.5), 0.9])
+    assert_recovers(res, pair)
+    matched = set(res.matches[:, 1].tolist())
+    assert n in matched and 0 not in matched, sorted(matched)
+
+
 @pytest.mark.parametrize("seed", range(10))
 def test_noise_free_planted_pair_is_recovered_exactly(seed):
     pair = planted_pair(1000 + seed, noise_m=0.0)
@@ -552,6 +599,9 @@ def test_config_of_the_wrong_type_raises(good_boxes, config):
         (AlignConfig, {"max_boxes": 2}),
         (AlignConfig, {"max_refinements": -1}),
         (AlignConfig, {"fit_method": "icp"}),
+        (AlignConfig, {"duplicate_fraction": 0.0}),
+        (AlignConfig, {"duplicate_fraction": 1.0}),
+        (AlignConfig, {"duplicate_fraction": float("nan")}),
         (AcceptanceConfig, {"min_matches": 2}),
         (AcceptanceConfig, {"max_rmse_noise": 0.0}),
         (AcceptanceConfig, {"max_heading_residual_deg": -1.0}),

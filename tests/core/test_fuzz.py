@@ -249,11 +249,12 @@ _TRIPLED = [(25.93597517, -22.86049376), (3.66725907, -3.28796624), (22.42707916
             (-12.21606375, -23.90931533)]
 
 
-@pytest.mark.xfail(strict=True, reason="known false accept (issue 11): a layout of boxes seen "
-                   "three times each, against its mirror image, is accepted at the 0.4 m level "
-                   "with 4 matches, 2 of them 1.8 m off (within that level's 2 m gate); found by "
-                   "the fuzz test above, the same before the compiled ranking")
 def test_a_tripled_layout_against_its_mirror_accepts_no_reflection():
+    """Found by the fuzz test above: with every copy searched, the mirror image was accepted
+    at the 0.4 m level with 4 matches, 2 of them 1.8 m off, because the decoy (the layout
+    itself) paired each place once and counted the other copies against itself. Each object
+    counts once (``AlignConfig.duplicate_fraction``); searched with every copy it is still
+    accepted, the reason that setting exists."""
     centres = np.array([c for c in _TRIPLED for _ in range(3)] + [(26.2208797, 29.67296201)])
     layout = np.tile([0.0, 0.0, 0.75, 4.5, 1.9, 1.5, 0.0], (len(centres), 1))
     layout[:, :2] = centres
@@ -265,6 +266,7 @@ def test_a_tripled_layout_against_its_mirror_accepts_no_reflection():
         u, v = res.matches[:, 0], res.matches[:, 1]
         residual_m = np.linalg.norm(layout[u, :2] - (other[v, :2] @ R.T + t), axis=1)
         assert np.mean(residual_m <= 1.0) > 0.5, residual_m
+    assert align(layout, other, config=AlignConfig(duplicate_fraction=None)).success
 
 
 def test_far_or_huge_boxes_are_rejected_with_a_message():

@@ -188,3 +188,58 @@ def test_name_appears_in_messages_and_limits_pass():
         build_graph(np.zeros((2, 5)), name="collab")
     g = build_graph(make_layout(5, 0), max_boxes=5, labels=[1.0, 2, 1, 1, 2])
     assert g.labels.dtype == np.int64 and g.labels.tolist() == [1, 2, 1, 1, 2]
+
+
+# ---------------------------------------------------------------------------------------------
+# each object once (SalientGraph.distinct)
+
+
+def _cars(centres, widths=None) -> np.ndarray:
+    boxes = np.tile([0.0, 0.0, 0.0, 4.5, 1.9, 1.5, 0.3], (len(centres), 1))
+    boxes[:, :2] = centres
+    if widths is not None:
+        boxes[:, 4] = widths
+        boxes[:, 3] = np.maximum(boxes[:, 3] * np.asarray(widths) / 1.9, np.asarray(widths))
+    return boxes
+
+
+def test_distinct_keeps_the_most_confident_copy_and_its_tables():
+    boxes = _cars([(0.0, 0.0), (10.0, 0.0), (0.3, 0.1), (20.0, 5.0)])
+    graph = build_graph(boxes, scores=[0.4, 0.8, 0.9, 0.7], labels=[1, 1, 2, 1])
+    kept = graph.distinct(0.5)
+    assert kept.index.tolist() == [1, 2, 3]
+    rows = [1, 2, 3]
+    alone = build_graph(boxes[rows], scores=np.array([0.8, 0.9, 0.7]), labels=[1, 2, 1])
+    for name in ("boxes", "centres", "labels", "scores", "heading_reliable", "distance",
+                 "direction", "relative_yaw"):
+        assert np.array_equal(getattr(kept, name), getattr(alone, name)), name
+    assert kept.rows(np.array([0, 2])).tolist() == [1, 3]
+    assert np.array_equal(kept.mirror.index, kept.index)
+
+
+def test_distinct_bound_is_a_share_of_the_narrower_width():
+    """Cars side by side (2 m apart, 1.9 m wide) stay two; 0.9 m apart they are one. A
+    pedestrian (0.6 m wide) 0.35 m from a car's centre stays, 0.25 m from it does not."""
+    assert build_graph(_cars([(0, 0), (0, 2.0)])).distinct(0.5).n_nodes == 2
+    assert build_graph(_cars([(0, 0), (0, 0.9)])).distinct(0.5).n_nodes == 1
+    far = build_graph(_cars([(0, 0), (0.35, 0)], widths=[1.9, 0.6]))
+    near = build_graph(_cars([(0, 0), (0.25, 0)], widths=[1.9, 0.6]))
+    assert far.distinct(0.5).n_nodes == 2 and near.distinct(0.5).n_nodes == 1
+
+
+def test_distinct_suppresses_greedily_by_confidence():
+    """A chain a - b - c, each 0.6 m from the next (1.2 m from a to c): b the most confident
+    drops both; a the most confident drops b, and c, close only to b, stays."""
+    boxes = _cars([(0, 0), (0.6, 0), (1.2, 0)])
+    assert build_graph(boxes, scores=[0.5, 0.9, 0.4]).distinct(0.5).index.tolist() == [1]
+    assert build_graph(boxes, scores=[0.9, 0.5, 0.4]).distinct(0.5).index.tolist() == [0, 2]
+    assert build_graph(boxes).distinct(0.5).index.tolist() == [0, 2]  # no scores: in order
+
+
+def test_distinct_changes_nothing_without_close_boxes_or_a_fraction():
+    graph = build_graph(layout(3, 12))
+    assert graph.distinct(0.5) is graph and graph.index is None
+    twice = build_graph(np.vstack([layout(3, 12)] * 2))
+    assert twice.distinct(None) is twice
+    assert twice.distinct(0.5).index.tolist() == list(range(12))
+    assert graph.rows(np.array([3, 1])).tolist() == [3, 1]

@@ -9,7 +9,7 @@ from freealign.align import align
 from freealign.datasets import AgentFrame, Frame
 from freealign.datasets.cases import PairCase, frame_cases, v2xsim_cases
 from freealign.evaluation.metrics import PairOutcome, summarize_spatial
-from freealign.evaluation.planted import make_pair
+from freealign.evaluation.planted import make_pair, seen_twice
 from freealign.evaluation.spatial import (
     METHODS,
     N_COMMON_BINS,
@@ -115,3 +115,29 @@ def test_by_n_common_bins():
     assert three["recall"] == 0.5 and three["n_rejected"] == 1
     assert many["n_false_accepts"] == 1 and many["recall"] == 0.0
     assert rows[1]["false_accept_rate"] is None  # empty bin
+
+
+def test_seen_twice_appends_close_less_confident_copies():
+    from freealign.datasets import demo_path
+
+    (case, *_) = v2xsim_cases(demo_path())
+    exact, twice = seen_twice(case, 0.5, 0.0, 0), seen_twice(case, 0.5, 0.1, 0)
+    for side in ("ego", "collab"):
+        given = getattr(case, f"{side}_boxes")
+        n = len(given)
+        copies, moved = getattr(exact, f"{side}_boxes")[n:], getattr(twice, f"{side}_boxes")[n:]
+        assert 0 < len(copies) < n and np.array_equal(getattr(twice, f"{side}_boxes")[:n], given)
+        rows = [int(np.flatnonzero((given == c).all(axis=1))[0]) for c in copies]
+        assert np.array_equal(getattr(exact, f"{side}_labels")[n:],
+                              getattr(case, f"{side}_labels")[rows])
+        assert np.allclose(getattr(exact, f"{side}_scores")[n:],
+                           0.9 * getattr(case, f"{side}_scores")[rows])
+        assert np.array_equal(moved[:, 2:], copies[:, 2:])
+        shift = np.linalg.norm(moved[:, :2] - copies[:, :2], axis=1)
+        assert 0.0 < shift.min() and shift.max() < 0.6
+    assert twice.n_common == case.n_common and np.array_equal(twice.T_true, case.T_true)
+    assert len(seen_twice(case, 0.0, 0.1, 0).ego_boxes) == len(case.ego_boxes)
+    with pytest.raises(ValueError, match="share"):
+        seen_twice(case, 1.5, 0.1, 0)
+    with pytest.raises(ValueError, match="jitter_m"):
+        seen_twice(case, 0.5, -1.0, 0)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from real_data import real_data_folder
 
-from freealign import LinkConfig, LinkResult, LinkTracker
+from freealign import AlignConfig, LinkConfig, LinkResult, LinkTracker
 from freealign.datasets import load_v2xsim
 from freealign.evaluation.planted import make_layout
 from freealign.geometry import pose_error, se2_inverse, se2_matrix, transform_boxes
@@ -84,6 +84,24 @@ def test_planted_stream_is_accepted_within_two_frames_and_stays_right():
         assert dt < 0.3 and dyaw < 1.0, (t, dt, dyaw)
         assert res.frames_tracked >= 2
         assert res.evidence is not None and res.evidence.n_objects >= 3
+
+
+def test_boxes_seen_twice_count_once_over_the_stream():
+    """A copy of every other box in both views each frame (appended: the first is kept): the
+    link's evidence is the one without copies, frame by frame; searched with every copy, the
+    copies count against the right pose."""
+    stream = _stream(2, 8)
+    doubled = [(np.vstack([e, e[::2]]), np.vstack([c, c[::2]]), pe, pc)
+               for e, c, pe, pc in stream]
+    plain = _run(LinkTracker(), stream)
+    twice = _run(LinkTracker(), doubled)
+    every = _run(LinkTracker(LinkConfig(align=AlignConfig(duplicate_fraction=None))), doubled)
+    for t, ((a, _), (b, _), (c, _)) in enumerate(zip(plain, twice, every, strict=True)):
+        assert a.success == b.success and a.reason == b.reason, t
+        np.testing.assert_allclose(b.transform, a.transform, atol=1e-9)
+        if a.evidence is not None:
+            assert b.evidence.evidence_nats == pytest.approx(a.evidence.evidence_nats), t
+            assert c.evidence.frame_evidence_nats < b.evidence.frame_evidence_nats, t
 
 
 def test_odometry_drift_is_tolerated():

@@ -419,3 +419,31 @@ def test_the_named_frame_is_judged_at_the_level_that_accepted(monkeypatch):
     monkeypatch.setattr(search, "accepting_level", lambda cfg, result: cfg)
     at_first = align_temporal(history, noisy, odometry, period_s=PERIOD_S, config=cfg)
     assert at_first.matched_frame != 4  # judged at the first level, frame 4 does not pass
+
+
+def test_boxes_seen_twice_count_once_in_the_temporal_search():
+    """Every collaborator box sent twice, the copy (appended) the more confident, and a copy of
+    half of every ego frame's boxes, less confident: the search is the one without copies,
+    function and stream alike, and its matches name the rows given (the copies')."""
+    history, collab, odometry, _, ego_pose = _scenario(13, lag=2)
+    n = len(collab)
+    plain = align_temporal(history, collab, odometry, period_s=PERIOD_S,
+                           ego_scores_history=[np.full(len(b), 0.9) for b in history],
+                           collab_scores=np.full(n, 0.5))
+    assert plain.success, plain.reason
+    doubled = [np.vstack([b, b[::2]]) for b in history]
+    doubled_scores = [np.r_[np.full(len(b), 0.9), np.full(len(b[::2]), 0.5)] for b in history]
+    sent = np.vstack([collab, collab])
+    sent_scores = np.r_[np.full(n, 0.5), np.full(n, 0.9)]
+    twice = align_temporal(doubled, sent, odometry, period_s=PERIOD_S,
+                           ego_scores_history=doubled_scores, collab_scores=sent_scores)
+    stream = TemporalAligner(buffer_size=5, period_s=PERIOD_S)
+    for k in range(len(history) - 1, -1, -1):
+        step = None if k == len(history) - 1 else se2_inverse(ego_pose[k + 1]) @ ego_pose[k]
+        stream.push_ego(doubled[k], step, scores=doubled_scores[k])
+    streamed = stream.align(sent, scores=sent_scores)
+    for res in (twice, streamed):
+        assert res.success and res.lag == plain.lag == 2
+        np.testing.assert_allclose(res.transform, plain.transform, atol=1e-9)
+        assert (res.matches[:, 1] >= n).all()
+        assert sorted(map(tuple, res.matches - [0, n])) == sorted(map(tuple, plain.matches))

@@ -305,8 +305,10 @@ def targeted_spoof(
     """
     gen = as_generator(rng)
     cfg = check_config(config)
-    ga = build_graph(ego_boxes, labels=ego_labels, name="ego_boxes")
-    gb = build_graph(collab_boxes, labels=collab_labels, name="collab_boxes")
+    ga = build_graph(ego_boxes, labels=ego_labels, name="ego_boxes").distinct(
+        cfg.duplicate_fraction)
+    gb = build_graph(collab_boxes, labels=collab_labels, name="collab_boxes").distinct(
+        cfg.duplicate_fraction)
     truth = SE2.from_matrix(as_finite_array(T_true, "T_true")).as_matrix()
     if n_tries < 1:
         raise ValueError(f"n_tries: expected >= 1, got {n_tries}")

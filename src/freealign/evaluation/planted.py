@@ -9,19 +9,22 @@ Two ways to plant a pair, sharing the layout, pose and box-size draws of this mo
   :func:`make_world`) seen by two agents within a sensing range, with misses growing with
   distance, size / yaw noise, yaw flips and false positives (the PCA-GM training data).
 
+:func:`seen_twice` plants duplicates in any pair: a detector that reports some objects twice.
+
 Boxes are float64 ``(N, 7)`` ``[x, y, z, l, w, h, yaw]`` (m, rad).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from freealign._rng import as_generator
 from freealign._validation import as_boxes, check_nonnegative
+from freealign.datasets.cases import PairCase
 from freealign.geometry import se2_inverse, se2_matrix, transform_boxes
 
 __all__ = [
@@ -34,6 +37,7 @@ __all__ = [
     "pair_from_layout",
     "place_centres",
     "random_se2",
+    "seen_twice",
 ]
 
 CAR_LENGTH_M = (3.8, 5.2)
@@ -339,3 +343,27 @@ def make_sensed_pair(
     matches = np.array([(i, where_b[int(w)]) for i, w in enumerate(ida) if int(w) in where_b],
                        dtype=np.int64).reshape(-1, 2)
     return ScenePair(a, b, se2_inverse(ego_pose) @ collab_pose, matches, la, lb)
+
+
+def seen_twice(case: PairCase, share: float, jitter_m: float,
+               rng: int | np.random.Generator | None) -> PairCase:
+    """``case`` with a copy of each box, with probability ``share`` (in [0, 1]), appended to
+    its side: centre moved by ``jitter_m`` (per axis standard deviation, m), confidence 0.9
+    times the box's, the same class. The objects and ``n_common`` are the case's."""
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"share: expected a share in [0, 1], got {share!r}")
+    check_nonnegative("jitter_m", jitter_m)
+    gen = as_generator(rng)
+
+    def doubled(boxes, labels, scores):
+        rows = np.flatnonzero(gen.random(len(boxes)) < share)
+        copies = boxes[rows].copy()
+        copies[:, :2] += gen.normal(0.0, jitter_m, (len(rows), 2))
+        return (np.vstack([boxes, copies]), np.concatenate([labels, labels[rows]]),
+                np.concatenate([scores, 0.9 * scores[rows]]))
+
+    ego = doubled(case.ego_boxes, case.ego_labels, case.ego_scores)
+    collab = doubled(case.collab_boxes, case.collab_labels, case.collab_scores)
+    return replace(case, ego_boxes=ego[0], ego_labels=ego[1], ego_scores=ego[2],
+                   collab_boxes=collab[0], collab_labels=collab[1], collab_scores=collab[2],
+                   name=f"{case.name}, {share:g} seen twice")

@@ -78,13 +78,15 @@ class PoseTracker:
         """``T`` re-associated with the current boxes and refitted; None (the message is
         dropped) unless at least ``min_matches`` boxes agree and the refit moves the matched
         collaborator boxes' centroid by at most ``max_refine_shift_m``."""
-        ga = build_graph(ego_boxes, labels=ego_labels, max_boxes=config.max_boxes)
-        gb = build_graph(collab.boxes, labels=collab.labels, max_boxes=config.max_boxes)
+        ga = build_graph(ego_boxes, labels=ego_labels,
+                         max_boxes=config.max_boxes).distinct(config.duplicate_fraction)
+        gb = build_graph(collab.boxes, labels=collab.labels,
+                         max_boxes=config.max_boxes).distinct(config.duplicate_fraction)
         if ga.n_nodes < self.min_matches or gb.n_nodes < self.min_matches:
             return None
         T_ref, matches, _ = evidence_under(ga, gb, T, config)
         if len(matches) < self.min_matches:
             return None
-        centroid = collab.boxes[matches[:, 1], :2].mean(axis=0)
+        centroid = gb.centres[matches[:, 1]].mean(axis=0)
         shift = (T_ref[:2, :2] - T[:2, :2]) @ centroid + T_ref[:2, 2] - T[:2, 2]
         return T_ref if float(np.hypot(*shift)) <= self.max_refine_shift_m else None

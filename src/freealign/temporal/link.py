@@ -1049,13 +1049,16 @@ class LinkTracker:
         acfg = cfg.align
         B_ego = as_boxes(ego_boxes, "ego_boxes", max_boxes=acfg.max_boxes)
         B_col = as_boxes(collab_boxes, "collab_boxes", max_boxes=acfg.max_boxes)
-        # checked above and here: the graphs are built without checking them again
+        # checked above and here: the graphs are built without checking them again; each
+        # object once (a box seen twice would count as one the other agent missed)
         ga = graph_of_checked(
             B_ego, labels=as_per_box(ego_labels, len(B_ego), "ego_labels", int),
-            scores=as_per_box(ego_scores, len(B_ego), "ego_scores", float))
+            scores=as_per_box(ego_scores, len(B_ego), "ego_scores", float),
+        ).distinct(acfg.duplicate_fraction)
         gb = graph_of_checked(
             B_col, labels=as_per_box(collab_labels, len(B_col), "collab_labels", int),
-            scores=as_per_box(collab_scores, len(B_col), "collab_scores", float))
+            scores=as_per_box(collab_scores, len(B_col), "collab_scores", float),
+        ).distinct(acfg.duplicate_fraction)
         M_ego = _motion(ego_motion, "ego_motion")
         M_col = _motion(collab_motion, "collab_motion")
         time_s = None if timestamp_s is None else finite_float(timestamp_s, "timestamp_s")

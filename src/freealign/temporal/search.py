@@ -60,7 +60,7 @@ from freealign.align import (
     refined_alignment,
 )
 from freealign.geometry import SE2
-from freealign.graph import SalientGraph, build_graph
+from freealign.graph import SalientGraph, build_graph, in_rows
 from freealign.prior import PriorCheck, as_prior, check_prior
 from freealign.temporal.subframe import SubframeFit, refine_subframe
 from freealign.temporal.tracks import Motion, frame_times, motion_checked
@@ -436,12 +436,14 @@ def align_temporal(
     labels = per_frame(ego_labels_history, n, "ego_labels_history")
     scores = per_frame(ego_scores_history, n, "ego_scores_history")
     ego_graphs = [build_graph(b, labels=lab, scores=sc, max_boxes=cfg.max_boxes,
-                              name=f"ego_history[{k}]")
+                              name=f"ego_history[{k}]").distinct(cfg.duplicate_fraction)
                   for k, (b, lab, sc) in enumerate(zip(ego_history, labels, scores))]
     gb = build_graph(collab_boxes, labels=collab_labels, scores=collab_scores,
-                     max_boxes=cfg.max_boxes, name="collab_boxes")
-    return _with_prior_check(_search(ego_graphs, gb, odometry, times, cfg, reported), reported,
-                             cfg)
+                     max_boxes=cfg.max_boxes, name="collab_boxes").distinct(cfg.duplicate_fraction)
+    result = _search(ego_graphs, gb, odometry, times, cfg, reported)
+    if result.matched_frame >= 0:
+        result = in_rows(result, ego_graphs[result.matched_frame], gb)
+    return _with_prior_check(result, reported, cfg)
 
 
 class TemporalAligner:
@@ -491,8 +493,8 @@ class TemporalAligner:
             if self._times and self._times[-1] is not None and timestamp_s <= self._times[-1]:
                 raise ValueError(f"timestamp_s: expected later than the previous frame's "
                                  f"{self._times[-1]}, got {timestamp_s}")
-        graph = build_graph(boxes, labels=labels, scores=scores,
-                            max_boxes=self.config.max_boxes, name="boxes")
+        graph = build_graph(boxes, labels=labels, scores=scores, max_boxes=self.config.max_boxes,
+                            name="boxes").distinct(self.config.duplicate_fraction)
         if self._graphs:
             if T_prev_from_now is None:
                 raise ValueError("T_prev_from_now: expected the odometry since the previous "
@@ -515,7 +517,8 @@ class TemporalAligner:
         if not self._graphs:
             raise ValueError("no ego frame pushed yet: call push_ego first")
         gb = build_graph(collab_boxes, labels=labels, scores=scores,
-                         max_boxes=self.config.max_boxes, name="collab_boxes")
+                         max_boxes=self.config.max_boxes,
+                         name="collab_boxes").distinct(self.config.duplicate_fraction)
         now_inv = np.linalg.inv(self._poses[-1])
         graphs = list(self._graphs)[::-1]
         odometry = [now_inv @ pose for pose in list(self._poses)[::-1]]
@@ -526,5 +529,7 @@ class TemporalAligner:
         else:
             times = np.asarray(stamps) - stamps[0]
         reported = None if prior is None else as_prior(prior)
-        return _with_prior_check(_search(graphs, gb, odometry, times, self.config, reported,
-                                         self._motions), reported, self.config)
+        result = _search(graphs, gb, odometry, times, self.config, reported, self._motions)
+        if result.matched_frame >= 0:
+            result = in_rows(result, graphs[result.matched_frame], gb)
+        return _with_prior_check(result, reported, self.config)
