@@ -828,6 +828,13 @@ def align(
     return _mirror_result(result) if left_handed else result
 
 
+def _count(graph: SalientGraph) -> str:
+    """A graph's node count for a message: the boxes, or the objects where boxes seen twice
+    were merged (:meth:`SalientGraph.distinct`)."""
+    return (f"{graph.n_nodes}" if graph.index is None
+            else f"{graph.n_nodes} objects (boxes seen twice count once)")
+
+
 _COMPARATIVE = (ReasonCode.AMBIGUOUS, ReasonCode.LIKE_DECOY)
 """The rejections a miss-rate level may turn (:attr:`AlignConfig.max_miss_rate`)."""
 
@@ -854,7 +861,7 @@ def align_graphs(ga: SalientGraph, gb: SalientGraph, cfg: AlignConfig,
     reported ``T_ego_from_collab``, used only with ``cfg.prior_gate_m`` (the gated search);
     the caller checks it (:func:`freealign.prior.check_prior`)."""
     if ga.n_nodes < 3 or gb.n_nodes < 3:
-        return _rejected(f"too_few_boxes: ego has {ga.n_nodes}, collaborator {gb.n_nodes}; "
+        return _rejected(f"too_few_boxes: ego has {_count(ga)}, collaborator {_count(gb)}; "
                          "need at least 3 each")
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
     # a miss-rate level's search and its decoy's are its level's: each is made once

@@ -178,6 +178,16 @@ def test_the_more_confident_copy_is_kept_and_matched():
     assert n in matched and 0 not in matched, sorted(matched)
 
 
+def test_too_few_objects_says_boxes_seen_twice_count_once():
+    boxes = np.tile([0.0, 0.0, 0.0, 4.5, 1.9, 1.5, 0.0], (4, 1))
+    boxes[:, 0] = [0.0, 0.2, 10.0, 20.0]
+    res = align(boxes[:3], boxes)
+    assert res.reason == ("too_few_boxes: ego has 2 objects (boxes seen twice count once), "
+                          "collaborator 3 objects (boxes seen twice count once); need at least 3 "
+                          "each")
+    assert align(boxes[[0, 2]], boxes).reason.startswith("too_few_boxes: ego has 2, collaborator 3")
+
+
 @pytest.mark.parametrize("seed", range(10))
 def test_noise_free_planted_pair_is_recovered_exactly(seed):
     pair = planted_pair(1000 + seed, noise_m=0.0)
