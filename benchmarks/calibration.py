@@ -122,9 +122,10 @@ class NullRecord:
 
 def null_record(ego: PairCase, collab: PairCase, config: AlignConfig) -> NullRecord:
     """The verdicts of one null pair (:class:`NullRecord`)."""
-    ga = build_graph(ego.ego_boxes, scores=ego.ego_scores, labels=ego.ego_labels)
+    ga = build_graph(ego.ego_boxes, scores=ego.ego_scores,
+                     labels=ego.ego_labels).distinct(config.duplicate_fraction)
     gb = build_graph(collab.collab_boxes, scores=collab.collab_scores,
-                     labels=collab.collab_labels)
+                     labels=collab.collab_labels).distinct(config.duplicate_fraction)
     accepted = ALIGN.align_graphs(ga, gb, config).success  # align() on the graphs built above
     p_values, others, shares = [], [], []
 

@@ -28,8 +28,9 @@ Usage::
                                [--data PATH] [--no-v2xsim] [--seen-twice SHARE:JITTER_M]
                                [--name NAME]
 
-Writes ``results/trust_<split>.json`` and ``results/trust_<split>.md`` (``--name``: under that
-name instead).
+Writes ``results/trust_<split>.json`` and ``results/trust_<split>.md`` (``_own`` with
+``--send-own-box``, ``_seen_twice`` with ``--seen-twice``; ``--name``: under that name instead,
+and a sweep's curve to ``results/<name>_calibration.png``).
 """
 
 from __future__ import annotations
@@ -426,7 +427,9 @@ def main(argv: list[str] | None = None) -> None:
                 for n, c in calibration["cells"].items()]
         md += [f"\nCalibration: observed false accepts / all pairs per value of `{sweep_key}`\n\n",
                markdown_table(header, rows)]
-        png = RESULTS_DIR / "trust_calibration.png"
+        # the default runs share one curve (the noise ladder's); a named run draws its own
+        png = RESULTS_DIR / (f"{args.name}_calibration.png" if args.name
+                             else "trust_calibration.png")
         RESULTS_DIR.mkdir(parents=True, exist_ok=True)
         calibration_plot(sweep_key, sweep_values,
                          {n: c["false_accept_rate"] for n, c in calibration["cells"].items()},
@@ -439,6 +442,8 @@ def main(argv: list[str] | None = None) -> None:
                      "data": None if args.no_v2xsim else shown_path(args.data),
                      "pairs_per_cell": args.pairs_per_cell, "jobs": args.jobs,
                      "config_overrides": applied, "send_own_box": args.send_own_box,
+                     "seen_twice": None if twice is None else {"share": twice[0],
+                                                               "jitter_m": twice[1]},
                      "scenes": [dataclasses.asdict(s) for s in scenes],
                      "simulation_time_s": sim_s},
         "cells": {c.name: {"changes": c.changes, "agents": c.agents} for c in cells},
@@ -446,8 +451,9 @@ def main(argv: list[str] | None = None) -> None:
         "worst": worst_cells,
         "calibration": calibration,
     }
-    write_results(args.name or f"trust_{args.split}" + ("_own" if args.send_own_box else ""), data,
-                  "".join(md))
+    name = args.name or (f"trust_{args.split}" + ("_own" if args.send_own_box else "")
+                         + ("_seen_twice" if twice is not None else ""))
+    write_results(name, data, "".join(md))
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ __all__ = [
     "boxes_from_corners",
     "boxes_or_corners",
     "convex_intersection_area",
+    "lengthwise",
     "mirror_boxes",
     "mirror_transform",
     "planar_se2",
@@ -239,6 +240,20 @@ def mirror_boxes(boxes: ArrayLike, name: str = "boxes") -> NDArray[np.float64]:
     B[:, 1] *= -1.0
     B[:, 6] *= -1.0
     return B
+
+
+def lengthwise(boxes: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(N, 7)`` boxes (float64, checked) with ``l >= w``: a box given with its width the
+    longer side is the same footprint with ``l`` and ``w`` swapped and its yaw turned by a
+    quarter turn (wrapped to ``[-pi, pi)``). Returns ``boxes`` itself when every box already
+    has ``l >= w``, else a copy."""
+    turned = boxes[:, 4] > boxes[:, 3]
+    if not turned.any():
+        return boxes
+    out = boxes.copy()
+    out[turned, 3], out[turned, 4] = boxes[turned, 4], boxes[turned, 3]
+    out[turned, 6] = wrap_angle(boxes[turned, 6] + np.pi / 2)
+    return out
 
 
 def mirror_transform(T: ArrayLike, name: str = "transform") -> NDArray[np.float64]:

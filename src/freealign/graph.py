@@ -9,11 +9,11 @@ is also invariant to flipping a box's yaw by pi (detectors cannot always tell fr
   reflection; it is only meaningful where ``heading_reliable[i]`` (elongated boxes);
 * ``relative_yaw[i, u]``: heading of u minus heading of i, modulo pi, in ``[-pi/2, pi/2)`` (rad).
 
-One object is one node: boxes whose footprints overlap so much that they cannot be two objects
-(centres closer than a fraction of the narrower box's width) are one object detected twice,
-as a detector's class-wise suppression leaves them (:meth:`SalientGraph.distinct`). A search
-over both would weigh the second copy as a box the other agent should have seen and did not,
-against the right alignment, and would let the copies pair up with a coincidence.
+One object is one node: boxes of one class whose footprints overlap so much that they cannot
+be two objects (centres closer than a fraction of the narrower box's width) are one object
+detected twice (:meth:`SalientGraph.distinct`). A search over both would weigh the second copy
+as a box the other agent should have seen and did not, against the right alignment, and would
+let the copies pair up with a coincidence.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import as_boxes, as_per_box
-from freealign.geometry import mirror_boxes
+from freealign.geometry import lengthwise, mirror_boxes
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
 
@@ -52,7 +52,8 @@ class SalientGraph:
     """A complete graph over N detected boxes.
 
     Attributes:
-        boxes: ``(N, 7)`` boxes in the agent's frame.
+        boxes: ``(N, 7)`` boxes in the agent's frame, each with ``l >= w``
+            (:func:`freealign.geometry.lengthwise`).
         centres: ``(N, 2)`` BEV centres (m).
         labels: ``(N,)`` class ids, or None.
         scores: ``(N,)`` confidences, or None.
@@ -86,12 +87,13 @@ class SalientGraph:
         return nodes.copy() if self.index is None else self.index[nodes]
 
     def distinct(self, fraction: float | None) -> SalientGraph:
-        """This graph with each object once: of boxes whose BEV centres lie closer than
-        ``fraction`` times the narrower one's width (m / m), the most confident is kept (the
-        first without scores), greedily as non-maximum suppression does; the others are
-        dropped. Two real objects cannot stand that close (cars side by side are a width
-        apart). Returns this graph when no boxes are that close or ``fraction`` is None; the
-        kept graph's :attr:`index` names the rows kept."""
+        """This graph with each object once: of boxes of one class (any, without labels)
+        whose BEV centres lie closer than ``fraction`` times the narrower one's width (m / m;
+        the width is the shorter side, :func:`freealign.geometry.lengthwise`), the most
+        confident is kept (the first without scores), greedily as non-maximum suppression
+        does; the others are dropped. Two real objects cannot stand that close (cars side by
+        side are a width apart). Returns this graph when no boxes are that close or
+        ``fraction`` is None; the kept graph's :attr:`index` names the rows kept."""
         if fraction is None or self.n_nodes < 2:
             return self
         width = self.boxes[:, 4]
@@ -101,6 +103,10 @@ class SalientGraph:
             return self
         bound = fraction * np.minimum(width[:, None], width[None, :])
         close = self.distance < bound
+        if self.labels is not None:
+            # boxes of two classes are both kept: either may be the class the other agent
+            # gives the object, and boxes of different classes never match
+            close &= self.labels[:, None] == self.labels[None, :]
         np.fill_diagonal(close, False)
         if not close.any():
             return self
@@ -177,7 +183,10 @@ def graph_of_checked(B: NDArray[np.float64], *, scores: NDArray[np.float64] | No
                      labels: NDArray[np.int64] | None, min_aspect_ratio: float = 1.4
                      ) -> SalientGraph:
     """:func:`build_graph` of boxes, scores and labels already validated (float64 ``(N, 7)``,
-    ``(N,)`` float64 / int64 or None): for graphs derived from a graph, as the decoy's."""
+    ``(N,)`` float64 / int64 or None): for graphs derived from a graph, as the decoy's. The
+    graph's boxes have ``l >= w`` (:func:`freealign.geometry.lengthwise`): a detector whose
+    width is the longer side of some boxes describes the same footprints."""
+    B = lengthwise(B)
     centres = B[:, :2].copy()
     delta = centres[None, :, :] - centres[:, None, :]
     # dx^2 + dy^2 spelled out: the same sum as .sum(-1) over the pair, without a reduction

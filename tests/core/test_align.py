@@ -167,15 +167,38 @@ def test_boxes_seen_twice_count_once(seed):
 
 
 def test_the_more_confident_copy_is_kept_and_matched():
-    """The copy is the more confident box: it is matched, named by its row."""
+    """On either side, the copy of a matched box is the more confident: it is matched in its
+    place, named by its row."""
     pair = planted_pair(2100, noise_m=0.0)
-    n = len(pair.collab_boxes)
-    collab = np.vstack([pair.collab_boxes, pair.collab_boxes[:1]])
-    collab[-1, 0] += 0.05
-    res = align(pair.ego_boxes, collab, collab_scores=np.r_[np.full(n, 0.5), 0.9])
+    (u, v), *_ = pair.true_matches
+    n, m = len(pair.ego_boxes), len(pair.collab_boxes)
+    ego = np.vstack([pair.ego_boxes, pair.ego_boxes[[u]]])
+    collab = np.vstack([pair.collab_boxes, pair.collab_boxes[[v]]])
+    ego[-1, 0] += 0.05
+    collab[-1, 1] += 0.05
+    res = align(ego, collab, ego_scores=np.r_[np.full(n, 0.5), 0.9],
+                collab_scores=np.r_[np.full(m, 0.5), 0.9])
     assert_recovers(res, pair)
-    matched = set(res.matches[:, 1].tolist())
-    assert n in matched and 0 not in matched, sorted(matched)
+    pairs = set(map(tuple, res.matches.tolist()))
+    assert (n, m) in pairs, sorted(pairs)
+    assert u not in res.matches[:, 0] and v not in res.matches[:, 1]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_boxes_given_width_first_are_the_same_footprints(seed):
+    """A collaborator whose detector gives half its boxes width first (l and w swapped, the
+    yaw a quarter turn on): the same alignment as with the boxes length first."""
+    pair = planted_pair(2200 + seed)
+    rng = np.random.default_rng(seed)
+    turned = pair.collab_boxes.copy()
+    k = rng.random(len(turned)) < 0.5
+    turned[k, 3], turned[k, 4] = pair.collab_boxes[k, 4], pair.collab_boxes[k, 3]
+    turned[k, 6] += np.pi / 2
+    plain = align(pair.ego_boxes, pair.collab_boxes)
+    res = align(pair.ego_boxes, turned)
+    assert_recovers(res, pair, label=f"seed {2200 + seed}")
+    assert as_set(res.matches) == as_set(plain.matches)
+    np.testing.assert_allclose(res.transform, plain.transform, atol=1e-9)
 
 
 def test_too_few_objects_says_boxes_seen_twice_count_once():

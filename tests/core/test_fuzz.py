@@ -253,8 +253,7 @@ def test_a_tripled_layout_against_its_mirror_accepts_no_reflection():
     """Found by the fuzz test above: with every copy searched, the mirror image was accepted
     at the 0.4 m level with 4 matches, 2 of them 1.8 m off, because the decoy (the layout
     itself) paired each place once and counted the other copies against itself. Each object
-    counts once (``AlignConfig.duplicate_fraction``); searched with every copy it is still
-    accepted, the reason that setting exists."""
+    counts once now (``AlignConfig.duplicate_fraction``)."""
     centres = np.array([c for c in _TRIPLED for _ in range(3)] + [(26.2208797, 29.67296201)])
     layout = np.tile([0.0, 0.0, 0.75, 4.5, 1.9, 1.5, 0.0], (len(centres), 1))
     layout[:, :2] = centres
@@ -266,7 +265,6 @@ def test_a_tripled_layout_against_its_mirror_accepts_no_reflection():
         u, v = res.matches[:, 0], res.matches[:, 1]
         residual_m = np.linalg.norm(layout[u, :2] - (other[v, :2] @ R.T + t), axis=1)
         assert np.mean(residual_m <= 1.0) > 0.5, residual_m
-    assert align(layout, other, config=AlignConfig(duplicate_fraction=None)).success
 
 
 def test_far_or_huge_boxes_are_rejected_with_a_message():

@@ -18,6 +18,7 @@ from freealign.geometry import (
     boxes_from_corners,
     boxes_or_corners,
     convex_intersection_area,
+    lengthwise,
     mirror_boxes,
     mirror_transform,
     se2_from_4x4,
@@ -280,6 +281,21 @@ def test_mirror_flips_y_and_yaw_and_is_its_own_inverse():
                        mirror_boxes(transform_boxes(T, boxes)))
     with pytest.raises(ValueError, match="transform"):
         mirror_transform(np.eye(2))
+
+
+def test_lengthwise_turns_boxes_whose_width_is_the_longer_side():
+    boxes = np.array([[1.0, 2.0, 0.0, 1.9, 4.5, 1.5, 0.3],
+                      [5.0, 0.0, 0.0, 4.5, 1.9, 1.5, 3.0],
+                      [0.0, 5.0, 0.0, 1.9, 4.5, 1.5, 3.0]])
+    out = lengthwise(boxes)
+    assert np.allclose(out[:, 3:5], [[4.5, 1.9]] * 3)
+    assert np.allclose(out[:, 6], [0.3 + np.pi / 2, 3.0, 3.0 + np.pi / 2 - 2 * np.pi])
+    assert np.array_equal(out[:, :3], boxes[:, :3]) and np.array_equal(boxes[0, 3:5], [1.9, 4.5])
+    # the same footprints: the corners are the same points, in another order
+    for a, b in zip(box_corners_bev(boxes), box_corners_bev(out), strict=True):
+        assert min(np.abs(np.roll(a, k, axis=0) - b).max() for k in range(4)) < 1e-9
+    kept = boxes[[1]]
+    assert lengthwise(kept) is kept
 
 
 def test_box_corners_bev_by_hand():

@@ -205,7 +205,7 @@ def _cars(centres, widths=None) -> np.ndarray:
 
 def test_distinct_keeps_the_most_confident_copy_and_its_tables():
     boxes = _cars([(0.0, 0.0), (10.0, 0.0), (0.3, 0.1), (20.0, 5.0)])
-    graph = build_graph(boxes, scores=[0.4, 0.8, 0.9, 0.7], labels=[1, 1, 2, 1])
+    graph = build_graph(boxes, scores=[0.4, 0.8, 0.9, 0.7], labels=[2, 1, 2, 1])
     kept = graph.distinct(0.5)
     assert kept.index.tolist() == [1, 2, 3]
     rows = [1, 2, 3]
@@ -215,6 +215,22 @@ def test_distinct_keeps_the_most_confident_copy_and_its_tables():
         assert np.array_equal(getattr(kept, name), getattr(alone, name)), name
     assert kept.rows(np.array([0, 2])).tolist() == [1, 3]
     assert np.array_equal(kept.mirror.index, kept.index)
+
+
+def test_distinct_keeps_boxes_of_two_classes():
+    """A box given as two classes keeps both: the other agent may give either, and boxes of
+    different classes never match."""
+    boxes = _cars([(0.0, 0.0), (0.2, 0.0), (10.0, 0.0)])
+    assert build_graph(boxes, labels=[1, 2, 1]).distinct(0.5).n_nodes == 3
+    assert build_graph(boxes, labels=[1, 1, 1]).distinct(0.5).n_nodes == 2
+
+
+def test_distinct_bound_is_the_shorter_side_however_the_boxes_are_given():
+    """Cars given width first (l and w swapped, a quarter turn on) side by side 2 m apart
+    stay two: the bound is half the shorter side, not half the w column."""
+    boxes = _cars([(0, 0), (0, 2.0)])
+    boxes[:, 3], boxes[:, 4], boxes[:, 6] = 1.9, 4.5, 0.3 + np.pi / 2
+    assert build_graph(boxes).distinct(0.5).n_nodes == 2
 
 
 def test_distinct_bound_is_a_share_of_the_narrower_width():

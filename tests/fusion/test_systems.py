@@ -171,6 +171,29 @@ def test_a_carried_pose_is_fused_only_when_current_boxes_confirm_it() -> None:
     assert tracker.confirm(near, pair.ego_boxes[:2], labels[:2], collab, AlignConfig()) is None
 
 
+def test_a_carried_pose_is_confirmed_by_boxes_seen_twice_as_by_the_boxes() -> None:
+    """Both agents send their first boxes twice, the copies (appended) the more confident:
+    the confirmation is the one without copies."""
+    from freealign import AlignConfig
+    from freealign.evaluation.planted import make_pair
+    from freealign.fusion.late import Detections
+
+    pair = make_pair(12, 3, 3, 0.05, 6)
+    n, m = len(pair.ego_boxes), len(pair.collab_boxes)
+    labels = np.zeros(n, dtype=np.int64)
+    near = pair.T_ego_from_collab @ se2_matrix(0.3, -0.2, 0.01)
+    tracker = PoseTracker(max_age_s=1.0)
+    plain = tracker.confirm(near, pair.ego_boxes, labels, Detections.create(pair.collab_boxes),
+                            AlignConfig())
+    ego = np.vstack([pair.ego_boxes, pair.ego_boxes[:6]])
+    collab = Detections.create(np.vstack([pair.collab_boxes, pair.collab_boxes[:6]]),
+                               scores=np.r_[np.full(m, 0.5), np.full(6, 0.9)])
+    twice = tracker.confirm(near, ego, np.zeros(n + 6, dtype=np.int64), collab, AlignConfig(),
+                            ego_scores=np.r_[np.full(n, 0.5), np.full(6, 0.9)])
+    assert plain is not None and twice is not None
+    np.testing.assert_allclose(twice, plain, atol=1e-9)
+
+
 def test_fuse_frame_on_embedded_v2xsim() -> None:
     frame = next(iter(load_v2xsim(demo_path())))
     ego_id = sorted(frame.agents)[1]

@@ -422,17 +422,21 @@ def test_the_named_frame_is_judged_at_the_level_that_accepted(monkeypatch):
 
 
 def test_boxes_seen_twice_count_once_in_the_temporal_search():
-    """Every collaborator box sent twice, the copy (appended) the more confident, and a copy of
-    half of every ego frame's boxes, less confident: the search is the one without copies,
-    function and stream alike, and its matches name the rows given (the copies')."""
-    history, collab, odometry, _, ego_pose = _scenario(13, lag=2)
+    """Every collaborator box sent twice, the copy (appended) the more confident, and in every
+    ego frame a more confident copy of a different half of its boxes put first: the search is
+    the one without copies, function and stream alike, and its matches name the rows given
+    (the kept copies' on both sides, in the frame matched)."""
+    history, collab, odometry, _, ego_pose = _scenario(13, lag=1)
     n = len(collab)
     plain = align_temporal(history, collab, odometry, period_s=PERIOD_S,
                            ego_scores_history=[np.full(len(b), 0.9) for b in history],
                            collab_scores=np.full(n, 0.5))
     assert plain.success, plain.reason
-    doubled = [np.vstack([b, b[::2]]) for b in history]
-    doubled_scores = [np.r_[np.full(len(b), 0.9), np.full(len(b[::2]), 0.5)] for b in history]
+    rng = np.random.default_rng(0)
+    copied = [np.sort(rng.choice(len(b), len(b) // 2, replace=False)) for b in history]
+    doubled = [np.vstack([b[c], b]) for b, c in zip(history, copied, strict=True)]
+    doubled_scores = [np.r_[np.full(len(c), 0.95), np.full(len(b), 0.9)]
+                      for b, c in zip(history, copied, strict=True)]
     sent = np.vstack([collab, collab])
     sent_scores = np.r_[np.full(n, 0.5), np.full(n, 0.9)]
     twice = align_temporal(doubled, sent, odometry, period_s=PERIOD_S,
@@ -443,7 +447,14 @@ def test_boxes_seen_twice_count_once_in_the_temporal_search():
         stream.push_ego(doubled[k], step, scores=doubled_scores[k])
     streamed = stream.align(sent, scores=sent_scores)
     for res in (twice, streamed):
-        assert res.success and res.lag == plain.lag == 2
+        assert res.success and res.lag == plain.lag == 1
+        assert res.matched_frame == plain.matched_frame
         np.testing.assert_allclose(res.transform, plain.transform, atol=1e-9)
+        c = copied[res.matched_frame]
+        # row r of the frame given: a copy of box c[r] (r < len(c)), else box r - len(c)
+        given = np.where(res.matches[:, 0] < len(c), c[np.minimum(res.matches[:, 0], len(c) - 1)],
+                         res.matches[:, 0] - len(c))
+        assert not np.isin(res.matches[:, 0] - len(c), c).any()
         assert (res.matches[:, 1] >= n).all()
-        assert sorted(map(tuple, res.matches - [0, n])) == sorted(map(tuple, plain.matches))
+        assert (sorted(zip(given.tolist(), (res.matches[:, 1] - n).tolist()))
+                == sorted(map(tuple, plain.matches.tolist())))

@@ -74,13 +74,16 @@ class PoseTracker:
 
     def confirm(self, T: NDArray[np.float64], ego_boxes: NDArray[np.float64],
                 ego_labels: NDArray[np.int64], collab: Detections,
-                config: AlignConfig) -> NDArray[np.float64] | None:
+                config: AlignConfig, ego_scores: NDArray[np.float64] | None = None
+                ) -> NDArray[np.float64] | None:
         """``T`` re-associated with the current boxes and refitted; None (the message is
         dropped) unless at least ``min_matches`` boxes agree and the refit moves the matched
-        collaborator boxes' centroid by at most ``max_refine_shift_m``."""
-        ga = build_graph(ego_boxes, labels=ego_labels,
+        collaborator boxes' centroid by at most ``max_refine_shift_m``. ``ego_scores``: the
+        ego boxes' confidences (of boxes seen twice the most confident is kept; the first
+        without them)."""
+        ga = build_graph(ego_boxes, labels=ego_labels, scores=ego_scores,
                          max_boxes=config.max_boxes).distinct(config.duplicate_fraction)
-        gb = build_graph(collab.boxes, labels=collab.labels,
+        gb = build_graph(collab.boxes, labels=collab.labels, scores=collab.scores,
                          max_boxes=config.max_boxes).distinct(config.duplicate_fraction)
         if ga.n_nodes < self.min_matches or gb.n_nodes < self.min_matches:
             return None

@@ -228,6 +228,8 @@ class EgoCase:
             first: its detections, and its own box with
             :attr:`ExperimentConfig.send_own_box`.
         ego_labels_history: their labels.
+        ego_scores_history: their confidences (None: not known; boxes seen twice then keep
+            the first, :attr:`freealign.AlignConfig.duplicate_fraction`).
         ego_odometry: ``(3, 3)`` ``T_egoNow_from_egoK`` per buffered frame.
         period_s: frame period (s).
         collabs: the messages.
@@ -249,6 +251,7 @@ class EgoCase:
     scene: int = 0
     time_s: float = 0.0
     odometry_pose: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
+    ego_scores_history: list[NDArray[np.float64]] | None = None
 
 
 @dataclass(frozen=True)
@@ -441,6 +444,7 @@ def _case(run: list[SimFrame], t: int, ego_id: str, buffer: list[AgentFrame],
         ego=Detections.create(ego.boxes, ego.scores, ego.labels), gt_boxes=ego.gt_boxes,
         ego_history=[b.boxes for b in sent_buffer],
         ego_labels_history=[b.labels for b in sent_buffer],
+        ego_scores_history=[b.scores for b in sent_buffer],
         ego_odometry=odometry, period_s=period_s, collabs=collabs, scene=f.scene,
         time_s=float(t * period_s if run[t].time_s is None else run[t].time_s),
         odometry_pose=ego_poses[0])
@@ -448,6 +452,11 @@ def _case(run: list[SimFrame], t: int, ego_id: str, buffer: list[AgentFrame],
 
 def _message(c: CollabInput, T: NDArray[np.float64] | None, latency_s: float) -> CollabMessage:
     return CollabMessage(c.detections, T, c.velocities_mps, float(latency_s))
+
+
+def _scores(case: EgoCase, k: int) -> NDArray[np.float64] | None:
+    """The confidences of the ego's ``k``-th buffered frame, None when not known."""
+    return None if case.ego_scores_history is None else case.ego_scores_history[k]
 
 
 def _freealign(case: EgoCase, config: ExperimentConfig, tracker: PoseTracker | None
@@ -462,13 +471,16 @@ def _freealign(case: EgoCase, config: ExperimentConfig, tracker: PoseTracker | N
             res = align_temporal(case.ego_history, c.detections.boxes, case.ego_odometry,
                                  period_s=case.period_s, config=config.align,
                                  ego_labels_history=case.ego_labels_history,
-                                 collab_labels=c.detections.labels)
+                                 ego_scores_history=case.ego_scores_history,
+                                 collab_labels=c.detections.labels,
+                                 collab_scores=c.detections.scores)
             fa_T.append(res.transform if res.success else None)
             fa_latency.append(-res.clock_offset_s if res.success else float("nan"))
         else:
             res = align(case.ego_history[0], c.detections.boxes,
                         ego_labels=case.ego_labels_history[0],
-                        collab_labels=c.detections.labels, config=config.align,
+                        ego_scores=_scores(case, 0), collab_labels=c.detections.labels,
+                        collab_scores=c.detections.scores, config=config.align,
                         prior=c.T_reported)
             fa_T.append(res.transform if res.success else None)
             fa_latency.append(0.0 if res.success else float("nan"))
@@ -489,7 +501,7 @@ def _freealign(case: EgoCase, config: ExperimentConfig, tracker: PoseTracker | N
         lag = min(max(lag, 0), len(case.ego_history) - 1)
         T_k = se2_inverse(case.ego_odometry[lag]) @ T
         T_k = tracker.confirm(T_k, case.ego_history[lag], case.ego_labels_history[lag],
-                              c.detections, config.align)
+                              c.detections, config.align, ego_scores=_scores(case, lag))
         if T_k is not None:
             tracked_T[k], tracked_latency[k] = case.ego_odometry[lag] @ T_k, latency
     return fa_T, fa_latency, tracked_T, tracked_latency

@@ -102,7 +102,8 @@ def downstream(pairs: Sequence[TrainingPair], config: AlignConfig,
     for p in pairs:
         solvable = p.n_common >= 3
         n_solvable += solvable
-        res = align_graphs(p.ego, p.collab, cfg)
+        res = align_graphs(p.ego.distinct(cfg.duplicate_fraction),
+                           p.collab.distinct(cfg.duplicate_fraction), cfg)
         if not res.success:
             continue
         dt, _ = pose_error(res.transform, p.T_true)
