@@ -26,10 +26,11 @@ Usage::
     python benchmarks/trust.py [--split test|tune] [--cells NAME ...] [--pairs-per-cell N]
                                [--jobs J] [--set KEY=VALUE ...] [--sweep KEY=V1,V2,...]
                                [--data PATH] [--no-v2xsim] [--seen-twice SHARE:JITTER_M]
-                               [--name NAME]
+                               [--width-first SHARE] [--name NAME]
 
 Writes ``results/trust_<split>.json`` and ``results/trust_<split>.md`` (``_own`` with
-``--send-own-box``, ``_seen_twice`` with ``--seen-twice``; ``--name``: under that name instead,
+``--send-own-box``, ``_seen_twice`` with ``--seen-twice``, ``_width_first`` with
+``--width-first``; ``--name``: under that name instead,
 and a sweep's curve to ``results/<name>_calibration.png``).
 """
 
@@ -73,7 +74,7 @@ from freealign.evaluation.metrics import (
     SpatialSummary,
     summarize_spatial,
 )
-from freealign.evaluation.planted import seen_twice
+from freealign.evaluation.planted import seen_twice, width_first
 from freealign.evaluation.spatial import evaluate
 from freealign.evaluation.splits import (
     SimScene,
@@ -332,6 +333,10 @@ def main(argv: list[str] | None = None) -> None:
                         help="a detector that reports objects twice: every case gets a copy "
                              "of each box with probability SHARE, JITTER_M (m) off "
                              "(freealign.evaluation.planted.seen_twice, seeded by the case)")
+    parser.add_argument("--width-first", type=float, default=None, metavar="SHARE",
+                        help="a collaborator whose detector gives boxes width first: each of "
+                             "its boxes with probability SHARE has l and w swapped, the yaw a "
+                             "quarter turn on (freealign.evaluation.planted.width_first)")
     parser.add_argument("--name", default=None,
                         help="results file name (default: trust_<split>, _own with --send-own-box)")
     args = parser.parse_args(argv)
@@ -349,6 +354,8 @@ def main(argv: list[str] | None = None) -> None:
             sweep_configs = [with_override(config, sweep_key, v) for v in sweep_values]
         twice = None if args.seen_twice is None else tuple(
             float(v) for v in split_pair(args.seen_twice))
+        if args.width_first is not None and not 0.0 <= args.width_first <= 1.0:
+            raise ValueError(f"--width-first: expected a share in [0, 1], got {args.width_first}")
         if twice is not None and not (0.0 <= twice[0] <= 1.0 and twice[1] >= 0.0):
             raise ValueError(f"--seen-twice: expected a share in [0, 1] and a jitter >= 0 m, "
                              f"got {args.seen_twice!r}")
@@ -366,6 +373,9 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(str(exc))
     if twice is not None:
         cases = {name: [seen_twice(c, *twice, k) for k, c in enumerate(group)]
+                 for name, group in cases.items()}
+    if args.width_first is not None:
+        cases = {name: [width_first(c, args.width_first, k) for k, c in enumerate(group)]
                  for name, group in cases.items()}
     split_of = {name: (v2x_split if name == V2XSIM_ROW else sim_split) for name in cases}
 
@@ -400,6 +410,8 @@ def main(argv: list[str] | None = None) -> None:
              else "")
           + (f"; a copy of each box with probability {twice[0]:g}, {twice[1]:g} m off, on "
              "both sides (`--seen-twice`)" if twice is not None else "")
+          + (f"; each collaborator box with probability {args.width_first:g} given width "
+             "first (`--width-first`)" if args.width_first is not None else "")
           + (f", overrides {applied}" if applied else "")
           + f"; --jobs {args.jobs}. Solvable: n_common >= 3. Recall: solvable pairs accepted "
           "within 3 m / solvable. False accepts: accepted more than 3 m off (or unsolvable) / "
@@ -444,6 +456,7 @@ def main(argv: list[str] | None = None) -> None:
                      "config_overrides": applied, "send_own_box": args.send_own_box,
                      "seen_twice": None if twice is None else {"share": twice[0],
                                                                "jitter_m": twice[1]},
+                     "width_first": args.width_first,
                      "scenes": [dataclasses.asdict(s) for s in scenes],
                      "simulation_time_s": sim_s},
         "cells": {c.name: {"changes": c.changes, "agents": c.agents} for c in cells},
@@ -452,7 +465,8 @@ def main(argv: list[str] | None = None) -> None:
         "calibration": calibration,
     }
     name = args.name or (f"trust_{args.split}" + ("_own" if args.send_own_box else "")
-                         + ("_seen_twice" if twice is not None else ""))
+                         + ("_seen_twice" if twice is not None else "")
+                         + ("_width_first" if args.width_first is not None else ""))
     write_results(name, data, "".join(md))
 
 

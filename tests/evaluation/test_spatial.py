@@ -9,7 +9,7 @@ from freealign.align import align
 from freealign.datasets import AgentFrame, Frame
 from freealign.datasets.cases import PairCase, frame_cases, v2xsim_cases
 from freealign.evaluation.metrics import PairOutcome, summarize_spatial
-from freealign.evaluation.planted import make_pair, seen_twice
+from freealign.evaluation.planted import make_pair, seen_twice, width_first
 from freealign.evaluation.spatial import (
     METHODS,
     N_COMMON_BINS,
@@ -141,3 +141,20 @@ def test_seen_twice_appends_close_less_confident_copies():
         seen_twice(case, 1.5, 0.1, 0)
     with pytest.raises(ValueError, match="jitter_m"):
         seen_twice(case, 0.5, -1.0, 0)
+
+
+def test_width_first_turns_collaborator_boxes_into_the_same_footprints():
+    from freealign.datasets import demo_path
+    from freealign.geometry import box_corners_bev
+
+    (case, *_) = v2xsim_cases(demo_path())
+    turned = width_first(case, 1.0, 0)
+    assert np.array_equal(turned.ego_boxes, case.ego_boxes)
+    assert np.array_equal(turned.collab_boxes[:, 3], case.collab_boxes[:, 4])
+    assert np.allclose(turned.collab_boxes[:, 6], case.collab_boxes[:, 6] + np.pi / 2)
+    for a, b in zip(box_corners_bev(case.collab_boxes), box_corners_bev(turned.collab_boxes),
+                    strict=True):
+        assert min(np.abs(np.roll(a, k, axis=0) - b).max() for k in range(4)) < 1e-9
+    assert np.array_equal(width_first(case, 0.0, 0).collab_boxes, case.collab_boxes)
+    with pytest.raises(ValueError, match="share"):
+        width_first(case, -0.1, 0)

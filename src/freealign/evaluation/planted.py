@@ -9,7 +9,8 @@ Two ways to plant a pair, sharing the layout, pose and box-size draws of this mo
   :func:`make_world`) seen by two agents within a sensing range, with misses growing with
   distance, size / yaw noise, yaw flips and false positives (the PCA-GM training data).
 
-:func:`seen_twice` plants duplicates in any pair: a detector that reports some objects twice.
+:func:`seen_twice` plants duplicates in any pair: a detector that reports some objects twice;
+:func:`width_first` a collaborator whose detector gives some boxes width first.
 
 Boxes are float64 ``(N, 7)`` ``[x, y, z, l, w, h, yaw]`` (m, rad).
 """
@@ -38,6 +39,7 @@ __all__ = [
     "place_centres",
     "random_se2",
     "seen_twice",
+    "width_first",
 ]
 
 CAR_LENGTH_M = (3.8, 5.2)
@@ -367,3 +369,16 @@ def seen_twice(case: PairCase, share: float, jitter_m: float,
     return replace(case, ego_boxes=ego[0], ego_labels=ego[1], ego_scores=ego[2],
                    collab_boxes=collab[0], collab_labels=collab[1], collab_scores=collab[2],
                    name=f"{case.name}, {share:g} seen twice")
+
+
+def width_first(case: PairCase, share: float, rng: int | np.random.Generator | None) -> PairCase:
+    """``case`` with each collaborator box, with probability ``share`` (in [0, 1]), given width
+    first: ``l`` and ``w`` swapped and the yaw a quarter turn on, the same footprint."""
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"share: expected a share in [0, 1], got {share!r}")
+    gen = as_generator(rng)
+    boxes = case.collab_boxes.copy()
+    rows = gen.random(len(boxes)) < share
+    boxes[rows, 3], boxes[rows, 4] = case.collab_boxes[rows, 4], case.collab_boxes[rows, 3]
+    boxes[rows, 6] = boxes[rows, 6] + np.pi / 2
+    return replace(case, collab_boxes=boxes, name=f"{case.name}, {share:g} width first")
