@@ -259,3 +259,30 @@ def test_distinct_changes_nothing_without_close_boxes_or_a_fraction():
     assert twice.distinct(None) is twice
     assert twice.distinct(0.5).index.tolist() == list(range(12))
     assert graph.rows(np.array([3, 1])).tolist() == [3, 1]
+
+
+@FAST
+@given(seeds, st.integers(1, 30), st.booleans(), st.booleans())
+def test_distinct_keeps_no_two_close_boxes_and_drops_only_for_a_more_confident_one(
+        seed, n, with_scores, with_labels):
+    """Random clusters of boxes: among the kept, no two of one class are closer than the
+    bound; every box dropped has a kept box of its class within the bound that is at least as
+    confident."""
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-3.0, 3.0, (n, 2))
+    boxes = _cars(centres, widths=rng.uniform(0.5, 2.0, n))
+    scores = rng.choice([0.3, 0.6, 0.9], n) if with_scores else None
+    labels = rng.integers(0, 2, n) if with_labels else None
+    graph = build_graph(boxes, scores=scores, labels=labels)
+    kept = graph.distinct(0.5)
+    rows = np.arange(n) if kept.index is None else kept.index
+    width = graph.boxes[:, 4]
+    close = graph.distance < 0.5 * np.minimum(width[:, None], width[None])
+    if labels is not None:
+        close &= labels[:, None] == labels[None]
+    np.fill_diagonal(close, False)
+    assert not close[np.ix_(rows, rows)].any()
+    confidence = np.zeros(n) if scores is None else scores
+    for i in np.setdiff1d(np.arange(n), rows):
+        by = rows[close[i, rows]]
+        assert len(by) and (confidence[by] >= confidence[i]).any(), (i, by)
