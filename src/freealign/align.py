@@ -23,7 +23,7 @@ from freealign.graph import (
     SalientGraph,
     build_graph,
     half_turn_distance,
-    in_rows,
+    matched_rows,
     wrap_half_turn,
 )
 from freealign.kernel import active as active_kernel
@@ -594,8 +594,6 @@ class SearchMemo:
         return id(ga), id(gb), id(node_ok), cfg
 
 
-
-
 def _fit(tables: PairTables, matches: NDArray[np.int64], cfg: AlignConfig) -> RigidFit:
     src = tables.gb.centres[matches[:, 1]]
     dst = tables.ga.centres[matches[:, 0]]
@@ -821,7 +819,10 @@ def align(
                      name="ego_boxes").distinct(cfg.duplicate_fraction)
     gb = build_graph(collab, scores=collab_scores, labels=collab_labels,
                      max_boxes=cfg.max_boxes, name="collab_boxes").distinct(cfg.duplicate_fraction)
-    result = in_rows(align_graphs(ga, gb, cfg, prior=reported), ga, gb)
+    result = align_graphs(ga, gb, cfg, prior=reported)
+    rows = matched_rows(result.matches, ga, gb)
+    if rows is not result.matches:  # a box seen twice was left out
+        result = replace(result, matches=rows)
     if reported is not None:
         result = replace(result, prior_check=check_prior(result.success, result.transform,
                                                          reported, cfg.prior_check))

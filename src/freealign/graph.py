@@ -18,9 +18,8 @@ let the copies pair up with a coincidence.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import cached_property
-from typing import TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -30,10 +29,8 @@ from freealign.geometry import lengthwise, mirror_boxes
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
 
-__all__ = ["SalientGraph", "build_graph", "graph_of_checked", "half_turn_distance", "in_rows",
-           "wrap_half_turn"]
-
-Result = TypeVar("Result")
+__all__ = ["SalientGraph", "build_graph", "graph_of_checked", "half_turn_distance",
+           "matched_rows", "wrap_half_turn"]
 
 
 def wrap_half_turn(angle: NDArray) -> NDArray:
@@ -212,12 +209,11 @@ def graph_of_checked(B: NDArray[np.float64], *, scores: NDArray[np.float64] | No
     )
 
 
-def in_rows(result: Result, ga: SalientGraph, gb: SalientGraph) -> Result:
-    """``result`` (a result dataclass with ``(K, 2)`` ``matches`` of ``ga``'s and ``gb``'s
-    nodes) with its matches naming the rows of the boxes given instead: they differ where a
-    graph left a box seen twice out (:meth:`SalientGraph.distinct`)."""
+def matched_rows(matches: NDArray[np.int64], ga: SalientGraph, gb: SalientGraph
+                 ) -> NDArray[np.int64]:
+    """``(K, 2)`` ``matches`` of ``ga``'s and ``gb``'s nodes as rows of the boxes given (they
+    differ where a graph left a box seen twice out, :meth:`SalientGraph.distinct`);
+    ``matches`` itself when neither graph did."""
     if ga.index is None and gb.index is None:
-        return result
-    matches = result.matches  # type: ignore[attr-defined]
-    rows = np.column_stack([ga.rows(matches[:, 0]), gb.rows(matches[:, 1])]).reshape(-1, 2)
-    return replace(result, matches=rows)  # type: ignore[type-var]
+        return matches
+    return np.column_stack([ga.rows(matches[:, 0]), gb.rows(matches[:, 1])]).reshape(-1, 2)

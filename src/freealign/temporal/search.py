@@ -60,7 +60,7 @@ from freealign.align import (
     refined_alignment,
 )
 from freealign.geometry import SE2
-from freealign.graph import SalientGraph, build_graph, in_rows
+from freealign.graph import SalientGraph, build_graph, matched_rows
 from freealign.prior import PriorCheck, as_prior, check_prior
 from freealign.temporal.subframe import SubframeFit, refine_subframe
 from freealign.temporal.tracks import Motion, frame_times, motion_checked
@@ -285,7 +285,8 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
     within ``MOTION_DECIDES_STD_S``), else from the frame-level evidence; then the sub-frame
     offset.
     ``motions``: the buffer's :class:`~freealign.temporal.tracks.Motion` per frame, filled
-    as they are computed (kept by a streaming caller while its buffer stays the same)."""
+    as they are computed (kept by a streaming caller while its buffer stays the same). The
+    result's ``matches`` name the rows of the boxes given (of the matched frame)."""
     buf = _Buffer(ego_graphs, gb, odometry, times, cfg, prior, motions)
     n = len(buf)
     first = next((k for k in range(n) if buf.aligned(k).success), -1)
@@ -347,7 +348,8 @@ def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDA
     lag = int(np.argmin(np.abs(times - offset)))
     return TemporalResult(success=True, transform=odometry[best] @ T_k, lag=lag,
                           clock_offset_s=offset, lag_observable=observable,
-                          matches=r.matches, score=r.score, reason="ok", evidence=r.evidence,
+                          matches=matched_rows(r.matches, buf.graphs[best], gb), score=r.score,
+                          reason="ok", evidence=r.evidence,
                           lag_evidence=evidence, clock_offset_std_s=std, matched_frame=best)
 
 
@@ -440,10 +442,8 @@ def align_temporal(
                   for k, (b, lab, sc) in enumerate(zip(ego_history, labels, scores))]
     gb = build_graph(collab_boxes, labels=collab_labels, scores=collab_scores,
                      max_boxes=cfg.max_boxes, name="collab_boxes").distinct(cfg.duplicate_fraction)
-    result = _search(ego_graphs, gb, odometry, times, cfg, reported)
-    if result.matched_frame >= 0:
-        result = in_rows(result, ego_graphs[result.matched_frame], gb)
-    return _with_prior_check(result, reported, cfg)
+    return _with_prior_check(_search(ego_graphs, gb, odometry, times, cfg, reported), reported,
+                             cfg)
 
 
 class TemporalAligner:
@@ -529,7 +529,5 @@ class TemporalAligner:
         else:
             times = np.asarray(stamps) - stamps[0]
         reported = None if prior is None else as_prior(prior)
-        result = _search(graphs, gb, odometry, times, self.config, reported, self._motions)
-        if result.matched_frame >= 0:
-            result = in_rows(result, graphs[result.matched_frame], gb)
-        return _with_prior_check(result, reported, self.config)
+        return _with_prior_check(_search(graphs, gb, odometry, times, self.config, reported,
+                                         self._motions), reported, self.config)
