@@ -33,10 +33,14 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
   :func:`window_terms`, :func:`link_tracks`, :func:`side_tracks`, :func:`velocity_evidence`,
   :func:`side_object_evidence`: the link tracker's re-association, joint refit, evidence
   terms, object tracks, velocity and object evidence over its window, in one call each;
-* :func:`track_lines`: the least-squares lines of the temporal search's short tracks
-  (:func:`freealign.temporal.tracks.estimate_motion`);
-* :func:`subframe_gauss_newton`: the Gauss-Newton steps of the sub-frame fit
-  (:func:`freealign.temporal.subframe.fit_subframe`), with LAPACK's least squares as numpy's.
+* :func:`frame_tracks`, :func:`track_lines`: the temporal search's short tracks and their
+  least-squares lines (:func:`freealign.temporal.tracks.estimate_motion`), with
+  :func:`associate_centres` (:func:`freealign.temporal.tracks.associate_frames`) and its
+  assignment, :func:`assignment` (``scipy.optimize.linear_sum_assignment``'s method and
+  tie-breaks);
+* :func:`subframe_fit`, :func:`subframe_gauss_newton`: the sub-frame fit and its
+  Gauss-Newton steps (:func:`freealign.temporal.subframe.fit_subframe`), with LAPACK's least
+  squares as numpy's.
 """
 
 from __future__ import annotations
@@ -46,12 +50,15 @@ import numpy as np
 
 __all__ = [
     "anchor_scores",
+    "assignment",
     "associate",
+    "associate_centres",
     "associate_in_cells",
     "associate_pairwise",
     "best_ranked",
     "finish_candidates",
     "first_of_each_row",
+    "frame_tracks",
     "grow",
     "link_tracks",
     "rank_grown",
@@ -60,6 +67,7 @@ __all__ = [
     "score_transforms",
     "side_object_evidence",
     "side_tracks",
+    "subframe_fit",
     "subframe_gauss_newton",
     "track_lines",
     "transforms_differ",
@@ -1189,6 +1197,178 @@ def track_lines(index, centres, offsets, times, at):
 
 
 @numba.njit(cache=True, nogil=True)
+def assignment(cost):
+    """The minimum-cost one-to-one assignment of the rows and columns of the finite ``cost``
+    ``(n, m)``: rows ``(k,)`` and columns ``(k,)``, ``k = min(n, m)``, sorted by row. Shortest
+    augmenting paths (Crouse 2016), in the order of search and with the tie-breaks of
+    ``scipy.optimize.linear_sum_assignment``, the reference's (costs shifted to a minimum of
+    zero; columns scanned from the last; among equal path costs a free column first, else
+    the first scanned; a tall matrix solved transposed), so that both give the same pairs."""
+    n0, m0 = cost.shape
+    if n0 == 0 or m0 == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    transpose = m0 < n0
+    c = np.ascontiguousarray(cost.T) if transpose else cost.copy()
+    nr, nc = c.shape
+    c = c - c.min()
+    u = np.zeros(nr)
+    v = np.zeros(nc)
+    shortest = np.empty(nc)
+    path = np.full(nc, -1, np.int64)
+    col4row = np.full(nr, -1, np.int64)
+    row4col = np.full(nc, -1, np.int64)
+    in_rows = np.zeros(nr, np.bool_)
+    in_cols = np.zeros(nc, np.bool_)
+    remaining = np.empty(nc, np.int64)
+    for current in range(nr):
+        for it in range(nc):
+            remaining[it] = nc - it - 1
+        in_rows[:] = False
+        in_cols[:] = False
+        shortest[:] = np.inf
+        min_val = 0.0
+        n_remaining = nc
+        i = current
+        sink = -1
+        while sink == -1:
+            index = -1
+            lowest = np.inf
+            in_rows[i] = True
+            for it in range(n_remaining):
+                j = remaining[it]
+                r = min_val + c[i, j] - u[i] - v[j]
+                if r < shortest[j]:
+                    path[j] = i
+                    shortest[j] = r
+                if shortest[j] < lowest or (shortest[j] == lowest and row4col[j] == -1):
+                    lowest = shortest[j]
+                    index = it
+            min_val = lowest
+            j = remaining[index]
+            if row4col[j] == -1:
+                sink = j
+            else:
+                i = row4col[j]
+            in_cols[j] = True
+            n_remaining -= 1
+            remaining[index] = remaining[n_remaining]
+        u[current] += min_val
+        for i in range(nr):
+            if in_rows[i] and i != current:
+                u[i] += min_val - shortest[col4row[i]]
+        for j in range(nc):
+            if in_cols[j]:
+                v[j] -= min_val - shortest[j]
+        j = sink
+        while True:
+            i = path[j]
+            row4col[j] = i
+            j, col4row[i] = col4row[i], j
+            if i == current:
+                break
+    if not transpose:
+        return np.arange(nr), col4row
+    order = np.argsort(col4row)
+    return col4row[order], order
+
+
+@numba.njit(cache=True, nogil=True)
+def associate_centres(a, b, gate, labels_a, labels_b, use_labels):
+    """:func:`freealign.temporal.tracks.associate_checked`: the pairs ``(K, 2)`` (index into
+    ``a`` ``(N, 2)``, index into ``b`` ``(M, 2)``) of the minimum-distance one-to-one
+    assignment among pairs within ``gate`` (m) and, when ``use_labels``, of equal labels."""
+    na, nb = a.shape[0], b.shape[0]
+    if na == 0 or nb == 0:
+        return np.zeros((0, 2), np.int64)
+    cost = np.empty((na, nb))
+    allowed = np.zeros((na, nb), np.bool_)
+    n_allowed = 0
+    for i in range(na):
+        for j in range(nb):
+            dx = a[i, 0] - b[j, 0]
+            dy = a[i, 1] - b[j, 1]
+            cost[i, j] = np.sqrt(dx * dx + dy * dy)
+            if cost[i, j] <= gate and (not use_labels or labels_a[i] == labels_b[j]):
+                allowed[i, j] = True
+                n_allowed += 1
+    if n_allowed == 0:
+        return np.zeros((0, 2), np.int64)
+    big = gate * (na + nb + 1) + 1.0
+    for i in range(na):
+        for j in range(nb):
+            if not allowed[i, j]:
+                cost[i, j] = big
+    rows, cols = assignment(cost)
+    k = 0
+    for t in range(len(rows)):
+        k += allowed[rows[t], cols[t]]
+    out = np.empty((k, 2), np.int64)
+    k = 0
+    for t in range(len(rows)):
+        if allowed[rows[t], cols[t]]:
+            out[k, 0], out[k, 1] = rows[t], cols[t]
+            k += 1
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def frame_tracks(centres, offsets, counts, labels, labelled, times, gate, ref):
+    """The short tracks of :func:`freealign.temporal.tracks._tracks`: each box of frame
+    ``ref``'s track ``(N, L)`` (index into each frame, -1 where none), grown one frame at a time
+    into the past, then into the future, each step associating (:func:`associate_centres`)
+    the live tracks' positions predicted with their velocities so far (:func:`track_lines`)
+    with the next frame's boxes. The frames' centres are stacked in ``centres`` (frame k's
+    ``counts[k]`` rows from ``offsets[k]``), with their labels in ``labels``, used where both
+    frames are ``labelled``; ``times`` ``(L,)`` (s), ``gate`` (m)."""
+    n_frames = offsets.shape[0]
+    n_ref = counts[ref]
+    index = np.full((n_ref, n_frames), -1, np.int64)
+    for i in range(n_ref):
+        index[i, ref] = i
+    velocity = np.zeros((n_ref, 2))
+    for step in (1, -1):
+        alive = np.arange(n_ref)
+        previous = ref
+        k = ref + step
+        while 0 <= k < n_frames:
+            n_alive = 0
+            for a in alive:
+                n_alive += index[a, previous] >= 0
+            still = np.empty(n_alive, np.int64)
+            n_alive = 0
+            for a in alive:
+                if index[a, previous] >= 0:
+                    still[n_alive] = a
+                    n_alive += 1
+            alive = still
+            if n_alive == 0 or counts[k] == 0:
+                break
+            dt = times[k] - times[previous]
+            predicted = np.empty((n_alive, 2))
+            ref_labels = np.empty(n_alive, np.int64)
+            for t in range(n_alive):
+                row = offsets[previous] + index[alive[t], previous]
+                for d in range(2):
+                    moving = velocity[alive[t], d]
+                    predicted[t, d] = centres[row, d] + (0.0 if np.isnan(moving) else moving) * dt
+                ref_labels[t] = labels[offsets[ref] + alive[t]]
+            lo = offsets[k]
+            pairs = associate_centres(predicted, centres[lo:lo + counts[k]], gate, ref_labels,
+                                      labels[lo:lo + counts[k]], labelled[ref] and labelled[k])
+            linked = np.empty(len(pairs), np.int64)
+            for t in range(len(pairs)):
+                linked[t] = alive[pairs[t, 0]]
+                index[linked[t], k] = pairs[t, 1]
+            slopes = track_lines(index[linked], centres, offsets, times, 0.0)[0]
+            for t in range(len(linked)):
+                velocity[linked[t], 0] = slopes[t, 0]
+                velocity[linked[t], 1] = slopes[t, 1]
+            previous = k
+            k += step
+    return index
+
+
+@numba.njit(cache=True, nogil=True)
 def subframe_gauss_newton(params, P, V, C, iterations):
     """The Gauss-Newton steps of :func:`freealign.temporal.subframe._gauss_newton` on
     ``params = (theta, tx, ty, delta)``: matched ego centres ``P`` ``(r, 2)`` (m), their
@@ -1218,6 +1398,59 @@ def subframe_gauss_newton(params, P, V, C, iterations):
         if np.abs(step).max() < 1e-10:
             break
     return p
+
+
+@numba.njit(cache=True, nogil=True)
+def subframe_fit(params, P, V, C, iterations, outlier_m, sigma_floor_m):
+    """:func:`freealign.temporal.subframe.fit_subframe` on the pairs with a velocity (``P``,
+    ``V``, ``C`` as :func:`subframe_gauss_newton`'s, from ``params``): the Gauss-Newton fit,
+    refitted without the worst pair while its residual exceeds ``outlier_m`` (m); returns the
+    parameters, the pairs kept (-1 when fewer than 3 remain) and the standard deviation of
+    the offset (s; inf when the normal matrix is singular), its noise at least
+    ``sigma_floor_m`` (m)."""
+    r = P.shape[0]
+    keep = np.ones(r, np.bool_)
+    n_kept = r
+    p = params.copy()
+    while True:
+        rows = np.flatnonzero(keep)
+        p = subframe_gauss_newton(p, P[rows], V[rows], C[rows], iterations)
+        c, s = np.cos(p[0]), np.sin(p[0])
+        worst, at = -np.inf, -1
+        for i in range(r):
+            if keep[i]:
+                x = (C[i, 0] * c + C[i, 1] * -s + p[1] - P[i, 0]) - V[i, 0] * p[3]
+                y = (C[i, 0] * s + C[i, 1] * c + p[2] - P[i, 1]) - V[i, 1] * p[3]
+                error = np.sqrt(x * x + y * y)
+                if error > worst:
+                    worst, at = error, i
+        if worst <= outlier_m:
+            break
+        keep[at] = False
+        n_kept -= 1
+        if n_kept < 3:
+            return p, -1, np.inf
+    squares = np.empty(2 * n_kept)
+    J = np.zeros((2 * n_kept, 4))
+    k = 0
+    for i in range(r):
+        if keep[i]:
+            x = (C[i, 0] * c + C[i, 1] * -s + p[1] - P[i, 0]) - V[i, 0] * p[3]
+            y = (C[i, 0] * s + C[i, 1] * c + p[2] - P[i, 1]) - V[i, 1] * p[3]
+            squares[2 * k], squares[2 * k + 1] = x * x, y * y
+            J[2 * k, 0] = -s * C[i, 0] - c * C[i, 1]
+            J[2 * k + 1, 0] = c * C[i, 0] - s * C[i, 1]
+            J[2 * k, 1] = 1.0
+            J[2 * k + 1, 2] = 1.0
+            J[2 * k, 3] = -V[i, 0]
+            J[2 * k + 1, 3] = -V[i, 1]
+            k += 1
+    dof = max(1, 2 * n_kept - 4)
+    sigma = max(sigma_floor_m, np.sqrt(_pairwise_sum(squares, 2 * n_kept) / dof))
+    normal = J.T @ J
+    if np.linalg.cond(normal) > 1e12:
+        return p, n_kept, np.inf
+    return p, n_kept, sigma * np.sqrt(np.linalg.inv(normal)[3, 3])
 
 
 @numba.njit(cache=True, nogil=True)

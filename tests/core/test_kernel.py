@@ -21,7 +21,7 @@ from freealign.graph import build_graph
 from freealign.mass import anchor_ranking, node_compatibility, search
 from freealign.scoring import PairTables
 from freealign.temporal.link import _leaders
-from freealign.temporal.tracks import estimate_motion
+from freealign.temporal.tracks import associate_frames, estimate_motion
 
 needs_numba = pytest.mark.skipif(not kernel._have_numba(),
                                  reason="needs numba: pip install 'freealign[fast]'")
@@ -295,6 +295,84 @@ def test_tracks_and_the_temporal_search_agree_on_both_paths(seed):
 
 
 @needs_numba
+def test_the_assignment_picks_scipys_pairs_among_ties_and_on_rectangles():
+    """The compiled assignment of the tracks and of the sub-frame re-association gives the
+    pairs of the reference's ``scipy.optimize.linear_sum_assignment``, also where several
+    assignments cost the same (small integer costs, a constant matrix, the gate's padding)
+    and on wide and tall matrices."""
+    from scipy.optimize import linear_sum_assignment
+
+    gen = np.random.default_rng(5)
+    for trial in range(2000):
+        n, m = (int(x) for x in gen.integers(0, 8, size=2))
+        kind = trial % 4
+        if kind == 0:
+            cost = gen.integers(0, 3, (n, m)).astype(float)
+        elif kind == 1:
+            cost = np.where(gen.random((n, m)) < 0.6, 50.0, gen.random((n, m)))
+        elif kind == 2:
+            cost = np.full((n, m), 2.5)
+        else:
+            cost = gen.normal(size=(n, m))
+        want = linear_sum_assignment(cost)
+        got = kernel.compiled().assignment(cost)
+        for x, y in zip(got, want):
+            np.testing.assert_array_equal(x, y, err_msg=f"{cost!r}")
+
+
+def _crowded_history(gen: np.random.Generator, frames: int, empty_frame: int | None):
+    """``frames`` frames 0.1 s apart (newest first) of 3-14 cars crowded into 20 m x 20 m,
+    each driving up to about 10 m/s (tracks cross and compete within the gate), a fifth of
+    them missed in each frame, class labels in some frames only; the ego turning slowly.
+    Returns (history, odometry, labels_history)."""
+    n = int(gen.integers(3, 15))
+    world = gen.uniform(-10.0, 10.0, (n, 2))
+    velocity = gen.normal(0.0, 5.0, (n, 2))
+    kind = gen.integers(0, 2, n)
+    poses = [se2_matrix(-0.5 * k, 0.1 * k, 0.01 * k) for k in range(frames)]
+    history, labels = [], []
+    for k, P in enumerate(poses):
+        seen = gen.random(n) > 0.2
+        if k == empty_frame:
+            seen[:] = False
+        boxes = np.zeros((int(seen.sum()), 7))
+        boxes[:, :2] = world[seen] + velocity[seen] * (-0.1 * k)
+        boxes[:, :2] += gen.normal(0.0, 0.1, (len(boxes), 2))
+        boxes[:, 3:6] = (4.5, 1.9, 1.6)
+        history.append(transform_boxes(se2_inverse(P), boxes))
+        labels.append(None if gen.random() < 0.4 else kind[seen])
+    odometry = [se2_inverse(poses[0]) @ P for P in poses]
+    return history, odometry, labels
+
+
+@needs_numba
+def test_crowded_crossing_tracks_agree_on_both_paths():
+    """The compiled tracks (one call for every step of both directions) repeat the
+    reference's loop: the same track of every box from every frame, where tracks compete
+    for boxes within the gate, labels are given in some frames only and a frame is empty."""
+    gen = np.random.default_rng(3)
+    contested = 0
+    for trial in range(30):
+        history, odometry, labels = _crowded_history(gen, 5, 2 if trial % 6 == 0 else None)
+        for frame in range(5):
+            motions = [_on(p, estimate_motion, history, odometry, period_s=0.1, gate_m=4.0,
+                           labels_history=labels, frame=frame) for p in kernel.KERNELS]
+            a, b = motions
+            np.testing.assert_array_equal(a.track_index, b.track_index)
+            for field in ("positions", "velocities", "track_rmse_m"):
+                np.testing.assert_allclose(getattr(a, field), getattr(b, field), rtol=0,
+                                           atol=1e-12, err_msg=field)
+        centres = [h[:, :2] for h in history]
+        for k in range(4):
+            pairs = [_on(p, associate_frames, centres[k], centres[k + 1], gate_m=4.0,
+                         labels_a=labels[k], labels_b=labels[k + 1]) for p in kernel.KERNELS]
+            np.testing.assert_array_equal(*pairs)
+            close = np.linalg.norm(centres[k][:, None] - centres[k + 1][None], axis=-1) <= 4.0
+            contested += int((close.sum(axis=1) > 1).sum())
+    assert contested > 100  # the assignment, not a nearest neighbour, decides
+
+
+@needs_numba
 def test_best_ranked_is_the_head_of_the_stable_descending_argsort():
     """The compiled path's first anchors: the allowed pairs (the others ranked -1, as the
     reference masks them), by a partition, are the head of the reference's argsort."""
@@ -363,6 +441,19 @@ def test_the_sub_frame_fit_agrees_on_both_paths():
         np.testing.assert_allclose([a.delta_s, a.std_s], [b.delta_s, b.std_s], rtol=0,
                                    atol=1e-9)
         np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
+    # the fits that constrain nothing: fewer than 3 pairs left after the outliers, and
+    # objects that all move together
+    collab = np.array([[10.0, 0.0], [0.0, 12.0], [-9.0, 3.0], [4.0, -11.0]])
+    T = se2_matrix(3.0, -2.0, 0.4)
+    ego = collab @ T[:2, :2].T + T[:2, 2]
+    apart = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 2.0], [3.0, -4.0]])
+    for velocities, shift in ((apart, [[0, 0], [30, 0], [0, -40], [0, 0]]),
+                              (np.tile([4.0, -1.0], (4, 1)), [[0, 0]] * 4)):
+        moved = ego + np.array(shift, dtype=float)
+        for p in kernel.KERNELS:
+            fit = _on(p, fit_subframe, moved, velocities, collab, T, sigma_floor_m=0.1)
+            assert (fit.n_used, fit.std_s, fit.delta_s) == (4, np.inf, 0.0), p
+            np.testing.assert_array_equal(fit.transform, T)
 
 
 @needs_numba

@@ -82,6 +82,13 @@ def fit_subframe(
     if len(P) < 3:
         return unconstrained
     params = np.array([np.arctan2(T_init[1, 0], T_init[0, 0]), T_init[0, 2], T_init[1, 2], 0.0])
+    if active_kernel() == "numba":
+        params, n_kept, std = compiled_kernels().subframe_fit(
+            params, *(np.ascontiguousarray(a, dtype=np.float64) for a in (P, V, C)), iterations,
+            float(outlier_m), float(sigma_floor_m))
+        if n_kept < 0:
+            return unconstrained
+        return _fitted(params, float(std), int(n_kept), T_init)
     keep = np.ones(len(P), dtype=bool)
     while True:
         params = _gauss_newton(params, P[keep], V[keep], C[keep], iterations)
@@ -95,12 +102,18 @@ def fit_subframe(
     dof = max(1, 2 * int(keep.sum()) - 4)
     sigma = max(sigma_floor_m, float(np.sqrt((r**2).sum() / dof)))
     std = sigma * _delta_scale(_jacobian(params, V[keep], C[keep]))
+    return _fitted(params, std, int(keep.sum()), T_init)
+
+
+def _fitted(params: NDArray[np.float64], std: float, n_used: int, T_init: NDArray[np.float64]
+            ) -> SubframeFit:
+    """The fit of ``params`` ``(theta, tx, ty, delta)`` with offset standard deviation ``std``
+    (s) on ``n_used`` pairs; ``T_init`` and no offset where ``std`` is not finite."""
     if not np.isfinite(std):
-        return SubframeFit(delta_s=0.0, std_s=float("inf"), transform=T_init,
-                           n_used=int(keep.sum()))
+        return SubframeFit(delta_s=0.0, std_s=float("inf"), transform=T_init, n_used=n_used)
     theta, tx, ty, delta = params
     return SubframeFit(delta_s=float(delta), std_s=std, transform=se2_matrix(tx, ty, theta),
-                       n_used=int(keep.sum()))
+                       n_used=n_used)
 
 
 def refine_subframe(
@@ -198,10 +211,8 @@ def _jacobian(params: NDArray, V: NDArray, C: NDArray) -> NDArray[np.float64]:
 
 def _gauss_newton(params: NDArray, P: NDArray, V: NDArray, C: NDArray, iterations: int
                   ) -> NDArray[np.float64]:
-    if active_kernel() == "numba":
-        return compiled_kernels().subframe_gauss_newton(
-            np.asarray(params, dtype=np.float64), *(np.ascontiguousarray(a, dtype=np.float64)
-                                                   for a in (P, V, C)), iterations)
+    """The reference's Gauss-Newton steps (:func:`freealign._numba.subframe_fit` repeats them
+    with the outlier loop)."""
     params = params.copy()
     for _ in range(iterations):
         res = _residual(params, P, V, C).reshape(-1)

@@ -64,6 +64,13 @@ def associate_checked(a: NDArray[np.float64], b: NDArray[np.float64], gate_m: fl
     temporal search call it on their own arrays."""
     if len(a) == 0 or len(b) == 0:
         return np.zeros((0, 2), dtype=np.int64)
+    if active_kernel() == "numba":
+        use_labels = labels_a is not None and labels_b is not None
+        empty = np.zeros(0, dtype=np.int64)
+        return compiled_kernels().associate_centres(
+            np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64),
+            float(gate_m), labels_a if use_labels else empty, labels_b if use_labels else empty,
+            use_labels)
     cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
     allowed = cost <= gate_m
     if labels_a is not None and labels_b is not None:
@@ -140,9 +147,20 @@ def _tracks(boxes: list[NDArray], poses: list[NDArray], labels: list, times: NDA
                        tuple[NDArray[np.float64], NDArray[np.int64]] | None]:
     """Each box of frame ``ref``'s track ``(N, L)`` (index into each frame, -1 where none),
     the frames' centres in the common frame, and their :func:`_stacked` form on the compiled
-    path (None on numpy's)."""
+    path (None on numpy's, whose loop the compiled :func:`freealign._numba.frame_tracks`
+    repeats)."""
     centres = _centres_in_reference(boxes, poses)
-    stacked = _stacked(centres) if active_kernel() == "numba" else None
+    if active_kernel() == "numba":
+        stacked = _stacked(centres)
+        counts = np.array([len(c) for c in centres], dtype=np.int64)
+        labelled = np.array([lab is not None for lab in labels])
+        stacked_labels = np.concatenate(
+            [np.zeros(n, dtype=np.int64) if lab is None else np.asarray(lab, dtype=np.int64)
+             for n, lab in zip(counts, labels)])
+        index = compiled_kernels().frame_tracks(stacked[0], stacked[1], counts, stacked_labels,
+                                                labelled, np.asarray(times, dtype=np.float64),
+                                                float(gate_m), int(ref))
+        return index, centres, stacked
     n_ref, n_frames = len(boxes[ref]), len(boxes)
     index = np.full((n_ref, n_frames), -1, dtype=np.int64)
     index[:, ref] = np.arange(n_ref)
@@ -160,9 +178,9 @@ def _tracks(boxes: list[NDArray], poses: list[NDArray], labels: list, times: NDA
             pairs = associate_checked(predicted, centres[k], gate_m, lab_a, labels[k])
             index[alive[pairs[:, 0]], k] = pairs[:, 1]
             linked = alive[pairs[:, 0]]
-            velocity[linked] = _slopes(index[linked], centres, times, stacked)
+            velocity[linked] = _slopes(index[linked], centres, times)
             previous = k
-    return index, centres, stacked
+    return index, centres, None
 
 
 def _line(track: NDArray[np.int64], centres: list[NDArray], times: NDArray
@@ -178,13 +196,10 @@ def _line(track: NDArray[np.int64], centres: list[NDArray], times: NDArray
     return t, p, (tc[:, None] * (p - p.mean(axis=0))).sum(axis=0) / (tc**2).sum()
 
 
-def _slopes(index: NDArray[np.int64], centres: list[NDArray], times: NDArray,
-            stacked: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
+def _slopes(index: NDArray[np.int64], centres: list[NDArray], times: NDArray
             ) -> NDArray[np.float64]:
-    """Least-squares velocities ``(T, 2)`` (m/s) of tracks ``(T, L)``, NaN for one box;
-    ``stacked``: :func:`_stacked` of ``centres``, when known."""
-    if active_kernel() == "numba":
-        return _compiled_lines(index, centres, times, 0.0, stacked)[0]
+    """Least-squares velocities ``(T, 2)`` (m/s) of tracks ``(T, L)``, NaN for one box (the
+    reference's; :func:`freealign._numba.frame_tracks` computes them with its tracks)."""
     out = np.full((len(index), 2), np.nan)
     for row, track in enumerate(index):
         line = _line(track, centres, times)
