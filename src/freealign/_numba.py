@@ -38,8 +38,9 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
   :func:`associate_centres` (:func:`freealign.temporal.tracks.associate_frames`) and its
   assignment, :func:`assignment` (``scipy.optimize.linear_sum_assignment``'s method and
   tie-breaks);
-* :func:`subframe_fit`, :func:`subframe_gauss_newton`: the sub-frame fit and its
-  Gauss-Newton steps (:func:`freealign.temporal.subframe.fit_subframe`), with LAPACK's least
+* :func:`subframe_refine`, :func:`subframe_fit`, :func:`subframe_gauss_newton`: the sub-frame
+  fit alternated with re-association, the fit and its Gauss-Newton steps
+  (:func:`freealign.temporal.subframe.refine_subframe`, ``fit_subframe``), with LAPACK's least
   squares as numpy's.
 """
 
@@ -69,6 +70,7 @@ __all__ = [
     "side_tracks",
     "subframe_fit",
     "subframe_gauss_newton",
+    "subframe_refine",
     "track_lines",
     "transforms_differ",
     "transforms_differ_all",
@@ -1451,6 +1453,72 @@ def subframe_fit(params, P, V, C, iterations, outlier_m, sigma_floor_m):
     if np.linalg.cond(normal) > 1e12:
         return p, n_kept, np.inf
     return p, n_kept, sigma * np.sqrt(np.linalg.inv(normal)[3, 3])
+
+
+@numba.njit(cache=True, nogil=True)
+def _subframe_pairs_fit(positions, velocities, collab, matches, params, iterations, gate,
+                        sigma_floor_m):
+    """:func:`subframe_fit` on the matched pairs ``(K, 2)`` that have a velocity: the
+    parameters, the pairs used and the offset's standard deviation (s), inf where the fit
+    constrains nothing (then the pairs used are all those with a velocity when fewer than 3
+    are left, the pairs kept when the normal matrix is singular)."""
+    rows = np.empty(len(matches), np.int64)
+    n_use = 0
+    for t in range(len(matches)):
+        i = matches[t, 0]
+        if np.isfinite(velocities[i, 0]) and np.isfinite(velocities[i, 1]):
+            rows[n_use] = t
+            n_use += 1
+    if n_use < 3:
+        return params, n_use, np.inf
+    use = matches[rows[:n_use]]
+    p, n_kept, std = subframe_fit(params, positions[use[:, 0]], velocities[use[:, 0]],
+                                  collab[use[:, 1]], iterations, gate, sigma_floor_m)
+    if n_kept < 0:
+        return params, n_use, np.inf
+    return p, n_kept, std
+
+
+@numba.njit(cache=True, nogil=True)
+def subframe_refine(positions, velocities, collab, matches, params, gate, sigma_floor_m,
+                    labels_a, labels_b, use_labels, max_rounds, iterations):
+    """:func:`freealign.temporal.subframe.refine_subframe`: the sub-frame fit of ``matches``
+    ``(K, 2)`` from ``params`` ``(theta, tx, ty, 0)``, alternated with the re-association
+    (:func:`associate_centres`, within ``gate`` m) of the ego's ``positions`` ``(N, 2)``
+    moved along their ``velocities`` ``(N, 2)`` (NaN: no track, the box stays put) by the
+    fitted offset with the collaborator's ``collab`` ``(M, 2)`` under the fitted pose, until
+    the matches stop changing, fewer than 3 associate, the refit constrains nothing or
+    ``max_rounds`` rounds. Returns the last fit's parameters, its pairs used and standard
+    deviation (s; inf: the first fit constrains nothing, and the parameters are
+    ``params``), and its matches."""
+    p, n_used, std = _subframe_pairs_fit(positions, velocities, collab, matches, params,
+                                         iterations, gate, sigma_floor_m)
+    if not np.isfinite(std):
+        return params, n_used, std, matches
+    n, m = positions.shape[0], collab.shape[0]
+    predicted = np.empty((n, 2))
+    mapped = np.empty((m, 2))
+    for _ in range(max_rounds):
+        c, s = np.cos(p[0]), np.sin(p[0])
+        for i in range(n):
+            for d in range(2):
+                moving = velocities[i, d]
+                predicted[i, d] = positions[i, d] + (0.0 if np.isnan(moving) else moving) * p[3]
+        for j in range(m):
+            mapped[j, 0] = collab[j, 0] * c + collab[j, 1] * -s + p[1]
+            mapped[j, 1] = collab[j, 0] * s + collab[j, 1] * c + p[2]
+        new = associate_centres(predicted, mapped, gate, labels_a, labels_b, use_labels)
+        if len(new) < 3:
+            break
+        if new.shape == matches.shape and (new == matches).all():
+            break
+        start = np.array([np.arctan2(s, c), p[1], p[2], 0.0])
+        p_new, n_new, std_new = _subframe_pairs_fit(positions, velocities, collab, new, start,
+                                                    iterations, gate, sigma_floor_m)
+        if not np.isfinite(std_new):
+            break
+        p, n_used, std, matches = p_new, n_new, std_new, new
+    return p, n_used, std, matches
 
 
 @numba.njit(cache=True, nogil=True)

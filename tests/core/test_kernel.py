@@ -457,6 +457,48 @@ def test_the_sub_frame_fit_agrees_on_both_paths():
 
 
 @needs_numba
+def test_the_sub_frame_refinement_agrees_on_both_paths():
+    """The compiled re-association rounds of the sub-frame fit: matches that grow over the
+    rounds (the frame-level matches hold the parked cars and three moving ones), labels
+    given or not, a start that constrains nothing (parked cars only)."""
+    from freealign.temporal.subframe import refine_subframe
+
+    gen = np.random.default_rng(12)
+    grew = 0
+    for trial in range(60):
+        n = int(gen.integers(6, 20))
+        ego = gen.uniform(-30.0, 30.0, (n, 2))
+        velocities = gen.normal(0.0, 6.0, (n, 2))
+        parked = gen.random(n) < 0.4
+        velocities[parked] = 0.0
+        velocities[gen.random(n) < 0.1] = np.nan
+        labels = gen.integers(0, 2, n)
+        T = se2_matrix(*gen.uniform(-20.0, 20.0, 2), gen.uniform(-np.pi, np.pi))
+        delta = gen.uniform(-0.15, 0.15)
+        seen = ego + np.nan_to_num(velocities) * delta + gen.normal(0.0, 0.05, (n, 2))
+        order = gen.permutation(n)
+        collab = (seen - T[:2, 2]) @ T[:2, :2]  # T^-1 applied to the seen centres
+        collab = collab[order]
+        moving = np.flatnonzero(~parked & np.isfinite(velocities[:, 0]))
+        start = np.union1d(np.flatnonzero(parked), moving[:3 if trial % 5 else 0])
+        matches = np.stack([start, np.argsort(order)[start]], axis=1)
+        labelled = trial % 2 == 0
+        # the collaborator's detector calls a fifth of the moving cars the other class
+        collab_labels = np.where(~parked & (gen.random(n) < 0.2), 1 - labels, labels)[order]
+        out = [_on(p, refine_subframe, ego, velocities, collab, matches,
+                   T @ se2_matrix(0.3, -0.2, 0.01), gate_m=2.0, sigma_floor_m=0.1,
+                   ego_labels=labels if labelled else None,
+                   collab_labels=collab_labels if labelled else None) for p in kernel.KERNELS]
+        (a, ma), (b, mb) = out
+        np.testing.assert_array_equal(ma, mb)
+        assert a.n_used == b.n_used
+        np.testing.assert_allclose([a.delta_s, a.std_s], [b.delta_s, b.std_s], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
+        grew += len(ma) > len(matches)
+    assert grew > 10
+
+
+@needs_numba
 def test_association_in_cells_gives_the_pairwise_partners():
     """The grid of cells large inputs are associated through finds the partners every pair's
     test finds: ties (boxes seen twice), pairs exactly at the gate, boxes far outside the

@@ -26,7 +26,11 @@ from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
 from freealign.temporal.tracks import associate_checked
 
-__all__ = ["SubframeFit", "fit_subframe", "refine_subframe"]
+__all__ = ["GAUSS_NEWTON_STEPS", "SubframeFit", "fit_subframe", "refine_subframe"]
+
+GAUSS_NEWTON_STEPS = 6
+"""Gauss-Newton steps of each sub-frame fit at most (they stop earlier on a step below
+1e-10)."""
 
 
 @dataclass(frozen=True)
@@ -55,7 +59,7 @@ def fit_subframe(
     *,
     sigma_floor_m: float,
     outlier_m: float = 1.0,
-    iterations: int = 6,
+    iterations: int = GAUSS_NEWTON_STEPS,
 ) -> SubframeFit:
     """Fit ``T_egoK_from_collab`` and the sub-frame offset ``delta`` jointly.
 
@@ -158,6 +162,9 @@ def refine_subframe(
         ego_labels = as_per_box(ego_labels, len(ego_positions), "ego_labels", int)
     if collab_labels is not None:
         collab_labels = as_per_box(collab_labels, len(collab_centres), "collab_labels", int)
+    if active_kernel() == "numba":
+        return _refine_compiled(ego_positions, ego_velocities, collab_centres, matches, T_init,
+                                gate_m, sigma_floor_m, ego_labels, collab_labels, max_rounds)
     fit = fit_subframe(ego_positions[matches[:, 0]], ego_velocities[matches[:, 0]],
                        collab_centres[matches[:, 1]], T_init, sigma_floor_m=sigma_floor_m,
                        outlier_m=gate_m)
@@ -178,6 +185,26 @@ def refine_subframe(
             break  # the new matches constrain nothing: keep the last constrained fit
         fit, matches = refit, new
     return fit, matches
+
+
+def _refine_compiled(positions: NDArray[np.float64], velocities: NDArray[np.float64],
+                     collab: NDArray[np.float64], matches: NDArray[np.int64],
+                     T_init: NDArray[np.float64], gate_m: float, sigma_floor_m: float,
+                     ego_labels: NDArray[np.int64] | None,
+                     collab_labels: NDArray[np.int64] | None, max_rounds: int
+                     ) -> tuple[SubframeFit, NDArray[np.int64]]:
+    """:func:`refine_subframe` in one call of the compiled kernel
+    (:func:`freealign._numba.subframe_refine`)."""
+    T_init = np.asarray(T_init, dtype=np.float64)
+    params = np.array([np.arctan2(T_init[1, 0], T_init[0, 0]), T_init[0, 2], T_init[1, 2], 0.0])
+    use_labels = ego_labels is not None and collab_labels is not None
+    empty = np.zeros(0, dtype=np.int64)
+    params, n_used, std, matches = compiled_kernels().subframe_refine(
+        *(np.ascontiguousarray(a, dtype=np.float64) for a in (positions, velocities, collab)),
+        np.ascontiguousarray(matches, dtype=np.int64), params, float(gate_m),
+        float(sigma_floor_m), ego_labels if use_labels else empty,
+        collab_labels if use_labels else empty, use_labels, int(max_rounds), GAUSS_NEWTON_STEPS)
+    return _fitted(params, float(std), int(n_used), T_init), matches
 
 
 def _delta_scale(J: NDArray[np.float64]) -> float:
