@@ -1203,16 +1203,20 @@ def assignment(cost):
     """The minimum-cost one-to-one assignment of the rows and columns of the finite ``cost``
     ``(n, m)``: rows ``(k,)`` and columns ``(k,)``, ``k = min(n, m)``, sorted by row. Shortest
     augmenting paths (Crouse 2016), in the order of search and with the tie-breaks of
-    ``scipy.optimize.linear_sum_assignment``, the reference's (costs shifted to a minimum of
-    zero; columns scanned from the last; among equal path costs a free column first, else
-    the first scanned; a tall matrix solved transposed), so that both give the same pairs."""
+    ``scipy.optimize.linear_sum_assignment`` (scipy 1.9 and later), the reference's: the costs
+    as given, columns scanned from the last, among equal path costs the last free column
+    scanned, else the first scanned; a tall matrix solved transposed. Both give the same
+    pairs, also where several assignments cost the same.
+
+    Raises:
+        ValueError: a row or column that can take no finite cost (the reference raises too).
+    """
     n0, m0 = cost.shape
     if n0 == 0 or m0 == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     transpose = m0 < n0
     c = np.ascontiguousarray(cost.T) if transpose else cost.copy()
     nr, nc = c.shape
-    c = c - c.min()
     u = np.zeros(nr)
     v = np.zeros(nc)
     shortest = np.empty(nc)
@@ -1245,6 +1249,8 @@ def assignment(cost):
                 if shortest[j] < lowest or (shortest[j] == lowest and row4col[j] == -1):
                     lowest = shortest[j]
                     index = it
+            if lowest == np.inf:
+                raise ValueError("cost: the assignment is infeasible")
             min_val = lowest
             j = remaining[index]
             if row4col[j] == -1:

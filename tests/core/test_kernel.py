@@ -298,26 +298,34 @@ def test_tracks_and_the_temporal_search_agree_on_both_paths(seed):
 def test_the_assignment_picks_scipys_pairs_among_ties_and_on_rectangles():
     """The compiled assignment of the tracks and of the sub-frame re-association gives the
     pairs of the reference's ``scipy.optimize.linear_sum_assignment``, also where several
-    assignments cost the same (small integer costs, a constant matrix, the gate's padding)
-    and on wide and tall matrices."""
+    assignments cost the same (small integer costs, a constant matrix, the gate's padding,
+    tenths, tenths on a large offset) and on wide and tall matrices; both refuse a row that
+    can take no finite cost."""
     from scipy.optimize import linear_sum_assignment
 
     gen = np.random.default_rng(5)
-    for trial in range(2000):
+    for trial in range(2500):
         n, m = (int(x) for x in gen.integers(0, 8, size=2))
-        kind = trial % 4
+        kind = trial % 5
         if kind == 0:
             cost = gen.integers(0, 3, (n, m)).astype(float)
         elif kind == 1:
             cost = np.where(gen.random((n, m)) < 0.6, 50.0, gen.random((n, m)))
         elif kind == 2:
             cost = np.full((n, m), 2.5)
+        elif kind == 3:  # ties that hold only in the costs' own rounding (0.1 + 0.4 != 0.2 + 0.3)
+            cost = gen.integers(-2, 3, (n, m)) * 0.1 + (1e6 if trial % 8 == 3 else 0.0)
         else:
             cost = gen.normal(size=(n, m))
         want = linear_sum_assignment(cost)
         got = kernel.compiled().assignment(cost)
         for x, y in zip(got, want):
             np.testing.assert_array_equal(x, y, err_msg=f"{cost!r}")
+    for infeasible in (np.array([[np.inf, np.inf], [1.0, 2.0]]), np.full((1, 3), np.inf)):
+        with pytest.raises(ValueError):
+            linear_sum_assignment(infeasible)
+        with pytest.raises(ValueError, match="infeasible"):
+            kernel.compiled().assignment(infeasible)
 
 
 def _crowded_history(gen: np.random.Generator, frames: int, empty_frame: int | None):
@@ -370,6 +378,12 @@ def test_crowded_crossing_tracks_agree_on_both_paths():
             close = np.linalg.norm(centres[k][:, None] - centres[k + 1][None], axis=-1) <= 4.0
             contested += int((close.sum(axis=1) > 1).sum())
     assert contested > 100  # the assignment, not a nearest neighbour, decides
+    # a pair exactly at the gate associates; a pair of other classes does not
+    for p in kernel.KERNELS:
+        pairs = _on(p, associate_frames, [[0.0, 0.0], [5.0, 0.0], [9.0, 9.0]],
+                    [[4.0, 0.0], [5.0, 3.0], [9.0, 9.5]], gate_m=4.0, labels_a=[0, 0, 1],
+                    labels_b=[0, 0, 0])
+        np.testing.assert_array_equal(pairs, [[0, 0], [1, 1]], err_msg=p)
 
 
 @needs_numba
@@ -447,31 +461,54 @@ def test_the_sub_frame_fit_agrees_on_both_paths():
     T = se2_matrix(3.0, -2.0, 0.4)
     ego = collab @ T[:2, :2].T + T[:2, 2]
     apart = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 2.0], [3.0, -4.0]])
-    for velocities, shift in ((apart, [[0, 0], [30, 0], [0, -40], [0, 0]]),
-                              (np.tile([4.0, -1.0], (4, 1)), [[0, 0]] * 4)):
+    together = np.tile([4.0, -1.0], (4, 1))
+    for velocities, shift, n_used in ((apart, [[0, 0], [30, 0], [0, -40], [0, 0]], 4),
+                                      (together, [[0, 0]] * 4, 4),
+                                      (together, [[0, 0], [0, 0], [30, 0], [0, 0]], 3)):
+        # fewer than 3 pairs left: every pair with a velocity counts as used; a singular fit
+        # (the objects move together): the pairs it kept
         moved = ego + np.array(shift, dtype=float)
         for p in kernel.KERNELS:
             fit = _on(p, fit_subframe, moved, velocities, collab, T, sigma_floor_m=0.1)
-            assert (fit.n_used, fit.std_s, fit.delta_s) == (4, np.inf, 0.0), p
+            assert (fit.n_used, fit.std_s, fit.delta_s) == (n_used, np.inf, 0.0), p
             np.testing.assert_array_equal(fit.transform, T)
 
 
 @needs_numba
-def test_the_sub_frame_refinement_agrees_on_both_paths():
+def test_the_sub_frame_refinement_agrees_on_both_paths(monkeypatch):
     """The compiled re-association rounds of the sub-frame fit: matches that grow over the
     rounds (the frame-level matches hold the parked cars and three moving ones), labels
-    given or not, a start that constrains nothing (parked cars only)."""
-    from freealign.temporal.subframe import refine_subframe
+    given or not, platoons (cars moving together, so that a refit can constrain nothing and
+    the last constrained fit stands), tracks for three cars only (one of them lost to a
+    label: the refit constrains nothing), one to four rounds, a start that constrains
+    nothing (parked cars only)."""
+    from freealign.temporal import subframe
 
+    refits: list[float] = []  # the reference's fits after the first of each call
+
+    def counted(*args, **kwargs):
+        fit = fit_subframe(*args, **kwargs)
+        refits.append(fit.std_s)
+        return fit
+
+    fit_subframe = subframe.fit_subframe
+    monkeypatch.setattr(subframe, "fit_subframe", counted)
     gen = np.random.default_rng(12)
-    grew = 0
-    for trial in range(60):
+    grew = unconstrained_refits = 0
+    for trial in range(150):
         n = int(gen.integers(6, 20))
         ego = gen.uniform(-30.0, 30.0, (n, 2))
-        velocities = gen.normal(0.0, 6.0, (n, 2))
+        kind = trial % 3
+        if kind == 1:  # two platoons
+            velocities = gen.normal(0.0, 6.0, (2, 2))[gen.integers(0, 2, n)]
+        else:
+            velocities = gen.normal(0.0, 6.0, (n, 2))
         parked = gen.random(n) < 0.4
         velocities[parked] = 0.0
         velocities[gen.random(n) < 0.1] = np.nan
+        if kind == 2:  # tracks for three moving cars only
+            velocities[3:] = np.nan
+            parked[:3] = False
         labels = gen.integers(0, 2, n)
         T = se2_matrix(*gen.uniform(-20.0, 20.0, 2), gen.uniform(-np.pi, np.pi))
         delta = gen.uniform(-0.15, 0.15)
@@ -482,20 +519,28 @@ def test_the_sub_frame_refinement_agrees_on_both_paths():
         moving = np.flatnonzero(~parked & np.isfinite(velocities[:, 0]))
         start = np.union1d(np.flatnonzero(parked), moving[:3 if trial % 5 else 0])
         matches = np.stack([start, np.argsort(order)[start]], axis=1)
-        labelled = trial % 2 == 0
-        # the collaborator's detector calls a fifth of the moving cars the other class
-        collab_labels = np.where(~parked & (gen.random(n) < 0.2), 1 - labels, labels)[order]
-        out = [_on(p, refine_subframe, ego, velocities, collab, matches,
-                   T @ se2_matrix(0.3, -0.2, 0.01), gate_m=2.0, sigma_floor_m=0.1,
-                   ego_labels=labels if labelled else None,
-                   collab_labels=collab_labels if labelled else None) for p in kernel.KERNELS]
+        labelled = trial % 4 != 0
+        # the collaborator's detector calls a fifth of the moving cars the other class (with
+        # three tracks only, a third of them: one fewer track constrains nothing)
+        flip = gen.random(n) < (0.33 if kind == 2 else 0.2)
+        collab_labels = np.where(~parked & flip, 1 - labels, labels)[order]
+        out = []
+        for p in kernel.KERNELS:
+            refits.clear()
+            out.append(_on(p, subframe.refine_subframe, ego, velocities, collab, matches,
+                           T @ se2_matrix(0.3, -0.2, 0.01), gate_m=2.0, sigma_floor_m=0.1,
+                           ego_labels=labels if labelled else None,
+                           collab_labels=collab_labels if labelled else None,
+                           max_rounds=(1, 2, 4)[trial % 5 % 3]))
+            if p == "numpy":
+                unconstrained_refits += int(np.isinf(refits[1:]).any())
         (a, ma), (b, mb) = out
         np.testing.assert_array_equal(ma, mb)
         assert a.n_used == b.n_used
         np.testing.assert_allclose([a.delta_s, a.std_s], [b.delta_s, b.std_s], rtol=0, atol=1e-9)
         np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
         grew += len(ma) > len(matches)
-    assert grew > 10
+    assert grew > 10 and unconstrained_refits > 3
 
 
 @needs_numba
