@@ -21,7 +21,7 @@ from live_drive import PERIOD_S, drive, start_node
 from freealign._extras import missing_extra
 from freealign.geometry import pose_error, se2_from_4x4, se2_inverse
 from freealign.live import message as m
-from freealign.live._zenoh import free_port, open_session
+from freealign.live._zenoh import free_port, open_session, publisher
 from freealign.live.node import COUNTERS, LiveNode, NodeConfig, NodeCore, input_key
 from freealign.live.topics import decode_json, detections_key, fused_key, poses_key
 
@@ -159,11 +159,15 @@ def test_two_node_processes_track_each_other_survive_garbage_and_stop_cleanly(tm
         time.sleep(0.5)
         world = drive(30)
         garbage = [b"", b"FADT", b"\xff" * 100, b"\0" * (m.MAX_MESSAGE_BYTES + 10)]
+        # publishers that wait for buffer space: a plain put may be dropped on a busy machine,
+        # and the counts below are exact
+        inputs = {agent: publisher(session, input_key(agent)) for agent in ("a", "b")}
+        noise = publisher(session, detections_key("b"))
         for k in range(30):
             for agent in ("a", "b"):
-                session.put(input_key(agent), m.encode_message(world[agent][0][k]))
+                inputs[agent].put(m.encode_message(world[agent][0][k]))
             if k < 8:
-                session.put(detections_key("b"), garbage[k % 4])  # a hears this, b ignores
+                noise.put(garbage[k % 4])  # a hears this, b ignores
             if k == 15:  # b restarts: its new process rebuilds the link from the stream
                 b.send_signal(signal.SIGINT)
                 assert b.wait(10) == 0
