@@ -1377,6 +1377,23 @@ def frame_tracks(centres, offsets, counts, labels, labelled, times, gate, ref):
 
 
 @numba.njit(cache=True, nogil=True)
+def _subframe_linearised(p, P, V, C, residual, J):
+    """The sub-frame fit's stacked residual ``R(theta) c + t - p - v delta`` at ``p = (theta,
+    tx, ty, delta)`` (``(2r,)``, x then y per pair, m) and its Jacobian ``(2r, 4)``, written
+    into ``residual`` and ``J`` (whose other entries stay as they are: zero)."""
+    c, s = np.cos(p[0]), np.sin(p[0])
+    for i in range(C.shape[0]):
+        residual[2 * i] = (C[i, 0] * c + C[i, 1] * -s + p[1] - P[i, 0]) - V[i, 0] * p[3]
+        residual[2 * i + 1] = (C[i, 0] * s + C[i, 1] * c + p[2] - P[i, 1]) - V[i, 1] * p[3]
+        J[2 * i, 0] = -s * C[i, 0] - c * C[i, 1]
+        J[2 * i + 1, 0] = c * C[i, 0] - s * C[i, 1]
+        J[2 * i, 1] = 1.0
+        J[2 * i + 1, 2] = 1.0
+        J[2 * i, 3] = -V[i, 0]
+        J[2 * i + 1, 3] = -V[i, 1]
+
+
+@numba.njit(cache=True, nogil=True)
 def subframe_gauss_newton(params, P, V, C, iterations):
     """The Gauss-Newton steps of :func:`freealign.temporal.subframe._gauss_newton` on
     ``params = (theta, tx, ty, delta)``: matched ego centres ``P`` ``(r, 2)`` (m), their
@@ -1386,22 +1403,11 @@ def subframe_gauss_newton(params, P, V, C, iterations):
     p = params.copy()
     r = C.shape[0]
     A = np.zeros((2 * r, 4))
-    b = np.empty(2 * r)
+    residual = np.empty(2 * r)
     rcond = np.finfo(np.float64).eps * max(2 * r, 4)
     for _ in range(iterations):
-        c, s = np.cos(p[0]), np.sin(p[0])
-        for i in range(r):
-            x = C[i, 0] * c + C[i, 1] * -s + p[1]
-            y = C[i, 0] * s + C[i, 1] * c + p[2]
-            b[2 * i] = -((x - P[i, 0]) - V[i, 0] * p[3])
-            b[2 * i + 1] = -((y - P[i, 1]) - V[i, 1] * p[3])
-            A[2 * i, 0] = -s * C[i, 0] - c * C[i, 1]
-            A[2 * i + 1, 0] = c * C[i, 0] - s * C[i, 1]
-            A[2 * i, 1] = 1.0
-            A[2 * i + 1, 2] = 1.0
-            A[2 * i, 3] = -V[i, 0]
-            A[2 * i + 1, 3] = -V[i, 1]
-        step = np.linalg.lstsq(A, b, rcond)[0]
+        _subframe_linearised(p, P, V, C, residual, A)
+        step = np.linalg.lstsq(A, -residual, rcond)[0]
         p += step
         if np.abs(step).max() < 1e-10:
             break
@@ -1420,15 +1426,16 @@ def subframe_fit(params, P, V, C, iterations, outlier_m, sigma_floor_m):
     keep = np.ones(r, np.bool_)
     n_kept = r
     p = params.copy()
+    residual = np.empty(2 * r)
+    J = np.zeros((2 * r, 4))
     while True:
         rows = np.flatnonzero(keep)
         p = subframe_gauss_newton(p, P[rows], V[rows], C[rows], iterations)
-        c, s = np.cos(p[0]), np.sin(p[0])
+        _subframe_linearised(p, P, V, C, residual, J)
         worst, at = -np.inf, -1
         for i in range(r):
             if keep[i]:
-                x = (C[i, 0] * c + C[i, 1] * -s + p[1] - P[i, 0]) - V[i, 0] * p[3]
-                y = (C[i, 0] * s + C[i, 1] * c + p[2] - P[i, 1]) - V[i, 1] * p[3]
+                x, y = residual[2 * i], residual[2 * i + 1]
                 error = np.sqrt(x * x + y * y)
                 if error > worst:
                     worst, at = error, i
@@ -1438,21 +1445,11 @@ def subframe_fit(params, P, V, C, iterations, outlier_m, sigma_floor_m):
         n_kept -= 1
         if n_kept < 3:
             return p, -1, np.inf
-    squares = np.empty(2 * n_kept)
+    rows = np.flatnonzero(keep)
+    residual = np.empty(2 * n_kept)
     J = np.zeros((2 * n_kept, 4))
-    k = 0
-    for i in range(r):
-        if keep[i]:
-            x = (C[i, 0] * c + C[i, 1] * -s + p[1] - P[i, 0]) - V[i, 0] * p[3]
-            y = (C[i, 0] * s + C[i, 1] * c + p[2] - P[i, 1]) - V[i, 1] * p[3]
-            squares[2 * k], squares[2 * k + 1] = x * x, y * y
-            J[2 * k, 0] = -s * C[i, 0] - c * C[i, 1]
-            J[2 * k + 1, 0] = c * C[i, 0] - s * C[i, 1]
-            J[2 * k, 1] = 1.0
-            J[2 * k + 1, 2] = 1.0
-            J[2 * k, 3] = -V[i, 0]
-            J[2 * k + 1, 3] = -V[i, 1]
-            k += 1
+    _subframe_linearised(p, P[rows], V[rows], C[rows], residual, J)
+    squares = residual * residual
     dof = max(1, 2 * n_kept - 4)
     sigma = max(sigma_floor_m, np.sqrt(_pairwise_sum(squares, 2 * n_kept) / dof))
     normal = J.T @ J

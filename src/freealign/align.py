@@ -60,6 +60,7 @@ __all__ = [
     "prior_gate",
     "rank_hypotheses",
     "refined_alignment",
+    "search_graph",
     "transforms_differ",
 ]
 
@@ -815,10 +816,9 @@ def align(
     if left_handed:
         ego, collab = mirror_boxes(ego, "ego_boxes"), mirror_boxes(collab, "collab_boxes")
         reported = None if reported is None else mirror_transform(reported, "prior")
-    ga = build_graph(ego, scores=ego_scores, labels=ego_labels, max_boxes=cfg.max_boxes,
-                     name="ego_boxes").distinct(cfg.duplicate_fraction)
-    gb = build_graph(collab, scores=collab_scores, labels=collab_labels,
-                     max_boxes=cfg.max_boxes, name="collab_boxes").distinct(cfg.duplicate_fraction)
+    ga = search_graph(ego, cfg, labels=ego_labels, scores=ego_scores, name="ego_boxes")
+    gb = search_graph(collab, cfg, labels=collab_labels, scores=collab_scores,
+                      name="collab_boxes")
     result = align_graphs(ga, gb, cfg, prior=reported)
     rows = matched_rows(result.matches, ga, gb)
     if rows is not result.matches:  # a box seen twice was left out
@@ -827,6 +827,15 @@ def align(
         result = replace(result, prior_check=check_prior(result.success, result.transform,
                                                          reported, cfg.prior_check))
     return _mirror_result(result) if left_handed else result
+
+
+def search_graph(boxes: ArrayLike, cfg: AlignConfig, *, labels: ArrayLike | None = None,
+                 scores: ArrayLike | None = None, name: str = "boxes") -> SalientGraph:
+    """The graph an alignment at ``cfg`` searches: :func:`freealign.graph.build_graph` of
+    ``boxes`` ``(N, 7)`` (at most ``cfg.max_boxes``; ``ValueError`` naming ``name``), each
+    object once (:meth:`SalientGraph.distinct` at ``cfg.duplicate_fraction``)."""
+    return build_graph(boxes, labels=labels, scores=scores, max_boxes=cfg.max_boxes,
+                       name=name).distinct(cfg.duplicate_fraction)
 
 
 def _count(graph: SalientGraph) -> str:

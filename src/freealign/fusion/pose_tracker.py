@@ -8,10 +8,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from freealign._validation import check_nonnegative
-from freealign.align import AlignConfig, evidence_under
+from freealign.align import AlignConfig, evidence_under, search_graph
 from freealign.fusion.late import Detections
 from freealign.geometry import se2_inverse
-from freealign.graph import build_graph
 
 __all__ = ["PoseTracker"]
 
@@ -81,10 +80,8 @@ class PoseTracker:
         collaborator boxes' centroid by at most ``max_refine_shift_m``. ``ego_scores``: the
         ego boxes' confidences (of boxes seen twice the most confident is kept; the first
         without them)."""
-        ga = build_graph(ego_boxes, labels=ego_labels, scores=ego_scores,
-                         max_boxes=config.max_boxes).distinct(config.duplicate_fraction)
-        gb = build_graph(collab.boxes, labels=collab.labels, scores=collab.scores,
-                         max_boxes=config.max_boxes).distinct(config.duplicate_fraction)
+        ga = search_graph(ego_boxes, config, labels=ego_labels, scores=ego_scores)
+        gb = search_graph(collab.boxes, config, labels=collab.labels, scores=collab.scores)
         if ga.n_nodes < self.min_matches or gb.n_nodes < self.min_matches:
             return None
         T_ref, matches, _ = evidence_under(ga, gb, T, config)

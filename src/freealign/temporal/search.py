@@ -58,9 +58,10 @@ from freealign.align import (
     check_config,
     evidence_under,
     refined_alignment,
+    search_graph,
 )
 from freealign.geometry import SE2
-from freealign.graph import SalientGraph, build_graph, matched_rows
+from freealign.graph import SalientGraph, matched_rows
 from freealign.prior import PriorCheck, as_prior, check_prior
 from freealign.temporal.subframe import SubframeFit, refine_subframe
 from freealign.temporal.tracks import Motion, frame_times, motion_checked
@@ -437,11 +438,10 @@ def align_temporal(
     reported = None if prior is None else as_prior(prior)
     labels = per_frame(ego_labels_history, n, "ego_labels_history")
     scores = per_frame(ego_scores_history, n, "ego_scores_history")
-    ego_graphs = [build_graph(b, labels=lab, scores=sc, max_boxes=cfg.max_boxes,
-                              name=f"ego_history[{k}]").distinct(cfg.duplicate_fraction)
+    ego_graphs = [search_graph(b, cfg, labels=lab, scores=sc, name=f"ego_history[{k}]")
                   for k, (b, lab, sc) in enumerate(zip(ego_history, labels, scores))]
-    gb = build_graph(collab_boxes, labels=collab_labels, scores=collab_scores,
-                     max_boxes=cfg.max_boxes, name="collab_boxes").distinct(cfg.duplicate_fraction)
+    gb = search_graph(collab_boxes, cfg, labels=collab_labels, scores=collab_scores,
+                      name="collab_boxes")
     return _with_prior_check(_search(ego_graphs, gb, odometry, times, cfg, reported), reported,
                              cfg)
 
@@ -493,8 +493,7 @@ class TemporalAligner:
             if self._times and self._times[-1] is not None and timestamp_s <= self._times[-1]:
                 raise ValueError(f"timestamp_s: expected later than the previous frame's "
                                  f"{self._times[-1]}, got {timestamp_s}")
-        graph = build_graph(boxes, labels=labels, scores=scores, max_boxes=self.config.max_boxes,
-                            name="boxes").distinct(self.config.duplicate_fraction)
+        graph = search_graph(boxes, self.config, labels=labels, scores=scores, name="boxes")
         if self._graphs:
             if T_prev_from_now is None:
                 raise ValueError("T_prev_from_now: expected the odometry since the previous "
@@ -516,9 +515,8 @@ class TemporalAligner:
         as in :func:`align_temporal`."""
         if not self._graphs:
             raise ValueError("no ego frame pushed yet: call push_ego first")
-        gb = build_graph(collab_boxes, labels=labels, scores=scores,
-                         max_boxes=self.config.max_boxes,
-                         name="collab_boxes").distinct(self.config.duplicate_fraction)
+        gb = search_graph(collab_boxes, self.config, labels=labels, scores=scores,
+                          name="collab_boxes")
         now_inv = np.linalg.inv(self._poses[-1])
         graphs = list(self._graphs)[::-1]
         odometry = [now_inv @ pose for pose in list(self._poses)[::-1]]

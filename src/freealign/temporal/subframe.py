@@ -24,7 +24,7 @@ from freealign._validation import as_per_box
 from freealign.geometry import se2_matrix
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
-from freealign.temporal.tracks import associate_checked
+from freealign.temporal.tracks import associate_checked, compiled_labels
 
 __all__ = ["GAUSS_NEWTON_STEPS", "SubframeFit", "fit_subframe", "refine_subframe"]
 
@@ -85,7 +85,7 @@ def fit_subframe(
                                 n_used=int(use.sum()))
     if len(P) < 3:
         return unconstrained
-    params = np.array([np.arctan2(T_init[1, 0], T_init[0, 0]), T_init[0, 2], T_init[1, 2], 0.0])
+    params = _start(T_init)
     if active_kernel() == "numba":
         params, n_kept, std = compiled_kernels().subframe_fit(
             params, *(np.ascontiguousarray(a, dtype=np.float64) for a in (P, V, C)), iterations,
@@ -107,6 +107,12 @@ def fit_subframe(
     sigma = max(sigma_floor_m, float(np.sqrt((r**2).sum() / dof)))
     std = sigma * _delta_scale(_jacobian(params, V[keep], C[keep]))
     return _fitted(params, std, int(keep.sum()), T_init)
+
+
+def _start(T: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The fit's parameters ``(theta, tx, ty, delta)`` at the pose ``T`` ``(3, 3)`` with no
+    offset."""
+    return np.array([np.arctan2(T[1, 0], T[0, 0]), T[0, 2], T[1, 2], 0.0])
 
 
 def _fitted(params: NDArray[np.float64], std: float, n_used: int, T_init: NDArray[np.float64]
@@ -196,14 +202,11 @@ def _refine_compiled(positions: NDArray[np.float64], velocities: NDArray[np.floa
     """:func:`refine_subframe` in one call of the compiled kernel
     (:func:`freealign._numba.subframe_refine`)."""
     T_init = np.asarray(T_init, dtype=np.float64)
-    params = np.array([np.arctan2(T_init[1, 0], T_init[0, 0]), T_init[0, 2], T_init[1, 2], 0.0])
-    use_labels = ego_labels is not None and collab_labels is not None
-    empty = np.zeros(0, dtype=np.int64)
     params, n_used, std, matches = compiled_kernels().subframe_refine(
         *(np.ascontiguousarray(a, dtype=np.float64) for a in (positions, velocities, collab)),
-        np.ascontiguousarray(matches, dtype=np.int64), params, float(gate_m),
-        float(sigma_floor_m), ego_labels if use_labels else empty,
-        collab_labels if use_labels else empty, use_labels, int(max_rounds), GAUSS_NEWTON_STEPS)
+        np.ascontiguousarray(matches, dtype=np.int64), _start(T_init), float(gate_m),
+        float(sigma_floor_m), *compiled_labels(ego_labels, collab_labels), int(max_rounds),
+        GAUSS_NEWTON_STEPS)
     return _fitted(params, float(std), int(n_used), T_init), matches
 
 

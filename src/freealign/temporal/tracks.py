@@ -65,12 +65,9 @@ def associate_checked(a: NDArray[np.float64], b: NDArray[np.float64], gate_m: fl
     if len(a) == 0 or len(b) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     if active_kernel() == "numba":
-        use_labels = labels_a is not None and labels_b is not None
-        empty = np.zeros(0, dtype=np.int64)
         return compiled_kernels().associate_centres(
             np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64),
-            float(gate_m), labels_a if use_labels else empty, labels_b if use_labels else empty,
-            use_labels)
+            float(gate_m), *compiled_labels(labels_a, labels_b))
     cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
     allowed = cost <= gate_m
     if labels_a is not None and labels_b is not None:
@@ -84,6 +81,17 @@ def associate_checked(a: NDArray[np.float64], b: NDArray[np.float64], gate_m: fl
     rows, cols = linear_sum_assignment(np.where(allowed, cost, big))
     keep = allowed[rows, cols]
     return np.stack([rows[keep], cols[keep]], axis=1).astype(np.int64)
+
+
+def compiled_labels(labels_a: NDArray[np.int64] | None, labels_b: NDArray[np.int64] | None
+                    ) -> tuple[NDArray[np.int64], NDArray[np.int64], bool]:
+    """The label arguments of the compiled association
+    (:func:`freealign._numba.associate_centres`): both label arrays and True when both are
+    given, else two empty arrays and False (labels are used only when both sides have them)."""
+    if labels_a is None or labels_b is None:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, False
+    return labels_a, labels_b, True
 
 
 def frame_times(n_frames: int, period_s: float | None, times_s: ArrayLike | None
