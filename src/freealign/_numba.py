@@ -27,14 +27,16 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
   and ``score_transforms`` in one call each (the Kabsch fits, the association and the
   evidence of every candidate);
 * :func:`refine`: the fit / re-associate loop of :func:`freealign.align.align` with the Kabsch
-  fit;
+  fit; :func:`pose_evidence`: :func:`freealign.align.evidence_under` (the tables, the
+  association, that loop and the evidence) in one call;
 * :func:`transforms_differ`: :func:`freealign.align.transforms_differ` against one transform;
 * :func:`window_refit`, :func:`window_transforms`, :func:`window_associate`,
   :func:`window_terms`, :func:`link_tracks`, :func:`side_tracks`, :func:`velocity_evidence`,
   :func:`side_object_evidence`: the link tracker's re-association, joint refit, evidence
   terms, object tracks, velocity and object evidence over its window, in one call each;
-* :func:`frame_tracks`, :func:`track_lines`: the temporal search's short tracks and their
-  least-squares lines (:func:`freealign.temporal.tracks.estimate_motion`), with
+* :func:`frame_motion`, :func:`frame_tracks`, :func:`track_lines`: the temporal search's
+  short tracks (all of :func:`freealign.temporal.tracks.estimate_motion` in one call), the
+  tracks and their least-squares lines, with
   :func:`associate_centres` (:func:`freealign.temporal.tracks.associate_frames`) and its
   assignment, :func:`assignment` (``scipy.optimize.linear_sum_assignment``'s method and
   tie-breaks);
@@ -59,9 +61,11 @@ __all__ = [
     "best_ranked",
     "finish_candidates",
     "first_of_each_row",
+    "frame_motion",
     "frame_tracks",
     "grow",
     "link_tracks",
+    "pose_evidence",
     "rank_grown",
     "refine",
     "score_partners",
@@ -779,6 +783,66 @@ def refine(ca, cb, matches, node_ok, pair_reliable, yaw_diff, gate2, heading_lim
 
 
 @numba.njit(cache=True, nogil=True)
+def pose_evidence(ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reliable_a,
+                  reliable_b, T_init, max_size_ratio, use_size_ratio, gate2, heading_limit,
+                  use_heading, max_refinements, consts, heading_outlier_rate, min_match_llr,
+                  radius2, unexplained_nats):
+    """:func:`freealign.align.evidence_under` with the Kabsch fit in one call: the node
+    pairs allowed to match (:func:`freealign.mass.node_compatibility`: equal labels where
+    ``use_labels``, lengths and widths within ``max_size_ratio`` where ``use_size_ratio``),
+    the pair tables (:class:`freealign.scoring.PairTables`: both headings reliable, yaw and
+    size differences), the association under ``T_init`` ``(3, 3)``, :func:`refine` when it
+    finds two pairs or more, and the evidence of the result (:func:`evidence_totals`): the
+    refined transform ``(3, 3)`` (``T_init`` when nothing was refined), its matches
+    ``(r, 2)``, ego index ascending, and their evidence (nats)."""
+    n, m = ca.shape[0], cb.shape[0]
+    node_ok = np.ones((n, m), np.bool_)
+    pair_reliable = np.empty((n, m), np.bool_)
+    size_diff = np.empty((n, m), np.float64)
+    inverse_ratio = 1.0 / max_size_ratio
+    for i in range(n):
+        for j in range(m):
+            ok = not use_labels or labels_a[i] == labels_b[j]
+            if use_size_ratio:
+                for col in (3, 4):
+                    ratio = boxes_a[i, col] / boxes_b[j, col]
+                    ok = ok and ratio <= max_size_ratio and ratio >= inverse_ratio
+            node_ok[i, j] = ok
+            pair_reliable[i, j] = reliable_a[i] and reliable_b[j]
+            # numpy's order of .sum(axis=2) over the length, width and height differences
+            size_diff[i, j] = (abs(boxes_a[i, 3] - boxes_b[j, 3])
+                               + abs(boxes_a[i, 4] - boxes_b[j, 4])
+                               + abs(boxes_a[i, 5] - boxes_b[j, 5]))
+    yaw_diff = yaw_differences(boxes_a[:, 6].copy(), boxes_b[:, 6].copy())
+    T = np.empty((1, 3, 3))
+    T[0] = T_init
+    partner = np.full(n, -1, np.int64)
+    if n > 0 and m > 0:
+        partner = associate(ca, cb, T, _thetas(T), node_ok, pair_reliable, yaw_diff, gate2,
+                            heading_limit, use_heading)[0]
+    count = 0
+    for u in range(n):
+        if partner[u] >= 0:
+            count += 1
+    matches = np.empty((count, 2), np.int64)
+    e = 0
+    for u in range(n):
+        if partner[u] >= 0:
+            matches[e, 0], matches[e, 1] = u, partner[u]
+            e += 1
+    if count >= 2:
+        T[0], _, matches = refine(ca, cb, matches, node_ok, pair_reliable, yaw_diff, gate2,
+                                  heading_limit, use_heading, max_refinements)
+    final = np.full((1, n), -1, np.int64)
+    for e in range(matches.shape[0]):
+        final[0, matches[e, 0]] = matches[e, 1]
+    llr = evidence_totals(ca, cb, T, _thetas(T), final, yaw_diff, size_diff, pair_reliable,
+                          consts, heading_outlier_rate, min_match_llr, radius2,
+                          unexplained_nats)[0]
+    return T[0], matches, llr
+
+
+@numba.njit(cache=True, nogil=True)
 def window_transforms(ego_to, T, collab_from):
     """``(F, K, 3, 3)`` each hypothesis ``T[k]`` (now) in each view's frames:
     ``ego_to[f] @ T[k] @ collab_from[f]`` (the link tracker's window)."""
@@ -1374,6 +1438,39 @@ def frame_tracks(centres, offsets, counts, labels, labelled, times, gate, ref):
             previous = k
             k += step
     return index
+
+
+@numba.njit(cache=True, nogil=True)
+def frame_motion(boxes, offsets, counts, poses, labels, labelled, times, gate, ref,
+                 T_frame_from_common):
+    """:func:`freealign.temporal.tracks.motion_checked` in one call: the frames' boxes
+    stacked in ``boxes`` (frame k's ``counts[k]`` rows from ``offsets[k]``) brought into the
+    common frame with ``poses`` ``(L, 3, 3)`` (``T_common_from_k``), the short tracks of frame
+    ``ref``'s boxes (:func:`frame_tracks`), their lines at ``times[ref]``
+    (:func:`track_lines`), and the positions and velocities moved into frame ``ref``'s axes
+    with ``T_frame_from_common`` ``(3, 3)``: positions ``(N, 2)`` (m), velocities ``(N, 2)``
+    (m/s, NaN without a track), the tracks ``(N, L)`` and their RMS distance from the line
+    ``(N,)`` (m, NaN below 3 boxes)."""
+    centres = np.empty((boxes.shape[0], 2))
+    for k in range(offsets.shape[0]):
+        T = poses[k]
+        for row in range(offsets[k], offsets[k] + counts[k]):
+            x, y = boxes[row, 0], boxes[row, 1]
+            centres[row, 0] = (x * T[0, 0] + y * T[0, 1]) + T[0, 2]
+            centres[row, 1] = (x * T[1, 0] + y * T[1, 1]) + T[1, 2]
+    index = frame_tracks(centres, offsets, counts, labels, labelled, times, gate, ref)
+    velocity, position, rmse = track_lines(index, centres, offsets, times, times[ref])
+    R = T_frame_from_common
+    positions = np.empty_like(position)
+    velocities = np.empty_like(velocity)
+    for i in range(position.shape[0]):
+        px, py = position[i, 0], position[i, 1]
+        vx, vy = velocity[i, 0], velocity[i, 1]
+        positions[i, 0] = (px * R[0, 0] + py * R[0, 1]) + R[0, 2]
+        positions[i, 1] = (px * R[1, 0] + py * R[1, 1]) + R[1, 2]
+        velocities[i, 0] = vx * R[0, 0] + vy * R[0, 1]
+        velocities[i, 1] = vx * R[1, 0] + vy * R[1, 1]
+    return positions, velocities, index, rmse
 
 
 @numba.njit(cache=True, nogil=True)

@@ -11,7 +11,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import check_positive
-from freealign.acceptance import AcceptanceConfig, Evidence, judge
+from freealign.acceptance import (
+    AcceptanceConfig,
+    Evidence,
+    judge,
+    match_llr_constants,
+    unexplained_log_likelihood_ratio,
+)
 from freealign.geometry import (
     boxes_or_corners,
     mirror_boxes,
@@ -350,6 +356,25 @@ class AlignConfig:
     def mass_config(self) -> MassConfig:
         """The search configuration with this config's tolerances."""
         return self._mass_config
+
+    @cached_property
+    def pose_evidence_arguments(self) -> tuple:
+        """The scalar and constant arguments of the compiled :func:`evidence_under`
+        (:func:`freealign._numba.pose_evidence`) after the transform, derived once per
+        configuration: the size ratio and whether it applies, the squared gate, the heading
+        limit and whether headings are used, ``max_refinements`` and the evidence constants
+        of :class:`~freealign.scoring.PairTables` at this level."""
+        acc = self.acceptance
+        ratio = self.max_size_ratio
+        use_heading = self.heading_tolerance_deg is not None
+        return (1.0 if ratio is None else float(ratio), ratio is not None,
+                float(self.gate_m**2),
+                float(2 * np.radians(self.heading_tolerance_deg)) if use_heading else 0.0,
+                use_heading, int(self.max_refinements),
+                np.array(match_llr_constants(self.gate_m, self.centre_noise_m, acc)),
+                float(acc.heading_outlier_rate), float(acc.min_match_llr),
+                float(acc.visibility_radius_m**2),
+                float(unexplained_log_likelihood_ratio(1, acc)))
 
     @cached_property
     def _mass_config(self) -> MassConfig:
@@ -993,14 +1018,33 @@ def evidence_under(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: A
                    ) -> tuple[NDArray[np.float64], NDArray[np.int64], float]:
     """Re-associate and refine from a known ``(3, 3)`` ``T_ego_from_collab`` (no search): the
     refined transform, the matches and their evidence (nats, higher is better)."""
+    T = np.asarray(T_init, dtype=np.float64)
+    if cfg.fit_method == "kabsch" and active_kernel() == "numba":
+        ca, cb = ga.centres, gb.centres
+        T, matches, llr = compiled_kernels().pose_evidence(
+            ca, cb, ga.boxes, gb.boxes, *_label_arguments(ga, gb), ga.heading_reliable,
+            gb.heading_reliable, T, *cfg.pose_evidence_arguments)
+        return T, matches, float(llr)
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
     tables = _tables(ga, gb, node_ok, cfg)
-    T = np.asarray(T_init, dtype=np.float64)
     matches = matches_from_partner(tables.associate(T[None])[0])
     if len(matches) >= 2:
         fit, matches = _refine(tables, matches, cfg)
         T = fit.transform
     return T, matches, _llr(tables, T, matches)
+
+
+_NO_LABELS = np.zeros(0, dtype=np.int64)
+
+
+def _label_arguments(ga: SalientGraph, gb: SalientGraph
+                     ) -> tuple[NDArray[np.int64], NDArray[np.int64], bool]:
+    """The label arguments of the compiled :func:`evidence_under`: both graphs' labels and
+    True when both have them (:func:`~freealign.mass.node_compatibility` compares labels
+    only then), else two empty arrays and False."""
+    if ga.labels is None or gb.labels is None:
+        return _NO_LABELS, _NO_LABELS, False
+    return ga.labels, gb.labels, True
 
 
 def accepting_level(cfg: AlignConfig, result: AlignResult) -> AlignConfig:

@@ -9,9 +9,11 @@ Two paths compute the same thing:
   (:func:`freealign.align.rank_hypotheses`, one call), the consistency pass of the
   finished subgraphs, the batched scoring (:class:`freealign.scoring.PairTables`: fit,
   association and evidence of every candidate in one call), the fit / re-association loop of
-  the decision, the test of whether two transforms differ, and the short tracks (their
-  one-to-one association, with scipy's assignment method and tie-breaks, and their lines)
-  and the sub-frame fit of the temporal search
+  the decision, the evidence of a known pose (:func:`freealign.align.evidence_under`: the
+  pair tables, the association, that loop and the evidence in one call), the test of whether
+  two transforms differ, and the short tracks (all of a frame's in one call: their one-to-one
+  association, with scipy's assignment method and tie-breaks, and their lines) and the
+  sub-frame fit of the temporal search
   (:func:`freealign.temporal.tracks.estimate_motion`,
   :func:`freealign.temporal.tracks.associate_frames`,
   :func:`freealign.temporal.subframe.fit_subframe`). The learned-feature

@@ -12,7 +12,13 @@ import pytest
 
 from freealign import AlignConfig, LinkTracker, align, align_temporal, kernel
 from freealign._extras import MissingExtraError
-from freealign.align import _refine, mirrored, rank_hypotheses, transforms_differ
+from freealign.align import (
+    _refine,
+    evidence_under,
+    mirrored,
+    rank_hypotheses,
+    transforms_differ,
+)
 from freealign.datasets import demo_path
 from freealign.datasets.cases import v2xsim_cases
 from freealign.evaluation.planted import make_pair
@@ -126,6 +132,56 @@ def test_align_gives_the_same_result_on_both_paths(config):
         n_pairs += 1
         n_accepted += results[0].success
     assert n_pairs >= 20 and n_accepted >= 10  # the comparison covers accepted pairs
+
+
+@needs_numba
+@pytest.mark.parametrize("config", [AlignConfig(),
+                                    AlignConfig(heading_tolerance_deg=None, max_size_ratio=None),
+                                    AlignConfig().levels()[-1], AlignConfig(max_refinements=0)],
+                         ids=["default", "no headings or sizes", "top level", "no refinement"])
+def test_evidence_under_a_known_pose_agrees_on_both_paths(config):
+    """The compiled evidence_under (the pair tables, the association, the refinement and the
+    evidence in one call) repeats the reference: from the pose the search found, from poses
+    0.5-2 m and 1-5 deg off it (the refinement moves), from a pose 80 m off (fewer than two
+    pairs: nothing is refined), with one side's labels left out or some boxes too square
+    for a reliable heading (other boxes on each side), and on graphs of 0-2 boxes."""
+    gen = np.random.default_rng(8)
+    n_moved = n_unrefined = n_cases = 0
+    for name, ego, collab, ego_labels, collab_labels in _pairs():
+        found = align(ego, collab, ego_labels=ego_labels, collab_labels=collab_labels,
+                      config=config).estimate
+        squarish_ego, squarish_collab = ego.copy(), collab.copy()
+        squarish_ego[::3, 4] = squarish_ego[::3, 3] / 1.3
+        squarish_collab[1::3, 4] = squarish_collab[1::3, 3] / 1.3
+        for variant in ("as given", "ego unlabelled", "squarish"):
+            ga = build_graph(squarish_ego if variant == "squarish" else ego,
+                             labels=None if variant == "ego unlabelled" else ego_labels)
+            gb = build_graph(squarish_collab if variant == "squarish" else collab,
+                             labels=collab_labels)
+            starts = [found, se2_matrix(80.0, -40.0, 0.0) @ found]
+            for _ in range(3):
+                step = se2_matrix(*gen.uniform(-1.5, 1.5, 2), np.radians(gen.uniform(-5, 5)))
+                starts.append(step @ found)
+            for start in starts:
+                (Ta, ma, la), (Tb, mb, lb) = (_on(p, evidence_under, ga, gb, start, config)
+                                              for p in kernel.KERNELS)
+                np.testing.assert_array_equal(ma, mb, err_msg=name)
+                np.testing.assert_allclose(Ta, Tb, rtol=0, atol=1e-9, err_msg=name)
+                assert la == pytest.approx(lb, rel=1e-9, abs=1e-9), name
+                n_cases += 1
+                n_unrefined += len(ma) < 2
+                n_moved += len(ma) >= 3 and not np.allclose(Ta, start, atol=1e-3)
+    for n_ego, n_collab in ((0, 5), (5, 0), (1, 1), (2, 2)):
+        boxes = np.zeros((max(n_ego, n_collab), 7))
+        boxes[:, 0] = np.arange(len(boxes)) * 6.0
+        boxes[:, 3:6] = (4.5, 1.9, 1.6)
+        ga, gb = build_graph(boxes[:n_ego]), build_graph(boxes[:n_collab])
+        (Ta, ma, la), (Tb, mb, lb) = (_on(p, evidence_under, ga, gb, np.eye(3), config)
+                                      for p in kernel.KERNELS)
+        np.testing.assert_array_equal(ma, mb)
+        np.testing.assert_allclose(Ta, Tb, rtol=0, atol=1e-9)
+        assert la == pytest.approx(lb, rel=1e-9, abs=1e-9)
+    assert n_cases >= 300 and n_unrefined >= 20 and n_moved >= 50
 
 
 @needs_numba

@@ -150,25 +150,11 @@ def _centres_in_reference(boxes: list[NDArray], poses: list[NDArray]) -> list[ND
 
 
 def _tracks(boxes: list[NDArray], poses: list[NDArray], labels: list, times: NDArray,
-            gate_m: float, ref: int
-            ) -> tuple[NDArray[np.int64], list[NDArray],
-                       tuple[NDArray[np.float64], NDArray[np.int64]] | None]:
-    """Each box of frame ``ref``'s track ``(N, L)`` (index into each frame, -1 where none),
-    the frames' centres in the common frame, and their :func:`_stacked` form on the compiled
-    path (None on numpy's, whose loop the compiled :func:`freealign._numba.frame_tracks`
-    repeats)."""
+            gate_m: float, ref: int) -> tuple[NDArray[np.int64], list[NDArray]]:
+    """Each box of frame ``ref``'s track ``(N, L)`` (index into each frame, -1 where none) and
+    the frames' centres in the common frame (the reference, which
+    :func:`freealign._numba.frame_tracks` repeats)."""
     centres = _centres_in_reference(boxes, poses)
-    if active_kernel() == "numba":
-        stacked = _stacked(centres)
-        counts = np.array([len(c) for c in centres], dtype=np.int64)
-        labelled = np.array([lab is not None for lab in labels])
-        stacked_labels = np.concatenate(
-            [np.zeros(n, dtype=np.int64) if lab is None else np.asarray(lab, dtype=np.int64)
-             for n, lab in zip(counts, labels)])
-        index = compiled_kernels().frame_tracks(stacked[0], stacked[1], counts, stacked_labels,
-                                                labelled, np.asarray(times, dtype=np.float64),
-                                                float(gate_m), int(ref))
-        return index, centres, stacked
     n_ref, n_frames = len(boxes[ref]), len(boxes)
     index = np.full((n_ref, n_frames), -1, dtype=np.int64)
     index[:, ref] = np.arange(n_ref)
@@ -188,7 +174,7 @@ def _tracks(boxes: list[NDArray], poses: list[NDArray], labels: list, times: NDA
             linked = alive[pairs[:, 0]]
             velocity[linked] = _slopes(index[linked], centres, times)
             previous = k
-    return index, centres, None
+    return index, centres
 
 
 def _line(track: NDArray[np.int64], centres: list[NDArray], times: NDArray
@@ -269,23 +255,33 @@ def motion_checked(boxes: list[NDArray[np.float64]], poses: list[NDArray[np.floa
     odometry, ``(N_k,)`` int labels or None, ``(L,)`` strictly decreasing times in s,
     ``gate_m > 0``, ``ref`` a frame index): for the temporal search, whose buffer was checked
     when it was built."""
-    index, centres, stacked = _tracks(boxes, poses, labels, times, gate_m, ref)
-    velocity, position, rmse = _lines(index, centres, times, times[ref], stacked)
     T_frame_from_common = np.linalg.inv(poses[ref])
+    if active_kernel() == "numba":
+        counts = np.array([len(b) for b in boxes], dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(counts[:-1])]).astype(np.int64)
+        stacked_labels = np.concatenate(
+            [np.zeros(n, dtype=np.int64) if lab is None else np.asarray(lab, dtype=np.int64)
+             for n, lab in zip(counts, labels)])
+        positions, velocities, index, rmse = compiled_kernels().frame_motion(
+            np.concatenate(boxes).astype(np.float64, copy=False), offsets, counts,
+            np.stack(poses).astype(np.float64, copy=False), stacked_labels,
+            np.array([lab is not None for lab in labels]), np.asarray(times, dtype=np.float64),
+            float(gate_m), int(ref), T_frame_from_common)
+        return Motion(positions=positions, velocities=velocities, track_index=index,
+                      track_rmse_m=rmse)
+    index, centres = _tracks(boxes, poses, labels, times, gate_m, ref)
+    velocity, position, rmse = _lines(index, centres, times, times[ref])
     R = T_frame_from_common[:2, :2]
     return Motion(positions=position @ R.T + T_frame_from_common[:2, 2],
                   velocities=velocity @ R.T, track_index=index, track_rmse_m=rmse)
 
 
-def _lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at: float,
-           stacked: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
+def _lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at: float
            ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Least-squares lines of tracks ``(T, L)``: velocities ``(T, 2)`` (m/s, NaN for a track of
     one box), positions ``(T, 2)`` at time ``at`` (the box itself for a track of one) and the
-    RMS distance of the track's centres from the line ``(T,)`` (NaN below 3 boxes);
-    ``stacked``: :func:`_stacked` of ``centres``, when known."""
-    if active_kernel() == "numba":
-        return _compiled_lines(index, centres, times, at, stacked)
+    RMS distance of the track's centres from the line ``(T,)`` (NaN below 3 boxes); the
+    reference of :func:`freealign._numba.track_lines`."""
     velocity = np.full((len(index), 2), np.nan)
     position = np.zeros((len(index), 2))
     rmse = np.full(len(index), np.nan)
@@ -302,25 +298,6 @@ def _lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at:
         if len(t) >= 3:
             rmse[row] = float(np.sqrt(((p - on_line) ** 2).sum(axis=1).mean()))
     return velocity, position, rmse
-
-
-def _stacked(centres: list[NDArray]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """The frames' centres stacked ``(sum N_k, 2)`` and each frame's first row ``(L,)``, as
-    :func:`freealign._numba.track_lines` takes them."""
-    offsets = np.cumsum([0] + [len(c) for c in centres[:-1]]).astype(np.int64)
-    rows = np.concatenate([np.asarray(c, dtype=np.float64).reshape(-1, 2) for c in centres])
-    return rows, offsets
-
-
-def _compiled_lines(index: NDArray[np.int64], centres: list[NDArray], times: NDArray, at: float,
-                    stacked: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
-                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """:func:`_lines` on the compiled kernel (:func:`freealign._numba.track_lines`);
-    ``stacked``: :func:`_stacked` of ``centres``, when known."""
-    rows, offsets = _stacked(centres) if stacked is None else stacked
-    return compiled_kernels().track_lines(np.ascontiguousarray(index, dtype=np.int64), rows,
-                                          offsets, np.asarray(times, dtype=np.float64),
-                                          float(at))
 
 
 def estimate_velocities(
