@@ -127,8 +127,8 @@ def anchor_scores(Da, dirA, Db, dirB, both_reliable, bin_m, max_d, n_dist_bins, 
     m)`` (``(1, m)`` without headings) are zeros to count the collaborator's edges in, of an
     integer type that holds ``m - 1`` (a count is at most that with ``n_dir_bins >= 3``: an
     edge adds one to each of up to 3 x 3 distinct cells of its column): int16 while it can, so
-    that the products, which read a row of them per ego edge, stream half the memory of
-    int32."""
+    that the products, which read a row of them per cell of the ego node's histogram (once
+    for all its edges in that cell, times their count), stream half the memory of int32."""
     n, m = Da.shape[0], Db.shape[0]
     da, aa = _edge_bins(Da, dirA, bin_m, max_d, n_dist_bins, bin_rad32, n_dir_bins,
                         use_heading)
@@ -151,6 +151,12 @@ def anchor_scores(Da, dirA, Db, dirB, both_reliable, bin_m, max_d, n_dist_bins, 
     out = np.zeros((n, m), np.float32)
     acc_d = np.zeros(m, np.int32)
     acc_da = np.zeros(m, np.int32)
+    # the ego node's own histogram, as counts of the cells its edges fall in: edges that share
+    # a cell (repeated layouts, parking lots) read the collaborator's row once
+    count_d = np.zeros(n_dist_bins, np.int32)
+    count_da = np.zeros(n_dist_bins * n_dir_bins, np.int32)
+    cells_d = np.empty(n, np.int64)
+    cells_da = np.empty(n, np.int64)
     for i in range(n):
         # only the histogram each column reads: (distance, direction) where both headings
         # are reliable, distance elsewhere (counts are integers: the sums are exact)
@@ -161,20 +167,38 @@ def anchor_scores(Da, dirA, Db, dirB, both_reliable, bin_m, max_d, n_dist_bins, 
                 need_da = True
             else:
                 need_d = True
-        acc_d[:] = 0
-        acc_da[:] = 0
+        n_d = n_da = 0
         for u in range(n):
             b = da[i, u]
             if b < 0:
                 continue
             if need_d:
-                row = hist_d[b]
-                for j in range(m):
-                    acc_d[j] += row[j]
+                if count_d[b] == 0:
+                    cells_d[n_d] = b
+                    n_d += 1
+                count_d[b] += 1
             if need_da:
-                row = hist_da[b * n_dir_bins + aa[i, u]]
-                for j in range(m):
-                    acc_da[j] += row[j]
+                cell = b * n_dir_bins + aa[i, u]
+                if count_da[cell] == 0:
+                    cells_da[n_da] = cell
+                    n_da += 1
+                count_da[cell] += 1
+        acc_d[:] = 0
+        acc_da[:] = 0
+        for e in range(n_d):
+            b = cells_d[e]
+            c = count_d[b]
+            count_d[b] = 0
+            row = hist_d[b]
+            for j in range(m):
+                acc_d[j] += c * row[j]
+        for e in range(n_da):
+            cell = cells_da[e]
+            c = count_da[cell]
+            count_da[cell] = 0
+            row = hist_da[cell]
+            for j in range(m):
+                acc_da[j] += c * row[j]
         for j in range(m):
             out[i, j] = np.float32(acc_da[j] if both_reliable[i, j] else acc_d[j])
     return out
