@@ -395,7 +395,11 @@ def motion(prev: Frame, now: Frame, agent: str) -> np.ndarray:
 def run_temporal(scenes: list[list[Frame]], n_cases: int) -> dict:
     """``TemporalAligner.align`` against a 5-frame buffer vs one ``align`` on the message's
     own ego frame, the same messages, per path. Each ego agent streams its scene; at every
-    frame from the fifth on, one other agent's message (in turn) of a lag drawn in 0..4."""
+    frame from the fifth on, one other agent's message (in turn) of a lag drawn in 0..4.
+    Per message, each path makes both calls, the paths in turn; which of its two calls comes
+    first alternates from message to message, so that each kind of call follows the other
+    path's calls (whose work may evict this path's caches) equally often. Then the first path
+    alone again over the same messages, with no call of the other between (``alone``)."""
     gen = np.random.default_rng(STREAM_SEED)
     jobs = []
     for frames in scenes:
@@ -407,7 +411,9 @@ def run_temporal(scenes: list[list[Frame]], n_cases: int) -> dict:
     wall = {p: {"temporal": [], "align": []} for p in PATHS}
     cpu = {p: {"temporal": [], "align": []} for p in PATHS}
     n_differ = 0
-    for frames, ego, collab, t, lag in tqdm(jobs, desc="temporal", unit="msg"):
+    first_results = []
+    messages = []
+    for i, (frames, ego, collab, t, lag) in enumerate(tqdm(jobs, desc="temporal", unit="msg")):
         aligner = TemporalAligner(buffer_size=BUFFER_FRAMES)
         for j in range(t - BUFFER_FRAMES + 1, t + 1):
             a = frames[j].agents[ego]
@@ -415,27 +421,65 @@ def run_temporal(scenes: list[list[Frame]], n_cases: int) -> dict:
             aligner.push_ego(a.boxes, step, labels=a.labels, scores=a.scores)
         msg = frames[t - lag].agents[collab]
         own = frames[t - lag].agents[ego]
+        messages.append((aligner, msg, own))
         got = {}
         for path in PATHS:
             with kernel.use(path):
-                with clocks(wall[path]["temporal"], cpu[path]["temporal"]):
-                    got[path] = aligner.align(msg.boxes, labels=msg.labels, scores=msg.scores)
-                with clocks(wall[path]["align"], cpu[path]["align"]):
-                    align(own.boxes, msg.boxes, ego_labels=own.labels, collab_labels=msg.labels,
-                          ego_scores=own.scores, collab_scores=msg.scores)
+                got[path] = _temporal_and_align(aligner, msg, own, wall[path], cpu[path],
+                                                temporal_first=i % 2 == 0)
+        first_results.append(got[PATHS[0]])
         if len(PATHS) > 1:
-            a, b = got.values()
-            n_differ += not (a.success == b.success and a.lag == b.lag and a.reason == b.reason
-                             and bool(np.abs(a.transform - b.transform).max() <= 1e-9))
+            n_differ += not _same_temporal(*got.values())
     out = {"n_messages": len(jobs), "n_paths_differ": n_differ, "paths": {}}
     for p in PATHS:
-        tw, aw = stats_ms(wall[p]["temporal"]), stats_ms(wall[p]["align"])
-        out["paths"][p] = {"temporal_wall": tw, "align_wall": aw,
-                           "temporal_cpu": stats_ms(cpu[p]["temporal"]),
-                           "align_cpu": stats_ms(cpu[p]["align"]),
-                           "ratio_median": tw["median_ms"] / aw["median_ms"],
-                           "ratio_mean": tw["mean_ms"] / aw["mean_ms"]}
+        out["paths"][p] = _ratios(wall[p], cpu[p])
+    if len(PATHS) > 1:
+        alone_wall = {"temporal": [], "align": []}
+        alone_cpu = {"temporal": [], "align": []}
+        n_same = 0
+        with kernel.use(PATHS[0]):
+            for i, ((aligner, msg, own), before) in enumerate(tqdm(
+                    zip(messages, first_results, strict=True), total=len(messages),
+                    desc=f"temporal, {PATHS[0]} alone", unit="msg")):
+                r = _temporal_and_align(aligner, msg, own, alone_wall, alone_cpu,
+                                        temporal_first=i % 2 == 0)
+                n_same += _same_temporal(r, before)
+        out["alone"] = {"path": PATHS[0], **_ratios(alone_wall, alone_cpu), "n_same": n_same}
     return out
+
+
+def _temporal_and_align(aligner: TemporalAligner, msg, own, wall: dict, cpu: dict,
+                        temporal_first: bool):
+    """Time ``aligner.align`` of the message and one ``align`` of it on its own ego frame, in
+    that order or the other; the temporal result."""
+    def temporal():
+        with clocks(wall["temporal"], cpu["temporal"]):
+            return aligner.align(msg.boxes, labels=msg.labels, scores=msg.scores)
+
+    def single():
+        with clocks(wall["align"], cpu["align"]):
+            align(own.boxes, msg.boxes, ego_labels=own.labels, collab_labels=msg.labels,
+                  ego_scores=own.scores, collab_scores=msg.scores)
+
+    if temporal_first:
+        result = temporal()
+        single()
+    else:
+        single()
+        result = temporal()
+    return result
+
+
+def _same_temporal(a, b) -> bool:
+    return (a.success == b.success and a.lag == b.lag and a.reason == b.reason
+            and bool(np.abs(a.transform - b.transform).max() <= 1e-9))
+
+
+def _ratios(wall: dict, cpu: dict) -> dict:
+    tw, aw = stats_ms(wall["temporal"]), stats_ms(wall["align"])
+    return {"temporal_wall": tw, "align_wall": aw, "temporal_cpu": stats_ms(cpu["temporal"]),
+            "align_cpu": stats_ms(cpu["align"]), "ratio_median": tw["median_ms"] / aw["median_ms"],
+            "ratio_mean": tw["mean_ms"] / aw["mean_ms"]}
 
 
 def run_link_tracker(scenes: list[list[Frame]], n_links: int, n_frames: int) -> dict:
@@ -447,25 +491,55 @@ def run_link_tracker(scenes: list[list[Frame]], n_links: int, n_frames: int) -> 
     wall = {p: [] for p in PATHS}
     cpu = {p: [] for p in PATHS}
     n_differ = n_updates = 0
-    for frames, ego, collab in tqdm(links, desc="link tracker", unit="link"):
+    first_results = []
+    for i, (frames, ego, collab) in enumerate(tqdm(links, desc="link tracker", unit="link")):
         trackers = {p: LinkTracker() for p in PATHS}
         for t in range(min(n_frames, len(frames))):
-            e, c = frames[t].agents[ego], frames[t].agents[collab]
-            me = None if t == 0 else motion(frames[t - 1], frames[t], ego)
-            mc = None if t == 0 else motion(frames[t - 1], frames[t], collab)
             got = {}
-            for path in PATHS:
-                with kernel.use(path), clocks(wall[path], cpu[path]):
-                    got[path] = trackers[path].update(
-                        e.boxes, c.boxes, ego_motion=me, collab_motion=mc, ego_labels=e.labels,
-                        collab_labels=c.labels, ego_scores=e.scores, collab_scores=c.scores)
+            # the paths in turn, the first one first on every other link
+            for path in PATHS if i % 2 == 0 else PATHS[::-1]:
+                with kernel.use(path):
+                    got[path] = _link_update(trackers[path], frames, ego, collab, t,
+                                             wall[path], cpu[path])
             n_updates += 1
+            first_results.append(got[PATHS[0]])
             if len(PATHS) > 1:
-                a, b = got.values()
-                n_differ += not (a.success == b.success and a.reason == b.reason
-                                 and bool(np.abs(a.estimate - b.estimate).max() <= 1e-9))
-    return {"n_links": len(links), "n_updates": n_updates, "n_paths_differ": n_differ,
-            "paths": {p: {"wall": stats_ms(wall[p]), "cpu": stats_ms(cpu[p])} for p in PATHS}}
+                n_differ += not _same_link(*got.values())
+    out = {"n_links": len(links), "n_updates": n_updates, "n_paths_differ": n_differ,
+           "paths": {p: {"wall": stats_ms(wall[p]), "cpu": stats_ms(cpu[p])} for p in PATHS}}
+    if len(PATHS) > 1:
+        # the first path alone again along the same links, no call of the other between
+        alone_wall: list[float] = []
+        alone_cpu: list[float] = []
+        n_same = 0
+        before = iter(first_results)
+        with kernel.use(PATHS[0]):
+            for frames, ego, collab in tqdm(links, desc=f"link tracker, {PATHS[0]} alone",
+                                            unit="link"):
+                tracker = LinkTracker()
+                for t in range(min(n_frames, len(frames))):
+                    r = _link_update(tracker, frames, ego, collab, t, alone_wall, alone_cpu)
+                    n_same += _same_link(r, next(before))
+        out["alone"] = {"path": PATHS[0], "wall": stats_ms(alone_wall),
+                        "cpu": stats_ms(alone_cpu), "n_same": n_same}
+    return out
+
+
+def _link_update(tracker: LinkTracker, frames: list[Frame], ego: str, collab: str, t: int,
+                 wall: list[float], cpu: list[float]):
+    """Time ``tracker.update`` on frame ``t`` of the link (ego, collab); its result."""
+    e, c = frames[t].agents[ego], frames[t].agents[collab]
+    me = None if t == 0 else motion(frames[t - 1], frames[t], ego)
+    mc = None if t == 0 else motion(frames[t - 1], frames[t], collab)
+    with clocks(wall, cpu):
+        return tracker.update(e.boxes, c.boxes, ego_motion=me, collab_motion=mc,
+                              ego_labels=e.labels, collab_labels=c.labels,
+                              ego_scores=e.scores, collab_scores=c.scores)
+
+
+def _same_link(a, b) -> bool:
+    return (a.success == b.success and a.reason == b.reason
+            and bool(np.abs(a.estimate - b.estimate).max() <= 1e-9))
 
 
 def run_throughput(frames: list[Frame], n_collaborators: int, stream_s: float,
@@ -602,29 +676,44 @@ def report_v2xsim(v: dict, targets: list[dict]) -> list[str]:
                     "ok": best["median_ms"] <= V2XSIM_TARGET_MEDIAN_MS})
     targets.append({"target": f"V2X-Sim pairs p95 <= {V2XSIM_TARGET_P95_MS:g} ms",
                     "measured": best["p95_ms"], "ok": best["p95_ms"] <= V2XSIM_TARGET_P95_MS})
+    ta = temporal.get("alone")
     md += [(f"\nTemporal search: {temporal['n_messages']} messages, `TemporalAligner.align` "
             f"against a {BUFFER_FRAMES}-frame ego buffer (graphs built when pushed; the "
             "message's graph inside the call) vs one `align` of the same message on its own "
-            f"ego frame; results differ between the paths on {temporal['n_paths_differ']}."
-            "\n\n"),
+            f"ego frame; results differ between the paths on {temporal['n_paths_differ']}. "
+            "Per message each path makes both calls, the paths in turn, and which of a "
+            "path's two calls comes first alternates from message to message (each kind of "
+            "call follows the other path's equally often)."
+            + (f" `{ta['path']}, alone` is a later pass over the same messages with no call of "
+               "the other path between, whose results are those of the alternating pass on "
+               f"{ta['n_same']} of {temporal['n_messages']}; the target is judged on the "
+               "alternating row." if ta else "") + "\n\n"),
            markdown_table(
                ["path", "temporal median ms", "temporal p95 ms", "align median ms",
                 "align p95 ms", "ratio of medians", "ratio of means"],
                [[p, fmt(r["temporal_wall"]["median_ms"]), fmt(r["temporal_wall"]["p95_ms"]),
                  fmt(r["align_wall"]["median_ms"]), fmt(r["align_wall"]["p95_ms"]),
                  fmt(r["ratio_median"]) + "x", fmt(r["ratio_mean"]) + "x"]
-                for p, r in temporal["paths"].items()])]
+                for p, r in [*temporal["paths"].items(),
+                             *([(f"{ta['path']}, alone", ta)] if ta else [])]])]
     ratio = temporal["paths"][PATHS[0]]["ratio_median"]
     targets.append({"target": f"temporal search ({BUFFER_FRAMES} frames) <= "
                               f"{TEMPORAL_TARGET_RATIO:g}x one align (medians)",
                     "measured": ratio, "ok": ratio <= TEMPORAL_TARGET_RATIO})
+    la = link.get("alone")
     md += [(f"\n`LinkTracker.update`: {link['n_updates']} updates along {link['n_links']} "
             "links (ordered agent pairs, consecutive frames, true odometry; graph building "
-            f"inside the call); results differ between the paths on {link['n_paths_differ']}."
-            "\n\n"),
+            f"inside the call); results differ between the paths on {link['n_paths_differ']}. "
+            "The paths update in turn, the first one first on every other link."
+            + (f" `{la['path']}, alone` is a later pass along the same links with no call of "
+               "the other path between, whose results are those of the alternating pass on "
+               f"{la['n_same']} of {link['n_updates']} updates; the target is judged on the "
+               "alternating row." if la else "") + "\n\n"),
            markdown_table(["path", "median ms", "p95 ms", "CPU median ms"],
                           [[p, fmt(r["wall"]["median_ms"]), fmt(r["wall"]["p95_ms"]),
-                            fmt(r["cpu"]["median_ms"])] for p, r in link["paths"].items()])]
+                            fmt(r["cpu"]["median_ms"])]
+                           for p, r in [*link["paths"].items(),
+                                        *([(f"{la['path']}, alone", la)] if la else [])]])]
     lt = link["paths"][PATHS[0]]["wall"]["median_ms"]
     targets.append({"target": f"LinkTracker.update median <= {LINK_TARGET_MEDIAN_MS:g} ms",
                     "measured": lt, "ok": lt <= LINK_TARGET_MEDIAN_MS})

@@ -4,8 +4,9 @@ Each function computes what its numpy reference computes, in the same floating-p
 order of operations (float32 where the reference is float32, no fast-math). Two things differ
 in the last bit only: ``arctan2`` and ``exp`` come from the C library, where numpy on a CPU with
 AVX-512 uses its own SIMD versions (they differ by one unit in the last place on a few percent
-of inputs; ``sin``, ``cos``, ``log`` and ``sqrt`` agree), and the rigid fit of a match list sums
-in a loop where the reference calls BLAS. Both paths give the same candidates, matches and
+of inputs; ``sin``, ``cos``, ``log`` and ``sqrt`` agree), and the rigid fit of a match list and
+:func:`frame_motion`'s move of the boxes into one frame compute in a loop where the reference
+calls BLAS. Both paths give the same candidates, matches and
 verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
 
 * :func:`anchor_scores`: :func:`freealign.mass.anchor_ranking` (the edge histograms and their

@@ -22,8 +22,8 @@ Two paths compute the same thing:
 The kernels repeat the reference's arithmetic (same floating-point types and order, numpy's
 pairwise summation, the same tie-breaking) but for ``arctan2`` and ``exp``, which numpy on an
 AVX-512 CPU computes with its own SIMD code and the kernels with the C library's (they differ
-in the last bit on a few percent of inputs), and the rigid fit of a match list, which sums in
-a loop where numpy calls BLAS. Both paths give the same matches and verdicts, and transforms
+in the last bit on a few percent of inputs), and the rigid fit of a match list and the
+tracks' move into one frame, which compute in a loop where numpy calls BLAS. Both paths give the same matches and verdicts, and transforms
 within 1e-9 (``tests/core/test_kernel.py``). numba is imported on the first call that needs
 it, never by ``import freealign``; its compiled code is cached on disk, so only the first
 process on a machine pays the compilation (about 35 s here; a later process loads it in
