@@ -31,6 +31,8 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
   fit; :func:`pose_evidence`: :func:`freealign.align.evidence_under` (the tables, the
   association, that loop and the evidence) in one call;
 * :func:`transforms_differ`: :func:`freealign.align.transforms_differ` against one transform;
+  :func:`distinct_transforms`: :func:`freealign.align.distinct_transforms` in one call;
+* :func:`visible_count`: :meth:`freealign.scoring.PairTables.n_visible`;
 * :func:`window_refit`, :func:`window_transforms`, :func:`window_associate`,
   :func:`window_terms`, :func:`link_tracks`, :func:`side_tracks`, :func:`velocity_evidence`,
   :func:`side_object_evidence`: the link tracker's re-association, joint refit, evidence
@@ -60,6 +62,7 @@ __all__ = [
     "associate_in_cells",
     "associate_pairwise",
     "best_ranked",
+    "distinct_transforms",
     "finish_candidates",
     "first_of_each_row",
     "frame_motion",
@@ -80,6 +83,7 @@ __all__ = [
     "transforms_differ",
     "transforms_differ_all",
     "velocity_evidence",
+    "visible_count",
     "window_associate",
     "window_refit",
     "window_terms",
@@ -1160,6 +1164,29 @@ def transforms_differ_all(A, T, cx, cy, max_shift2, max_rotation_deg):
 
 
 @numba.njit(cache=True, nogil=True)
+def distinct_transforms(T, order, cx, cy, max_shift2, max_rotation_deg, limit):
+    """:func:`freealign.align.distinct_transforms`: up to ``limit`` indices into ``T``
+    ``(K, 3, 3)``, taken in ``order``, each one whose transform differs (:func:`_differ`) from
+    every one taken before it; each taken one removes the later ones it does not differ
+    from."""
+    alive = order.copy()
+    n_alive = alive.shape[0]
+    kept = np.empty(min(limit, n_alive), np.int64)
+    n_kept = 0
+    while n_alive and n_kept < limit:
+        first = alive[0]
+        kept[n_kept] = first
+        n_kept += 1
+        w = 0
+        for e in range(1, n_alive):
+            if _differ(T[alive[e]], T[first], cx, cy, max_shift2, max_rotation_deg):
+                alive[w] = alive[e]
+                w += 1
+        n_alive = w
+    return kept[:n_kept]
+
+
+@numba.njit(cache=True, nogil=True)
 def unexplained_counts(ca, cb, T, partner, radius2):
     """``(K,)`` :meth:`freealign.scoring.PairTables.n_unexplained`: the boxes of either agent
     within ``sqrt(radius2)`` (m) of the other agent's origin that ``partner[k]`` leaves
@@ -1188,6 +1215,25 @@ def unexplained_counts(ca, cb, T, partner, radius2):
                     count += 1
         out[k] = count
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def visible_count(ca, cb, T, radius2):
+    """:meth:`freealign.scoring.PairTables.n_visible`: the boxes of either agent within
+    ``sqrt(radius2)`` (m) of the other agent's origin under ``T`` ``(3, 3)``, matched or
+    not."""
+    c, s, tx, ty = T[0, 0], T[1, 0], T[0, 2], T[1, 2]
+    count = 0
+    for u in range(ca.shape[0]):
+        dx, dy = ca[u, 0] - tx, ca[u, 1] - ty
+        if dx * dx + dy * dy < radius2:
+            count += 1
+    for v in range(cb.shape[0]):
+        mx = c * cb[v, 0] - s * cb[v, 1] + tx
+        my = s * cb[v, 0] + c * cb[v, 1] + ty
+        if mx * mx + my * my < radius2:
+            count += 1
+    return count
 
 
 @numba.njit(cache=True, nogil=True)

@@ -44,7 +44,7 @@ from freealign.mass import (
     row_hash_weights,
 )
 from freealign.mass import search as mass_search
-from freealign.noise import MissRateEstimate, miss_rate_level, noise_from_residuals
+from freealign.noise import MissRateEstimate, miss_rate_level, noise_from_residuals_checked
 from freealign.pose import FitMethod, RigidFit, fit_covariance, fit_rigid
 from freealign.prior import PriorCheck, PriorCheckConfig, as_prior, check_prior
 from freealign.reasons import ReasonCode
@@ -783,6 +783,11 @@ def distinct_transforms(T: NDArray, order: NDArray[np.int64], centroid: NDArray,
     transform differs (:func:`transforms_differ`, about ``centroid``, m) from every one taken
     before it. Each taken transform removes the later ones it does not differ from (the test
     is symmetric), so the next one left differs from all taken."""
+    if active_kernel() == "numba":
+        return compiled_kernels().distinct_transforms(
+            np.ascontiguousarray(T, dtype=np.float64), np.asarray(order, dtype=np.int64),
+            float(centroid[0]), float(centroid[1]), float(cfg.different_translation_m**2),
+            float(cfg.different_rotation_deg), int(limit)).tolist()
     kept: list[int] = []
     while len(order) and len(kept) < limit:
         kept.append(int(order[0]))
@@ -1150,10 +1155,9 @@ def _judged(tables: PairTables, T: NDArray, matches: NDArray[np.int64], evidence
     centres = tables.gb.centres[matches[:, 1]]
     moved = centres @ T[:2, :2].T + T[:2, 2]
     residuals = np.linalg.norm(moved - tables.ga.centres[matches[:, 0]], axis=1)
-    noise = noise_from_residuals(residuals, prior_m=cfg.centre_noise_m, cap_m=cfg.gate_m)
-    ego_visible, collab_visible = tables.visible(T[None])
+    noise = noise_from_residuals_checked(residuals, prior_m=cfg.centre_noise_m, cap_m=cfg.gate_m)
     misses = MissRateEstimate(prior_rate=cfg.acceptance.miss_rate_true)
-    misses.add(int(ego_visible.sum() + collab_visible.sum()), evidence.n_unexplained)
+    misses.add(tables.n_visible(T), evidence.n_unexplained)
     fields = {"matches": matches, "score": score, "evidence": evidence, "estimate": T,
               "noise_m": cfg.centre_noise_m, "noise_estimate_m": noise,
               "collab_centres": centres, "heading_noise_deg": cfg.acceptance.heading_sigma_deg,

@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import as_finite_array, check_positive
 
@@ -37,6 +37,15 @@ def noise_from_residuals(residuals_m: ArrayLike, *, prior_m: float, prior_weight
     if not (np.isfinite(prior_weight) and prior_weight > 0):
         raise ValueError(f"prior_weight: expected a finite number > 0, got {prior_weight!r}")
     r = as_finite_array(residuals_m, "residuals_m").reshape(-1)
+    return noise_from_residuals_checked(r, prior_m=prior_m, prior_weight=prior_weight,
+                                        cap_m=cap_m)
+
+
+def noise_from_residuals_checked(r: NDArray[np.float64], *, prior_m: float,
+                                 prior_weight: float = 4.0, cap_m: float | None = None
+                                 ) -> float:
+    """:func:`noise_from_residuals` on inputs already checked (``(K,)`` finite float residuals,
+    ``prior_m`` and ``prior_weight`` positive): every judged fit of a search calls it."""
     if cap_m is not None:
         r = np.minimum(np.abs(r), cap_m)
     dof = max(2 * len(r) - 3, 0)

@@ -208,6 +208,16 @@ class PairTables:
         return (((self.ga.centres[None] - T[:, None, :2, 2]) ** 2).sum(axis=2) < radius2,
                 mx * mx + my * my < radius2)
 
+    def n_visible(self, T: NDArray) -> int:
+        """The boxes of either agent that should have been seen under one ``(3, 3)`` ``T``
+        (:meth:`visible`, both agents' counts summed)."""
+        if active_kernel() == "numba":
+            return int(compiled_kernels().visible_count(
+                self.ga.centres, self.gb.centres, np.ascontiguousarray(T, dtype=np.float64),
+                float(self.acceptance.visibility_radius_m**2)))
+        ego, collab = self.visible(T[None])
+        return int(ego.sum() + collab.sum())
+
     def n_unexplained(self, T: NDArray, partner: NDArray[np.int64]) -> NDArray[np.int64]:
         """``(K,)`` unmatched boxes within the visibility radius of the other agent's origin."""
         if active_kernel() == "numba":

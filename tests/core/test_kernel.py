@@ -14,6 +14,7 @@ from freealign import AlignConfig, LinkTracker, align, align_temporal, kernel
 from freealign._extras import MissingExtraError
 from freealign.align import (
     _refine,
+    distinct_transforms,
     evidence_under,
     mirrored,
     rank_hypotheses,
@@ -110,6 +111,8 @@ def _same_result(a, b) -> None:
     np.testing.assert_array_equal(a.matches, b.matches)
     np.testing.assert_allclose(a.estimate, b.estimate, rtol=0, atol=1e-9)
     np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
+    np.testing.assert_allclose([a.noise_estimate_m, a.miss_rate_estimate],
+                               [b.noise_estimate_m, b.miss_rate_estimate], rtol=1e-9, atol=0)
     if a.evidence is not None:
         ea, eb = dataclasses.astuple(a.evidence), dataclasses.astuple(b.evidence)
         np.testing.assert_allclose(ea, eb, rtol=1e-9, atol=1e-9)
@@ -185,6 +188,33 @@ def test_evidence_under_a_known_pose_agrees_on_both_paths(config):
 
 
 @needs_numba
+def test_distinct_transforms_agree_on_both_paths():
+    """The greedy choice of transforms that differ from every one taken before (the decoy's
+    pool, the link tracker's new hypotheses) is one compiled call: the same indices, in the
+    same order, for clusters of near-equal transforms (some exactly at the limits), any order
+    and any limit."""
+    gen = np.random.default_rng(9)
+    acc = AlignConfig().acceptance
+    n_pruned = 0
+    for trial in range(300):
+        centres = gen.uniform(-20, 20, (int(gen.integers(1, 6)), 3))
+        picks = centres[gen.integers(0, len(centres), int(gen.integers(0, 40)))]
+        poses = picks + gen.normal(0.0, [1.0, 1.0, 0.05], picks.shape) * gen.random((len(picks), 1))
+        T = np.array([se2_matrix(*p) for p in poses]).reshape(-1, 3, 3)
+        if trial % 10 == 0 and len(T) >= 2:
+            T[1] = se2_matrix(acc.different_translation_m, 0.0, 0.0) @ T[0]  # at the limit
+        order = gen.permutation(len(T))[:int(gen.integers(0, len(T) + 1))]
+        centroid = gen.uniform(-5, 5, 2)
+        limit = int(gen.integers(1, 12))
+        kept = [_on(p, distinct_transforms, T, order, centroid, acc, limit)
+                for p in kernel.KERNELS]
+        assert kept[0] == kept[1], trial
+        assert all(isinstance(k, int) for k in kept[1])
+        n_pruned += len(kept[0]) < min(limit, len(order))
+    assert n_pruned >= 50  # transforms that do not differ were removed
+
+
+@needs_numba
 def test_each_stage_gives_the_same_arrays_on_both_paths():
     cfg = AlignConfig()
     n_checked = 0
@@ -221,6 +251,8 @@ def test_each_stage_gives_the_same_arrays_on_both_paths():
                 T = tables.transforms(grown[0].candidates.partner)
                 np.testing.assert_array_equal(*(_on(p, tables.associate, T)
                                                 for p in kernel.KERNELS))
+                for T_k in T[:10]:  # the boxes each agent should have seen
+                    assert len({_on(p, tables.n_visible, T_k) for p in kernel.KERNELS}) == 1
                 _same_scoring(tables, grown[0], level)
                 _same_ranking(*(_on(p, rank_hypotheses, ga, gb, node_ok, level, ranks[0])
                                 for p in kernel.KERNELS))
