@@ -290,8 +290,11 @@ def test_the_page_shows_the_links_and_the_bev_and_updates(browser, view, source)
         }""", list(source.aligned))
         assert colours["green"] > 200, colours
         assert all(colours[c] > 50 for c in source.aligned), colours
-        counts = page.evaluate("window.freealignView.snapshot.counts")
-        assert f"{counts['malformed']} malformed payloads" in page.inner_text("#status")
+        # one evaluation reads the snapshot and the status it rendered: a snapshot arriving
+        # between two reads would update the status after the counts were read
+        counts, status = page.evaluate("() => [window.freealignView.snapshot.counts, "
+                                       "document.getElementById('status').innerText]")
+        assert f"{counts['malformed']} malformed payloads" in status
         if source.malformed:
             assert counts["malformed"] >= 1 and view.state.malformed >= 1
         screenshot = os.environ.get("FREEALIGN_VIEW_SCREENSHOT")
