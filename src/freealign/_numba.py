@@ -4,9 +4,8 @@ Each function computes what its numpy reference computes, in the same floating-p
 order of operations (float32 where the reference is float32, no fast-math). Two things differ
 in the last bit only: ``arctan2`` and ``exp`` come from the C library, where numpy on a CPU with
 AVX-512 uses its own SIMD versions (they differ by one unit in the last place on a few percent
-of inputs; ``sin``, ``cos``, ``log`` and ``sqrt`` agree), and the rigid fit of a match list and
-:func:`frame_motion`'s move of the boxes into one frame compute in a loop where the reference
-calls BLAS. Both paths give the same candidates, matches and
+of inputs; ``sin``, ``cos``, ``log`` and ``sqrt`` agree), and the rigid fit of a match list sums
+in a loop where the reference calls BLAS. Both paths give the same candidates, matches and
 verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
 
 * :func:`anchor_scores`: :func:`freealign.mass.anchor_ranking` (the edge histograms and their
@@ -38,8 +37,8 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
   :func:`side_object_evidence`: the link tracker's re-association, joint refit, evidence
   terms, object tracks, velocity and object evidence over its window, in one call each;
 * :func:`frame_motion`, :func:`frame_tracks`, :func:`track_lines`: the temporal search's
-  short tracks (all of :func:`freealign.temporal.tracks.estimate_motion` in one call), the
-  tracks and their least-squares lines, with
+  short tracks (:func:`freealign.temporal.tracks.estimate_motion`: a frame's tracks and their
+  least-squares lines in one call, on the reference's centres in the common frame), with
   :func:`associate_centres` (:func:`freealign.temporal.tracks.associate_frames`) and its
   assignment, :func:`assignment` (``scipy.optimize.linear_sum_assignment``'s method and
   tie-breaks);
@@ -1512,36 +1511,15 @@ def frame_tracks(centres, offsets, counts, labels, labelled, times, gate, ref):
 
 
 @numba.njit(cache=True, nogil=True)
-def frame_motion(boxes, offsets, counts, poses, labels, labelled, times, gate, ref,
-                 T_frame_from_common):
-    """:func:`freealign.temporal.tracks.motion_checked` in one call: the frames' boxes
-    stacked in ``boxes`` (frame k's ``counts[k]`` rows from ``offsets[k]``) brought into the
-    common frame with ``poses`` ``(L, 3, 3)`` (``T_common_from_k``), the short tracks of frame
-    ``ref``'s boxes (:func:`frame_tracks`), their lines at ``times[ref]``
-    (:func:`track_lines`), and the positions and velocities moved into frame ``ref``'s axes
-    with ``T_frame_from_common`` ``(3, 3)``: positions ``(N, 2)`` (m), velocities ``(N, 2)``
-    (m/s, NaN without a track), the tracks ``(N, L)`` and their RMS distance from the line
-    ``(N,)`` (m, NaN below 3 boxes)."""
-    centres = np.empty((boxes.shape[0], 2))
-    for k in range(offsets.shape[0]):
-        T = poses[k]
-        for row in range(offsets[k], offsets[k] + counts[k]):
-            x, y = boxes[row, 0], boxes[row, 1]
-            centres[row, 0] = (x * T[0, 0] + y * T[0, 1]) + T[0, 2]
-            centres[row, 1] = (x * T[1, 0] + y * T[1, 1]) + T[1, 2]
+def frame_motion(centres, offsets, counts, labels, labelled, times, gate, ref):
+    """The short tracks of frame ``ref``'s boxes and their lines in one call
+    (:func:`frame_tracks`, then :func:`track_lines` at ``times[ref]``; the arguments are
+    :func:`frame_tracks`'): velocities ``(N, 2)`` (m/s, NaN without a track), positions
+    ``(N, 2)`` (m) and the RMS distance from the line ``(N,)`` (m, NaN below 3 boxes), in the
+    common frame, and the tracks ``(N, L)``."""
     index = frame_tracks(centres, offsets, counts, labels, labelled, times, gate, ref)
     velocity, position, rmse = track_lines(index, centres, offsets, times, times[ref])
-    R = T_frame_from_common
-    positions = np.empty_like(position)
-    velocities = np.empty_like(velocity)
-    for i in range(position.shape[0]):
-        px, py = position[i, 0], position[i, 1]
-        vx, vy = velocity[i, 0], velocity[i, 1]
-        positions[i, 0] = (px * R[0, 0] + py * R[0, 1]) + R[0, 2]
-        positions[i, 1] = (px * R[1, 0] + py * R[1, 1]) + R[1, 2]
-        velocities[i, 0] = vx * R[0, 0] + vy * R[0, 1]
-        velocities[i, 1] = vx * R[1, 0] + vy * R[1, 1]
-    return positions, velocities, index, rmse
+    return velocity, position, rmse, index
 
 
 @numba.njit(cache=True, nogil=True)

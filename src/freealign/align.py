@@ -11,13 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import check_positive
-from freealign.acceptance import (
-    AcceptanceConfig,
-    Evidence,
-    judge,
-    match_llr_constants,
-    unexplained_log_likelihood_ratio,
-)
+from freealign.acceptance import AcceptanceConfig, Evidence, judge
 from freealign.geometry import (
     boxes_or_corners,
     mirror_boxes,
@@ -34,6 +28,7 @@ from freealign.graph import (
 )
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
+from freealign.kernel import compiled_labels
 from freealign.mass import (
     Candidates,
     Hypothesis,
@@ -48,7 +43,14 @@ from freealign.noise import MissRateEstimate, miss_rate_level, noise_from_residu
 from freealign.pose import FitMethod, RigidFit, fit_covariance, fit_rigid
 from freealign.prior import PriorCheck, PriorCheckConfig, as_prior, check_prior
 from freealign.reasons import ReasonCode
-from freealign.scoring import PairTables, Scored, matches_from_partner, partner_from_matches
+from freealign.scoring import (
+    PairTables,
+    Scored,
+    association_limits,
+    evidence_constants,
+    matches_from_partner,
+    partner_from_matches,
+)
 
 __all__ = [
     "AlignConfig",
@@ -358,23 +360,16 @@ class AlignConfig:
         return self._mass_config
 
     @cached_property
-    def pose_evidence_arguments(self) -> tuple:
-        """The scalar and constant arguments of the compiled :func:`evidence_under`
-        (:func:`freealign._numba.pose_evidence`) after the transform, derived once per
-        configuration: the size ratio and whether it applies, the squared gate, the heading
-        limit and whether headings are used, ``max_refinements`` and the evidence constants
-        of :class:`~freealign.scoring.PairTables` at this level."""
-        acc = self.acceptance
+    def _pose_evidence_arguments(self) -> tuple:
+        # the scalar and constant arguments of the compiled evidence_under after the transform
+        # (freealign._numba.pose_evidence), derived once per configuration: the size ratio and
+        # whether it applies, the association's and the evidence's of PairTables at this level
         ratio = self.max_size_ratio
-        use_heading = self.heading_tolerance_deg is not None
+        heading = (None if self.heading_tolerance_deg is None
+                   else np.radians(self.heading_tolerance_deg))
         return (1.0 if ratio is None else float(ratio), ratio is not None,
-                float(self.gate_m**2),
-                float(2 * np.radians(self.heading_tolerance_deg)) if use_heading else 0.0,
-                use_heading, int(self.max_refinements),
-                np.array(match_llr_constants(self.gate_m, self.centre_noise_m, acc)),
-                float(acc.heading_outlier_rate), float(acc.min_match_llr),
-                float(acc.visibility_radius_m**2),
-                float(unexplained_log_likelihood_ratio(1, acc)))
+                *association_limits(self.gate_m, heading), int(self.max_refinements),
+                *evidence_constants(self.gate_m, self.centre_noise_m, self.acceptance))
 
     @cached_property
     def _mass_config(self) -> MassConfig:
@@ -782,11 +777,21 @@ def distinct_transforms(T: NDArray, order: NDArray[np.int64], centroid: NDArray,
     """Up to ``limit`` indices into ``T`` ``(K, 3, 3)``, taken in ``order``: each one whose
     transform differs (:func:`transforms_differ`, about ``centroid``, m) from every one taken
     before it. Each taken transform removes the later ones it does not differ from (the test
-    is symmetric), so the next one left differs from all taken."""
+    is symmetric), so the next one left differs from all taken.
+
+    Raises:
+        IndexError: ``order`` holds an index outside ``[0, K)``.
+    """
+    order = np.asarray(order, dtype=np.int64)
+    if len(order) and (order.min() < 0 or order.max() >= len(T)):
+        raise IndexError(f"order: expected indices in [0, {len(T)}), got {order.min()} to "
+                         f"{order.max()}")
+    if limit <= 0:
+        return []
     if active_kernel() == "numba":
         return compiled_kernels().distinct_transforms(
-            np.ascontiguousarray(T, dtype=np.float64), np.asarray(order, dtype=np.int64),
-            float(centroid[0]), float(centroid[1]), float(cfg.different_translation_m**2),
+            np.ascontiguousarray(T, dtype=np.float64), order, float(centroid[0]),
+            float(centroid[1]), float(cfg.different_translation_m**2),
             float(cfg.different_rotation_deg), int(limit)).tolist()
     kept: list[int] = []
     while len(order) and len(kept) < limit:
@@ -1027,8 +1032,8 @@ def evidence_under(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: A
     if cfg.fit_method == "kabsch" and active_kernel() == "numba":
         ca, cb = ga.centres, gb.centres
         T, matches, llr = compiled_kernels().pose_evidence(
-            ca, cb, ga.boxes, gb.boxes, *_label_arguments(ga, gb), ga.heading_reliable,
-            gb.heading_reliable, T, *cfg.pose_evidence_arguments)
+            ca, cb, ga.boxes, gb.boxes, *compiled_labels(ga.labels, gb.labels), ga.heading_reliable,
+            gb.heading_reliable, T, *cfg._pose_evidence_arguments)
         return T, matches, float(llr)
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
     tables = _tables(ga, gb, node_ok, cfg)
@@ -1037,19 +1042,6 @@ def evidence_under(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: A
         fit, matches = _refine(tables, matches, cfg)
         T = fit.transform
     return T, matches, _llr(tables, T, matches)
-
-
-_NO_LABELS = np.zeros(0, dtype=np.int64)
-
-
-def _label_arguments(ga: SalientGraph, gb: SalientGraph
-                     ) -> tuple[NDArray[np.int64], NDArray[np.int64], bool]:
-    """The label arguments of the compiled :func:`evidence_under`: both graphs' labels and
-    True when both have them (:func:`~freealign.mass.node_compatibility` compares labels
-    only then), else two empty arrays and False."""
-    if ga.labels is None or gb.labels is None:
-        return _NO_LABELS, _NO_LABELS, False
-    return ga.labels, gb.labels, True
 
 
 def accepting_level(cfg: AlignConfig, result: AlignResult) -> AlignConfig:

@@ -22,8 +22,8 @@ Two paths compute the same thing:
 The kernels repeat the reference's arithmetic (same floating-point types and order, numpy's
 pairwise summation, the same tie-breaking) but for ``arctan2`` and ``exp``, which numpy on an
 AVX-512 CPU computes with its own SIMD code and the kernels with the C library's (they differ
-in the last bit on a few percent of inputs), and the rigid fit of a match list and the
-tracks' move into one frame, which compute in a loop where numpy calls BLAS. Both paths give the same matches and verdicts, and transforms
+in the last bit on a few percent of inputs), and the rigid fit of a match list, which sums in
+a loop where numpy calls BLAS. Both paths give the same matches and verdicts, and transforms
 within 1e-9 (``tests/core/test_kernel.py``). numba is imported on the first call that needs
 it, never by ``import freealign``; its compiled code is cached on disk, so only the first
 process on a machine pays the compilation (about 35 s here; a later process loads it in
@@ -42,9 +42,12 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from types import ModuleType
 
+import numpy as np
+from numpy.typing import NDArray
+
 from freealign._extras import missing_extra, require
 
-__all__ = ["ENV_VAR", "KERNELS", "active", "compiled", "describe", "use"]
+__all__ = ["ENV_VAR", "KERNELS", "active", "compiled", "compiled_labels", "describe", "use"]
 
 ENV_VAR = "FREEALIGN_KERNEL"
 """The environment variable that picks the path: ``numpy``, ``numba`` or ``auto``."""
@@ -134,3 +137,17 @@ def compiled() -> ModuleType:
     import freealign._numba
 
     return freealign._numba
+
+
+def compiled_labels(labels_a: NDArray[np.int64] | None, labels_b: NDArray[np.int64] | None
+                    ) -> tuple[NDArray[np.int64], NDArray[np.int64], bool]:
+    """The label arguments of the compiled kernels that compare labels
+    (:func:`freealign._numba.associate_centres`, ``subframe_refine``, ``pose_evidence``): both
+    ``(N,)`` / ``(M,)`` int label arrays and True when both are given, else two empty arrays
+    and False (labels are used only when both sides have them)."""
+    if labels_a is None or labels_b is None:
+        return _NO_LABELS, _NO_LABELS, False
+    return labels_a, labels_b, True
+
+
+_NO_LABELS = np.zeros(0, dtype=np.int64)

@@ -21,14 +21,18 @@ from numpy.typing import ArrayLike, NDArray
 
 from freealign._validation import as_finite_array, check_positive
 
-__all__ = ["MISS_RATE_STEP", "MissRateEstimate", "NoiseEstimate", "miss_rate_level",
-           "noise_from_residuals"]
+__all__ = ["MISS_RATE_STEP", "NOISE_PRIOR_WEIGHT", "MissRateEstimate", "NoiseEstimate",
+           "miss_rate_level", "noise_from_residuals"]
+
+NOISE_PRIOR_WEIGHT = 4.0
+"""The noise prior's default weight (pseudo-degrees of freedom)."""
 
 MISS_RATE_STEP = 0.05
 """The miss rates a search weighs with are multiples of this (few distinct configurations)."""
 
 
-def noise_from_residuals(residuals_m: ArrayLike, *, prior_m: float, prior_weight: float = 4.0,
+def noise_from_residuals(residuals_m: ArrayLike, *, prior_m: float,
+                         prior_weight: float = NOISE_PRIOR_WEIGHT,
                          cap_m: float | None = None) -> float:
     """Posterior mean per-axis centre noise ``sigma`` (m) from ``(K,)`` centre residuals (m)
     of one rigid fit's matched pairs, with a prior at ``prior_m`` worth ``prior_weight``
@@ -42,7 +46,8 @@ def noise_from_residuals(residuals_m: ArrayLike, *, prior_m: float, prior_weight
 
 
 def noise_from_residuals_checked(r: NDArray[np.float64], *, prior_m: float,
-                                 prior_weight: float = 4.0, cap_m: float | None = None
+                                 prior_weight: float = NOISE_PRIOR_WEIGHT,
+                                 cap_m: float | None = None
                                  ) -> float:
     """:func:`noise_from_residuals` on inputs already checked (``(K,)`` finite float residuals,
     ``prior_m`` and ``prior_weight`` positive): every judged fit of a search calls it."""
@@ -66,7 +71,7 @@ class NoiseEstimate:
     """
 
     prior_m: float = 0.1
-    prior_weight: float = 4.0
+    prior_weight: float = NOISE_PRIOR_WEIGHT
     sum_squares: float = 0.0
     dof: float = 0.0
 

@@ -26,7 +26,8 @@ from freealign.graph import SalientGraph, half_turn_distance, wrap_half_turn
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
 
-__all__ = ["PairTables", "Scored", "matches_from_partner", "partner_from_matches"]
+__all__ = ["PairTables", "Scored", "association_limits", "evidence_constants",
+           "matches_from_partner", "partner_from_matches"]
 
 
 def partner_from_matches(matches: NDArray[np.int64], n: int) -> NDArray[np.int64]:
@@ -40,6 +41,27 @@ def matches_from_partner(partner: NDArray[np.int64]) -> NDArray[np.int64]:
     """``(n,)`` partner array -> ``(r, 2)`` matches, ego index ascending."""
     rows = np.flatnonzero(partner >= 0)
     return np.stack([rows, partner[rows]], axis=1).astype(np.int64)
+
+
+def association_limits(gate_m: float, heading_tolerance_rad: float | None
+                       ) -> tuple[float, float, bool]:
+    """The scalar arguments of the compiled association (:meth:`PairTables.associate`): the
+    squared gate (m^2), the heading limit (twice the tolerance, rad; 0 without headings) and
+    whether headings are tested."""
+    use_heading = heading_tolerance_rad is not None
+    return (float(gate_m**2), float(2 * heading_tolerance_rad) if use_heading else 0.0,
+            use_heading)
+
+
+def evidence_constants(gate_m: float, noise_m: float, acceptance: AcceptanceConfig) -> tuple:
+    """The scalar arguments of the compiled evidence (:meth:`PairTables.log_likelihood_ratio`):
+    :func:`~freealign.acceptance.match_llr_constants` as an array, the heading outlier rate,
+    the per-pair floor (nats), the squared visibility radius (m^2) and one unexplained box's
+    evidence (nats)."""
+    return (np.array(match_llr_constants(gate_m, noise_m, acceptance)),
+            float(acceptance.heading_outlier_rate), float(acceptance.min_match_llr),
+            float(acceptance.visibility_radius_m**2),
+            float(unexplained_log_likelihood_ratio(1, acceptance)))
 
 
 @dataclass(frozen=True)
@@ -128,9 +150,8 @@ class PairTables:
     @cached_property
     def association_arguments(self) -> tuple:
         """The table and scalar arguments of the compiled :meth:`associate` after ``theta``."""
-        use_heading = self.heading_tol is not None
-        return (self.node_ok, self.pair_reliable, self.yaw_diff, float(self.gate_m**2),
-                float(2 * self.heading_tol) if use_heading else 0.0, use_heading)
+        return (self.node_ok, self.pair_reliable, self.yaw_diff,
+                *association_limits(self.gate_m, self.heading_tol))
 
     def transforms(self, partner: NDArray[np.int64]) -> NDArray[np.float64]:
         """``(K, 3, 3)`` least-squares rigid ``T_ego_from_collab`` of each correspondence set
@@ -235,10 +256,7 @@ class PairTables:
     @cached_property
     def _evidence_constants(self) -> tuple:
         """The scalar arguments of the compiled :meth:`log_likelihood_ratio`."""
-        acc = self.acceptance
-        return (np.array(match_llr_constants(self.gate_m, self.noise_m, acc)),
-                float(acc.heading_outlier_rate), float(acc.min_match_llr),
-                float(acc.visibility_radius_m**2), float(unexplained_log_likelihood_ratio(1, acc)))
+        return evidence_constants(self.gate_m, self.noise_m, self.acceptance)
 
     def log_likelihood_ratio(self, T: NDArray, partner: NDArray[np.int64]
                              ) -> NDArray[np.float64]:

@@ -212,6 +212,11 @@ def test_distinct_transforms_agree_on_both_paths():
         assert all(isinstance(k, int) for k in kept[1])
         n_pruned += len(kept[0]) < min(limit, len(order))
     assert n_pruned >= 50  # transforms that do not differ were removed
+    T = np.stack([se2_matrix(k, 0.0, 0.0) for k in range(3)])
+    for p in kernel.KERNELS:
+        assert _on(p, distinct_transforms, T, np.arange(3), np.zeros(2), acc, 0) == []
+        with pytest.raises(IndexError, match="order"):
+            _on(p, distinct_transforms, T, np.array([0, 5]), np.zeros(2), acc, 2)
 
 
 @needs_numba
@@ -472,6 +477,34 @@ def test_crowded_crossing_tracks_agree_on_both_paths():
                     [[4.0, 0.0], [5.0, 3.0], [9.0, 9.5]], gate_m=4.0, labels_a=[0, 0, 1],
                     labels_b=[0, 0, 0])
         np.testing.assert_array_equal(pairs, [[0, 0], [1, 1]], err_msg=p)
+
+
+@needs_numba
+def test_tracks_of_boxes_exactly_at_the_gate_agree_on_both_paths():
+    """Boxes that moved exactly the gate (2 m) between two frames seen from turned poses: the
+    compiled tracks take the reference's centres in the common frame, so a pair at the gate
+    links (or not) alike on both paths (computed in its own loop, the last bit differed and
+    the tracks with it in about a third of these trials)."""
+    gen = np.random.default_rng(3)
+    for trial in range(300):
+        poses = [se2_matrix(*gen.uniform(-5, 5, 2), gen.uniform(-np.pi, np.pi))
+                 for _ in range(2)]
+        world = np.round(gen.uniform(-20, 20, (4, 2)), 1)
+        heading = gen.uniform(0, 2 * np.pi, 4)
+        moved = world + 2.0 * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+        moved[::2] = world[::2] + [2.0, 0.0]
+        history = []
+        for points, P in zip((world, moved), poses, strict=True):
+            boxes = np.zeros((4, 7))
+            boxes[:, 3:6] = (4.5, 1.9, 1.6)
+            boxes[:, :2] = (points - P[:2, 2]) @ P[:2, :2]
+            history.append(boxes)
+        motions = [_on(p, estimate_motion, history, poses, period_s=0.1, gate_m=2.0, frame=0)
+                   for p in kernel.KERNELS]
+        np.testing.assert_array_equal(motions[0].track_index, motions[1].track_index,
+                                      err_msg=str(trial))
+        np.testing.assert_allclose(motions[0].velocities, motions[1].velocities, rtol=0,
+                                   atol=1e-12)
 
 
 @needs_numba

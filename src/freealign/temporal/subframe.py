@@ -24,7 +24,8 @@ from freealign._validation import as_per_box
 from freealign.geometry import se2_matrix
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
-from freealign.temporal.tracks import associate_checked, compiled_labels
+from freealign.kernel import compiled_labels
+from freealign.temporal.tracks import associate_checked
 
 __all__ = ["GAUSS_NEWTON_STEPS", "SubframeFit", "fit_subframe", "refine_subframe"]
 

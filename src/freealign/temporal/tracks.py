@@ -26,6 +26,7 @@ from freealign._validation import (
 from freealign.geometry import SE2
 from freealign.kernel import active as active_kernel
 from freealign.kernel import compiled as compiled_kernels
+from freealign.kernel import compiled_labels
 
 __all__ = ["Motion", "associate_frames", "estimate_motion", "estimate_velocities", "frame_times"]
 
@@ -81,17 +82,6 @@ def associate_checked(a: NDArray[np.float64], b: NDArray[np.float64], gate_m: fl
     rows, cols = linear_sum_assignment(np.where(allowed, cost, big))
     keep = allowed[rows, cols]
     return np.stack([rows[keep], cols[keep]], axis=1).astype(np.int64)
-
-
-def compiled_labels(labels_a: NDArray[np.int64] | None, labels_b: NDArray[np.int64] | None
-                    ) -> tuple[NDArray[np.int64], NDArray[np.int64], bool]:
-    """The label arguments of the compiled association
-    (:func:`freealign._numba.associate_centres`): both label arrays and True when both are
-    given, else two empty arrays and False (labels are used only when both sides have them)."""
-    if labels_a is None or labels_b is None:
-        empty = np.zeros(0, dtype=np.int64)
-        return empty, empty, False
-    return labels_a, labels_b, True
 
 
 def frame_times(n_frames: int, period_s: float | None, times_s: ArrayLike | None
@@ -255,22 +245,23 @@ def motion_checked(boxes: list[NDArray[np.float64]], poses: list[NDArray[np.floa
     odometry, ``(N_k,)`` int labels or None, ``(L,)`` strictly decreasing times in s,
     ``gate_m > 0``, ``ref`` a frame index): for the temporal search, whose buffer was checked
     when it was built."""
-    T_frame_from_common = np.linalg.inv(poses[ref])
     if active_kernel() == "numba":
-        counts = np.array([len(b) for b in boxes], dtype=np.int64)
+        # the reference's centres in the common frame (numpy's arithmetic: a box exactly at
+        # the gate links alike on both paths), then the tracks and their lines in one call
+        centres = _centres_in_reference(boxes, poses)
+        counts = np.array([len(c) for c in centres], dtype=np.int64)
         offsets = np.concatenate([[0], np.cumsum(counts[:-1])]).astype(np.int64)
         stacked_labels = np.concatenate(
             [np.zeros(n, dtype=np.int64) if lab is None else np.asarray(lab, dtype=np.int64)
              for n, lab in zip(counts, labels)])
-        positions, velocities, index, rmse = compiled_kernels().frame_motion(
-            np.concatenate(boxes).astype(np.float64, copy=False), offsets, counts,
-            np.stack(poses).astype(np.float64, copy=False), stacked_labels,
+        velocity, position, rmse, index = compiled_kernels().frame_motion(
+            np.concatenate(centres).reshape(-1, 2), offsets, counts, stacked_labels,
             np.array([lab is not None for lab in labels]), np.asarray(times, dtype=np.float64),
-            float(gate_m), int(ref), T_frame_from_common)
-        return Motion(positions=positions, velocities=velocities, track_index=index,
-                      track_rmse_m=rmse)
-    index, centres = _tracks(boxes, poses, labels, times, gate_m, ref)
-    velocity, position, rmse = _lines(index, centres, times, times[ref])
+            float(gate_m), int(ref))
+    else:
+        index, centres = _tracks(boxes, poses, labels, times, gate_m, ref)
+        velocity, position, rmse = _lines(index, centres, times, times[ref])
+    T_frame_from_common = np.linalg.inv(poses[ref])
     R = T_frame_from_common[:2, :2]
     return Motion(positions=position @ R.T + T_frame_from_common[:2, 2],
                   velocities=velocity @ R.T, track_index=index, track_rmse_m=rmse)
