@@ -396,10 +396,12 @@ def run_temporal(scenes: list[list[Frame]], n_cases: int) -> dict:
     """``TemporalAligner.align`` against a 5-frame buffer vs one ``align`` on the message's
     own ego frame, the same messages, per path. Each ego agent streams its scene; at every
     frame from the fifth on, one other agent's message (in turn) of a lag drawn in 0..4.
-    Per message, each path makes both calls, the paths in turn; which of its two calls comes
-    first alternates from message to message, so that each kind of call follows the other
-    path's calls (whose work may evict this path's caches) equally often. Then the first path
-    alone again over the same messages, with no call of the other between (``alone``)."""
+    Per message, each path makes both calls on an aligner of its own (a fresh buffer: its
+    tracks are computed by its first message), the paths in turn; which of its two calls
+    comes first alternates from message to message, so that each kind of call follows the
+    other path's calls (whose work may evict this path's caches) equally often. Then the first
+    path alone again over the same messages, each on a fresh aligner, with no call of the
+    other between (``alone``)."""
     gen = np.random.default_rng(STREAM_SEED)
     jobs = []
     for frames in scenes:
@@ -414,16 +416,12 @@ def run_temporal(scenes: list[list[Frame]], n_cases: int) -> dict:
     first_results = []
     messages = []
     for i, (frames, ego, collab, t, lag) in enumerate(tqdm(jobs, desc="temporal", unit="msg")):
-        aligner = TemporalAligner(buffer_size=BUFFER_FRAMES)
-        for j in range(t - BUFFER_FRAMES + 1, t + 1):
-            a = frames[j].agents[ego]
-            step = None if j == t - BUFFER_FRAMES + 1 else motion(frames[j - 1], frames[j], ego)
-            aligner.push_ego(a.boxes, step, labels=a.labels, scores=a.scores)
         msg = frames[t - lag].agents[collab]
         own = frames[t - lag].agents[ego]
-        messages.append((aligner, msg, own))
+        messages.append((frames, ego, t, msg, own))
         got = {}
         for path in PATHS:
+            aligner = _buffer(frames, ego, t)
             with kernel.use(path):
                 got[path] = _temporal_and_align(aligner, msg, own, wall[path], cpu[path],
                                                 temporal_first=i % 2 == 0)
@@ -438,14 +436,24 @@ def run_temporal(scenes: list[list[Frame]], n_cases: int) -> dict:
         alone_cpu = {"temporal": [], "align": []}
         n_same = 0
         with kernel.use(PATHS[0]):
-            for i, ((aligner, msg, own), before) in enumerate(tqdm(
+            for i, ((frames, ego, t, msg, own), before) in enumerate(tqdm(
                     zip(messages, first_results, strict=True), total=len(messages),
                     desc=f"temporal, {PATHS[0]} alone", unit="msg")):
-                r = _temporal_and_align(aligner, msg, own, alone_wall, alone_cpu,
-                                        temporal_first=i % 2 == 0)
+                r = _temporal_and_align(_buffer(frames, ego, t), msg, own, alone_wall,
+                                        alone_cpu, temporal_first=i % 2 == 0)
                 n_same += _same_temporal(r, before)
         out["alone"] = {"path": PATHS[0], **_ratios(alone_wall, alone_cpu), "n_same": n_same}
     return out
+
+
+def _buffer(frames: list[Frame], ego: str, t: int) -> TemporalAligner:
+    """A fresh aligner holding the ego's frames ``t - 4 .. t`` with their odometry."""
+    aligner = TemporalAligner(buffer_size=BUFFER_FRAMES)
+    for j in range(t - BUFFER_FRAMES + 1, t + 1):
+        a = frames[j].agents[ego]
+        step = None if j == t - BUFFER_FRAMES + 1 else motion(frames[j - 1], frames[j], ego)
+        aligner.push_ego(a.boxes, step, labels=a.labels, scores=a.scores)
+    return aligner
 
 
 def _temporal_and_align(aligner: TemporalAligner, msg, own, wall: dict, cpu: dict,
@@ -681,11 +689,13 @@ def report_v2xsim(v: dict, targets: list[dict]) -> list[str]:
             f"against a {BUFFER_FRAMES}-frame ego buffer (graphs built when pushed; the "
             "message's graph inside the call) vs one `align` of the same message on its own "
             f"ego frame; results differ between the paths on {temporal['n_paths_differ']}. "
-            "Per message each path makes both calls, the paths in turn, and which of a "
-            "path's two calls comes first alternates from message to message (each kind of "
-            "call follows the other path's equally often)."
-            + (f" `{ta['path']}, alone` is a later pass over the same messages with no call of "
-               "the other path between, whose results are those of the alternating pass on "
+            "Per message each path makes both calls on an aligner of its own (a fresh "
+            "buffer, whose tracks the call computes), the paths in turn, and which of a path's "
+            "two calls comes first alternates from message to message (each kind of call "
+            "follows the other path's equally often)."
+            + (f" `{ta['path']}, alone` is a later pass over the same messages, each on a fresh "
+               "aligner, with no call of the other path between, whose results are those of the "
+               "alternating pass on "
                f"{ta['n_same']} of {temporal['n_messages']}; the target is judged on the "
                "alternating row." if ta else "") + "\n\n"),
            markdown_table(
