@@ -187,6 +187,8 @@ def anchor_scores(Da, dirA, Db, dirB, both_reliable, bin_m, max_d, n_dist_bins, 
                     cells_da[n_da] = cell
                     n_da += 1
                 count_da[cell] += 1
+        # the two histograms' loops are written out: as one helper function called twice, the
+        # ranking took 40-60 % longer (n = 40: 0.062 -> 0.098 ms; the 512-box grid 18 -> 25 ms)
         acc_d[:] = 0
         acc_da[:] = 0
         for e in range(n_d):

@@ -1030,10 +1030,9 @@ def evidence_under(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: A
     refined transform, the matches and their evidence (nats, higher is better)."""
     T = np.asarray(T_init, dtype=np.float64)
     if cfg.fit_method == "kabsch" and active_kernel() == "numba":
-        ca, cb = ga.centres, gb.centres
         T, matches, llr = compiled_kernels().pose_evidence(
-            ca, cb, ga.boxes, gb.boxes, *compiled_labels(ga.labels, gb.labels), ga.heading_reliable,
-            gb.heading_reliable, T, *cfg._pose_evidence_arguments)
+            ga.centres, gb.centres, ga.boxes, gb.boxes, *compiled_labels(ga.labels, gb.labels),
+            ga.heading_reliable, gb.heading_reliable, T, *cfg._pose_evidence_arguments)
         return T, matches, float(llr)
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
     tables = _tables(ga, gb, node_ok, cfg)

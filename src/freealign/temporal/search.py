@@ -63,7 +63,7 @@ from freealign.align import (
 from freealign.geometry import SE2
 from freealign.graph import SalientGraph, matched_rows
 from freealign.prior import PriorCheck, as_prior, check_prior
-from freealign.temporal.subframe import SubframeFit, refine_subframe_checked
+from freealign.temporal.subframe import SubframeFit, refine_subframe
 from freealign.temporal.tracks import Motion, frame_times, motion_checked
 
 __all__ = ["TemporalAligner", "TemporalResult", "align_temporal"]
@@ -249,11 +249,10 @@ class _Buffer:
         result = self.judged(k) if self.first >= 0 else self.results[k]
         trusted = (motion.track_length >= 3) & (motion.track_rmse_m <= MAX_TRACK_RMSE_M)
         velocities = np.where(trusted[:, None], motion.velocities, np.nan)
-        # the graphs' labels were checked when they were built
-        return refine_subframe_checked(
-            motion.positions, velocities, self.gb.centres, result.matches, result.transform,
-            gate_m=self.cfg.gate_m, sigma_floor_m=self.cfg.centre_noise_m,
-            ego_labels=self.graphs[k].labels, collab_labels=self.gb.labels)[0]
+        return refine_subframe(motion.positions, velocities, self.gb.centres,
+                               result.matches, result.transform, gate_m=self.cfg.gate_m,
+                               sigma_floor_m=self.cfg.centre_noise_m,
+                               ego_labels=self.graphs[k].labels, collab_labels=self.gb.labels)[0]
 
     def constrains(self, fit: SubframeFit | None) -> bool:
         return fit is not None and fit.std_s <= OBSERVABLE_STD_PERIODS * self.period

@@ -169,27 +169,6 @@ def refine_subframe(
         ego_labels = as_per_box(ego_labels, len(ego_positions), "ego_labels", int)
     if collab_labels is not None:
         collab_labels = as_per_box(collab_labels, len(collab_centres), "collab_labels", int)
-    return refine_subframe_checked(ego_positions, ego_velocities, collab_centres, matches, T_init,
-                                   gate_m=gate_m, sigma_floor_m=sigma_floor_m,
-                                   ego_labels=ego_labels, collab_labels=collab_labels,
-                                   max_rounds=max_rounds)
-
-
-def refine_subframe_checked(
-    ego_positions: NDArray[np.float64],
-    ego_velocities: NDArray[np.float64],
-    collab_centres: NDArray[np.float64],
-    matches: NDArray[np.int64],
-    T_init: NDArray[np.float64],
-    *,
-    gate_m: float,
-    sigma_floor_m: float,
-    ego_labels: NDArray[np.int64] | None = None,
-    collab_labels: NDArray[np.int64] | None = None,
-    max_rounds: int = 4,
-) -> tuple[SubframeFit, NDArray[np.int64]]:
-    """:func:`refine_subframe` on labels already checked (``(N,)`` / ``(M,)`` int or None):
-    the temporal search passes its graphs' own, checked when they were built."""
     if active_kernel() == "numba":
         return _refine_compiled(ego_positions, ego_velocities, collab_centres, matches, T_init,
                                 gate_m, sigma_floor_m, ego_labels, collab_labels, max_rounds)
