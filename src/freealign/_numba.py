@@ -813,18 +813,18 @@ def refine(ca, cb, matches, node_ok, pair_reliable, yaw_diff, gate2, heading_lim
 
 
 @numba.njit(cache=True, nogil=True)
-def pose_evidence(ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reliable_a,
+def _pose_refined(ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reliable_a,
                   reliable_b, T_init, max_size_ratio, use_size_ratio, gate2, heading_limit,
-                  use_heading, max_refinements, consts, heading_outlier_rate, min_match_llr,
-                  radius2, unexplained_nats):
-    """:func:`freealign.align.evidence_under` with the Kabsch fit in one call: the node
-    pairs allowed to match (:func:`freealign.mass.node_compatibility`: equal labels where
+                  use_heading, max_refinements):
+    """The refinement of :func:`pose_evidence` and :func:`pose_judgement`: the node pairs
+    allowed to match (:func:`freealign.mass.node_compatibility`: equal labels where
     ``use_labels``, lengths and widths within ``max_size_ratio`` where ``use_size_ratio``),
     the pair tables (:class:`freealign.scoring.PairTables`: both headings reliable, yaw and
-    size differences), the association under ``T_init`` ``(3, 3)``, :func:`refine` when it
-    finds two pairs or more, and the evidence of the result (:func:`evidence_totals`): the
-    refined transform ``(3, 3)`` (``T_init`` when nothing was refined), its matches
-    ``(r, 2)``, ego index ascending, and their evidence (nats)."""
+    size differences), the association under ``T_init`` ``(3, 3)`` and :func:`refine` when it
+    finds two pairs or more. Returns the refined transform ``(1, 3, 3)`` (``T_init`` when
+    nothing was refined), its matches ``(r, 2)``, ego index ascending, their RMSE (m; NaN when
+    nothing was refined), their partners ``(1, n)`` and the pair tables (reliable pairs, yaw
+    and size differences)."""
     n, m = ca.shape[0], cb.shape[0]
     node_ok = np.ones((n, m), np.bool_)
     pair_reliable = np.empty((n, m), np.bool_)
@@ -860,16 +860,58 @@ def pose_evidence(ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reli
         if partner[u] >= 0:
             matches[e, 0], matches[e, 1] = u, partner[u]
             e += 1
+    rmse = np.nan
     if count >= 2:
-        T[0], _, matches = refine(ca, cb, matches, node_ok, pair_reliable, yaw_diff, gate2,
-                                  heading_limit, use_heading, max_refinements)
+        T[0], rmse, matches = refine(ca, cb, matches, node_ok, pair_reliable, yaw_diff, gate2,
+                                     heading_limit, use_heading, max_refinements)
     final = np.full((1, n), -1, np.int64)
     for e in range(matches.shape[0]):
         final[0, matches[e, 0]] = matches[e, 1]
+    return T, matches, rmse, final, pair_reliable, yaw_diff, size_diff
+
+
+@numba.njit(cache=True, nogil=True)
+def pose_evidence(ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reliable_a,
+                  reliable_b, T_init, max_size_ratio, use_size_ratio, gate2, heading_limit,
+                  use_heading, max_refinements, consts, heading_outlier_rate, min_match_llr,
+                  radius2, unexplained_nats):
+    """:func:`freealign.align.evidence_under` with the Kabsch fit in one call: the refinement
+    from ``T_init`` ``(3, 3)`` (:func:`_pose_refined`) and the evidence of the result
+    (:func:`evidence_totals`): the refined transform ``(3, 3)`` (``T_init`` when nothing was
+    refined), its matches ``(r, 2)``, ego index ascending, and their evidence (nats)."""
+    T, matches, _, final, pair_reliable, yaw_diff, size_diff = _pose_refined(
+        ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reliable_a, reliable_b,
+        T_init, max_size_ratio, use_size_ratio, gate2, heading_limit, use_heading,
+        max_refinements)
     llr = evidence_totals(ca, cb, T, _thetas(T), final, yaw_diff, size_diff, pair_reliable,
                           consts, heading_outlier_rate, min_match_llr, radius2,
                           unexplained_nats)[0]
     return T[0], matches, llr
+
+
+@numba.njit(cache=True, nogil=True)
+def pose_judgement(ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reliable_a,
+                   reliable_b, T_init, max_size_ratio, use_size_ratio, gate2, heading_limit,
+                   use_heading, max_refinements, consts, heading_outlier_rate, min_match_llr,
+                   radius2, unexplained_nats):
+    """What :func:`freealign.align.refined_alignment` judges, in one call (arguments as
+    :func:`pose_evidence`'s): the refined transform ``(3, 3)``, its matches ``(r, 2)``, their
+    evidence (nats) and RMSE (m; NaN when nothing was refined), the heading residuals of the
+    matched pairs whose headings are both reliable (rad, ego index ascending), the boxes the
+    matches leave unexplained (:func:`unexplained_counts`) and the boxes either agent should
+    have seen (:func:`visible_count`)."""
+    T, matches, rmse, final, pair_reliable, yaw_diff, size_diff = _pose_refined(
+        ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reliable_a, reliable_b,
+        T_init, max_size_ratio, use_size_ratio, gate2, heading_limit, use_heading,
+        max_refinements)
+    theta = _thetas(T)
+    llr = evidence_totals(ca, cb, T, theta, final, yaw_diff, size_diff, pair_reliable,
+                          consts, heading_outlier_rate, min_match_llr, radius2,
+                          unexplained_nats)[0]
+    heading = match_terms(ca, cb, T, theta, final, yaw_diff, size_diff, pair_reliable)[2]
+    reliable = heading[~np.isnan(heading)]
+    return (T[0], matches, llr, rmse, reliable, unexplained_counts(ca, cb, T, final, radius2)[0],
+            visible_count(ca, cb, T[0], radius2))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -1542,12 +1584,65 @@ def _subframe_linearised(p, P, V, C, residual, J):
 
 
 @numba.njit(cache=True, nogil=True)
+def _least_squares(A, b, rcond):
+    """``argmin ||A x - b||`` for ``A`` ``(M, N)``, ``M >= N``, by Householder QR (a few
+    hundred flops, where LAPACK's ``gelsd`` through numba costs microseconds of set-up): the
+    solution numpy's ``lstsq`` gives, to rounding, when ``A`` has full rank. Where the
+    triangle's diagonal shows ``A`` near rank-deficient (its smallest entry below 1e-7 of
+    its largest), ``np.linalg.lstsq`` with ``rcond`` answers instead (the minimum-norm
+    solution, numpy's cutoff)."""
+    M, N = A.shape
+    R = A.copy()
+    y = b.copy()
+    for j in range(N):
+        norm2 = 0.0
+        for i in range(j, M):
+            norm2 += R[i, j] * R[i, j]
+        if norm2 == 0.0:
+            return np.linalg.lstsq(A, b, rcond)[0]
+        alpha = -np.sqrt(norm2) if R[j, j] >= 0.0 else np.sqrt(norm2)
+        # the reflector v = column - alpha e_j, with ||v||^2 = 2 (norm2 - alpha column_j)
+        v0 = R[j, j] - alpha
+        vnorm2 = 2.0 * (norm2 - alpha * R[j, j])
+        for k in range(j + 1, N):
+            dot = v0 * R[j, k]
+            for i in range(j + 1, M):
+                dot += R[i, j] * R[i, k]
+            f = 2.0 * dot / vnorm2
+            R[j, k] -= f * v0
+            for i in range(j + 1, M):
+                R[i, k] -= f * R[i, j]
+        dot = v0 * y[j]
+        for i in range(j + 1, M):
+            dot += R[i, j] * y[i]
+        f = 2.0 * dot / vnorm2
+        y[j] -= f * v0
+        for i in range(j + 1, M):
+            y[i] -= f * R[i, j]
+        R[j, j] = alpha
+    largest = 0.0
+    for j in range(N):
+        largest = max(largest, abs(R[j, j]))
+    for j in range(N):
+        if abs(R[j, j]) <= 1e-7 * largest:
+            return np.linalg.lstsq(A, b, rcond)[0]
+    x = np.empty(N)
+    for j in range(N - 1, -1, -1):
+        acc = y[j]
+        for k in range(j + 1, N):
+            acc -= R[j, k] * x[k]
+        x[j] = acc / R[j, j]
+    return x
+
+
+@numba.njit(cache=True, nogil=True)
 def subframe_gauss_newton(params, P, V, C, iterations):
     """The Gauss-Newton steps of :func:`freealign.temporal.subframe._gauss_newton` on
     ``params = (theta, tx, ty, delta)``: matched ego centres ``P`` ``(r, 2)`` (m), their
     velocities ``V`` ``(r, 2)`` (m/s) and the collaborator's centres ``C`` ``(r, 2)`` (m); each
-    step the least-squares solution (LAPACK ``gelsd``, numpy's cutoff) of the stacked
-    residual's linearisation, until a step is below 1e-10 or ``iterations`` steps."""
+    step the least-squares solution (:func:`_least_squares`, numpy's cutoff where the
+    linearisation is near rank-deficient) of the stacked residual's linearisation, until a
+    step is below 1e-10 or ``iterations`` steps."""
     p = params.copy()
     r = C.shape[0]
     A = np.zeros((2 * r, 4))
@@ -1555,7 +1650,7 @@ def subframe_gauss_newton(params, P, V, C, iterations):
     rcond = np.finfo(np.float64).eps * max(2 * r, 4)
     for _ in range(iterations):
         _subframe_linearised(p, P, V, C, residual, A)
-        step = np.linalg.lstsq(A, -residual, rcond)[0]
+        step = _least_squares(A, -residual, rcond)
         p += step
         if np.abs(step).max() < 1e-10:
             break

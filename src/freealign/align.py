@@ -655,20 +655,26 @@ def _evidence(tables: PairTables, T: NDArray, matches: NDArray[np.int64], rmse: 
               llr: float, margin: float) -> Evidence:
     u, v = matches[:, 0], matches[:, 1]
     rel = tables.pair_reliable[u, v]
-    if rel.any():
-        theta = np.arctan2(T[1, 0], T[0, 0])
-        res = np.sort(half_turn_distance(tables.yaw_diff[u[rel], v[rel]], wrap_half_turn(theta)))
-        # np.median without its overhead: the middle value, or the mean of the middle two
-        half = len(res) // 2
-        middle = res[half] if len(res) % 2 else (res[half - 1] + res[half]) / 2
-        heading = float(np.degrees(middle))
-    else:
-        heading = 0.0
+    theta = np.arctan2(T[1, 0], T[0, 0])
+    heading = _median_heading_deg(
+        half_turn_distance(tables.yaw_diff[u[rel], v[rel]], wrap_half_turn(theta)))
     partner = partner_from_matches(matches, tables.ga.n_nodes)
     unexplained = int(tables.n_unexplained(T[None], partner)[0])
     return Evidence(n_matches=len(matches), rmse_m=rmse, heading_residual_deg=heading,
                     n_unexplained=unexplained, log_likelihood_ratio=llr, margin=margin,
                     noise_m=tables.noise_m)
+
+
+def _median_heading_deg(residuals: NDArray[np.float64]) -> float:
+    """The median of the matched pairs' heading residuals ``(r,)`` (rad, those whose headings
+    are both reliable), in degrees; 0 when there are none."""
+    if not len(residuals):
+        return 0.0
+    res = np.sort(residuals)
+    # np.median without its overhead: the middle value, or the mean of the middle two
+    half = len(res) // 2
+    middle = res[half] if len(res) % 2 else (res[half - 1] + res[half]) / 2
+    return float(np.degrees(middle))
 
 
 @dataclass(frozen=True)
@@ -1081,31 +1087,47 @@ def refined_alignment(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg
     miss-rate estimates are this view's."""
     if accepted.evidence is None or not accepted.success:
         raise ValueError("accepted: expected an accepted alignment with its evidence")
-    node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
-    tables = _tables(ga, gb, node_ok, cfg)
     T_start = np.asarray(T_init, dtype=np.float64)
-    matches = matches_from_partner(tables.associate(T_start[None])[0])
-    if len(matches) >= 2:
-        fit, matches = _refine(tables, matches, cfg)
+    compiled = cfg.fit_method == "kabsch" and active_kernel() == "numba"
+    if compiled:
+        # the refinement and everything judged of it in one call
+        T, matches, llr, rmse, headings, n_unexplained, n_visible = \
+            compiled_kernels().pose_judgement(
+                ga.centres, gb.centres, ga.boxes, gb.boxes,
+                *compiled_labels(ga.labels, gb.labels), ga.heading_reliable,
+                gb.heading_reliable, T_start, *cfg._pose_evidence_arguments)
+    else:
+        node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
+        tables = _tables(ga, gb, node_ok, cfg)
+        matches = matches_from_partner(tables.associate(T_start[None])[0])
+        if len(matches) >= 2:
+            fit, matches = _refine(tables, matches, cfg)
     if len(matches) < 2:
         return _rejected(f"too_few_matches: {len(matches)} < {cfg.acceptance.min_matches}",
                          matches=matches, score=accepted.score, estimate=T_start,
                          noise_m=cfg.centre_noise_m,
                          heading_noise_deg=cfg.acceptance.heading_sigma_deg,
                          miss_rate=cfg.acceptance.miss_rate_true)
-    T = fit.transform
-    evidence = replace(
-        _evidence(tables, T, matches, fit.rmse_m, llr=_llr(tables, T, matches),
-                  margin=accepted.evidence.margin),
-        decoy_log_likelihood_ratio=accepted.evidence.decoy_log_likelihood_ratio,
-        decoy_scale_nats=accepted.evidence.decoy_scale_nats)
+    decoy = {"decoy_log_likelihood_ratio": accepted.evidence.decoy_log_likelihood_ratio,
+             "decoy_scale_nats": accepted.evidence.decoy_scale_nats}
+    if compiled:
+        evidence = Evidence(n_matches=len(matches), rmse_m=float(rmse),
+                            heading_residual_deg=_median_heading_deg(headings),
+                            n_unexplained=int(n_unexplained), log_likelihood_ratio=float(llr),
+                            margin=accepted.evidence.margin, noise_m=cfg.centre_noise_m,
+                            **decoy)
+    else:
+        T = fit.transform
+        evidence = replace(_evidence(tables, T, matches, fit.rmse_m, llr=_llr(tables, T, matches),
+                                     margin=accepted.evidence.margin), **decoy)
+        n_visible = tables.n_visible(T)
     reason = judge(evidence, cfg.acceptance)
-    centroid = tables.gb.centres[matches[:, 1]].mean(axis=0)
+    centroid = gb.centres[matches[:, 1]].mean(axis=0)
     if reason == "ok" and transforms_differ(T[None], T_start, centroid, cfg.acceptance)[0]:
         shift, turn = _pose_change(T_start, T, centroid)
         reason = (f"ambiguous: the refinement moved {shift:.1f} m / {turn:.1f} deg from the "
                   "accepted pose, a different transform")
-    return _judged(tables, T, matches, evidence, reason, accepted.score, cfg)
+    return _result(ga, gb, T, matches, evidence, reason, accepted.score, cfg, int(n_visible))
 
 
 def _pose_change(T_a: NDArray, T_b: NDArray, centroid: NDArray) -> tuple[float, float]:
@@ -1143,12 +1165,21 @@ def _judged(tables: PairTables, T: NDArray, matches: NDArray[np.int64], evidence
     """The result of a judged fit ``T`` (``(3, 3)``, fitted SE(2)) with its matches ``(r, 2)``,
     ``r >= 2``: accepted when ``reason`` is ``"ok"``, with the noise and miss rate its
     residuals and unexplained boxes show."""
-    centres = tables.gb.centres[matches[:, 1]]
+    return _result(tables.ga, tables.gb, T, matches, evidence, reason, score, cfg,
+                   tables.n_visible(T))
+
+
+def _result(ga: SalientGraph, gb: SalientGraph, T: NDArray, matches: NDArray[np.int64],
+            evidence: Evidence, reason: str, score: float, cfg: AlignConfig, n_visible: int
+            ) -> AlignResult:
+    """:func:`_judged` given the boxes either agent should have seen under ``T``
+    (:meth:`~freealign.scoring.PairTables.n_visible`)."""
+    centres = gb.centres[matches[:, 1]]
     moved = centres @ T[:2, :2].T + T[:2, 2]
-    residuals = np.linalg.norm(moved - tables.ga.centres[matches[:, 0]], axis=1)
+    residuals = np.linalg.norm(moved - ga.centres[matches[:, 0]], axis=1)
     noise = noise_from_residuals_checked(residuals, prior_m=cfg.centre_noise_m, cap_m=cfg.gate_m)
     misses = MissRateEstimate(prior_rate=cfg.acceptance.miss_rate_true)
-    misses.add(tables.n_visible(T), evidence.n_unexplained)
+    misses.add(n_visible, evidence.n_unexplained)
     fields = {"matches": matches, "score": score, "evidence": evidence, "estimate": T,
               "noise_m": cfg.centre_noise_m, "noise_estimate_m": noise,
               "collab_centres": centres, "heading_noise_deg": cfg.acceptance.heading_sigma_deg,

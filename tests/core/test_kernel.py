@@ -18,6 +18,7 @@ from freealign.align import (
     evidence_under,
     mirrored,
     rank_hypotheses,
+    refined_alignment,
     transforms_differ,
 )
 from freealign.datasets import demo_path
@@ -148,11 +149,59 @@ def test_evidence_under_a_known_pose_agrees_on_both_paths(config):
     0.5-2 m and 1-5 deg off it (the refinement moves), from a pose 80 m off (fewer than two
     pairs: nothing is refined), with one side's labels left out or some boxes too square
     for a reliable heading (other boxes on each side), and on graphs of 0-2 boxes."""
-    gen = np.random.default_rng(8)
     n_moved = n_unrefined = n_cases = 0
+    for name, ga, gb, start, _ in _known_pose_cases(config):
+        (Ta, ma, la), (Tb, mb, lb) = (_on(p, evidence_under, ga, gb, start, config)
+                                      for p in kernel.KERNELS)
+        np.testing.assert_array_equal(ma, mb, err_msg=name)
+        np.testing.assert_allclose(Ta, Tb, rtol=0, atol=1e-9, err_msg=name)
+        assert la == pytest.approx(lb, rel=1e-9, abs=1e-9), name
+        n_cases += 1
+        n_unrefined += len(ma) < 2
+        n_moved += len(ma) >= 3 and not np.allclose(Ta, start, atol=1e-3)
+    assert n_cases >= 300 and n_unrefined >= 20 and n_moved >= 50
+
+
+@needs_numba
+@pytest.mark.parametrize("config", [AlignConfig(),
+                                    AlignConfig(heading_tolerance_deg=None, max_size_ratio=None),
+                                    AlignConfig().levels()[-1], AlignConfig(max_refinements=0)],
+                         ids=["default", "no headings or sizes", "top level", "no refinement"])
+def test_a_refined_alignment_agrees_on_both_paths(config):
+    """The compiled refined_alignment (the refinement, its evidence, heading residuals,
+    unexplained and visible boxes in one call) gives the reference's result on the cases of
+    the evidence test, each moved from an accepted alignment: accepted, rejected by an
+    absolute test, moved to a different transform (ambiguous), too few matches."""
+    reasons = set()
+    n_cases = 0
+    for name, ga, gb, start, accepted in _known_pose_cases(config):
+        if not accepted.success:
+            continue
+        a, b = (_on(p, refined_alignment, ga, gb, start, config, accepted)
+                for p in kernel.KERNELS)
+        try:
+            _same_result(a, b)
+        except AssertionError as exc:
+            raise AssertionError(f"{name}: the paths differ") from exc
+        n_cases += 1
+        reasons.add(a.reason.split(":")[0])
+    assert n_cases >= 100
+    assert {"ok", "too_few_matches"} <= reasons and len(reasons) >= 3, reasons
+
+
+def _known_pose_cases(config: AlignConfig):
+    """``(name, ga, gb, start, accepted)``: the planted and real pairs' graphs (as given, the
+    ego's labels left out, some boxes too square for a reliable heading on each side) with
+    starts at the pose the search found (``accepted``, its result), 0.5-2 m and 1-5 deg off
+    it and 80 m off; then graphs of 0-2 boxes from the identity (``accepted`` a result of
+    the first pair)."""
+    gen = np.random.default_rng(8)
+    first = None
     for name, ego, collab, ego_labels, collab_labels in _pairs():
         found = align(ego, collab, ego_labels=ego_labels, collab_labels=collab_labels,
-                      config=config).estimate
+                      config=config)
+        if first is None and found.success:
+            first = found
         squarish_ego, squarish_collab = ego.copy(), collab.copy()
         squarish_ego[::3, 4] = squarish_ego[::3, 3] / 1.3
         squarish_collab[1::3, 4] = squarish_collab[1::3, 3] / 1.3
@@ -161,30 +210,18 @@ def test_evidence_under_a_known_pose_agrees_on_both_paths(config):
                              labels=None if variant == "ego unlabelled" else ego_labels)
             gb = build_graph(squarish_collab if variant == "squarish" else collab,
                              labels=collab_labels)
-            starts = [found, se2_matrix(80.0, -40.0, 0.0) @ found]
+            starts = [found.estimate, se2_matrix(80.0, -40.0, 0.0) @ found.estimate]
             for _ in range(3):
                 step = se2_matrix(*gen.uniform(-1.5, 1.5, 2), np.radians(gen.uniform(-5, 5)))
-                starts.append(step @ found)
+                starts.append(step @ found.estimate)
             for start in starts:
-                (Ta, ma, la), (Tb, mb, lb) = (_on(p, evidence_under, ga, gb, start, config)
-                                              for p in kernel.KERNELS)
-                np.testing.assert_array_equal(ma, mb, err_msg=name)
-                np.testing.assert_allclose(Ta, Tb, rtol=0, atol=1e-9, err_msg=name)
-                assert la == pytest.approx(lb, rel=1e-9, abs=1e-9), name
-                n_cases += 1
-                n_unrefined += len(ma) < 2
-                n_moved += len(ma) >= 3 and not np.allclose(Ta, start, atol=1e-3)
+                yield f"{name}, {variant}", ga, gb, start, found
     for n_ego, n_collab in ((0, 5), (5, 0), (1, 1), (2, 2)):
         boxes = np.zeros((max(n_ego, n_collab), 7))
         boxes[:, 0] = np.arange(len(boxes)) * 6.0
         boxes[:, 3:6] = (4.5, 1.9, 1.6)
-        ga, gb = build_graph(boxes[:n_ego]), build_graph(boxes[:n_collab])
-        (Ta, ma, la), (Tb, mb, lb) = (_on(p, evidence_under, ga, gb, np.eye(3), config)
-                                      for p in kernel.KERNELS)
-        np.testing.assert_array_equal(ma, mb)
-        np.testing.assert_allclose(Ta, Tb, rtol=0, atol=1e-9)
-        assert la == pytest.approx(lb, rel=1e-9, abs=1e-9)
-    assert n_cases >= 300 and n_unrefined >= 20 and n_moved >= 50
+        yield (f"{n_ego} x {n_collab} boxes", build_graph(boxes[:n_ego]),
+               build_graph(boxes[:n_collab]), np.eye(3), first)
 
 
 @needs_numba
@@ -551,6 +588,30 @@ def test_the_link_tracker_agrees_on_both_paths():
     ids = [_on(p, _leaders, points, 1.0) for p in kernel.KERNELS]  # 1 m radius
     np.testing.assert_array_equal(ids[0][0], ids[1][0])
     assert ids[0][1] == ids[1][1] < len(points)
+
+
+@needs_numba
+def test_the_sub_frame_fits_least_squares_solve_is_numpys():
+    """The Gauss-Newton steps' least-squares solve (Householder QR) gives numpy's ``lstsq``
+    solution: to rounding on full-rank systems (columns of very different scales, residuals
+    left over), exactly numpy's minimum-norm one where a column is zero or a combination of
+    others (the cars move together)."""
+    from freealign._numba import _least_squares
+
+    gen = np.random.default_rng(13)
+    for trial in range(300):
+        rows = int(gen.integers(6, 40))
+        A = gen.normal(size=(rows, 4)) * gen.uniform(0.1, 50.0, 4)
+        b = gen.normal(size=rows)
+        rcond = np.finfo(np.float64).eps * rows
+        expected = np.linalg.lstsq(A, b, rcond=rcond)[0]
+        if trial % 3 == 0:  # rank-deficient: numpy's answer itself
+            A[:, 3] = 0.0 if trial % 2 else -0.4 * A[:, 1] + 0.1 * A[:, 2]
+            expected = np.linalg.lstsq(A, b, rcond=rcond)[0]
+            np.testing.assert_array_equal(_least_squares(A, b, rcond), expected)
+            continue
+        np.testing.assert_allclose(_least_squares(A, b, rcond), expected, rtol=0,
+                                   atol=1e-11 * max(1.0, np.abs(expected).max()))
 
 
 @needs_numba

@@ -44,6 +44,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -64,7 +65,13 @@ from freealign.geometry import SE2
 from freealign.graph import SalientGraph, matched_rows
 from freealign.prior import PriorCheck, as_prior, check_prior
 from freealign.temporal.subframe import SubframeFit, refine_subframe
-from freealign.temporal.tracks import Motion, frame_times, motion_checked
+from freealign.temporal.tracks import (
+    Frames,
+    Motion,
+    frame_times,
+    frames_checked,
+    motion_checked,
+)
 
 __all__ = ["TemporalAligner", "TemporalResult", "align_temporal"]
 
@@ -194,7 +201,11 @@ class _Buffer:
         self.graphs, self.gb, self.odometry, self.times = ego_graphs, gb, odometry, times
         self.cfg = _corrected(cfg, len(ego_graphs))
         self.prior = prior
-        self.period = float(np.abs(np.diff(times)).mean()) if len(times) > 1 else 0.0
+        steps = np.abs(np.diff(times))
+        self.period = float(steps.mean()) if len(times) > 1 else 0.0
+        # the tracks' gate: the distance a car moves in the longest step between frames
+        self.track_gate_m = max(2.0, MAX_SPEED_MPS * float(steps.max())) if len(times) > 1 \
+            else 2.0
         self.results: dict[int, AlignResult] = {}
         # after evidence(first): the accepted frame, its pose moved into each frame, and the
         # frames judged on it
@@ -205,14 +216,17 @@ class _Buffer:
         # every message until the next frame is pushed
         self.motions: dict[int, Motion] = {} if motions is None else motions
 
+    @cached_property
+    def frames(self) -> Frames:
+        """The buffered frames in the newest one's axes, as the tracks read them (the
+        buffer's boxes, labels and odometry were checked when it was built)."""
+        return frames_checked([g.boxes for g in self.graphs], self.odometry,
+                              [g.labels for g in self.graphs])
+
     def motion(self, k: int) -> Motion:
         """The short tracks of frame ``k``'s boxes over the buffer."""
         if k not in self.motions:
-            step = float(np.abs(np.diff(self.times)).max())
-            # the buffer's boxes, labels, odometry and times were checked when it was built
-            self.motions[k] = motion_checked(
-                [g.boxes for g in self.graphs], self.odometry, [g.labels for g in self.graphs],
-                self.times, max(2.0, MAX_SPEED_MPS * step), k)
+            self.motions[k] = motion_checked(self.frames, self.times, self.track_gate_m, k)
         return self.motions[k]
 
     def __len__(self) -> int:
@@ -263,8 +277,7 @@ class _Buffer:
         moved poses are kept for :meth:`judged`."""
         self.first, self.refined = first, {}
         T_now = self.odometry[first] @ self.results[first].transform
-        # one batched inversion (each matrix inverted as alone)
-        self.moved = [inverse @ T_now for inverse in np.linalg.inv(np.stack(self.odometry))]
+        self.moved = [inverse @ T_now for inverse in self.frames.inverses]
         return np.array([evidence_under(g, self.gb, T, self.cfg)[2]
                          for g, T in zip(self.graphs, self.moved)])
 

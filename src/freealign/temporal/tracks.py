@@ -135,17 +135,55 @@ def _check_frame(frame: int, n_frames: int) -> int:
     return int(frame)
 
 
-def _centres_in_reference(boxes: list[NDArray], poses: list[NDArray]) -> list[NDArray]:
-    return [b[:, :2] @ T[:2, :2].T + T[:2, 2] for b, T in zip(boxes, poses)]
+@dataclass(frozen=True)
+class Frames:
+    """An agent's buffered frames as the tracks read them, derived once however many frames'
+    tracks are asked for (:func:`frames_checked`).
+
+    Attributes:
+        centres: ``L`` arrays ``(N_k, 2)``: each frame's BEV centres in the common frame (m).
+        labels: ``L`` int arrays ``(N_k,)`` or None.
+        inverses: ``(L, 3, 3)`` each frame's ``T_k_from_common`` (the odometry inverted).
+        stacked: ``(sum N_k, 2)`` the centres of all frames, frame after frame.
+        offsets, counts: ``(L,)`` int: frame k's rows of ``stacked`` start at ``offsets[k]``.
+        stacked_labels: ``(sum N_k,)`` int, zero for a frame without labels.
+        labelled: ``(L,)`` bool: the frames with labels.
+    """
+
+    centres: list[NDArray[np.float64]]
+    labels: list[NDArray[np.int64] | None]
+    inverses: NDArray[np.float64]
+    stacked: NDArray[np.float64]
+    offsets: NDArray[np.int64]
+    counts: NDArray[np.int64]
+    stacked_labels: NDArray[np.int64]
+    labelled: NDArray[np.bool_]
 
 
-def _tracks(boxes: list[NDArray], poses: list[NDArray], labels: list, times: NDArray,
-            gate_m: float, ref: int) -> tuple[NDArray[np.int64], list[NDArray]]:
-    """Each box of frame ``ref``'s track ``(N, L)`` (index into each frame, -1 where none) and
-    the frames' centres in the common frame (the reference, which
+def frames_checked(boxes: list[NDArray[np.float64]], poses: list[NDArray[np.float64]],
+                   labels: list[NDArray[np.int64] | None]) -> Frames:
+    """The :class:`Frames` of checked inputs: ``L`` box arrays ``(N_k, 7)``, their ``(3, 3)``
+    SE(2) odometry ``T_common_from_k`` and ``(N_k,)`` int labels or None."""
+    centres = [b[:, :2] @ T[:2, :2].T + T[:2, 2] for b, T in zip(boxes, poses)]
+    counts = np.array([len(c) for c in centres], dtype=np.int64)
+    return Frames(
+        centres=centres, labels=labels,
+        # one batched inversion (each matrix inverted as alone)
+        inverses=np.linalg.inv(np.stack(poses)),
+        stacked=np.concatenate(centres).reshape(-1, 2),
+        offsets=np.concatenate([[0], np.cumsum(counts[:-1])]).astype(np.int64), counts=counts,
+        stacked_labels=np.concatenate(
+            [np.zeros(n, dtype=np.int64) if lab is None else np.asarray(lab, dtype=np.int64)
+             for n, lab in zip(counts, labels)]),
+        labelled=np.array([lab is not None for lab in labels]))
+
+
+def _tracks(centres: list[NDArray], labels: list, times: NDArray, gate_m: float, ref: int
+            ) -> NDArray[np.int64]:
+    """Each box of frame ``ref``'s track ``(N, L)`` (index into each frame, -1 where none),
+    from the frames' centres in the common frame (the reference, which
     :func:`freealign._numba.frame_tracks` repeats)."""
-    centres = _centres_in_reference(boxes, poses)
-    n_ref, n_frames = len(boxes[ref]), len(boxes)
+    n_ref, n_frames = len(centres[ref]), len(centres)
     index = np.full((n_ref, n_frames), -1, dtype=np.int64)
     index[:, ref] = np.arange(n_ref)
     velocity = np.zeros((n_ref, 2))
@@ -154,7 +192,7 @@ def _tracks(boxes: list[NDArray], poses: list[NDArray], labels: list, times: NDA
         previous = ref
         for k in direction:
             alive = alive[index[alive, previous] >= 0]
-            if len(alive) == 0 or len(boxes[k]) == 0:
+            if len(alive) == 0 or len(centres[k]) == 0:
                 break
             last = centres[previous][index[alive, previous]]
             predicted = last + np.nan_to_num(velocity[alive]) * (times[k] - times[previous])
@@ -164,7 +202,7 @@ def _tracks(boxes: list[NDArray], poses: list[NDArray], labels: list, times: NDA
             linked = alive[pairs[:, 0]]
             velocity[linked] = _slopes(index[linked], centres, times)
             previous = k
-    return index, centres
+    return index
 
 
 def _line(track: NDArray[np.int64], centres: list[NDArray], times: NDArray
@@ -235,33 +273,26 @@ def estimate_motion(
     check_positive("gate_m", gate_m)
     boxes, poses, labels = _check_history(history, odometry, labels_history)
     times = frame_times(len(boxes), period_s, times_s)
-    return motion_checked(boxes, poses, labels, times, gate_m, _check_frame(frame, len(boxes)))
+    return motion_checked(frames_checked(boxes, poses, labels), times, gate_m,
+                          _check_frame(frame, len(boxes)))
 
 
-def motion_checked(boxes: list[NDArray[np.float64]], poses: list[NDArray[np.float64]],
-                   labels: list[NDArray[np.int64] | None], times: NDArray[np.float64],
-                   gate_m: float, ref: int) -> Motion:
-    """:func:`estimate_motion` on inputs already checked (``(N_k, 7)`` boxes, ``(3, 3)`` SE(2)
-    odometry, ``(N_k,)`` int labels or None, ``(L,)`` strictly decreasing times in s,
-    ``gate_m > 0``, ``ref`` a frame index): for the temporal search, whose buffer was checked
-    when it was built."""
+def motion_checked(frames: Frames, times: NDArray[np.float64], gate_m: float, ref: int
+                   ) -> Motion:
+    """:func:`estimate_motion` on inputs already checked (:func:`frames_checked`, ``(L,)``
+    strictly decreasing times in s, ``gate_m > 0``, ``ref`` a frame index): for the temporal
+    search, whose buffer was checked when it was built, and which asks for the tracks of
+    several of its frames."""
     if active_kernel() == "numba":
-        # the reference's centres in the common frame (numpy's arithmetic: a box exactly at
-        # the gate links alike on both paths), then the tracks and their lines in one call
-        centres = _centres_in_reference(boxes, poses)
-        counts = np.array([len(c) for c in centres], dtype=np.int64)
-        offsets = np.concatenate([[0], np.cumsum(counts[:-1])]).astype(np.int64)
-        stacked_labels = np.concatenate(
-            [np.zeros(n, dtype=np.int64) if lab is None else np.asarray(lab, dtype=np.int64)
-             for n, lab in zip(counts, labels)])
+        # the tracks and their lines in one call, on numpy's centres in the common frame (a
+        # box exactly at the gate links alike on both paths)
         velocity, position, rmse, index = compiled_kernels().frame_motion(
-            np.concatenate(centres).reshape(-1, 2), offsets, counts, stacked_labels,
-            np.array([lab is not None for lab in labels]), np.asarray(times, dtype=np.float64),
-            float(gate_m), int(ref))
+            frames.stacked, frames.offsets, frames.counts, frames.stacked_labels,
+            frames.labelled, np.asarray(times, dtype=np.float64), float(gate_m), int(ref))
     else:
-        index, centres = _tracks(boxes, poses, labels, times, gate_m, ref)
-        velocity, position, rmse = _lines(index, centres, times, times[ref])
-    T_frame_from_common = np.linalg.inv(poses[ref])
+        index = _tracks(frames.centres, frames.labels, times, gate_m, ref)
+        velocity, position, rmse = _lines(index, frames.centres, times, times[ref])
+    T_frame_from_common = frames.inverses[ref]
     R = T_frame_from_common[:2, :2]
     return Motion(positions=position @ R.T + T_frame_from_common[:2, 2],
                   velocities=velocity @ R.T, track_index=index, track_rmse_m=rmse)
