@@ -192,34 +192,25 @@ def per_frame(values: Sequence[ArrayLike | None] | None, n: int, name: str) -> l
     return list(values)
 
 
-class _Buffer:
-    """The buffered frames, the message, and each frame's alignment, computed once."""
+class _EgoFrames:
+    """The ego's buffered frames (newest first: graphs, odometry ``T_now_from_k``, times in s)
+    and what every message's search derives from them alone, computed once: a streaming
+    aligner keeps them for every message until its next push."""
 
-    def __init__(self, ego_graphs: list[SalientGraph], gb: SalientGraph,
-                 odometry: list[NDArray], times: NDArray[np.float64], cfg: AlignConfig,
-                 prior: NDArray | None, motions: dict[int, Motion] | None = None):
-        self.graphs, self.gb, self.odometry, self.times = ego_graphs, gb, odometry, times
-        self.cfg = _corrected(cfg, len(ego_graphs))
-        self.prior = prior
+    def __init__(self, graphs: list[SalientGraph], odometry: list[NDArray[np.float64]],
+                 times: NDArray[np.float64]):
+        self.graphs, self.odometry, self.times = graphs, odometry, times
         steps = np.abs(np.diff(times))
         self.period = float(steps.mean()) if len(times) > 1 else 0.0
         # the tracks' gate: the distance a car moves in the longest step between frames
         self.track_gate_m = max(2.0, MAX_SPEED_MPS * float(steps.max())) if len(times) > 1 \
             else 2.0
-        self.results: dict[int, AlignResult] = {}
-        # after evidence(first): the accepted frame, its pose moved into each frame, and the
-        # frames judged on it
-        self.first = -1
-        self.moved: list[NDArray[np.float64]] = []
-        self.refined: dict[int, AlignResult] = {}
-        # the ego's own tracks depend on the buffer only: a streaming aligner keeps them for
-        # every message until the next frame is pushed
-        self.motions: dict[int, Motion] = {} if motions is None else motions
+        self.motions: dict[int, Motion] = {}
 
     @cached_property
     def frames(self) -> Frames:
-        """The buffered frames in the newest one's axes, as the tracks read them (the
-        buffer's boxes, labels and odometry were checked when it was built)."""
+        """The frames in the newest one's axes, as the tracks read them (the buffer's boxes,
+        labels and odometry were checked when it was built)."""
         return frames_checked([g.boxes for g in self.graphs], self.odometry,
                               [g.labels for g in self.graphs])
 
@@ -228,6 +219,23 @@ class _Buffer:
         if k not in self.motions:
             self.motions[k] = motion_checked(self.frames, self.times, self.track_gate_m, k)
         return self.motions[k]
+
+
+class _Buffer:
+    """The buffered frames, the message, and each frame's alignment, computed once."""
+
+    def __init__(self, ego: _EgoFrames, gb: SalientGraph, cfg: AlignConfig,
+                 prior: NDArray | None):
+        self.ego, self.gb, self.prior = ego, gb, prior
+        self.graphs, self.odometry, self.times = ego.graphs, ego.odometry, ego.times
+        self.period = ego.period
+        self.cfg = _corrected(cfg, len(ego.graphs))
+        self.results: dict[int, AlignResult] = {}
+        # after evidence(first): the accepted frame, its pose moved into each frame, and the
+        # frames judged on it
+        self.first = -1
+        self.moved: list[NDArray[np.float64]] = []
+        self.refined: dict[int, AlignResult] = {}
 
     def __len__(self) -> int:
         return len(self.graphs)
@@ -259,7 +267,7 @@ class _Buffer:
         a buffer of one frame."""
         if len(self) < 2:
             return None
-        motion = self.motion(k)
+        motion = self.ego.motion(k)
         result = self.judged(k) if self.first >= 0 else self.results[k]
         trusted = (motion.track_length >= 3) & (motion.track_rmse_m <= MAX_TRACK_RMSE_M)
         velocities = np.where(trusted[:, None], motion.velocities, np.nan)
@@ -277,7 +285,7 @@ class _Buffer:
         moved poses are kept for :meth:`judged`."""
         self.first, self.refined = first, {}
         T_now = self.odometry[first] @ self.results[first].transform
-        self.moved = [inverse @ T_now for inverse in self.frames.inverses]
+        self.moved = [inverse @ T_now for inverse in self.ego.frames.inverses]
         return np.array([evidence_under(g, self.gb, T, self.cfg)[2]
                          for g, T in zip(self.graphs, self.moved)])
 
@@ -291,18 +299,18 @@ def _corrected(cfg: AlignConfig, n_frames: int) -> AlignConfig:
     return cfg if n_frames < 2 else cfg.raised_by(float(np.log(n_frames)))
 
 
-def _search(ego_graphs: list[SalientGraph], gb: SalientGraph, odometry: list[NDArray],
-            times: NDArray[np.float64], cfg: AlignConfig, prior: NDArray | None,
-            motions: dict[int, Motion] | None = None) -> TemporalResult:
+def _search(ego: _EgoFrames, gb: SalientGraph, cfg: AlignConfig, prior: NDArray | None
+            ) -> TemporalResult:
     """Full alignment on the newest frame that accepts, its pose moved into every other frame
     and refined there; then the lag: from the objects' motion when it constrains the offset
     (the nearest frame, if its refined pose passes; also when it constrains it only weakly,
     within ``MOTION_DECIDES_STD_S``), else from the frame-level evidence; then the sub-frame
     offset.
-    ``motions``: the buffer's :class:`~freealign.temporal.tracks.Motion` per frame, filled
-    as they are computed (kept by a streaming caller while its buffer stays the same). The
-    result's ``matches`` name the rows of the boxes given (of the matched frame)."""
-    buf = _Buffer(ego_graphs, gb, odometry, times, cfg, prior, motions)
+    ``ego``: the buffered frames, with what they derive alone (their tracks), filled as it is
+    computed (kept by a streaming caller while its buffer stays the same). The result's
+    ``matches`` name the rows of the boxes given (of the matched frame)."""
+    buf = _Buffer(ego, gb, cfg, prior)
+    times, odometry = ego.times, ego.odometry
     n = len(buf)
     first = next((k for k in range(n) if buf.aligned(k).success), -1)
     if first < 0:
@@ -456,8 +464,8 @@ def align_temporal(
                   for k, (b, lab, sc) in enumerate(zip(ego_history, labels, scores))]
     gb = search_graph(collab_boxes, cfg, labels=collab_labels, scores=collab_scores,
                       name="collab_boxes")
-    return _with_prior_check(_search(ego_graphs, gb, odometry, times, cfg, reported), reported,
-                             cfg)
+    return _with_prior_check(_search(_EgoFrames(ego_graphs, odometry, times), gb, cfg, reported),
+                             reported, cfg)
 
 
 class TemporalAligner:
@@ -482,7 +490,7 @@ class TemporalAligner:
         self._graphs: deque[SalientGraph] = deque(maxlen=buffer_size)
         self._poses: deque[NDArray[np.float64]] = deque(maxlen=buffer_size)
         self._times: deque[float | None] = deque(maxlen=buffer_size)
-        self._motions: dict[int, Motion] = {}  # the buffer's own tracks, until the next push
+        self._frames: _EgoFrames | None = None  # the buffer's own work, until the next push
 
     def __len__(self) -> int:
         return len(self._graphs)
@@ -520,7 +528,7 @@ class TemporalAligner:
         self._graphs.append(graph)
         self._poses.append(pose)
         self._times.append(None if timestamp_s is None else float(timestamp_s))
-        self._motions = {}
+        self._frames = None
 
     def align(self, collab_boxes: ArrayLike, *, labels: ArrayLike | None = None,
               scores: ArrayLike | None = None, prior: ArrayLike | None = None
@@ -531,15 +539,21 @@ class TemporalAligner:
             raise ValueError("no ego frame pushed yet: call push_ego first")
         gb = search_graph(collab_boxes, self.config, labels=labels, scores=scores,
                           name="collab_boxes")
-        now_inv = np.linalg.inv(self._poses[-1])
-        graphs = list(self._graphs)[::-1]
-        odometry = [now_inv @ pose for pose in list(self._poses)[::-1]]
-        odometry[0] = np.eye(3)
-        stamps = list(self._times)[::-1]
-        if any(t is None for t in stamps):
-            times = frame_times(len(graphs), self.period_s, None)
-        else:
-            times = np.asarray(stamps) - stamps[0]
         reported = None if prior is None else as_prior(prior)
-        return _with_prior_check(_search(graphs, gb, odometry, times, self.config, reported,
-                                         self._motions), reported, self.config)
+        return _with_prior_check(_search(self._ego_frames(), gb, self.config, reported),
+                                 reported, self.config)
+
+    def _ego_frames(self) -> _EgoFrames:
+        """The buffer newest first, odometry ``T_now_from_k`` and times relative to the
+        newest frame (s), derived once per push."""
+        if self._frames is None:
+            now_inv = np.linalg.inv(self._poses[-1])
+            odometry = [now_inv @ pose for pose in list(self._poses)[::-1]]
+            odometry[0] = np.eye(3)
+            stamps = list(self._times)[::-1]
+            if any(t is None for t in stamps):
+                times = frame_times(len(stamps), self.period_s, None)
+            else:
+                times = np.asarray(stamps) - stamps[0]
+            self._frames = _EgoFrames(list(self._graphs)[::-1], odometry, times)
+        return self._frames
