@@ -5,8 +5,10 @@ order of operations (float32 where the reference is float32, no fast-math). Two 
 in the last bit only: ``arctan2`` and ``exp`` come from the C library, where numpy on a CPU with
 AVX-512 uses its own SIMD versions (they differ by one unit in the last place on a few percent
 of inputs; ``sin``, ``cos``, ``log`` and ``sqrt`` agree), and the rigid fit of a match list sums
-in a loop where the reference calls BLAS. Both paths give the same candidates, matches and
-verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
+in a loop where the reference calls BLAS. The sub-frame fit's Gauss-Newton steps solve their
+least squares by Householder QR where the reference calls LAPACK (:func:`_least_squares`).
+Both paths give the same candidates, matches and verdicts, and transforms within 1e-9
+(``tests/core/test_kernel.py``):
 
 * :func:`anchor_scores`: :func:`freealign.mass.anchor_ranking` (the edge histograms and their
   products; integer counts, so exact);
@@ -28,7 +30,8 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
   evidence of every candidate);
 * :func:`refine`: the fit / re-associate loop of :func:`freealign.align.align` with the Kabsch
   fit; :func:`pose_evidence`: :func:`freealign.align.evidence_under` (the tables, the
-  association, that loop and the evidence) in one call;
+  association, that loop and the evidence) in one call; :func:`pose_judgement`: the same and
+  what :func:`freealign.align.refined_alignment` judges of it;
 * :func:`transforms_differ`: :func:`freealign.align.transforms_differ` against one transform;
   :func:`distinct_transforms`: :func:`freealign.align.distinct_transforms` in one call;
 * :func:`visible_count`: :meth:`freealign.scoring.PairTables.n_visible`;
@@ -44,8 +47,9 @@ verdicts, and transforms within 1e-9 (``tests/core/test_kernel.py``):
   tie-breaks);
 * :func:`subframe_refine`, :func:`subframe_fit`, :func:`subframe_gauss_newton`: the sub-frame
   fit alternated with re-association, the fit and its Gauss-Newton steps
-  (:func:`freealign.temporal.subframe.refine_subframe`, ``fit_subframe``), with LAPACK's least
-  squares as numpy's.
+  (:func:`freealign.temporal.subframe.refine_subframe`, ``fit_subframe``), their least
+  squares by :func:`_least_squares` (LAPACK's, as numpy's, where the system is
+  ill-conditioned).
 """
 
 from __future__ import annotations
@@ -69,6 +73,7 @@ __all__ = [
     "grow",
     "link_tracks",
     "pose_evidence",
+    "pose_judgement",
     "rank_grown",
     "refine",
     "score_partners",
@@ -683,8 +688,18 @@ def evidence_totals(ca, cb, T, theta, partner, yaw_diff, size_diff, pair_reliabl
     (k, then u ascending), plus ``unexplained_nats`` per :func:`unexplained_counts` box."""
     ks, residual, heading, size = match_terms(ca, cb, T, theta, partner, yaw_diff, size_diff,
                                               pair_reliable)
+    return _terms_evidence(ks, residual, heading, size,
+                           unexplained_counts(ca, cb, T, partner, radius2), consts,
+                           heading_outlier_rate, min_match_llr, unexplained_nats)
+
+
+@numba.njit(cache=True, nogil=True)
+def _terms_evidence(ks, residual, heading, size, counts, consts, heading_outlier_rate,
+                    min_match_llr, unexplained_nats):
+    """:func:`evidence_totals` of the sets' :func:`match_terms` and their ``(K,)``
+    :func:`unexplained_counts`."""
     eps = heading_outlier_rate
-    total = np.zeros(T.shape[0], np.float64)
+    total = np.zeros(counts.shape[0], np.float64)
     for e in range(ks.shape[0]):
         llr = consts[0] - residual[e] ** 2 / consts[1]
         h = heading[e]
@@ -692,8 +707,7 @@ def evidence_totals(ca, cb, T, theta, partner, yaw_diff, size_diff, pair_reliabl
             llr = llr + np.log((1.0 - eps) * (consts[2] * np.exp(-h ** 2 / consts[3])) + eps)
         llr = llr + consts[4] - size[e] * consts[5]
         total[ks[e]] += max(llr, min_match_llr)
-    counts = unexplained_counts(ca, cb, T, partner, radius2)
-    for k in range(T.shape[0]):
+    for k in range(counts.shape[0]):
         total[k] = total[k] + counts[k] * unexplained_nats
     return total
 
@@ -904,14 +918,13 @@ def pose_judgement(ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, rel
         ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reliable_a, reliable_b,
         T_init, max_size_ratio, use_size_ratio, gate2, heading_limit, use_heading,
         max_refinements)
-    theta = _thetas(T)
-    llr = evidence_totals(ca, cb, T, theta, final, yaw_diff, size_diff, pair_reliable,
-                          consts, heading_outlier_rate, min_match_llr, radius2,
-                          unexplained_nats)[0]
-    heading = match_terms(ca, cb, T, theta, final, yaw_diff, size_diff, pair_reliable)[2]
+    ks, residual, heading, size = match_terms(ca, cb, T, _thetas(T), final, yaw_diff,
+                                              size_diff, pair_reliable)
+    counts = unexplained_counts(ca, cb, T, final, radius2)
+    llr = _terms_evidence(ks, residual, heading, size, counts, consts, heading_outlier_rate,
+                          min_match_llr, unexplained_nats)[0]
     reliable = heading[~np.isnan(heading)]
-    return (T[0], matches, llr, rmse, reliable, unexplained_counts(ca, cb, T, final, radius2)[0],
-            visible_count(ca, cb, T[0], radius2))
+    return T[0], matches, llr, rmse, reliable, counts[0], visible_count(ca, cb, T[0], radius2)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -1583,14 +1596,22 @@ def _subframe_linearised(p, P, V, C, residual, J):
         J[2 * i + 1, 3] = -V[i, 1]
 
 
+QR_MIN_DIAGONAL_RATIO = 1e-3
+""":func:`_least_squares` answers by QR where the smallest entry of the triangle's diagonal is
+at least this share of its largest: a well-conditioned system, on which QR and LAPACK's
+``gelsd`` (numpy's ``lstsq``) agree to rounding. Below it (an ill-conditioned sub-frame fit,
+e.g. cars that all move nearly alike, or whose velocities are nearly a rotation) the two
+differ by more than 1e-9 and ``gelsd`` answers."""
+
+
 @numba.njit(cache=True, nogil=True)
 def _least_squares(A, b, rcond):
-    """``argmin ||A x - b||`` for ``A`` ``(M, N)``, ``M >= N``, by Householder QR (a few
-    hundred flops, where LAPACK's ``gelsd`` through numba costs microseconds of set-up): the
-    solution numpy's ``lstsq`` gives, to rounding, when ``A`` has full rank. Where the
-    triangle's diagonal shows ``A`` near rank-deficient (its smallest entry below 1e-7 of
-    its largest), ``np.linalg.lstsq`` with ``rcond`` answers instead (the minimum-norm
-    solution, numpy's cutoff)."""
+    """``argmin ||A x - b||`` ``(N,)`` for ``A`` ``(M, N)``, ``M >= N``, and ``b`` ``(M,)``, by
+    Householder QR (a few hundred flops, where numba's call of LAPACK's ``gelsd`` costs about
+    4 us of set-up): the solution numpy's ``lstsq`` gives, to rounding, when ``A`` is
+    well-conditioned. Where it is not (the triangle's diagonal below
+    ``QR_MIN_DIAGONAL_RATIO`` of its largest entry, a zero column), ``np.linalg.lstsq`` with
+    ``rcond`` answers instead (numpy's cutoff, the minimum-norm solution)."""
     M, N = A.shape
     R = A.copy()
     y = b.copy()
@@ -1624,7 +1645,7 @@ def _least_squares(A, b, rcond):
     for j in range(N):
         largest = max(largest, abs(R[j, j]))
     for j in range(N):
-        if abs(R[j, j]) <= 1e-7 * largest:
+        if abs(R[j, j]) < QR_MIN_DIAGONAL_RATIO * largest:
             return np.linalg.lstsq(A, b, rcond)[0]
     x = np.empty(N)
     for j in range(N - 1, -1, -1):

@@ -656,25 +656,29 @@ def _evidence(tables: PairTables, T: NDArray, matches: NDArray[np.int64], rmse: 
     u, v = matches[:, 0], matches[:, 1]
     rel = tables.pair_reliable[u, v]
     theta = np.arctan2(T[1, 0], T[0, 0])
-    heading = _median_heading_deg(
-        half_turn_distance(tables.yaw_diff[u[rel], v[rel]], wrap_half_turn(theta)))
     partner = partner_from_matches(matches, tables.ga.n_nodes)
-    unexplained = int(tables.n_unexplained(T[None], partner)[0])
-    return Evidence(n_matches=len(matches), rmse_m=rmse, heading_residual_deg=heading,
-                    n_unexplained=unexplained, log_likelihood_ratio=llr, margin=margin,
-                    noise_m=tables.noise_m)
+    return _fit_evidence(
+        len(matches), rmse, half_turn_distance(tables.yaw_diff[u[rel], v[rel]],
+                                               wrap_half_turn(theta)),
+        int(tables.n_unexplained(T[None], partner)[0]), llr, margin, tables.noise_m)
 
 
-def _median_heading_deg(residuals: NDArray[np.float64]) -> float:
-    """The median of the matched pairs' heading residuals ``(r,)`` (rad, those whose headings
-    are both reliable), in degrees; 0 when there are none."""
-    if not len(residuals):
-        return 0.0
-    res = np.sort(residuals)
-    # np.median without its overhead: the middle value, or the mean of the middle two
-    half = len(res) // 2
-    middle = res[half] if len(res) % 2 else (res[half - 1] + res[half]) / 2
-    return float(np.degrees(middle))
+def _fit_evidence(n_matches: int, rmse: float, heading_residuals: NDArray[np.float64],
+                  n_unexplained: int, llr: float, margin: float, noise_m: float) -> Evidence:
+    """The :class:`~freealign.acceptance.Evidence` of a fit of ``n_matches`` pairs: their RMSE
+    (m), the heading residuals ``(r,)`` of the pairs whose headings are both reliable (rad;
+    the evidence keeps their median, in degrees, 0 when there are none), the boxes left
+    unexplained, the evidence and the margin (nats), at centre noise ``noise_m`` (m)."""
+    heading = 0.0
+    if len(heading_residuals):
+        res = np.sort(heading_residuals)
+        # np.median without its overhead: the middle value, or the mean of the middle two
+        half = len(res) // 2
+        middle = res[half] if len(res) % 2 else (res[half - 1] + res[half]) / 2
+        heading = float(np.degrees(middle))
+    return Evidence(n_matches=n_matches, rmse_m=rmse, heading_residual_deg=heading,
+                    n_unexplained=n_unexplained, log_likelihood_ratio=llr, margin=margin,
+                    noise_m=noise_m)
 
 
 @dataclass(frozen=True)
@@ -1088,46 +1092,55 @@ def refined_alignment(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg
     if accepted.evidence is None or not accepted.success:
         raise ValueError("accepted: expected an accepted alignment with its evidence")
     T_start = np.asarray(T_init, dtype=np.float64)
-    compiled = cfg.fit_method == "kabsch" and active_kernel() == "numba"
-    if compiled:
-        # the refinement and everything judged of it in one call
-        T, matches, llr, rmse, headings, n_unexplained, n_visible = \
-            compiled_kernels().pose_judgement(
-                ga.centres, gb.centres, ga.boxes, gb.boxes,
-                *compiled_labels(ga.labels, gb.labels), ga.heading_reliable,
-                gb.heading_reliable, T_start, *cfg._pose_evidence_arguments)
-    else:
-        node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
-        tables = _tables(ga, gb, node_ok, cfg)
-        matches = matches_from_partner(tables.associate(T_start[None])[0])
-        if len(matches) >= 2:
-            fit, matches = _refine(tables, matches, cfg)
-    if len(matches) < 2:
+    T, matches, evidence, n_visible = _refinement(ga, gb, T_start, cfg,
+                                                  accepted.evidence.margin)
+    if evidence is None:
         return _rejected(f"too_few_matches: {len(matches)} < {cfg.acceptance.min_matches}",
                          matches=matches, score=accepted.score, estimate=T_start,
                          noise_m=cfg.centre_noise_m,
                          heading_noise_deg=cfg.acceptance.heading_sigma_deg,
                          miss_rate=cfg.acceptance.miss_rate_true)
-    decoy = {"decoy_log_likelihood_ratio": accepted.evidence.decoy_log_likelihood_ratio,
-             "decoy_scale_nats": accepted.evidence.decoy_scale_nats}
-    if compiled:
-        evidence = Evidence(n_matches=len(matches), rmse_m=float(rmse),
-                            heading_residual_deg=_median_heading_deg(headings),
-                            n_unexplained=int(n_unexplained), log_likelihood_ratio=float(llr),
-                            margin=accepted.evidence.margin, noise_m=cfg.centre_noise_m,
-                            **decoy)
-    else:
-        T = fit.transform
-        evidence = replace(_evidence(tables, T, matches, fit.rmse_m, llr=_llr(tables, T, matches),
-                                     margin=accepted.evidence.margin), **decoy)
-        n_visible = tables.n_visible(T)
+    evidence = replace(evidence,
+                       decoy_log_likelihood_ratio=accepted.evidence.decoy_log_likelihood_ratio,
+                       decoy_scale_nats=accepted.evidence.decoy_scale_nats)
     reason = judge(evidence, cfg.acceptance)
     centroid = gb.centres[matches[:, 1]].mean(axis=0)
     if reason == "ok" and transforms_differ(T[None], T_start, centroid, cfg.acceptance)[0]:
         shift, turn = _pose_change(T_start, T, centroid)
         reason = (f"ambiguous: the refinement moved {shift:.1f} m / {turn:.1f} deg from the "
                   "accepted pose, a different transform")
-    return _result(ga, gb, T, matches, evidence, reason, accepted.score, cfg, int(n_visible))
+    return _judged(ga, gb, T, matches, evidence, reason, accepted.score, cfg, n_visible)
+
+
+def _refinement(ga: SalientGraph, gb: SalientGraph, T_start: NDArray[np.float64],
+                cfg: AlignConfig, margin: float
+                ) -> tuple[NDArray[np.float64], NDArray[np.int64], Evidence | None, int]:
+    """:func:`refined_alignment`'s refinement from ``T_start`` ``(3, 3)`` and what it is
+    judged on: the refined transform ``(3, 3)``, its matches ``(r, 2)``, its evidence (with
+    ``margin``; None under two matches, when nothing is refined) and the boxes either agent
+    should have seen under it. On the numba path with the Kabsch fit, one compiled call
+    (:func:`freealign._numba.pose_judgement`)."""
+    if cfg.fit_method == "kabsch" and active_kernel() == "numba":
+        T, matches, llr, rmse, headings, n_unexplained, n_visible = \
+            compiled_kernels().pose_judgement(
+                ga.centres, gb.centres, ga.boxes, gb.boxes,
+                *compiled_labels(ga.labels, gb.labels), ga.heading_reliable,
+                gb.heading_reliable, T_start, *cfg._pose_evidence_arguments)
+        if len(matches) < 2:
+            return T_start, matches, None, 0
+        return T, matches, _fit_evidence(len(matches), float(rmse), headings,
+                                         int(n_unexplained), float(llr), margin,
+                                         cfg.centre_noise_m), int(n_visible)
+    node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
+    tables = _tables(ga, gb, node_ok, cfg)
+    matches = matches_from_partner(tables.associate(T_start[None])[0])
+    if len(matches) >= 2:
+        fit, matches = _refine(tables, matches, cfg)
+    if len(matches) < 2:
+        return T_start, matches, None, 0
+    T = fit.transform
+    return (T, matches, _evidence(tables, T, matches, fit.rmse_m, llr=_llr(tables, T, matches),
+                                  margin=margin), tables.n_visible(T))
 
 
 def _pose_change(T_a: NDArray, T_b: NDArray, centroid: NDArray) -> tuple[float, float]:
@@ -1156,23 +1169,17 @@ def _decide(tables: PairTables, ranked: Ranked, cfg: AlignConfig,
          for s in others] + [[0.0]])
     evidence = _evidence(tables, T, matches, fit.rmse_m, llr=best_llr,
                          margin=best_llr - float(rival_llr.max()))
-    return _judged(tables, T, matches, evidence, judge(evidence, cfg.acceptance), best.score,
-                   cfg)
+    return _judged(tables.ga, tables.gb, T, matches, evidence, judge(evidence, cfg.acceptance),
+                   best.score, cfg, tables.n_visible(T))
 
 
-def _judged(tables: PairTables, T: NDArray, matches: NDArray[np.int64], evidence: Evidence,
-            reason: str, score: float, cfg: AlignConfig) -> AlignResult:
-    """The result of a judged fit ``T`` (``(3, 3)``, fitted SE(2)) with its matches ``(r, 2)``,
-    ``r >= 2``: accepted when ``reason`` is ``"ok"``, with the noise and miss rate its
-    residuals and unexplained boxes show."""
-    return _result(tables.ga, tables.gb, T, matches, evidence, reason, score, cfg,
-                   tables.n_visible(T))
-
-
-def _result(ga: SalientGraph, gb: SalientGraph, T: NDArray, matches: NDArray[np.int64],
+def _judged(ga: SalientGraph, gb: SalientGraph, T: NDArray, matches: NDArray[np.int64],
             evidence: Evidence, reason: str, score: float, cfg: AlignConfig, n_visible: int
             ) -> AlignResult:
-    """:func:`_judged` given the boxes either agent should have seen under ``T``
+    """The result of a judged fit ``T`` (``(3, 3)``, fitted SE(2)) of ``gb`` onto ``ga`` with
+    its matches ``(r, 2)``, ``r >= 2``: accepted when ``reason`` is ``"ok"``, with the noise
+    its residuals show and the miss rate its unexplained boxes show among the ``n_visible``
+    boxes either agent should have seen under it
     (:meth:`~freealign.scoring.PairTables.n_visible`)."""
     centres = gb.centres[matches[:, 1]]
     moved = centres @ T[:2, :2].T + T[:2, 2]

@@ -796,3 +796,17 @@ def test_worst_case_512_boxes_per_side_found_or_rejected():
     unrelated = align(make_layout(512, rng, 300.0), make_layout(512, rng, 300.0))
     assert isinstance(unrelated, AlignResult)
     assert_rejected(unrelated, "512 unrelated")
+
+
+def test_the_heading_residual_of_a_fit_is_the_median_of_its_reliable_pairs():
+    """The evidence keeps the median heading residual (deg) of the pairs whose headings are
+    both reliable: the middle one, the mean of the middle two for an even count, 0 for none."""
+    from freealign.align import _fit_evidence
+
+    def heading(residuals_deg):
+        return _fit_evidence(5, 0.1, np.radians(residuals_deg), 0, 9.0, 9.0,
+                             0.1).heading_residual_deg
+
+    assert heading([4.0, 1.0, 3.0]) == pytest.approx(3.0)
+    assert heading([1.0, 3.0, 2.0, 10.0]) == pytest.approx(2.5)
+    assert heading([]) == 0.0

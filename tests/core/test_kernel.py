@@ -109,7 +109,9 @@ def _on(name: str, fn, *args, **kwargs):
 
 def _same_result(a, b) -> None:
     assert (a.success, a.reason, a.noise_m, a.score) == (b.success, b.reason, b.noise_m, b.score)
+    assert (a.heading_noise_deg, a.miss_rate) == (b.heading_noise_deg, b.miss_rate)
     np.testing.assert_array_equal(a.matches, b.matches)
+    np.testing.assert_allclose(a.collab_centres, b.collab_centres, rtol=0, atol=1e-9)
     np.testing.assert_allclose(a.estimate, b.estimate, rtol=0, atol=1e-9)
     np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
     np.testing.assert_allclose([a.noise_estimate_m, a.miss_rate_estimate],
@@ -165,8 +167,10 @@ def test_evidence_under_a_known_pose_agrees_on_both_paths(config):
 @needs_numba
 @pytest.mark.parametrize("config", [AlignConfig(),
                                     AlignConfig(heading_tolerance_deg=None, max_size_ratio=None),
-                                    AlignConfig().levels()[-1], AlignConfig(max_refinements=0)],
-                         ids=["default", "no headings or sizes", "top level", "no refinement"])
+                                    AlignConfig().levels()[-1], AlignConfig(max_refinements=0),
+                                    AlignConfig(fit_method="ransac")],
+                         ids=["default", "no headings or sizes", "top level", "no refinement",
+                              "ransac (not compiled)"])
 def test_a_refined_alignment_agrees_on_both_paths(config):
     """The compiled refined_alignment (the refinement, its evidence, heading residuals,
     unexplained and visible boxes in one call) gives the reference's result on the cases of
@@ -593,25 +597,35 @@ def test_the_link_tracker_agrees_on_both_paths():
 @needs_numba
 def test_the_sub_frame_fits_least_squares_solve_is_numpys():
     """The Gauss-Newton steps' least-squares solve (Householder QR) gives numpy's ``lstsq``
-    solution: to rounding on full-rank systems (columns of very different scales, residuals
-    left over), exactly numpy's minimum-norm one where a column is zero or a combination of
-    others (the cars move together)."""
-    from freealign._numba import _least_squares
+    solution: to rounding on well-conditioned systems (columns of very different scales,
+    residuals left over, a column already along a unit vector), exactly numpy's where a
+    column is zero, a combination of others (cars that move together) or nearly one (then
+    QR and LAPACK differ by more than 1e-9, and LAPACK answers)."""
+    from freealign._numba import QR_MIN_DIAGONAL_RATIO, _least_squares
 
     gen = np.random.default_rng(13)
-    for trial in range(300):
+    n_unit = 0
+    for trial in range(400):
         rows = int(gen.integers(6, 40))
         A = gen.normal(size=(rows, 4)) * gen.uniform(0.1, 50.0, 4)
         b = gen.normal(size=rows)
         rcond = np.finfo(np.float64).eps * rows
+        kind = trial % 4
+        if kind == 0:  # rank-deficient
+            A[:, 3] = 0.0 if trial % 8 else -0.4 * A[:, 1] + 0.1 * A[:, 2]
+        elif kind == 1:  # nearly: the last column off a combination by 1e-10 to 1e-5
+            A[:, 3] = -0.4 * A[:, 1] + 0.1 * A[:, 2] + gen.normal(size=rows) * 10.0 ** (
+                gen.uniform(-10, np.log10(QR_MIN_DIAGONAL_RATIO) - 2))
+        elif kind == 2:  # a column (or the first's remainder) along a unit vector
+            A[1:, 0] = 0.0
+            n_unit += 1
         expected = np.linalg.lstsq(A, b, rcond=rcond)[0]
-        if trial % 3 == 0:  # rank-deficient: numpy's answer itself
-            A[:, 3] = 0.0 if trial % 2 else -0.4 * A[:, 1] + 0.1 * A[:, 2]
-            expected = np.linalg.lstsq(A, b, rcond=rcond)[0]
+        if kind < 2:  # ill-conditioned: numpy's answer itself
             np.testing.assert_array_equal(_least_squares(A, b, rcond), expected)
             continue
         np.testing.assert_allclose(_least_squares(A, b, rcond), expected, rtol=0,
                                    atol=1e-11 * max(1.0, np.abs(expected).max()))
+    assert n_unit == 100
 
 
 @needs_numba
@@ -637,6 +651,24 @@ def test_the_sub_frame_fit_agrees_on_both_paths():
         np.testing.assert_allclose([a.delta_s, a.std_s], [b.delta_s, b.std_s], rtol=0,
                                    atol=1e-9)
         np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
+    # an ill-conditioned fit that still constrains the offset (std ~300 s): three cars that
+    # move nearly alike (QR and LAPACK would differ by 1e-5 in its std)
+    P = np.array([[47.63915396013067, -22.345612727683157],
+                  [47.077616417211125, -22.182572880447026],
+                  [46.968796149782406, -21.50341979425854]])
+    V = np.array([[10.001653332516712, 1.9988439032490533],
+                  [10.001221454580875, 1.9994288936556959],
+                  [10.00139264687015, 1.99965148306266]])
+    C = np.array([[-0.2930129991211572, -0.06826656018665969],
+                  [-0.37513403330795714, -0.05658794040270045],
+                  [0.2042068074993846, -0.26598325296534175]])
+    T0 = np.array([[-0.8673524621509655, -0.49769439056579495, 47.73698105131409],
+                   [0.49769439056579495, -0.8673524621509655, -22.217612956719], [0.0, 0.0, 1.0]])
+    a, b = (_on(p, fit_subframe, P, V, C, T0, sigma_floor_m=0.05, outlier_m=1.0)
+            for p in kernel.KERNELS)
+    assert a.n_used == b.n_used == 3 and 10.0 < a.std_s < np.inf
+    np.testing.assert_allclose([a.delta_s, a.std_s], [b.delta_s, b.std_s], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
     # the fits that constrain nothing: fewer than 3 pairs left after the outliers, and
     # objects that all move together
     collab = np.array([[10.0, 0.0], [0.0, 12.0], [-9.0, 3.0], [4.0, -11.0]])

@@ -129,6 +129,48 @@ def test_streaming_aligner_reuses_its_tracks_only_while_the_buffer_stays():
     assert n_constrained >= 4  # the tracks entered most fits
 
 
+def test_a_new_period_applies_from_the_next_message():
+    """A buffer without timestamps is spaced by ``period_s``; setting it anew applies from the
+    next message on, as a fresh aligner at that period (the buffer's tracks are derived again,
+    not kept from the old spacing)."""
+    history, _, _, _, ego_pose = _scenario(11, lag=0)
+    msg = _scenario(11, lag=2)[1]
+    stream = _streamed(history, ego_pose, buffer_size=5)
+    before = stream.align(msg)
+    stream.period_s = 2 * PERIOD_S
+    after = stream.align(msg)
+    fresh = _streamed(history, ego_pose, buffer_size=5)
+    fresh.period_s = 2 * PERIOD_S
+    expected = fresh.align(msg)
+    assert stream.period_s == 2 * PERIOD_S
+    assert after.success and expected.success and before.success
+    assert after.clock_offset_s == expected.clock_offset_s != before.clock_offset_s
+    assert after.clock_offset_std_s == expected.clock_offset_std_s
+    with pytest.raises(ValueError, match="period_s"):
+        stream.period_s = 0.0
+
+
+def test_the_tracks_gate_spans_the_longest_step_between_frames():
+    """Unevenly spaced frames (one step of 0.5 s, three of 0.1 s): a car at 14 m/s moves 7 m
+    over the long step, beyond the gate of the mean step (20 m/s x 0.2 s = 4 m) and within
+    that of the longest (10 m); its track spans the buffer and gives its velocity."""
+    from freealign.graph import build_graph
+    from freealign.temporal.search import _EgoFrames
+
+    times = np.array([0.0, -0.5, -0.6, -0.7, -0.8])
+    parked = np.array([[30.0, 20.0, 0.0, 4.5, 1.9, 1.6, 0.0],
+                       [-30.0, 25.0, 0.0, 4.5, 1.9, 1.6, 0.3]])
+    frames = []
+    for t in times:
+        car = np.array([[14.0 * t, 0.0, 0.0, 4.5, 1.9, 1.6, 0.0]])
+        frames.append(build_graph(np.concatenate([car, parked])))
+    ego = _EgoFrames(frames, [np.eye(3)] * len(times), times)
+    motion = ego.motion(0)
+    assert motion.track_length.tolist() == [5, 5, 5]
+    np.testing.assert_allclose(motion.velocities[0], [14.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(motion.velocities[1:], 0.0, atol=1e-9)
+
+
 def test_streaming_buffer_keeps_the_newest_frames():
     history, collab, _, _, ego_pose = _scenario(13, lag=0)
     stream = _streamed(history, ego_pose, buffer_size=2)

@@ -66,11 +66,11 @@ from freealign.graph import SalientGraph, matched_rows
 from freealign.prior import PriorCheck, as_prior, check_prior
 from freealign.temporal.subframe import SubframeFit, refine_subframe
 from freealign.temporal.tracks import (
-    Frames,
     Motion,
+    TrackFrames,
     frame_times,
-    frames_checked,
     motion_checked,
+    track_frames_checked,
 )
 
 __all__ = ["TemporalAligner", "TemporalResult", "align_temporal"]
@@ -208,16 +208,16 @@ class _EgoFrames:
         self.motions: dict[int, Motion] = {}
 
     @cached_property
-    def frames(self) -> Frames:
+    def track_frames(self) -> TrackFrames:
         """The frames in the newest one's axes, as the tracks read them (the buffer's boxes,
         labels and odometry were checked when it was built)."""
-        return frames_checked([g.boxes for g in self.graphs], self.odometry,
-                              [g.labels for g in self.graphs])
+        return track_frames_checked([g.boxes for g in self.graphs], self.odometry,
+                                    [g.labels for g in self.graphs])
 
     def motion(self, k: int) -> Motion:
         """The short tracks of frame ``k``'s boxes over the buffer."""
         if k not in self.motions:
-            self.motions[k] = motion_checked(self.frames, self.times, self.track_gate_m, k)
+            self.motions[k] = motion_checked(self.track_frames, self.times, self.track_gate_m, k)
         return self.motions[k]
 
 
@@ -227,8 +227,6 @@ class _Buffer:
     def __init__(self, ego: _EgoFrames, gb: SalientGraph, cfg: AlignConfig,
                  prior: NDArray | None):
         self.ego, self.gb, self.prior = ego, gb, prior
-        self.graphs, self.odometry, self.times = ego.graphs, ego.odometry, ego.times
-        self.period = ego.period
         self.cfg = _corrected(cfg, len(ego.graphs))
         self.results: dict[int, AlignResult] = {}
         # after evidence(first): the accepted frame, its pose moved into each frame, and the
@@ -238,13 +236,14 @@ class _Buffer:
         self.refined: dict[int, AlignResult] = {}
 
     def __len__(self) -> int:
-        return len(self.graphs)
+        return len(self.ego.graphs)
 
     def aligned(self, k: int) -> AlignResult:
         """The full alignment of the message with frame ``k``."""
         if k not in self.results:
-            prior_k = None if self.prior is None else np.linalg.inv(self.odometry[k]) @ self.prior
-            self.results[k] = align_graphs(self.graphs[k], self.gb, self.cfg, prior=prior_k)
+            prior_k = (None if self.prior is None
+                       else np.linalg.inv(self.ego.odometry[k]) @ self.prior)
+            self.results[k] = align_graphs(self.ego.graphs[k], self.gb, self.cfg, prior=prior_k)
         return self.results[k]
 
     def judged(self, k: int) -> AlignResult:
@@ -258,7 +257,7 @@ class _Buffer:
         if k not in self.refined:
             accepted = self.results[self.first]
             self.refined[k] = refined_alignment(
-                self.graphs[k], self.gb, self.moved[k], accepting_level(self.cfg, accepted),
+                self.ego.graphs[k], self.gb, self.moved[k], accepting_level(self.cfg, accepted),
                 accepted)
         return self.refined[k]
 
@@ -274,20 +273,21 @@ class _Buffer:
         return refine_subframe(motion.positions, velocities, self.gb.centres,
                                result.matches, result.transform, gate_m=self.cfg.gate_m,
                                sigma_floor_m=self.cfg.centre_noise_m,
-                               ego_labels=self.graphs[k].labels, collab_labels=self.gb.labels)[0]
+                               ego_labels=self.ego.graphs[k].labels,
+                               collab_labels=self.gb.labels)[0]
 
     def constrains(self, fit: SubframeFit | None) -> bool:
-        return fit is not None and fit.std_s <= OBSERVABLE_STD_PERIODS * self.period
+        return fit is not None and fit.std_s <= OBSERVABLE_STD_PERIODS * self.ego.period
 
     def evidence(self, first: int) -> NDArray[np.float64]:
         """``(L,)`` evidence (nats) of frame ``first``'s accepted pose moved into every frame
         with the odometry and refined there (no search), at the buffer's first level; the
         moved poses are kept for :meth:`judged`."""
         self.first, self.refined = first, {}
-        T_now = self.odometry[first] @ self.results[first].transform
-        self.moved = [inverse @ T_now for inverse in self.ego.frames.inverses]
+        T_now = self.ego.odometry[first] @ self.results[first].transform
+        self.moved = [inverse @ T_now for inverse in self.ego.track_frames.inverses]
         return np.array([evidence_under(g, self.gb, T, self.cfg)[2]
-                         for g, T in zip(self.graphs, self.moved)])
+                         for g, T in zip(self.ego.graphs, self.moved)])
 
 
 def _corrected(cfg: AlignConfig, n_frames: int) -> AlignConfig:
@@ -360,18 +360,18 @@ def _search(ego: _EgoFrames, gb: SalientGraph, cfg: AlignConfig, prior: NDArray 
     if fit is not None and np.isfinite(fit.std_s):
         # also when the fit points at a neighbouring frame that did not align: on the presets
         # and V2X-Sim the matched frame is then more often right than the fit
-        delta, std = _shrunk(fit, buf.period / np.sqrt(12.0))
+        delta, std = _shrunk(fit, ego.period / np.sqrt(12.0))
         T_k, offset = fit.transform, float(times[best]) + delta
         if not observable:
             # the shrinkage assumed the matched frame; a weak or overruled constraint does not
             # fix it
-            std = _buffer_spread(times, offset, buf.period)
+            std = _buffer_spread(times, offset, ego.period)
     elif observable and n > 1:
-        std = buf.period / np.sqrt(12.0)
+        std = ego.period / np.sqrt(12.0)
     lag = int(np.argmin(np.abs(times - offset)))
     return TemporalResult(success=True, transform=odometry[best] @ T_k, lag=lag,
                           clock_offset_s=offset, lag_observable=observable,
-                          matches=matched_rows(r.matches, buf.graphs[best], gb), score=r.score,
+                          matches=matched_rows(r.matches, ego.graphs[best], gb), score=r.score,
                           reason="ok", evidence=r.evidence,
                           lag_evidence=evidence, clock_offset_std_s=std, matched_frame=best)
 
@@ -486,11 +486,22 @@ class TemporalAligner:
         if buffer_size < 1:
             raise ValueError(f"buffer_size: expected >= 1, got {buffer_size}")
         self.config = check_config(config)
-        self.period_s = _check_period(period_s)
+        self._ego: _EgoFrames | None = None  # what the buffer derives alone, until the next push
+        self.period_s = period_s
         self._graphs: deque[SalientGraph] = deque(maxlen=buffer_size)
         self._poses: deque[NDArray[np.float64]] = deque(maxlen=buffer_size)
         self._times: deque[float | None] = deque(maxlen=buffer_size)
-        self._frames: _EgoFrames | None = None  # the buffer's own work, until the next push
+
+    @property
+    def period_s(self) -> float:
+        """Time between frames (s), used while any buffered frame was pushed without a
+        timestamp; setting it applies from the next message on."""
+        return self._period_s
+
+    @period_s.setter
+    def period_s(self, value: float) -> None:
+        self._period_s = _check_period(value)
+        self._ego = None
 
     def __len__(self) -> int:
         return len(self._graphs)
@@ -528,7 +539,7 @@ class TemporalAligner:
         self._graphs.append(graph)
         self._poses.append(pose)
         self._times.append(None if timestamp_s is None else float(timestamp_s))
-        self._frames = None
+        self._ego = None
 
     def align(self, collab_boxes: ArrayLike, *, labels: ArrayLike | None = None,
               scores: ArrayLike | None = None, prior: ArrayLike | None = None
@@ -546,7 +557,7 @@ class TemporalAligner:
     def _ego_frames(self) -> _EgoFrames:
         """The buffer newest first, odometry ``T_now_from_k`` and times relative to the
         newest frame (s), derived once per push."""
-        if self._frames is None:
+        if self._ego is None:
             now_inv = np.linalg.inv(self._poses[-1])
             odometry = [now_inv @ pose for pose in list(self._poses)[::-1]]
             odometry[0] = np.eye(3)
@@ -555,5 +566,5 @@ class TemporalAligner:
                 times = frame_times(len(stamps), self.period_s, None)
             else:
                 times = np.asarray(stamps) - stamps[0]
-            self._frames = _EgoFrames(list(self._graphs)[::-1], odometry, times)
-        return self._frames
+            self._ego = _EgoFrames(list(self._graphs)[::-1], odometry, times)
+        return self._ego

@@ -136,9 +136,9 @@ def _check_frame(frame: int, n_frames: int) -> int:
 
 
 @dataclass(frozen=True)
-class Frames:
+class TrackFrames:
     """An agent's buffered frames as the tracks read them, derived once however many frames'
-    tracks are asked for (:func:`frames_checked`).
+    tracks are asked for (:func:`track_frames_checked`).
 
     Attributes:
         centres: ``L`` arrays ``(N_k, 2)``: each frame's BEV centres in the common frame (m).
@@ -160,13 +160,13 @@ class Frames:
     labelled: NDArray[np.bool_]
 
 
-def frames_checked(boxes: list[NDArray[np.float64]], poses: list[NDArray[np.float64]],
-                   labels: list[NDArray[np.int64] | None]) -> Frames:
-    """The :class:`Frames` of checked inputs: ``L`` box arrays ``(N_k, 7)``, their ``(3, 3)``
+def track_frames_checked(boxes: list[NDArray[np.float64]], poses: list[NDArray[np.float64]],
+                   labels: list[NDArray[np.int64] | None]) -> TrackFrames:
+    """The :class:`TrackFrames` of checked inputs: ``L`` box arrays ``(N_k, 7)``, their ``(3, 3)``
     SE(2) odometry ``T_common_from_k`` and ``(N_k,)`` int labels or None."""
     centres = [b[:, :2] @ T[:2, :2].T + T[:2, 2] for b, T in zip(boxes, poses)]
     counts = np.array([len(c) for c in centres], dtype=np.int64)
-    return Frames(
+    return TrackFrames(
         centres=centres, labels=labels,
         # one batched inversion (each matrix inverted as alone)
         inverses=np.linalg.inv(np.stack(poses)),
@@ -273,13 +273,13 @@ def estimate_motion(
     check_positive("gate_m", gate_m)
     boxes, poses, labels = _check_history(history, odometry, labels_history)
     times = frame_times(len(boxes), period_s, times_s)
-    return motion_checked(frames_checked(boxes, poses, labels), times, gate_m,
+    return motion_checked(track_frames_checked(boxes, poses, labels), times, gate_m,
                           _check_frame(frame, len(boxes)))
 
 
-def motion_checked(frames: Frames, times: NDArray[np.float64], gate_m: float, ref: int
+def motion_checked(frames: TrackFrames, times: NDArray[np.float64], gate_m: float, ref: int
                    ) -> Motion:
-    """:func:`estimate_motion` on inputs already checked (:func:`frames_checked`, ``(L,)``
+    """:func:`estimate_motion` on inputs already checked (:func:`track_frames_checked`, ``(L,)``
     strictly decreasing times in s, ``gate_m > 0``, ``ref`` a frame index): for the temporal
     search, whose buffer was checked when it was built, and which asks for the tracks of
     several of its frames."""
