@@ -29,9 +29,9 @@ Both paths give the same candidates, matches and verdicts, and transforms within
   and ``score_transforms`` in one call each (the Kabsch fits, the association and the
   evidence of every candidate);
 * :func:`refine`: the fit / re-associate loop of :func:`freealign.align.align` with the Kabsch
-  fit; :func:`pose_evidence`: :func:`freealign.align.evidence_under` (the tables, the
-  association, that loop and the evidence) in one call; :func:`pose_judgement`: the same and
-  what :func:`freealign.align.refined_alignment` judges of it;
+  fit; :func:`pose_judgement`: :func:`freealign.align.evidence_under` (the tables, the
+  association, that loop and the evidence) and what :func:`freealign.align.refined_alignment`
+  judges of it, in one call;
 * :func:`transforms_differ`: :func:`freealign.align.transforms_differ` against one transform;
   :func:`distinct_transforms`: :func:`freealign.align.distinct_transforms` in one call;
 * :func:`visible_count`: :meth:`freealign.scoring.PairTables.n_visible`;
@@ -72,7 +72,6 @@ __all__ = [
     "frame_tracks",
     "grow",
     "link_tracks",
-    "pose_evidence",
     "pose_judgement",
     "rank_grown",
     "refine",
@@ -830,7 +829,7 @@ def refine(ca, cb, matches, node_ok, pair_reliable, yaw_diff, gate2, heading_lim
 def _pose_refined(ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reliable_a,
                   reliable_b, T_init, max_size_ratio, use_size_ratio, gate2, heading_limit,
                   use_heading, max_refinements):
-    """The refinement of :func:`pose_evidence` and :func:`pose_judgement`: the node pairs
+    """The refinement of :func:`pose_judgement`: the node pairs
     allowed to match (:func:`freealign.mass.node_compatibility`: equal labels where
     ``use_labels``, lengths and widths within ``max_size_ratio`` where ``use_size_ratio``),
     the pair tables (:class:`freealign.scoring.PairTables`: both headings reliable, yaw and
@@ -885,35 +884,19 @@ def _pose_refined(ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reli
 
 
 @numba.njit(cache=True, nogil=True)
-def pose_evidence(ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reliable_a,
-                  reliable_b, T_init, max_size_ratio, use_size_ratio, gate2, heading_limit,
-                  use_heading, max_refinements, consts, heading_outlier_rate, min_match_llr,
-                  radius2, unexplained_nats):
-    """:func:`freealign.align.evidence_under` with the Kabsch fit in one call: the refinement
-    from ``T_init`` ``(3, 3)`` (:func:`_pose_refined`) and the evidence of the result
-    (:func:`evidence_totals`): the refined transform ``(3, 3)`` (``T_init`` when nothing was
-    refined), its matches ``(r, 2)``, ego index ascending, and their evidence (nats)."""
-    T, matches, _, final, pair_reliable, yaw_diff, size_diff = _pose_refined(
-        ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reliable_a, reliable_b,
-        T_init, max_size_ratio, use_size_ratio, gate2, heading_limit, use_heading,
-        max_refinements)
-    llr = evidence_totals(ca, cb, T, _thetas(T), final, yaw_diff, size_diff, pair_reliable,
-                          consts, heading_outlier_rate, min_match_llr, radius2,
-                          unexplained_nats)[0]
-    return T[0], matches, llr
-
-
-@numba.njit(cache=True, nogil=True)
 def pose_judgement(ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reliable_a,
                    reliable_b, T_init, max_size_ratio, use_size_ratio, gate2, heading_limit,
                    use_heading, max_refinements, consts, heading_outlier_rate, min_match_llr,
                    radius2, unexplained_nats):
-    """What :func:`freealign.align.refined_alignment` judges, in one call (arguments as
-    :func:`pose_evidence`'s): the refined transform ``(3, 3)``, its matches ``(r, 2)``, their
-    evidence (nats) and RMSE (m; NaN when nothing was refined), the heading residuals of the
-    matched pairs whose headings are both reliable (rad, ego index ascending), the boxes the
-    matches leave unexplained (:func:`unexplained_counts`) and the boxes either agent should
-    have seen (:func:`visible_count`)."""
+    """:func:`freealign.align.evidence_under` with the Kabsch fit, and what
+    :func:`freealign.align.refined_alignment` judges, in one call: the refinement from
+    ``T_init`` ``(3, 3)`` (:func:`_pose_refined`), then the refined transform ``(3, 3)``, its
+    matches ``(r, 2)``, their evidence (nats, :func:`evidence_totals`) and RMSE (m; NaN when
+    nothing was refined), the heading residuals of the matched pairs whose headings are both
+    reliable (rad, ego index ascending), the boxes the matches leave unexplained
+    (:func:`unexplained_counts`) and the boxes either agent should have seen
+    (:func:`visible_count`). The scalar arguments after ``T_init`` are
+    ``AlignConfig._pose_evidence_arguments``."""
     T, matches, rmse, final, pair_reliable, yaw_diff, size_diff = _pose_refined(
         ca, cb, boxes_a, boxes_b, labels_a, labels_b, use_labels, reliable_a, reliable_b,
         T_init, max_size_ratio, use_size_ratio, gate2, heading_limit, use_heading,

@@ -362,7 +362,7 @@ class AlignConfig:
     @cached_property
     def _pose_evidence_arguments(self) -> tuple:
         # the scalar and constant arguments of the compiled evidence_under after the transform
-        # (freealign._numba.pose_evidence), derived once per configuration: the size ratio and
+        # (freealign._numba.pose_judgement), derived once per configuration: the size ratio and
         # whether it applies, the association's and the evidence's of PairTables at this level
         ratio = self.max_size_ratio
         heading = (None if self.heading_tolerance_deg is None
@@ -1040,9 +1040,9 @@ def evidence_under(ga: SalientGraph, gb: SalientGraph, T_init: ArrayLike, cfg: A
     refined transform, the matches and their evidence (nats, higher is better)."""
     T = np.asarray(T_init, dtype=np.float64)
     if cfg.fit_method == "kabsch" and active_kernel() == "numba":
-        T, matches, llr = compiled_kernels().pose_evidence(
+        T, matches, llr = compiled_kernels().pose_judgement(
             ga.centres, gb.centres, ga.boxes, gb.boxes, *compiled_labels(ga.labels, gb.labels),
-            ga.heading_reliable, gb.heading_reliable, T, *cfg._pose_evidence_arguments)
+            ga.heading_reliable, gb.heading_reliable, T, *cfg._pose_evidence_arguments)[:3]
         return T, matches, float(llr)
     node_ok = node_compatibility(ga, gb, max_size_ratio=cfg.max_size_ratio)
     tables = _tables(ga, gb, node_ok, cfg)

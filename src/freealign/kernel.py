@@ -142,9 +142,9 @@ def compiled() -> ModuleType:
 def compiled_labels(labels_a: NDArray[np.int64] | None, labels_b: NDArray[np.int64] | None
                     ) -> tuple[NDArray[np.int64], NDArray[np.int64], bool]:
     """The label arguments of the compiled kernels that compare labels
-    (:func:`freealign._numba.associate_centres`, ``subframe_refine``, ``pose_evidence``,
-    ``pose_judgement``): both ``(N,)`` / ``(M,)`` int label arrays and True when both are
-    given, else two empty arrays and False (labels are used only when both sides have them)."""
+    (:func:`freealign._numba.associate_centres`, ``subframe_refine``, ``pose_judgement``):
+    both ``(N,)`` / ``(M,)`` int label arrays and True when both are given, else two empty
+    arrays and False (labels are used only when both sides have them)."""
     if labels_a is None or labels_b is None:
         return _NO_LABELS, _NO_LABELS, False
     return labels_a, labels_b, True

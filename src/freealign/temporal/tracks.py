@@ -161,9 +161,9 @@ class TrackFrames:
 
 
 def track_frames_checked(boxes: list[NDArray[np.float64]], poses: list[NDArray[np.float64]],
-                   labels: list[NDArray[np.int64] | None]) -> TrackFrames:
-    """The :class:`TrackFrames` of checked inputs: ``L`` box arrays ``(N_k, 7)``, their ``(3, 3)``
-    SE(2) odometry ``T_common_from_k`` and ``(N_k,)`` int labels or None."""
+                         labels: list[NDArray[np.int64] | None]) -> TrackFrames:
+    """The :class:`TrackFrames` of checked inputs: ``L`` box arrays ``(N_k, 7)``, their
+    ``(3, 3)`` SE(2) odometry ``T_common_from_k`` and ``(N_k,)`` int labels or None."""
     centres = [b[:, :2] @ T[:2, :2].T + T[:2, 2] for b, T in zip(boxes, poses)]
     counts = np.array([len(c) for c in centres], dtype=np.int64)
     return TrackFrames(
